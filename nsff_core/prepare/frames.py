@@ -1,0 +1,166 @@
+"""Frames from a video file or a folder of images: exact consecutive frames with source index and time."""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from nsff_core.prepare.errors import PrepareError
+
+VIDEO_EXTENSIONS = {".mp4", ".mov", ".avi", ".webm", ".mkv", ".m4v"}
+IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+STAGE = "frames"
+
+
+@dataclass
+class Frame:
+    """One input frame: its index in the source, its time in seconds, and the RGB image [H, W, 3] uint8."""
+
+    source_index: int
+    timestamp: float
+    image: np.ndarray
+    source_name: str = ""
+
+
+@dataclass(frozen=True)
+class FrameSelection:
+    """Which frames to keep: seconds for start/end, a target rate, a cap, and the working height."""
+
+    fps: float | None = None
+    start: float | None = None
+    end: float | None = None
+    max_frames: int | None = None
+    height: int | None = 288  # None keeps the source size
+
+    def validate(self) -> None:
+        for name in ("fps", "max_frames", "height"):
+            v = getattr(self, name)
+            if v is not None and v <= 0:
+                raise PrepareError(STAGE, "bad_option", f"--{name.replace('_', '-')} must be positive, got {v}",
+                                   "pass a positive value or leave the option out")
+        if self.start is not None and self.end is not None and self.end <= self.start:
+            raise PrepareError(STAGE, "bad_option", f"--end ({self.end}s) is not after --start ({self.start}s)",
+                               "choose an end time later than the start time")
+
+
+def working_size(width: int, height: int, target_height: int | None) -> tuple[int, int]:
+    """(w, h) at the target height, never upscaled, both even (H.264 and the 2x2 pyramid need it)."""
+    if target_height is None or target_height >= height:
+        w, h = width, height
+    else:
+        w, h = width * target_height / height, target_height
+    return max(2, int(round(w / 2)) * 2), max(2, int(round(h / 2)) * 2)
+
+
+def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if (img.shape[1], img.shape[0]) == size:
+        return img
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def _looks_like_video(path: Path) -> bool:
+    """Container signatures: ISO-BMFF (mp4/mov), RIFF AVI, EBML (webm/mkv)."""
+    head = path.read_bytes()[:12] if path.stat().st_size else b""
+    return head[4:8] == b"ftyp" or head[:4] == b"RIFF" or head[:4] == b"\x1a\x45\xdf\xa3"
+
+
+def _keep(ts: float, sel: FrameSelection, last_kept: float | None) -> bool:
+    if sel.start is not None and ts < sel.start - 1e-6:
+        return False
+    if sel.end is not None and ts > sel.end + 1e-6:
+        return False
+    # Subsample to the target rate: keep a frame once a full period has passed since the last one kept.
+    return sel.fps is None or last_kept is None or ts - last_kept >= 1.0 / sel.fps - 1e-3
+
+
+def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tuple[list[Frame], dict]:
+    """Decode every frame in order, keep the selected ones. Returns (frames, info about the source)."""
+    path = Path(path)
+    sel.validate()
+    if not path.is_file():
+        raise PrepareError(STAGE, "input_missing", f"{path} does not exist", "check the path of the clip")
+    if path.stat().st_size == 0:
+        raise PrepareError(STAGE, "empty_file", f"{path.name} is empty (0 bytes)", "upload the complete clip")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        if _looks_like_video(path):
+            raise PrepareError(STAGE, "unreadable_video", f"{path.name} looks like a video but cannot be decoded: "
+                               "it is truncated or corrupt", "upload the complete file, or re-export it as H.264 mp4")
+        raise PrepareError(STAGE, "not_a_video", f"{path.name} is not a video file OpenCV/ffmpeg can read",
+                           "upload an mp4, mov, avi or webm clip")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+    declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    src_w, src_h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    size = working_size(src_w, src_h, sel.height)
+    frames: list[Frame] = []
+    decoded, last_kept = 0, None
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+        ts = ms / 1000.0 if ms > 0 or decoded == 0 else decoded / fps if fps else float(decoded)
+        if _keep(ts, sel, last_kept):
+            frames.append(Frame(decoded, ts, resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size)))
+            last_kept = ts
+            if sel.max_frames is not None and len(frames) >= sel.max_frames:
+                break
+        decoded += 1
+    cap.release()
+    stopped_early = sel.max_frames is not None and len(frames) >= sel.max_frames
+    if decoded == 0 and not frames:
+        raise PrepareError(STAGE, "unreadable_video", f"{path.name} opened but no frame could be decoded",
+                           "the file is truncated or corrupt: upload the complete file")
+    if not stopped_early and sel.end is None and declared and decoded < 0.9 * declared:
+        raise PrepareError(STAGE, "truncated_video", f"{path.name} declares {declared} frames but only {decoded} "
+                           "could be decoded: the file is truncated", "upload the complete file")
+    info = {"kind": "video", "path": str(path), "fps": fps, "declared_frames": declared, "decoded_frames": decoded,
+            "source_size": [src_w, src_h], "working_size": list(size)}
+    return frames, info
+
+
+def _natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def list_images(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")),
+                  key=lambda p: _natural_key(p.name))
+
+
+def read_image_folder(folder: str | Path, sel: FrameSelection = FrameSelection(),
+                      files: list[Path] | None = None) -> tuple[list[Frame], dict]:
+    """Images in natural name order (or the given `files`); time = index / fps (30 when no --fps)."""
+    folder = Path(folder)
+    sel.validate()
+    files = list_images(folder) if files is None else files
+    if not files:
+        raise PrepareError(STAGE, "no_images", f"{folder} holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})",
+                           "point at a folder of frames, a video file, or a folder with transforms.json")
+    rate = sel.fps or 30.0
+    frames, size = [], None
+    for i, f in enumerate(files):
+        ts = i / rate
+        if (sel.start is not None and ts < sel.start) or (sel.end is not None and ts > sel.end):
+            continue
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise PrepareError(STAGE, "unreadable_image", f"{f.name} is not a readable image",
+                               "remove or replace the file")
+        if size is None:
+            src_h, src_w = img.shape[:2]
+            size = working_size(src_w, src_h, sel.height)
+        elif (img.shape[1], img.shape[0]) != (src_w, src_h):
+            raise PrepareError(STAGE, "mixed_sizes", f"{f.name} is {img.shape[1]}x{img.shape[0]}, the first image "
+                               f"is {src_w}x{src_h}", "all frames of one capture must have the same size")
+        frames.append(Frame(i, ts, resize(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), size), f.name))
+        if sel.max_frames is not None and len(frames) >= sel.max_frames:
+            break
+    if not frames:
+        raise PrepareError(STAGE, "too_few_frames", "no image falls inside --start/--end", "widen the time range")
+    info = {"kind": "images", "path": str(folder), "fps": rate, "timestamps_assumed": sel.fps is None,
+            "source_size": [src_w, src_h], "working_size": list(size)}
+    return frames, info

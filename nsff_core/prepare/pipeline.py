@@ -1,0 +1,397 @@
+"""`prepare`: from a clip (or frames, or a posed capture) to a scene the NSFF-RFCT core trains on.
+
+Scene folder written:
+    transforms.json        nerfstudio convention (OpenGL camera-to-world), per-frame time, frame_index,
+                           timestamp, near/far and paths of the per-frame priors; scene bounds and the
+                           normalisation for NDC
+    images/NNNNN.png       undistorted frames at the working size
+    flow/NNNNN.npz         flow_fwd (to the next frame), flow_bwd (to the previous), float16 [H, W, 2], with
+                           fwd_valid / bwd_valid consistency masks (False where there is no neighbour)
+    masks/NNNNN.png        motion masks (255 = moving)
+    depth/NNNNN.npy        depth prior, float32 [H, W], view-axis depth in world units
+    sparse/points3D.ply    the static 3D points (COLMAP's, or triangulated with known poses)
+    colmap/                the SfM workspace (database, masked input frames, model) when poses were estimated
+    report.json            what was done, timings, quality figures; on failure the error, and what exists
+Everything computed before a failure stays on disk.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from nsff_core.cameras import Intrinsics, project
+from nsff_core.files import read_json, write_json, write_npz, write_ply
+from nsff_core.images import write_mask, write_rgb
+from nsff_core.prepare import depth as depth_prior
+from nsff_core.prepare.bounds import depth_bounds, normalization
+from nsff_core.prepare.errors import PrepareError
+from nsff_core.prepare.flow import FlowEstimator, FlowPair, make_estimator
+from nsff_core.prepare.frames import VIDEO_EXTENSIONS, Frame, FrameSelection, read_image_folder, read_video
+from nsff_core.prepare.known_poses import PosedCapture, read_llff, read_transforms
+from nsff_core.prepare.masks import (
+    clean_mask, fundamental_from_flow, fundamental_from_poses, motion_evidence, rigid_flow,
+)
+from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
+from nsff_core.progress import Progress, silent, sub
+
+
+@dataclass(frozen=True)
+class PrepareOptions:
+    selection: FrameSelection = field(default_factory=FrameSelection)
+    camera_model: str = "SIMPLE_RADIAL"
+    matching: str = "auto"  # auto: exhaustive up to `exhaustive_max` frames, else sequential
+    exhaustive_max: int = 100
+    flow_weights: str | None = None
+    depth_weights: str | None = None
+    epipolar_px: float = 1.0  # design note: epipolar distance above 1 px is motion
+    residual_px: float = 1.5  # rigid-flow residual threshold: residual_px + residual_rel * |rigid flow|
+    residual_rel: float = 0.25
+    mask_dilate_px: int = 4
+    min_frames: int = 8
+    min_registered: float = 0.6  # fail when COLMAP registers less than this fraction of the frames
+    min_camera_motion_px: float = 1.0
+    force: bool = False  # replace an existing, non-empty output folder
+
+
+@dataclass
+class Capture:
+    """What every path hands to the common stages: frames at working size with their cameras."""
+
+    frames: list[Frame]
+    c2w: list[np.ndarray]  # OpenGL [4, 4]
+    intrinsics: list[Intrinsics]
+    times: list[float]
+    points: np.ndarray  # [P, 3] static world points
+    colors: np.ndarray  # [P, 3] uint8
+    sparse: list[tuple[np.ndarray, np.ndarray]]  # per frame: (uv [n, 2], depth [n]) of points it sees
+    bounds: np.ndarray | None = None  # [N, 2] given by the input
+
+
+class _Run:
+    """Stage bookkeeping: timings into the report, report.json rewritten after every stage."""
+
+    def __init__(self, out: Path, progress: Progress):
+        self.out, self.progress = out, progress
+        self.report: dict = {"status": "running", "timings_s": {}, "warnings": []}
+
+    def save(self):
+        write_json(self.out / "report.json", self.report)
+
+    @contextmanager
+    def stage(self, name: str):
+        t = time.perf_counter()
+        yield
+        self.report["timings_s"][name] = round(time.perf_counter() - t, 3)
+        self.save()
+
+
+def prepare(inp: str | Path, out: str | Path, options: PrepareOptions = PrepareOptions(),
+            progress: Progress = silent) -> dict:
+    """Run every stage; returns the report. Raises PrepareError (the report then records it)."""
+    inp, out = Path(inp), Path(out)
+    _claim_output(out, options.force)
+    run = _Run(out, progress)
+    run.report["input"] = str(inp)
+    run.report["options"] = asdict(options)
+    t0 = time.perf_counter()
+    try:
+        scene = _prepare(inp, out, options, run)
+    except PrepareError as e:
+        run.report.update(status="failed", error=e.to_json(),
+                          kept=sorted(p.name for p in out.iterdir() if p.name != "report.json"))
+        run.save()
+        raise
+    run.report["status"] = "done"
+    run.report["timings_s"]["total"] = round(time.perf_counter() - t0, 3)
+    run.report["scene"] = scene
+    run.save()
+    progress("done", 1.0, f"scene ready in {out}")
+    return run.report
+
+
+def _claim_output(out: Path, force: bool) -> None:
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise PrepareError("setup", "output_exists", f"{out} exists and is not empty",
+                               "choose a new --out folder, or pass --force to replace it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _input_kind(inp: Path) -> str:
+    if not inp.exists():
+        raise PrepareError("frames", "input_missing", f"{inp} does not exist", "check the input path")
+    if inp.is_dir():
+        if (inp / "transforms.json").is_file():
+            return "transforms"
+        if (inp / "poses_bounds.npy").is_file():
+            return "llff"
+        return "images"
+    if inp.suffix.lower() in VIDEO_EXTENSIONS:
+        return "video"
+    raise PrepareError("frames", "not_a_video", f"{inp.name} is not a video ({', '.join(sorted(VIDEO_EXTENSIONS))}) "
+                       "nor a folder", "give a video file, a folder of frames, or a folder with transforms.json "
+                       "or poses_bounds.npy")
+
+
+def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
+    kind = _input_kind(inp)
+    say = run.progress
+    flow_est = make_estimator(opt.flow_weights)
+    with run.stage("frames"):
+        say("frames", 0.0, "reading frames")
+        if kind == "video":
+            frames, info = read_video(inp, opt.selection)
+            posed = None
+        elif kind == "images":
+            frames, info = read_image_folder(inp, opt.selection)
+            posed = None
+        else:
+            posed = read_transforms(inp, opt.selection) if kind == "transforms" else read_llff(inp, opt.selection)
+            frames, info = posed.frames, posed.info
+        run.report["source"] = info
+        if len(frames) < opt.min_frames:
+            raise PrepareError("frames", "too_few_frames", f"only {len(frames)} frames were read "
+                               f"(at least {opt.min_frames} are needed)",
+                               "give a longer clip, a wider --start/--end, a higher --fps or a larger --max-frames")
+        run.report["frames"] = {"read": len(frames), "source_indices": [f.source_index for f in frames]}
+        say("frames", 0.05, f"{len(frames)} frames at {info['working_size'][0]}x{info['working_size'][1]}")
+
+    if posed is None:
+        cap = _estimate_poses(frames, out, opt, flow_est, run)
+    else:
+        cap = _known_poses(posed, out, flow_est, run)
+    return _common_stages(cap, out, opt, flow_est, run, kind)
+
+
+def _pairs(images: list[np.ndarray], est: FlowEstimator, report) -> list[FlowPair]:
+    """Flow between each consecutive pair (i, i + 1)."""
+    out = []
+    for i in range(len(images) - 1):
+        out.append(est.pair(images[i], images[i + 1]))
+        report((i + 1) / (len(images) - 1), f"flow {i + 1}/{len(images) - 1}")
+    return out
+
+
+def _check_camera_moves(images: list[np.ndarray], est: FlowEstimator, min_px: float) -> float:
+    """The largest lower-quartile flow magnitude between far-apart frames; the camera is static below min_px."""
+    n = len(images)
+    moved = max(float(np.percentile(np.linalg.norm(est(images[a], images[b]), axis=-1), 25))
+                for a, b in ((0, n // 2), (0, n - 1), (n // 2, n - 1)))
+    if moved < min_px:
+        raise PrepareError("poses", "camera_static", f"the camera does not move (background shifts {moved:.2f} px "
+                           "across the clip)", "bullet time needs a camera moving around the subject: film while "
+                           "walking an arc, or give known poses")
+    return moved
+
+
+def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: FlowEstimator, run: _Run) -> Capture:
+    say = run.progress
+    images = [f.image for f in frames]
+    names = [f"{k:05d}.png" for k in range(len(frames))]
+    work = out / "colmap"
+    with run.stage("initial_masks"):
+        run.report["camera_motion_px"] = _check_camera_moves(images, est, opt.min_camera_motion_px)
+        report = sub(say, "initial_masks", 0.05, 0.15)
+        for k, img in enumerate(images):
+            write_rgb(work / "images" / names[k], img)
+            evidence = np.zeros(img.shape[:2], bool)
+            # Neighbours 1 and 3 frames away: wider baselines expose motion the nearest pair hides.
+            for j in (k - 3, k - 1, k + 1, k + 3):
+                if 0 <= j < len(images):
+                    pair = est.pair(img, images[j])
+                    F = fundamental_from_flow(pair.fwd, pair.fwd_valid)
+                    evidence |= motion_evidence(pair.fwd, pair.fwd_valid, F, None, opt.epipolar_px, 0, 0)
+            moving = clean_mask(evidence, 2 * opt.mask_dilate_px)
+            # COLMAP reads <image name>.png and skips features where the mask is black.
+            write_mask(work / "masks" / f"{names[k]}.png", ~moving)
+            report((k + 1) / len(images), f"initial motion mask {k + 1}/{len(images)}")
+
+    with run.stage("poses"):
+        sequential = opt.matching == "sequential" or (opt.matching == "auto" and len(frames) > opt.exhaustive_max)
+        sfm = run_sfm(work / "images", work / "masks", work, names, sequential, opt.camera_model,
+                      sub(say, "poses", 0.15, 0.55))
+        failed = [n for n in names if n not in sfm.c2w]
+        frac = 1 - len(failed) / len(names)
+        run.report["poses"] = {
+            "source": "colmap", "camera_model": opt.camera_model, "matching": "sequential" if sequential else
+            "exhaustive", "registered": len(names) - len(failed), "total": len(names),
+            "registered_fraction": round(frac, 4), "failed_frames": failed,
+            "failed_source_indices": [frames[names.index(n)].source_index for n in failed],
+            "mean_reprojection_error_px": round(sfm.mean_reprojection_error, 4), "models": sfm.num_models,
+            "points": len(sfm.points), "k1": sfm.k1, "intrinsics": sfm.intrinsics.as_dict(),
+        }
+        if frac < opt.min_registered:
+            raise PrepareError("poses", "sfm_too_few_registered", f"COLMAP registered only {len(names) - len(failed)}"
+                               f" of {len(names)} frames (failed: {', '.join(failed[:12])}"
+                               f"{' ...' if len(failed) > 12 else ''})",
+                               "film more slowly with more overlap and a textured static background, use more "
+                               "frames (--fps), or give known poses")
+        if failed:
+            run.report["warnings"].append(f"{len(failed)} frames failed to register and were dropped: "
+                                          f"{', '.join(failed)}")
+
+    with run.stage("undistort"):
+        keep = [k for k, n in enumerate(names) if n in sfm.c2w]
+        maps = undistort_maps(sfm.intrinsics, sfm.k1) if sfm.k1 != 0 else None
+        kept_frames, sparse = [], []
+        for k in keep:
+            img = frames[k].image
+            if maps is not None:
+                img = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            kept_frames.append(Frame(frames[k].source_index, frames[k].timestamp, img, frames[k].source_name))
+            uv, idx = sfm.observations[names[k]]
+            _, z = project(sfm.points[idx].reshape(-1, 3), sfm.c2w[names[k]], sfm.intrinsics.matrix())
+            sparse.append((undistort_points(uv, sfm.intrinsics, sfm.k1), z))
+    t = _times(kept_frames)
+    return Capture(kept_frames, [sfm.c2w[names[k]] for k in keep], [sfm.intrinsics] * len(keep), t,
+                   sfm.points, sfm.colors, sparse)
+
+
+def _times(frames: list[Frame]) -> list[float]:
+    """Normalised times in [0, 1] from the frames' timestamps."""
+    ts = np.array([f.timestamp for f in frames], dtype=np.float64)
+    span = ts[-1] - ts[0]
+    return ((ts - ts[0]) / span).tolist() if span > 0 else np.linspace(0, 1, len(ts)).tolist()
+
+
+def _known_poses(posed: PosedCapture, out: Path, est: FlowEstimator, run: _Run) -> Capture:
+    say = run.progress
+    with run.stage("poses"):
+        c2w = np.stack(posed.c2w)
+        extent = float(np.ptp(c2w[:, :3, 3], axis=0).max())
+        if extent < 1e-6:
+            raise PrepareError("poses", "camera_static", "all given cameras sit at the same position",
+                               "bullet time needs cameras at different positions around the subject")
+        frames = []
+        for f, intr, dist in zip(posed.frames, posed.intrinsics, posed.distortion):
+            img = f.image
+            if dist is not None:
+                K = intr.matrix()
+                img = cv2.undistort(img, K, dist, None, K)
+            frames.append(Frame(f.source_index, f.timestamp, img, f.source_name))
+        run.report["poses"] = {"source": posed.info["kind"], "registered": len(frames), "total": len(frames),
+                               "registered_fraction": 1.0, "failed_frames": [],
+                               "undistorted": any(d is not None for d in posed.distortion)}
+    with run.stage("triangulate"):
+        # Static points from flow matches with a partner a few frames away (a wider baseline than i+1).
+        report = sub(say, "triangulate", 0.1, 0.5)
+        pts, cols, sparse = [], [], []
+        n = len(frames)
+        for i in range(n):
+            j = i + 3 if i + 3 < n else max(i - 3, 0) if n > 3 else (i + 1 if i + 1 < n else i - 1)
+            pair = est.pair(frames[i].image, frames[j].image)
+            X, uv = depth_prior.triangulate_flow(pair.fwd, pair.fwd_valid, c2w[i], c2w[j],
+                                                 posed.intrinsics[i].matrix(), posed.intrinsics[j].matrix())
+            _, z = project(X, c2w[i], posed.intrinsics[i].matrix())
+            sparse.append((uv, z))
+            pts.append(X)
+            px = np.clip(uv.astype(int), 0, [frames[i].image.shape[1] - 1, frames[i].image.shape[0] - 1])
+            cols.append(frames[i].image[px[:, 1], px[:, 0]])
+            report((i + 1) / n, f"triangulated frame {i + 1}/{n}: {len(X)} points")
+        run.report["poses"]["triangulated_points"] = int(sum(len(p) for p in pts))
+    times = posed.times if posed.times is not None else _times(frames)
+    return Capture(frames, list(c2w), posed.intrinsics, times, np.concatenate(pts), np.concatenate(cols), sparse,
+                   posed.bounds)
+
+
+def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstimator, run: _Run, kind: str) -> dict:
+    say = run.progress
+    images = [f.image for f in cap.frames]
+    n = len(images)
+    names = [f"{k:05d}" for k in range(n)]
+    for k, img in enumerate(images):
+        write_rgb(out / "images" / f"{names[k]}.png", img)
+
+    with run.stage("flow"):
+        pairs = _pairs(images, est, sub(say, "flow", 0.55, 0.7))
+        h, w = images[0].shape[:2]
+        none_flow, none_valid = np.zeros((h, w, 2), np.float16), np.zeros((h, w), bool)
+        for k in range(n):
+            fwd = pairs[k] if k < n - 1 else None
+            bwd = pairs[k - 1] if k > 0 else None
+            write_npz(out / "flow" / f"{names[k]}.npz",
+                      flow_fwd=fwd.fwd.astype(np.float16) if fwd else none_flow,
+                      fwd_valid=fwd.fwd_valid if fwd else none_valid,
+                      flow_bwd=bwd.bwd.astype(np.float16) if bwd else none_flow,
+                      bwd_valid=bwd.bwd_valid if bwd else none_valid)
+        run.report["flow"] = {"method": est.name, "consistent_fraction": round(float(np.mean(
+            [p.fwd_valid.mean() for p in pairs] + [p.bwd_valid.mean() for p in pairs])), 4)}
+
+    with run.stage("depth"):
+        mono = depth_prior.MonocularDepth(opt.depth_weights) if opt.depth_weights else None
+        source = mono.name if mono else ("sfm-points" if run.report["poses"]["source"] == "colmap"
+                                         else "triangulated-flow")
+        depths = []
+        (out / "depth").mkdir(exist_ok=True)
+        for k in range(n):
+            uv, z = cap.sparse[k]
+            d = (depth_prior.monocular_depth(mono, images[k], uv, z) if mono
+                 else depth_prior.densify(uv, z, w, h)).astype(np.float32)
+            np.save(out / "depth" / f"{names[k]}.npy", d)
+            depths.append(d)
+            say("depth", 0.7 + 0.1 * (k + 1) / n, f"depth prior {k + 1}/{n}")
+        run.report["depth_prior"] = {"source": source,
+                                     "sparse_points_per_frame": round(float(np.mean([len(s[1]) for s in cap.sparse])), 1)}
+
+    with run.stage("motion_masks"):
+        masked = []
+        for k in range(n):
+            evidence = np.zeros((h, w), bool)
+            Ki = cap.intrinsics[k].matrix()
+            for j, flow, valid in ((k + 1, pairs[k].fwd if k < n - 1 else None, pairs[k].fwd_valid if k < n - 1 else None),
+                                   (k - 1, pairs[k - 1].bwd if k > 0 else None, pairs[k - 1].bwd_valid if k > 0 else None)):
+                if flow is None:
+                    continue
+                Kj = cap.intrinsics[j].matrix()
+                F = fundamental_from_poses(cap.c2w[k], cap.c2w[j], Ki, Kj)
+                predicted = rigid_flow(depths[k], cap.c2w[k], cap.c2w[j], Ki, Kj)
+                evidence |= motion_evidence(flow, valid, F, predicted, opt.epipolar_px, opt.residual_px,
+                                            opt.residual_rel)
+            m = clean_mask(evidence, opt.mask_dilate_px)
+            write_mask(out / "masks" / f"{names[k]}.png", m)
+            masked.append(m.mean())
+            say("motion_masks", 0.8 + 0.1 * (k + 1) / n, f"motion mask {k + 1}/{n}")
+        run.report["motion_masks"] = {"method": "epipolar+rigid-flow", "masked_fraction": round(float(np.mean(masked)), 4)}
+
+    with run.stage("bounds"):
+        if cap.bounds is not None:
+            near_far = [tuple(map(float, b)) for b in cap.bounds]
+        else:
+            near_far = [depth_bounds(z) if len(z) >= 5 else depth_bounds(d.ravel()) for (uv, z), d in
+                        zip(cap.sparse, depths)]
+        near, far = min(b[0] for b in near_far), max(b[1] for b in near_far)
+        norm = normalization(np.stack(cap.c2w), near)
+        run.report["bounds"] = {"near": near, "far": far, "scale": norm["scale"]}
+
+    with run.stage("write"):
+        write_ply(out / "sparse" / "points3D.ply", cap.points, cap.colors)
+        shared = all(i == cap.intrinsics[0] for i in cap.intrinsics)
+        frames_json = []
+        for k, f in enumerate(cap.frames):
+            entry = {"file_path": f"images/{names[k]}.png", "transform_matrix": np.asarray(cap.c2w[k]).tolist(),
+                     "time": float(cap.times[k]), "frame_index": int(f.source_index),
+                     "timestamp": float(f.timestamp), "near": near_far[k][0], "far": near_far[k][1],
+                     "flow_path": f"flow/{names[k]}.npz", "mask_path": f"masks/{names[k]}.png",
+                     "depth_file_path": f"depth/{names[k]}.npy"}
+            if f.source_name:
+                entry["source_name"] = f.source_name
+            if not shared:
+                entry.update(cap.intrinsics[k].to_json())
+            frames_json.append(entry)
+        transforms = {"camera_model": "PINHOLE", **(cap.intrinsics[0].to_json() if shared else {}),
+                      "frames": frames_json, "near": near, "far": far, "normalization": norm,
+                      "ply_file_path": "sparse/points3D.ply", "input_kind": kind,
+                      "depth_prior": run.report["depth_prior"]["source"], "flow_method": est.name}
+        write_json(out / "transforms.json", transforms)
+    return {"frames": n, "width": w, "height": h, "transforms": "transforms.json"}
+
+
+def load_report(scene: str | Path) -> dict:
+    return read_json(Path(scene) / "report.json")

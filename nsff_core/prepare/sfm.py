@@ -1,0 +1,132 @@
+"""Camera poses by pycolmap on CPU: SIFT, sequential or exhaustive matching, incremental mapping.
+
+One shared camera (SIMPLE_RADIAL by default: the footage is one lens), moving regions masked out of
+feature extraction, the largest model kept. Images are undistorted afterwards (see `undistort`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from nsff_core.cameras import Intrinsics, opencv_to_opengl
+from nsff_core.prepare.errors import PrepareError
+
+STAGE = "poses"
+CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")
+
+
+@dataclass
+class SfmResult:
+    """Registered images by name: c2w OpenGL [4, 4]; the shared camera; the sparse points."""
+
+    c2w: dict[str, np.ndarray]
+    intrinsics: Intrinsics
+    k1: float  # radial distortion (0 for pinhole models)
+    points: np.ndarray  # [P, 3] world
+    colors: np.ndarray  # [P, 3] uint8
+    point_errors: np.ndarray  # [P] reprojection error in pixels
+    observations: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # name -> (uv [n,2], idx [n])
+    mean_reprojection_error: float = 0.0
+    num_models: int = 1
+
+
+def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[str], sequential: bool,
+            camera_model: str = "SIMPLE_RADIAL", progress=lambda frac, msg="": None) -> SfmResult:
+    if camera_model not in CAMERA_MODELS:
+        raise PrepareError(STAGE, "bad_option", f"camera model {camera_model} is not supported",
+                           f"use one of {', '.join(CAMERA_MODELS)}")
+    workdir.mkdir(parents=True, exist_ok=True)
+    db = workdir / "database.db"
+    if db.exists():
+        db.unlink()  # a database from an interrupted run would mix features of two runs
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    if mask_dir is not None:
+        reader.mask_path = mask_dir
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = -1
+    extraction.use_gpu = False
+    progress(0.0, "SIFT features")
+    pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    progress(0.25, "matching")
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.use_gpu = False
+    if sequential:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = 10
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    progress(0.5, "incremental mapping")
+    sparse = workdir / "sparse"
+    sparse.mkdir(exist_ok=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.min_model_size = 3
+    options.random_seed = 0  # reproducible reconstructions
+    options.mapper.random_seed = 0
+    options.triangulation.random_seed = 0
+    models = pycolmap.incremental_mapping(db, image_dir, sparse, options=options)
+    if not models:
+        raise PrepareError(STAGE, "sfm_failed", "COLMAP could not build any model: no two frames matched "
+                           "with enough parallax", "film with the camera moving around the subject (not only "
+                           "turning), with textured static background, or give known poses")
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    best = sparse / "best"
+    best.mkdir(exist_ok=True)
+    rec.write(best)
+    progress(1.0, f"{rec.num_reg_images()} of {len(names)} frames registered")
+    return _result(rec, len(models))
+
+
+def _result(rec: pycolmap.Reconstruction, num_models: int) -> SfmResult:
+    cams = list(rec.cameras.values())
+    cam = cams[0]
+    params = list(cam.params)
+    model = cam.model.name
+    if model == "SIMPLE_RADIAL":
+        f, cx, cy, k1 = params
+        intr, k = Intrinsics(f, f, cx, cy, cam.width, cam.height), k1
+    elif model == "SIMPLE_PINHOLE":
+        f, cx, cy = params
+        intr, k = Intrinsics(f, f, cx, cy, cam.width, cam.height), 0.0
+    else:
+        fx, fy, cx, cy = params[:4]
+        intr, k = Intrinsics(fx, fy, cx, cy, cam.width, cam.height), 0.0
+    ids = sorted(rec.points3D.keys())
+    index = {pid: n for n, pid in enumerate(ids)}
+    pts = np.array([rec.points3D[p].xyz for p in ids]).reshape(-1, 3)
+    cols = np.array([rec.points3D[p].color for p in ids], dtype=np.uint8).reshape(-1, 3)
+    errs = np.array([rec.points3D[p].error for p in ids]).reshape(-1)
+    c2w, obs = {}, {}
+    for img in rec.images.values():
+        if not img.has_pose:
+            continue
+        w2c = np.eye(4)
+        w2c[:3] = img.cam_from_world().matrix()
+        c2w[img.name] = opencv_to_opengl(np.linalg.inv(w2c))
+        p2d = [(p.xy, index[p.point3D_id]) for p in img.points2D if p.has_point3D()]
+        uv = np.array([xy for xy, _ in p2d]).reshape(-1, 2)
+        obs[img.name] = (uv, np.array([i for _, i in p2d], dtype=np.int64))
+    return SfmResult(c2w, intr, k, pts, cols, errs, obs, float(rec.compute_mean_reprojection_error()), num_models)
+
+
+def undistort_maps(intr: Intrinsics, k1: float):
+    """Remap tables turning SIMPLE_RADIAL images into pinhole ones with the same K and size."""
+    K = intr.matrix()
+    dist = np.array([k1, 0.0, 0.0, 0.0])
+    return cv2.initUndistortRectifyMap(K, dist, None, K, (intr.width, intr.height), cv2.CV_32FC1)
+
+
+def undistort_points(uv: np.ndarray, intr: Intrinsics, k1: float) -> np.ndarray:
+    """Distorted pixel coordinates [n, 2] -> where they land in the undistorted (pinhole) image."""
+    if k1 == 0 or len(uv) == 0:
+        return uv
+    K = intr.matrix()
+    und = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), K, np.array([k1, 0, 0, 0]), P=K)
+    return und.reshape(-1, 2)
