@@ -1,6 +1,7 @@
 """Frames from a video file or a folder of images: exact consecutive frames with source index and time."""
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,6 +77,16 @@ def _keep(ts: float, sel: FrameSelection, last_kept: float | None) -> bool:
     return sel.fps is None or last_kept is None or ts - last_kept >= 1.0 / sel.fps - 1e-3
 
 
+def _stride(sel: FrameSelection, declared: int, fps: float) -> int:
+    """--max-frames without --fps spreads the frames over the whole range at a uniform rate (every k-th
+    frame): the baseline, hence the parallax COLMAP needs, then spans the clip rather than its first second."""
+    if sel.fps is not None or sel.max_frames is None or declared <= 0:
+        return 1
+    first = int(sel.start * fps) if sel.start and fps else 0
+    last = min(declared, int(sel.end * fps) + 1) if sel.end is not None and fps else declared
+    return max(1, math.ceil((last - first) / sel.max_frames))
+
+
 def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tuple[list[Frame], dict]:
     """Decode every frame in order, keep the selected ones. Returns (frames, info about the source)."""
     path = Path(path)
@@ -95,8 +106,9 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
     declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
     src_w, src_h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
     size = working_size(src_w, src_h, sel.height)
+    stride = _stride(sel, declared, fps)
     frames: list[Frame] = []
-    decoded, last_kept = 0, None
+    decoded, in_range, last_kept = 0, 0, None
     while True:
         ok, bgr = cap.read()
         if not ok:
@@ -104,10 +116,12 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
         ms = cap.get(cv2.CAP_PROP_POS_MSEC)
         ts = ms / 1000.0 if ms > 0 or decoded == 0 else decoded / fps if fps else float(decoded)
         if _keep(ts, sel, last_kept):
-            frames.append(Frame(decoded, ts, resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size)))
-            last_kept = ts
-            if sel.max_frames is not None and len(frames) >= sel.max_frames:
-                break
+            if in_range % stride == 0:
+                frames.append(Frame(decoded, ts, resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size)))
+                last_kept = ts
+                if sel.max_frames is not None and len(frames) >= sel.max_frames:
+                    break
+            in_range += 1
         decoded += 1
     cap.release()
     stopped_early = sel.max_frames is not None and len(frames) >= sel.max_frames
@@ -118,6 +132,7 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
         raise PrepareError(STAGE, "truncated_video", f"{path.name} declares {declared} frames but only {decoded} "
                            "could be decoded: the file is truncated", "upload the complete file")
     info = {"kind": "video", "path": str(path), "fps": fps, "declared_frames": declared, "decoded_frames": decoded,
+            "stride": stride,
             "source_size": [src_w, src_h], "working_size": list(size)}
     return frames, info
 
@@ -141,10 +156,14 @@ def read_image_folder(folder: str | Path, sel: FrameSelection = FrameSelection()
         raise PrepareError(STAGE, "no_images", f"{folder} holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})",
                            "point at a folder of frames, a video file, or a folder with transforms.json")
     rate = sel.fps or 30.0
-    frames, size = [], None
+    stride = _stride(FrameSelection(start=sel.start, end=sel.end, max_frames=sel.max_frames), len(files), rate)
+    frames, size, in_range = [], None, 0
     for i, f in enumerate(files):
         ts = i / rate
         if (sel.start is not None and ts < sel.start) or (sel.end is not None and ts > sel.end):
+            continue
+        in_range += 1
+        if (in_range - 1) % stride:
             continue
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)
         if img is None:

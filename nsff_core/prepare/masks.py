@@ -84,7 +84,11 @@ def motion_evidence(flow: np.ndarray, valid: np.ndarray, F: np.ndarray | None, p
     """
     moving = np.zeros(flow.shape[:2], bool)
     if F is not None:
-        moving |= epipolar_distance(flow, F) > epipolar_px
+        d = epipolar_distance(flow, F)
+        # Real footage (compression, rolling shutter, blur) has a noise floor well above 1 px: scale the
+        # threshold with the typical distance of the (mostly static) consistent pixels.
+        typical = float(np.median(d[valid])) if valid.any() else 0.0
+        moving |= d > max(epipolar_px, 4.0 * typical)
     if predicted is not None:
         ok = np.isfinite(predicted).all(axis=-1)
         res = np.linalg.norm(flow - np.where(ok[..., None], predicted, flow), axis=-1)

@@ -40,6 +40,7 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
         raise PrepareError(STAGE, "bad_option", f"camera model {camera_model} is not supported",
                            f"use one of {', '.join(CAMERA_MODELS)}")
     workdir.mkdir(parents=True, exist_ok=True)
+    _log_to(workdir / "colmap-log-")
     db = workdir / "database.db"
     if db.exists():
         db.unlink()  # a database from an interrupted run would mix features of two runs
@@ -82,6 +83,15 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     rec.write(best)
     progress(1.0, f"{rec.num_reg_images()} of {len(names)} frames registered")
     return _result(rec, len(models))
+
+
+def _log_to(path: Path) -> None:
+    """COLMAP's (glog) chatter goes to a file in the workspace; only errors reach the terminal."""
+    lg = pycolmap.logging
+    lg.logtostderr = False
+    lg.alsologtostderr = False
+    lg.stderrthreshold = int(lg.Level.ERROR.value) if hasattr(lg.Level.ERROR, "value") else 2
+    lg.set_log_destination(lg.INFO, str(path))
 
 
 def _result(rec: pycolmap.Reconstruction, num_models: int) -> SfmResult:

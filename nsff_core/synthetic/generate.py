@@ -16,19 +16,15 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
-
 import numpy as np
 
 from nsff_core.cameras import Intrinsics, look_at, pixel_rays
 from nsff_core.files import write_json, write_npz
 from nsff_core.images import write_mask, write_mp4, write_rgb
+from nsff_core.progress import Progress, silent
 from nsff_core.synthetic.scene import (
     SceneSet, default_set, flow_between, geometry, intersect, linear_to_srgb, render, shade,
 )
-
-Progress = Callable[[str, float, str], None]
-
 
 @dataclass(frozen=True)
 class SyntheticConfig:
@@ -99,12 +95,12 @@ def _render_blurred(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, i: 
     return linear_to_srgb(acc / cfg.blur_subframes)
 
 
-def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress: Progress | None = None) -> dict:
+def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress: Progress = silent) -> dict:
     """Render the whole capture into `out` (created; must not hold a previous capture). Returns meta."""
     out = Path(out)
     if (out / "meta.json").exists():
         raise FileExistsError(f"{out} already holds a synthetic capture; choose another folder")
-    say = progress or (lambda *a: None)
+    say = progress
     scene = default_set()
     intr = intrinsics(cfg)
     rng = np.random.default_rng(cfg.seed)

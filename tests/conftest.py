@@ -1,0 +1,34 @@
+"""Shared fixtures: one synthetic capture and its prepared scene per test session; the real data in ../shared."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from nsff_core.prepare.pipeline import PrepareOptions, prepare
+from nsff_core.synthetic import SyntheticConfig, generate
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def shared_data(rel: str) -> Path:
+    """A path under ../shared/data, or skip the test saying what is missing."""
+    p = SHARED_DATA / rel
+    if not p.exists():
+        pytest.skip(f"real test data {p} is absent (see ../shared/data/README.md)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def synthetic(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synthetic") / "capture"
+    generate(out, SyntheticConfig())
+    return out
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene(synthetic, tmp_path_factory) -> tuple[Path, dict]:
+    """The synthetic clip prepared from the video alone (poses by COLMAP)."""
+    out = tmp_path_factory.mktemp("prepared") / "scene"
+    report = prepare(synthetic / "clip.mp4", out, PrepareOptions())
+    return out, report

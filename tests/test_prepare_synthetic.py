@@ -1,0 +1,56 @@
+"""`prepare` on the synthetic clip given as video only: every figure against the exact ground truth."""
+import numpy as np
+
+from nsff_core.files import read_json, read_ply
+from nsff_core.images import read_mask, read_rgb
+from nsff_core.prepare.quality import against_synthetic
+
+
+def test_poses_flow_depth_masks_against_ground_truth(synthetic_scene, synthetic):
+    scene, report = synthetic_scene
+    q = against_synthetic(scene, synthetic)
+    print("synthetic prepare figures:", q)
+    assert q["registered_fraction"] >= 0.95
+    assert q["rotation_deg_mean"] <= 0.5
+    assert q["centre_rel_mean"] <= 0.01
+    assert q["flow_epe_px"] < 1.0
+    assert q["depth_disparity_corr"] > 0.5
+    assert q["mask_iou"] > 0.4
+
+
+def test_scene_layout_and_transforms(synthetic_scene):
+    scene, report = synthetic_scene
+    tf = read_json(scene / "transforms.json")
+    frames = tf["frames"]
+    assert report["status"] == "done" and report["poses"]["registered"] == len(frames)
+    assert tf["camera_model"] == "PINHOLE" and tf["w"] == 256 and tf["h"] == 144
+    times = [f["time"] for f in frames]
+    assert times[0] == 0.0 and times[-1] == 1.0 and np.all(np.diff(times) > 0)
+    assert [f["frame_index"] for f in frames] == sorted(f["frame_index"] for f in frames)
+    np.testing.assert_allclose(np.diff([f["timestamp"] for f in frames]), 1 / 12, atol=1e-3)
+    for f in frames[:3] + frames[-2:]:
+        assert read_rgb(scene / f["file_path"]).shape == (144, 256, 3)
+        fl = np.load(scene / f["flow_path"])
+        assert fl["flow_fwd"].shape == (144, 256, 2) and fl["fwd_valid"].dtype == bool
+        assert np.load(scene / f["depth_file_path"]).shape == (144, 256)
+        assert read_mask(scene / f["mask_path"]).shape == (144, 256)
+        assert 0 < f["near"] < f["far"]
+    # the last frame has no forward neighbour, the first no backward one
+    assert not np.load(scene / frames[-1]["flow_path"])["fwd_valid"].any()
+    assert not np.load(scene / frames[0]["flow_path"])["bwd_valid"].any()
+    xyz, rgb = read_ply(scene / tf["ply_file_path"])
+    assert len(xyz) == report["poses"]["points"] > 100
+    assert tf["near"] <= min(f["near"] for f in frames) and tf["normalization"]["scale"] > 0
+
+
+def test_report_records_what_was_done(synthetic_scene):
+    scene, report = synthetic_scene
+    saved = read_json(scene / "report.json")
+    assert saved["status"] == "done"
+    for stage in ("frames", "initial_masks", "poses", "flow", "depth", "motion_masks", "bounds", "write"):
+        assert stage in saved["timings_s"]
+    assert saved["depth_prior"]["source"] == "sfm-points"
+    assert saved["flow"]["method"] == "opencv-dis"
+    assert saved["poses"]["mean_reprojection_error_px"] < 1.0
+    assert 0 < saved["motion_masks"]["masked_fraction"] < 0.5
+    assert saved["poses"]["failed_frames"] == []
