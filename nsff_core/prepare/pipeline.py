@@ -179,6 +179,14 @@ def _pairs(images: list[np.ndarray], est: FlowEstimator, report) -> list[FlowPai
     return out
 
 
+def _neighbour_flows(pairs: list[FlowPair], k: int):
+    """(neighbour index, flow from k to it [H, W, 2], validity [H, W]) for frame k's next and previous frames."""
+    if k < len(pairs):
+        yield k + 1, pairs[k].fwd, pairs[k].fwd_valid
+    if k > 0:
+        yield k - 1, pairs[k - 1].bwd, pairs[k - 1].bwd_valid
+
+
 def _check_camera_moves(images: list[np.ndarray], est: FlowEstimator, min_px: float) -> float:
     """The largest lower-quartile flow magnitude between far-apart frames; the camera is static below min_px."""
     n = len(images)
@@ -285,7 +293,7 @@ def _known_poses(posed: PosedCapture, out: Path, est: FlowEstimator, run: _Run) 
         pts, cols, sparse = [], [], []
         n = len(frames)
         for i in range(n):
-            j = i + 3 if i + 3 < n else max(i - 3, 0) if n > 3 else (i + 1 if i + 1 < n else i - 1)
+            j = i + 3 if i + 3 < n else max(i - 3, 0)  # n >= min_frames > 3
             pair = est.pair(frames[i].image, frames[j].image)
             X, uv = depth_prior.triangulate_flow(pair.fwd, pair.fwd_valid, c2w[i], c2w[j],
                                                  posed.intrinsics[i].matrix(), posed.intrinsics[j].matrix())
@@ -345,10 +353,7 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
         for k in range(n):
             evidence = np.zeros((h, w), bool)
             Ki = cap.intrinsics[k].matrix()
-            for j, flow, valid in ((k + 1, pairs[k].fwd if k < n - 1 else None, pairs[k].fwd_valid if k < n - 1 else None),
-                                   (k - 1, pairs[k - 1].bwd if k > 0 else None, pairs[k - 1].bwd_valid if k > 0 else None)):
-                if flow is None:
-                    continue
+            for j, flow, valid in _neighbour_flows(pairs, k):
                 Kj = cap.intrinsics[j].matrix()
                 F = fundamental_from_poses(cap.c2w[k], cap.c2w[j], Ki, Kj)
                 predicted = rigid_flow(depths[k], cap.c2w[k], cap.c2w[j], Ki, Kj)
