@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from nsff_core.cameras import look_at
+
 
 def depth_bounds(depths: np.ndarray, lo: float = 5.0, hi: float = 95.0) -> tuple[float, float]:
     """(near, far) of one frame: the 5th and 95th percentiles of its sparse point depths [n]."""
@@ -13,15 +15,7 @@ def depth_bounds(depths: np.ndarray, lo: float = 5.0, hi: float = 95.0) -> tuple
 def average_pose(c2w: np.ndarray) -> np.ndarray:
     """The mean camera of c2w [N, 4, 4] (OpenGL): mean centre, mean viewing and up axes, orthonormalised."""
     center = c2w[:, :3, 3].mean(0)
-    back = c2w[:, :3, 2].sum(0)
-    back /= np.linalg.norm(back)
-    up = c2w[:, :3, 1].sum(0)
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, back, center
-    return m
+    return look_at(center, center - c2w[:, :3, 2].sum(0), up=c2w[:, :3, 1].sum(0))
 
 
 def normalization(c2w: np.ndarray, near: float) -> dict:
