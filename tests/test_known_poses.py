@@ -1,6 +1,4 @@
 """Captures with known cameras: poses written equal poses given; the flow-triangulated depth prior."""
-import json
-import shutil
 
 import numpy as np
 

@@ -38,13 +38,6 @@ def densify(uv: np.ndarray, z: np.ndarray, width: int, height: int) -> np.ndarra
     return 1.0 / np.maximum(dense, 1e-6)
 
 
-def sparse_depth(points: np.ndarray, c2w: np.ndarray, K: np.ndarray, width: int, height: int):
-    """Project world points [n, 3] into a camera: (uv [m, 2], depth [m]) of those in front and inside."""
-    uv, z = project(points, c2w, K)
-    inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-    return uv[inside], z[inside]
-
-
 def triangulate_flow(flow, valid, c2w_i, c2w_j, K_i, K_j, step: int = 4, max_reproj_px: float = 1.0,
                      min_angle_deg: float = 0.5, epipolar_px: float = 1.0):
     """Triangulate static flow matches between two posed frames: world points [n, 3] and their pixels in i.

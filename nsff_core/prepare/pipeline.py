@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from nsff_core.cameras import Intrinsics, project
-from nsff_core.files import read_json, write_json, write_npz, write_ply
+from nsff_core.files import write_json, write_npz, write_ply
 from nsff_core.images import write_mask, write_rgb
 from nsff_core.prepare import depth as depth_prior
 from nsff_core.prepare.bounds import depth_bounds, normalization
@@ -207,15 +207,22 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
     with run.stage("initial_masks"):
         run.report["camera_motion_px"] = _check_camera_moves(images, est, opt.min_camera_motion_px)
         report = sub(say, "initial_masks", 0.05, 0.15)
+        pairs: dict[tuple[int, int], FlowPair] = {}  # (a, b), a < b: each pair's flow computed once
         for k, img in enumerate(images):
             write_rgb(work / "images" / names[k], img)
             evidence = np.zeros(img.shape[:2], bool)
             # Neighbours 1 and 3 frames away: wider baselines expose motion the nearest pair hides.
             for j in (k - 3, k - 1, k + 1, k + 3):
                 if 0 <= j < len(images):
-                    pair = est.pair(img, images[j])
-                    F = fundamental_from_flow(pair.fwd, pair.fwd_valid)
-                    evidence |= motion_evidence(pair.fwd, pair.fwd_valid, F, None, opt.epipolar_px, 0, 0)
+                    a, b = min(k, j), max(k, j)
+                    if (a, b) not in pairs:
+                        pairs[a, b] = est.pair(images[a], images[b])
+                    p = pairs[a, b]
+                    flow, valid = (p.fwd, p.fwd_valid) if j > k else (p.bwd, p.bwd_valid)
+                    F = fundamental_from_flow(flow, valid)
+                    evidence |= motion_evidence(flow, valid, F, None, opt.epipolar_px, 0, 0)
+            for a, b in [ab for ab in pairs if ab[0] <= k - 3]:
+                del pairs[a, b]  # no later frame needs it
             moving = clean_mask(evidence, 2 * opt.mask_dilate_px)
             # COLMAP reads <image name>.png and skips features where the mask is black.
             write_mask(work / "masks" / f"{names[k]}.png", ~moving)
@@ -396,7 +403,3 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
                       "depth_prior": run.report["depth_prior"]["source"], "flow_method": est.name}
         write_json(out / "transforms.json", transforms)
     return {"frames": n, "width": w, "height": h, "transforms": "transforms.json"}
-
-
-def load_report(scene: str | Path) -> dict:
-    return read_json(Path(scene) / "report.json")

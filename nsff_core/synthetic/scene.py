@@ -88,10 +88,6 @@ class SceneSet:
     light: tuple[float, float, float] = (0.4, 0.8, 0.45)
     seed: int = 7
 
-    @property
-    def num_objects(self) -> int:
-        return len(self.planes) + len(self.spheres)
-
     def is_dynamic(self, obj_id: np.ndarray) -> np.ndarray:
         """Object ids [...] -> bool [...]; id -1 is background (nothing hit)."""
         flags = np.array([False] * len(self.planes) + [s.dynamic for s in self.spheres] + [False])
@@ -229,8 +225,3 @@ def flow_between(
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0, 1)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0, 1)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
