@@ -19,7 +19,7 @@ from __future__ import annotations
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -260,7 +260,7 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
             img = frames[k].image
             if maps is not None:
                 img = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-            kept_frames.append(Frame(frames[k].source_index, frames[k].timestamp, img, frames[k].source_name))
+            kept_frames.append(replace(frames[k], image=img))
             uv, idx = sfm.observations[names[k]]
             _, z = project(sfm.points[idx].reshape(-1, 3), sfm.c2w[names[k]], sfm.intrinsics.matrix())
             sparse.append((undistort_points(uv, sfm.intrinsics, sfm.k1), z))
@@ -290,7 +290,7 @@ def _known_poses(posed: PosedCapture, out: Path, est: FlowEstimator, run: _Run) 
             if dist is not None:
                 K = intr.matrix()
                 img = cv2.undistort(img, K, dist, None, K)
-            frames.append(Frame(f.source_index, f.timestamp, img, f.source_name))
+            frames.append(replace(f, image=img))
         run.report["poses"] = {"source": posed.info["kind"], "registered": len(frames), "total": len(frames),
                                "registered_fraction": 1.0, "failed_frames": [],
                                "undistorted": any(d is not None for d in posed.distortion)}
