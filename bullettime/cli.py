@@ -86,6 +86,110 @@ def cmd_synthetic(a) -> int:
     return 0
 
 
+def cmd_train(a) -> int:
+    from nsff_core.config import apply_overrides, preset
+    from nsff_core.scene_data import SceneError
+    from nsff_core.trainer import RunError, Trainer
+
+    if a.resume and (a.set or a.preset):
+        print("error: a resumed run keeps its saved config.json; drop --preset/--set (only --steps or --minutes "
+              "may change)", file=sys.stderr)
+        return 2
+    try:
+        cfg = None if a.resume else apply_overrides(preset(a.preset or "rfct-cpu"), a.set)
+        bar = _Bar("train")
+        trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=bar)
+        result = trainer.train(steps=a.steps, minutes=a.minutes)
+    except (RunError, SceneError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar.close()
+    print(f"run: {result.run_dir} stopped ({result.stopped}) at step {result.step}; checkpoint {result.checkpoint}")
+    if result.stopped == "signal":
+        print(f"  continue with: bullettime train {a.scene} --out {a.out} --resume", file=sys.stderr)
+        return 143
+    return 0
+
+
+def _load_path(a, model):
+    from nsff_core.camera_paths import preset_path, read_camera_path
+    from nsff_core.cameras import Intrinsics
+
+    if a.path:
+        return read_camera_path(a.path)
+    meta = model.meta
+    # preset paths are built in the world frame of transforms.json, like a studio's own path would be
+    import numpy as np
+    avg = np.asarray(meta.normalization["average_pose"])
+    world = avg @ _unscale(meta.c2w, meta.normalization["scale"])
+    intr: Intrinsics = meta.intrinsics
+    return preset_path(a.preset, world, meta.times, intr, frames=a.frames, fps=a.fps, time=a.time,
+                       time_end=a.time_end)
+
+
+def _unscale(c2w, scale):
+    out = c2w.copy()
+    out[:, :3, 3] /= scale
+    return out
+
+
+def cmd_path(a) -> int:
+    from nsff_core.camera_paths import preset_path, scene_cameras, write_camera_path
+
+    c2w, times, intr = scene_cameras(a.scene)
+    cp = preset_path(a.preset, c2w, times, intr, frames=a.frames, fps=a.fps, time=a.time, time_end=a.time_end)
+    write_camera_path(a.out, cp)
+    print(f"camera path '{a.preset}' with {len(cp)} frames: {a.out}")
+    return 0
+
+
+def cmd_render(a) -> int:
+    from nsff_core.camera_paths import CameraPathError, write_camera_path
+    from nsff_core.novel_views import load_trained_model, render_path
+    from nsff_core.trainer import pick_device
+
+    out = Path(a.out)
+    if out.exists() and any(out.iterdir()) and not a.force:
+        print(f"error: {out} is not empty; choose a new --out (or pass --force to replace it)", file=sys.stderr)
+        return 2
+    if not a.path and not a.preset:
+        print("error: give --path PATH.json (a nerfstudio camera path) or --preset NAME", file=sys.stderr)
+        return 2
+    try:
+        model = load_trained_model(a.run, pick_device(a.device))
+        cp = _load_path(a, model)
+    except (FileNotFoundError, CameraPathError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    write_camera_path(out / "camera_path.json", cp)
+    bar = _Bar("render")
+    result = render_path(model, cp, out, a.mode, progress=bar)
+    bar.close()
+    print(f"rendered {len(result.frames)} frames ({a.mode}) to {out / 'frames'}; video {result.video}")
+    return 0
+
+
+def cmd_eval(a) -> int:
+    from nsff_core.evaluation import evaluate
+    from nsff_core.files import write_json
+    from nsff_core.novel_views import load_trained_model
+    from nsff_core.trainer import pick_device
+
+    try:
+        model = load_trained_model(a.run, pick_device(a.device))
+        bar = _Bar("eval")
+        metrics = evaluate(model, a.views, a.mode, a.render_dir, bar)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    bar.close()
+    write_json(a.out, metrics)
+    m = metrics["mean"]
+    lp = m["lpips"] if isinstance(m["lpips"], str) else f"{m['lpips']:.4f}"
+    print(f"{len(metrics['views'])} views: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f}, LPIPS {lp}; {a.out}")
+    return 0
+
+
 def cmd_demo(a) -> int:
     """The main job on embedded defaults: a generated sample clip through every stage that exists."""
     from nsff_core.prepare.errors import PrepareError
@@ -114,6 +218,15 @@ def cmd_demo(a) -> int:
     return 0
 
 
+def _path_options(p, required: bool) -> None:
+    p.add_argument("--preset", required=required, choices=["bullet", "slowmo", "spiral", "replay"],
+                   help="a path made from the scene's own cameras")
+    p.add_argument("--time", type=float, default=0.5, help="frozen time (bullet, spiral) or start time (slowmo)")
+    p.add_argument("--time-end", type=float, help="slowmo: the time reached at the end")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--fps", type=float, default=30.0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="bullettime", description="Bullet-time shots from one moving camera.")
     s = p.add_subparsers(dest="command", required=True)
@@ -140,6 +253,43 @@ def build_parser() -> argparse.ArgumentParser:
     sy.add_argument("--frames", type=int, default=36)
     sy.add_argument("--seed", type=int, default=0)
     sy.set_defaults(func=cmd_synthetic)
+
+    tr = s.add_parser("train", help="train NSFF-RFCT on a prepared scene")
+    tr.add_argument("scene", help="a scene folder made by `bullettime prepare`")
+    tr.add_argument("--out", required=True, help="run folder (new, or an existing run with --resume)")
+    tr.add_argument("--preset", help="nsff-paper, rfct-paper, nsff-cpu, rfct-cpu (default rfct-cpu)")
+    tr.add_argument("--steps", type=int, help="total steps (default: the preset's)")
+    tr.add_argument("--minutes", type=float, help="train for this much wall time instead")
+    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config value, e.g. loss.dy=0.02 (repeatable)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    tr.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
+    tr.set_defaults(func=cmd_train)
+
+    pa = s.add_parser("path", help="write a preset camera path (nerfstudio JSON) from a scene's cameras")
+    pa.add_argument("scene", help="a prepared scene folder (or its transforms.json)")
+    pa.add_argument("--out", required=True, help="camera-path JSON to write")
+    _path_options(pa, required=True)
+    pa.set_defaults(func=cmd_path)
+
+    re_ = s.add_parser("render", help="render a camera path (or a preset) from a trained run")
+    re_.add_argument("run")
+    re_.add_argument("--path", help="nerfstudio camera-path JSON in the world frame of the scene's transforms.json")
+    re_.add_argument("--out", required=True, help="folder for frames/ and video.mp4")
+    _path_options(re_, required=False)
+    re_.add_argument("--mode", default="full", choices=["full", "static", "dynamic", "depth"])
+    re_.add_argument("--device", default="auto")
+    re_.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
+    re_.set_defaults(func=cmd_render)
+
+    ev = s.add_parser("eval", help="PSNR / SSIM / LPIPS of a run on views with known poses and times")
+    ev.add_argument("run")
+    ev.add_argument("--views", required=True, help="transforms.json of the views (with a time per frame)")
+    ev.add_argument("--out", required=True, help="metrics JSON to write")
+    ev.add_argument("--mode", default="full", choices=["full", "static", "dynamic"])
+    ev.add_argument("--render-dir", help="also write the rendered views here")
+    ev.add_argument("--device", default="auto")
+    ev.set_defaults(func=cmd_eval)
 
     de = s.add_parser("demo", help="run the main job on a generated sample clip")
     de.add_argument("--out", default="demo_output", help="folder for the demo's runs (a new subfolder each time)")

@@ -1,0 +1,206 @@
+"""Run configuration: dataclasses saved as `config.json` beside every run, and the named presets.
+
+Presets:
+    nsff-paper   plain NSFF at the paper's sizes (8x256 MLPs, 128 samples, 1024 rays, lr 5e-4 -> 8e-5)
+    rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
+    nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
+    rfct-cpu     NSFF-RFCT at the CPU sizes
+Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
+ablation is one `--set key=value` away.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class FieldConfig:
+    """One radiance field MLP (design note section 1)."""
+
+    depth: int = 8
+    width: int = 256
+    skip: int = 4  # the input is concatenated again after this layer
+    pos_freqs: int = 10
+    dir_freqs: int = 4
+    use_viewdirs: bool = True
+
+
+@dataclass
+class KernelConfig:
+    """The deformable sparse blur kernel (DSK, design note section 4); training only."""
+
+    enabled: bool = False
+    points: int = 5
+    embed_dim: int = 32
+    width: int = 64
+    depth: int = 4
+    max_offset_px: float = 10.0  # canonical points are tanh(.) * this
+    start_step: int = 1200  # warm-up with plain pinhole rays before the kernel switches on
+
+
+@dataclass
+class ModelConfig:
+    static: FieldConfig = field(default_factory=FieldConfig)
+    dynamic: FieldConfig = field(default_factory=FieldConfig)
+    kernel: KernelConfig = field(default_factory=KernelConfig)
+    samples: int = 128  # stratified samples per ray in NDC depth (official NSFF: 128, no fine pass)
+    sigma_noise: float = 1.0  # std of the noise added to raw density during training
+    density_activation: str = "relu"  # "relu" (official) or "softplus"
+
+
+@dataclass
+class LossConfig:
+    """Weights of eq. 17's terms and NSFF's regularisers; a weight of 0 turns its term off."""
+
+    pho_dynamic: float = 1.0  # MSE of the dynamic-only render (official NSFF, part of L_pho)
+    pho_warped: float = 1.0  # L_pho, warped neighbours (eq. 1-2)
+    flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
+    depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
+    data_decay_steps: int = 30000  # L_data is divided by 10 every this many steps
+    cycle: float = 1.0  # L_cyc (eq. 3); the paper drops it when the kernel is on
+    kernel_align: float = 0.1  # b2 on L_ali (eq. 13)
+    kernel_align_origin: float = 10.0  # lambda_o in eq. 13
+    dy: float = 0.0  # b3 on L_dy (eq. 14)
+    dy_flow_threshold: float = 0.01  # F_thr: max(|f_prev|, |f_post|) in NDC units
+    ds: float = 0.0  # b4 on L_Ds (eq. 15-16)
+    ds_window: float = 12 / 128  # eps as a fraction of the samples per ray (paper: 12 of 128)
+    disocclusion: float = 0.1
+    min_flow: float = 0.1
+    spatial_smooth: float = 0.1
+    temporal_smooth: float = 0.1
+    blend_entropy: float = 1e-3
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 360_000
+    rays: int = 1024  # rays per step, all from one random frame (official NSFF)
+    lr: float = 5e-4
+    lr_final: float = 8e-5  # exponential decay from lr to lr_final over `steps`
+    mining_fraction: float = 0.25  # share of rays drawn from motion-mask pixels ...
+    mining_steps: int = 30000  # ... during the first this many steps
+    chunk: int = 4096  # rays per forward pass when rendering images
+    amp: bool = False  # bf16 autocast (CPU) / fp16 (CUDA) for the field MLPs
+    seed: int = 0
+    log_every: int = 20
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 2
+    preview_every: int = 5000
+    preview_height: int = 72
+
+
+@dataclass
+class Config:
+    preset: str = "nsff-paper"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(d: dict) -> "Config":
+        return _from_dict(Config, d)
+
+    def save(self, path: str | Path) -> None:
+        from nsff_core.files import write_json
+        write_json(path, self.to_json())
+
+    @staticmethod
+    def load(path: str | Path) -> "Config":
+        return Config.from_json(json.loads(Path(path).read_text()))
+
+
+def _from_dict(cls, d: dict):
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(unknown)}")
+    kwargs = {}
+    for name, value in d.items():
+        t = _field_type(cls, name)
+        kwargs[name] = _from_dict(t, value) if dataclasses.is_dataclass(t) else value
+    return cls(**kwargs)
+
+
+def _field_type(cls, name: str):
+    import typing
+    return typing.get_type_hints(cls)[name]
+
+
+def _nsff_paper() -> Config:
+    return Config(preset="nsff-paper")
+
+
+def _rfct(cfg: Config, name: str) -> Config:
+    """NSFF -> NSFF-RFCT: the kernel on (no cycle loss: blur is not reversible), L_dy and L_Ds on."""
+    cfg.preset = name
+    cfg.model.kernel.enabled = True
+    cfg.loss.cycle = 0.0
+    cfg.loss.dy = 0.01
+    cfg.loss.ds = 0.001
+    return cfg
+
+
+def _nsff_cpu() -> Config:
+    small = FieldConfig(depth=4, width=96, skip=2, pos_freqs=8, dir_freqs=2, use_viewdirs=False)
+    cfg = Config(preset="nsff-cpu",
+                 model=ModelConfig(static=small, dynamic=dataclasses.replace(small), samples=32, sigma_noise=0.1,
+                                   density_activation="softplus",
+                                   kernel=KernelConfig(points=3, start_step=300, width=32)),
+                 train=TrainConfig(steps=3000, rays=256, lr=2e-3, lr_final=2e-4, mining_steps=1000,
+                                   checkpoint_every=250, preview_every=1000, log_every=10))
+    cfg.loss.data_decay_steps = 1500
+    return cfg
+
+
+PRESETS = {
+    "nsff-paper": _nsff_paper,
+    "rfct-paper": lambda: _rfct(_nsff_paper(), "rfct-paper"),
+    "nsff-cpu": _nsff_cpu,
+    "rfct-cpu": lambda: _rfct(_nsff_cpu(), "rfct-cpu"),
+}
+
+
+def preset(name: str) -> Config:
+    """A fresh Config for a named preset."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+def apply_overrides(cfg: Config, assignments: list[str]) -> Config:
+    """Apply `key=value` strings (dotted paths, e.g. `loss.dy=0.02`, `model.kernel.enabled=false`)."""
+    for a in assignments:
+        if "=" not in a:
+            raise ValueError(f"--set expects key=value, got {a!r}")
+        key, raw = a.split("=", 1)
+        obj, parts = cfg, key.strip().split(".")
+        for p in parts[:-1]:
+            if not hasattr(obj, p) or not dataclasses.is_dataclass(getattr(obj, p)):
+                raise ValueError(f"unknown config section {p!r} in {key!r}")
+            obj = getattr(obj, p)
+        name = parts[-1]
+        if name not in {f.name for f in fields(obj)}:
+            valid = ", ".join(f.name for f in fields(obj))
+            raise ValueError(f"unknown config key {key!r}; valid keys here: {valid}")
+        setattr(obj, name, _coerce(_field_type(type(obj), name), raw.strip(), key))
+    return cfg
+
+
+def _coerce(t, raw: str, key: str) -> Any:
+    try:
+        if t is bool:
+            if raw.lower() in ("1", "true", "yes", "on"):
+                return True
+            if raw.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        return t(raw)
+    except ValueError:
+        raise ValueError(f"{key}={raw!r}: expected a {t.__name__}") from None

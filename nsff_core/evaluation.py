@@ -1,0 +1,63 @@
+"""`eval`: render each view of a transforms.json at its pose, intrinsics and time, and score it."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nsff_core.cameras import Intrinsics
+from nsff_core.files import read_json
+from nsff_core.images import read_rgb, write_rgb
+from nsff_core.metrics import image_metrics, load_lpips
+from nsff_core.model import NSFFModel
+from nsff_core.novel_views import render_view
+from nsff_core.progress import Progress, silent
+
+
+def read_views(transforms: str | Path) -> list[dict]:
+    """Views of a nerfstudio transforms.json: {name, image [H, W, 3] float, c2w [4, 4], intrinsics, time}."""
+    transforms = Path(transforms)
+    tf = read_json(transforms)
+    views = []
+    for k, f in enumerate(tf.get("frames") or []):
+        if "time" not in f:
+            raise ValueError(f"{transforms}: frames[{k}] has no 'time'; every evaluation view needs one in [0, 1]")
+        intr = Intrinsics.from_json({**tf, **f})
+        img = read_rgb(transforms.parent / f["file_path"]).astype(np.float32) / 255.0
+        if img.shape[:2] != (intr.height, intr.width):
+            intr = intr.scaled(img.shape[1], img.shape[0])
+        views.append({"name": Path(f["file_path"]).stem, "image": img, "time": float(f["time"]),
+                      "c2w": np.asarray(f["transform_matrix"], dtype=np.float64), "intrinsics": intr})
+    if not views:
+        raise ValueError(f"{transforms} has no frames to evaluate")
+    return views
+
+
+def evaluate(model: NSFFModel, transforms: str | Path, mode: str = "full", render_dir: str | Path | None = None,
+             progress: Progress = silent) -> dict:
+    """Per-view and mean PSNR / SSIM / LPIPS ("unavailable" without local AlexNet weights)."""
+    lpips = load_lpips(model.c2w.device)
+    views = read_views(transforms)
+    rows = []
+    for k, v in enumerate(views):
+        img = render_view(model, v["c2w"], v["intrinsics"], v["time"], mode)
+        if render_dir is not None:
+            write_rgb(Path(render_dir) / f"{v['name']}.png", img)
+        dev = model.c2w.device
+        m = image_metrics(torch.from_numpy(img).to(dev), torch.from_numpy(v["image"]).to(dev), lpips)
+        rows.append({"view": v["name"], "time": v["time"], **m})
+        progress("eval", (k + 1) / len(views), f"view {k + 1}/{len(views)} psnr {m['psnr']:.2f}")
+    mean = {key: (float(np.mean([r[key] for r in rows])) if lpips is not None or key != "lpips" else "unavailable")
+            for key in ("psnr", "ssim", "lpips")}
+    return {"views": rows, "mean": mean, "mode": mode, "step": getattr(model, "step", None),
+            "lpips_net": "alexnet-v0.1" if lpips is not None else "unavailable", "transforms": str(transforms)}
+
+
+def mean_colour_baseline(train_transforms: str | Path, views_transforms: str | Path) -> float:
+    """PSNR of predicting every view as the mean colour of the training images: the floor to beat."""
+    train = read_views(train_transforms)
+    mean = np.mean([v["image"].reshape(-1, 3).mean(0) for v in train], 0)
+    views = read_views(views_transforms)
+    mse = np.mean([((v["image"] - mean) ** 2).mean() for v in views])
+    return float(-10 * np.log10(mse))

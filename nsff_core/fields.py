@@ -1,0 +1,113 @@
+"""The two radiance fields of NSFF (design note section 1): static and dynamic with scene flow.
+
+Both take points in NDC. Densities come out activated (ReLU or softplus, with optional training noise on
+the raw value), colours through a sigmoid.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from nsff_core.config import FieldConfig
+from nsff_core.encodings import encoded_size, positional_encoding
+
+
+class Trunk(nn.Module):
+    """A ReLU MLP `depth` x `width` whose input is concatenated again after layer `skip`."""
+
+    def __init__(self, in_dim: int, depth: int, width: int, skip: int):
+        super().__init__()
+        self.skip = skip
+        layers = []
+        for i in range(depth):
+            d_in = in_dim if i == 0 else width + (in_dim if i == skip + 1 else 0)
+            layers.append(nn.Linear(d_in, width))
+        self.layers = nn.ModuleList(layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x
+        for i, layer in enumerate(self.layers):
+            if i == self.skip + 1:
+                h = torch.cat([h, x], -1)
+            h = torch.relu(layer(h))
+        return h
+
+
+def activate_density(raw: torch.Tensor, activation: str, noise_std: float) -> torch.Tensor:
+    """sigma = act(raw + noise); noise only while training (noise_std > 0), as in NeRF / NSFF."""
+    if noise_std > 0:
+        raw = raw + torch.randn_like(raw) * noise_std
+    return torch.relu(raw) if activation == "relu" else nn.functional.softplus(raw)
+
+
+class _Field(nn.Module):
+    def __init__(self, cfg: FieldConfig, in_channels: int, extra_outputs: int):
+        super().__init__()
+        self.cfg = cfg
+        self.trunk = Trunk(encoded_size(in_channels, cfg.pos_freqs), cfg.depth, cfg.width, cfg.skip)
+        self.sigma_extra = nn.Linear(cfg.width, 1 + extra_outputs)
+        if cfg.use_viewdirs:
+            self.feature = nn.Linear(cfg.width, cfg.width)
+            self.rgb = nn.Sequential(nn.Linear(cfg.width + encoded_size(3, cfg.dir_freqs), cfg.width // 2),
+                                     nn.ReLU(), nn.Linear(cfg.width // 2, 3))
+        else:
+            self.rgb = nn.Linear(cfg.width, 3)
+
+    def _run(self, x_in: torch.Tensor, d: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        h = self.trunk(positional_encoding(x_in, self.cfg.pos_freqs))
+        out = self.sigma_extra(h)
+        if self.cfg.use_viewdirs:
+            d = d / d.norm(dim=-1, keepdim=True)
+            rgb = self.rgb(torch.cat([self.feature(h), positional_encoding(d, self.cfg.dir_freqs)], -1))
+        else:
+            rgb = self.rgb(h)
+        return out[..., 0], out[..., 1:], torch.sigmoid(rgb)
+
+
+@dataclass
+class StaticOutput:
+    rgb: torch.Tensor  # [..., 3]
+    sigma: torch.Tensor  # [...]
+    blend: torch.Tensor  # [...] v in (0, 1): the dynamic share at this point
+
+
+class StaticField(_Field):
+    """(x, d) -> rgb, sigma, blend weight v (v does not depend on the view direction)."""
+
+    def __init__(self, cfg: FieldConfig, activation: str = "relu"):
+        super().__init__(cfg, 3, 1)
+        self.activation = activation
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor | None = None, noise_std: float = 0.0) -> StaticOutput:
+        """x: [..., 3] NDC points; d: [..., 3] ray directions (used when cfg.use_viewdirs)."""
+        raw_sigma, extra, rgb = self._run(x, d)
+        return StaticOutput(rgb, activate_density(raw_sigma, self.activation, noise_std), torch.sigmoid(extra[..., 0]))
+
+
+@dataclass
+class DynamicOutput:
+    rgb: torch.Tensor  # [..., 3]
+    sigma: torch.Tensor  # [...]
+    flow_fwd: torch.Tensor  # [..., 3] scene flow to the next frame (NDC offset)
+    flow_bwd: torch.Tensor  # [..., 3] scene flow to the previous frame
+    disocc_fwd: torch.Tensor  # [...] p_{i->i+1} in (0, 1)
+    disocc_bwd: torch.Tensor  # [...] p_{i->i-1}
+
+
+class DynamicField(_Field):
+    """(x, t, d) -> rgb, sigma, scene flow to t-1 and t+1 (tanh), disocclusion weights (sigmoid)."""
+
+    def __init__(self, cfg: FieldConfig, activation: str = "relu"):
+        super().__init__(cfg, 4, 8)
+        self.activation = activation
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor | None = None,
+                noise_std: float = 0.0) -> DynamicOutput:
+        """x: [..., 3] NDC points; t: [...] field time in [-1, 1]; d: [..., 3] ray directions."""
+        raw_sigma, extra, rgb = self._run(torch.cat([x, t[..., None].to(x.dtype)], -1), d)
+        flow = torch.tanh(extra[..., :6])
+        disocc = torch.sigmoid(extra[..., 6:8])
+        return DynamicOutput(rgb, activate_density(raw_sigma, self.activation, noise_std),
+                             flow[..., 3:6], flow[..., 0:3], disocc[..., 1], disocc[..., 0])

@@ -1,0 +1,145 @@
+"""The loss terms of NSFF-RFCT, eq. 17 of the paper, and NSFF's regularisers (design note section 3).
+
+    L = L_cb + L_pho + b1 L_data + b2 L_ali + b3 L_dy + b4 L_Ds   [+ NSFF regularisers]
+
+Each term is one pure function; `objective.py` weighs and sums them. Shapes: R rays, S samples per ray.
+"""
+from __future__ import annotations
+
+import torch
+
+
+def weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum(w x) / max(sum(w), 1e-8) with w broadcast to x."""
+    w = w.expand_as(x)
+    return (w * x).sum() / w.sum().clamp_min(1e-8)
+
+
+def color_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """L_cb (eq. 7-8): MSE between the (blur-composited) blended colour and the observed colour.  [R, 3]."""
+    return ((pred - target) ** 2).mean()
+
+
+def photometric_consistency_loss(warped: torch.Tensor, target: torch.Tensor, disocc_weight: torch.Tensor,
+                                 valid: torch.Tensor) -> torch.Tensor:
+    """L_pho (eq. 1-2): sum over neighbours j of W_{j->i} |C_{j->i} - C_i|^2, averaged over rays.
+
+    warped: [J, R, 3] colours rendered from neighbour j's warped samples; target: [R, 3];
+    disocc_weight: [J, R] W_{j->i}; valid: [J, R] 1 where neighbour j exists (0 at the clip's ends).
+    The weighted sum is normalised by the total weight, so occluded rays don't shrink the loss.
+    """
+    err = ((warped - target[None]) ** 2).mean(-1)  # [J, R]
+    return weighted_mean(err, disocc_weight * valid)
+
+
+def flow_loss(pred_pixels: torch.Tensor, pixels: torch.Tensor, measured_flow: torch.Tensor,
+              valid: torch.Tensor) -> torch.Tensor:
+    """L_geo (eq. 4-5): L1 between the ray's projected scene flow and the measured optical flow, in pixels.
+
+    pred_pixels: [J, R, 2] where the ray's content lands in neighbour j; pixels: [R, 2] the ray's pixel;
+    measured_flow: [J, R, 2]; valid: [J, R] forward-backward consistency (and neighbour existence).
+    """
+    err = (pred_pixels - pixels[None] - measured_flow).abs().sum(-1)
+    return weighted_mean(err, valid)
+
+
+def _normalize_depth(d: torch.Tensor) -> torch.Tensor:
+    """Scale-and-shift normalisation: subtract the median, divide by the mean absolute deviation."""
+    d = d - d.median()
+    return d / d.abs().mean().clamp_min(1e-8)
+
+
+def depth_loss(pred_ndc_depth: torch.Tensor, prior_disparity: torch.Tensor) -> torch.Tensor:
+    """L_z (eq. 6): scale-and-shift-invariant MSE between -z_ndc of the render and the prior disparity.
+
+    -z_ndc = 2 n / |Z| - 1 is affine in disparity, so after normalisation (median / mean absolute deviation,
+    on both) the two agree exactly for correct geometry.  pred_ndc_depth, prior_disparity: [R].
+    """
+    return ((_normalize_depth(-pred_ndc_depth) - _normalize_depth(prior_disparity)) ** 2).mean()
+
+
+def cycle_loss(flow_ij: torch.Tensor, flow_ji_warped: torch.Tensor, disocc_ij: torch.Tensor,
+               valid: torch.Tensor) -> torch.Tensor:
+    """L_cyc (eq. 3): |f_{i->j}(x) + f_{j->i}(x + f_{i->j}(x))|_1 weighted by (1 - p_{i->j}(x)).
+
+    flow_ij: [J, R, S, 3]; flow_ji_warped: [J, R, S, 3] the back-flow returned at the warped points;
+    disocc_ij: [J, R, S]; valid: [J, R]. NSFF only: the paper drops it with the blur kernel.
+    """
+    err = (flow_ij + flow_ji_warped).abs().sum(-1)
+    return weighted_mean(err, (1.0 - disocc_ij) * valid[..., None])
+
+
+def disocclusion_reg(disocc: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """NSFF: mean |p| over neighbours, so occlusion is only claimed where the warp cannot explain a ray.
+
+    disocc: [J, R, S]; valid: [J, R]."""
+    return weighted_mean(disocc.abs(), valid[..., None])
+
+
+def min_flow_reg(flow_fwd: torch.Tensor, flow_bwd: torch.Tensor) -> torch.Tensor:
+    """NSFF minimal scene flow: mean L1 of the flows (scene flow is sparse).  [R, S, 3] each."""
+    return flow_fwd.abs().sum(-1).mean() + flow_bwd.abs().sum(-1).mean()
+
+
+def spatial_smooth_reg(flow_fwd: torch.Tensor, flow_bwd: torch.Tensor, keep: float = 0.95) -> torch.Tensor:
+    """NSFF spatial smoothness: |f_k - f_{k+1}|_1 between neighbouring samples along the ray, on the nearest
+    `keep` share of the samples (the far end of an NDC ray spans huge depths).  [R, S, 3] each."""
+    n = max(int(flow_fwd.shape[1] * keep), 2)
+    def tv(f):
+        f = f[:, :n]
+        return (f[:, 1:] - f[:, :-1]).abs().sum(-1).mean()
+    return tv(flow_fwd) + tv(flow_bwd)
+
+
+def temporal_smooth_reg(flow_fwd: torch.Tensor, flow_bwd: torch.Tensor) -> torch.Tensor:
+    """NSFF temporal smoothness: |f_{i->i+1} - f_{i-1->i}|^2 with f_{i-1->i} = -f_{i->i-1} (constant velocity
+    over three frames), i.e. the squared norm of f_fwd + f_bwd.  [R, S, 3] each."""
+    return ((flow_fwd + flow_bwd) ** 2).sum(-1).mean()
+
+
+def blend_entropy_reg(blend: torch.Tensor) -> torch.Tensor:
+    """NSFF: mean(-v log v) of the blend weight, pushing v towards 0 or 1 (a point is static or dynamic)."""
+    v = blend.clamp(1e-6, 1.0)
+    return (-v * torch.log(v)).mean()
+
+
+def kernel_alignment_loss(point_offset_0: torch.Tensor, origin_offset_0: torch.Tensor,
+                          lambda_o: float) -> torch.Tensor:
+    """L_ali (eq. 13): |q_0 - p| + lambda_o |dO_{q0}|, pinning kernel point 0 to the pixel centre so the sharp
+    scene stays registered with the input.  point_offset_0: [R, 2] pixels; origin_offset_0: [R, 2]."""
+    return point_offset_0.abs().mean() + lambda_o * origin_offset_0.abs().mean()
+
+
+def dynamic_suppression_loss(alpha_dynamic: torch.Tensor, flow_fwd: torch.Tensor, flow_bwd: torch.Tensor,
+                             threshold: float) -> torch.Tensor:
+    """L_dy (eq. 14), flow-thresholded dynamic suppression: where the dynamic field's own scene flow is small,
+    the point is static, so its dynamic opacity is penalised.
+
+    |F| per sample = max(|f_prev|, |f_post|) (Euclidean, NDC units); the mask |F| <= threshold is computed
+    with a stop-gradient. L_dy = (1/K) sum_masked alpha_dy over all K samples of the batch.
+    alpha_dynamic: [R, S] the dynamic field's own opacity 1 - exp(-sigma_d delta); flows: [R, S, 3].
+    """
+    with torch.no_grad():
+        mag = torch.maximum(flow_fwd.norm(dim=-1), flow_bwd.norm(dim=-1))
+        static = (mag <= threshold).to(alpha_dynamic.dtype)
+    return (static * alpha_dynamic).mean()
+
+
+def window_sum(weights: torch.Tensor, eps: int) -> torch.Tensor:
+    """W^D_i = sum_{|j - i| <= eps} W^d_j, a sliding window along the ray.  [R, S] -> [R, S]."""
+    S = weights.shape[-1]
+    c = torch.nn.functional.pad(torch.cumsum(weights, -1), (1, 0))  # c[k] = sum_{j < k}
+    idx = torch.arange(S, device=weights.device)
+    return c[..., (idx + eps + 1).clamp(max=S)] - c[..., (idx - eps).clamp(min=0)]
+
+
+def dynamic_static_cross_entropy(w_dynamic: torch.Tensor, w_static: torch.Tensor, eps: int) -> torch.Tensor:
+    """L_Ds (eq. 15-16), dynamic-static cross entropy: static weight near a dynamic peak is pushed to zero.
+
+    The printed form sum_i W^D_i log W^s_i has no lower bound; this is the bounded form with the same
+    minimum (no static mass within eps samples of dynamic mass):
+        L_Ds = mean over rays of  -sum_i W^D_i log(1 - W^s_i + 1e-6),   W^D_i = sum_{|j-i|<=eps} W^d_j.
+    w_dynamic, w_static: [R, S] blended compositing weights W^d, W^s.
+    """
+    WD = window_sum(w_dynamic, eps)
+    return (-(WD * torch.log(1.0 - w_static + 1e-6)).sum(-1)).mean()

@@ -1,0 +1,149 @@
+"""NSFF-RFCT: the static and dynamic fields, the optional blur kernel, and the ray passes they run.
+
+`training_pass` computes, for one batch, everything the losses of `objective.py` need; `render_rays` is the
+inference pass (blended, static-only, dynamic-only, depth); `sample_rays` returns the raw samples that
+fractional-time splatting moves.
+"""
+from __future__ import annotations
+
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from nsff_core import rendering as vr
+from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
+from nsff_core.config import ModelConfig
+from nsff_core.fields import DynamicField, DynamicOutput, StaticField, StaticOutput
+from nsff_core.rays import camera_rays, ndc_to_world, project, stratified_depths, to_ndc
+from nsff_core.scene_data import Batch, SceneMeta
+
+
+@dataclass
+class RaySamples:
+    """The samples of R rays: NDC points and what both fields say there."""
+
+    s: torch.Tensor  # [R, S] NDC ray parameter in [0, 1]
+    points: torch.Tensor  # [R, S, 3] NDC
+    delta: torch.Tensor  # [R, S]
+    static: StaticOutput
+    dynamic: DynamicOutput
+    alpha_static: torch.Tensor  # [R, S] the static field's own opacity
+    alpha_dynamic: torch.Tensor  # [R, S] the dynamic field's own opacity
+
+
+class NSFFModel(nn.Module):
+    def __init__(self, cfg: ModelConfig, meta: SceneMeta):
+        super().__init__()
+        self.cfg = cfg
+        self.meta = meta
+        self.static = StaticField(cfg.static, cfg.density_activation)
+        self.dynamic = DynamicField(cfg.dynamic, cfg.density_activation)
+        self.kernel = DeformableSparseKernel(len(meta.names), cfg.kernel) if cfg.kernel.enabled else None
+        self.register_buffer("c2w", torch.tensor(meta.c2w, dtype=torch.float32), persistent=False)
+        self.register_buffer("field_times", torch.tensor(SceneMeta.field_time(meta.times), dtype=torch.float32),
+                             persistent=False)
+        self.amp = False
+
+    # -- field queries -------------------------------------------------------------------------------------
+
+    def _autocast(self, device: torch.device):
+        if not self.amp:
+            return nullcontext()
+        return torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu" else torch.float16)
+
+    def query_dynamic(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, noise: float) -> DynamicOutput:
+        """x: [R, S, 3]; t: [R] or scalar field time; d: [R, 3] -> outputs [R, S, ...] in float32."""
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[0])
+        with self._autocast(x.device):
+            out = self.dynamic(x, t[:, None].expand(x.shape[:2]), d[:, None].expand_as(x), noise)
+        return DynamicOutput(*(v.float() for v in vars(out).values()))
+
+    def query_static(self, x: torch.Tensor, d: torch.Tensor, noise: float) -> StaticOutput:
+        with self._autocast(x.device):
+            out = self.static(x, d[:, None].expand_as(x), noise)
+        return StaticOutput(*(v.float() for v in vars(out).values()))
+
+    def sample_rays(self, o_ndc: torch.Tensor, d_ndc: torch.Tensor, t: torch.Tensor | float, perturb: bool,
+                    noise: float = 0.0) -> RaySamples:
+        """Both fields along NDC rays o_ndc, d_ndc: [R, 3] at field time t ([R] or scalar)."""
+        s = stratified_depths(o_ndc.shape[0], self.cfg.samples, perturb, device=o_ndc.device)
+        x = o_ndc[:, None] + s[..., None] * d_ndc[:, None]
+        delta = vr.sample_deltas(s, d_ndc)
+        st = self.query_static(x, d_ndc, noise)
+        dy = self.query_dynamic(x, t, d_ndc, noise)
+        return RaySamples(s, x, delta, st, dy, vr.alpha_from_density(st.sigma, delta),
+                          vr.alpha_from_density(dy.sigma, delta))
+
+    def ndc_rays(self, c2w: torch.Tensor, uv: torch.Tensor, fx, fy, cx, cy, origin_offset=None):
+        """Rays of a normalised camera c2w: [4, 4] (or [R, 4, 4]) through uv: [R, 2] -> NDC (o, d) [R, 3]."""
+        o, d = camera_rays(c2w, fx, fy, cx, cy, uv, origin_offset)
+        return to_ndc(o, d, self.meta.ndc)
+
+    # -- inference -----------------------------------------------------------------------------------------
+
+    def render_rays(self, o_ndc: torch.Tensor, d_ndc: torch.Tensor, t: float) -> dict[str, torch.Tensor]:
+        """Render R rays at field time t: rgb (blended), rgb_static, rgb_dynamic [R, 3]; depth (expected NDC
+        ray parameter of the blended render), depth_static [R]."""
+        rs = self.sample_rays(o_ndc, d_ndc, t, perturb=False)
+        rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
+                                               rs.static.blend)
+        rgb_st, w_so = vr.composite(rs.alpha_static, rs.static.rgb)
+        rgb_dy, _ = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)
+        return {"rgb": rgb, "rgb_static": rgb_st, "rgb_dynamic": rgb_dy,
+                "depth": vr.expected_value(w_st + w_dy, rs.s), "depth_static": vr.expected_value(w_so, rs.s)}
+
+    # -- training ------------------------------------------------------------------------------------------
+
+    def training_pass(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
+        """Everything eq. 17's terms need for one batch of rays from frame i (see `objective.total_loss`)."""
+        intr, dev = self.meta.intrinsics, self.c2w.device
+        fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
+        i, N = batch.frame, len(self.meta.names)
+        uv = batch.uv.to(dev)
+        noise = self.cfg.sigma_noise
+        o, d = self.ndc_rays(self.c2w[i], uv, fx, fy, cx, cy)
+        rs = self.sample_rays(o, d, self.field_times[i], perturb=True, noise=noise)
+        dy = rs.dynamic
+        rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, dy.rgb,
+                                               rs.static.blend)
+        rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, dy.rgb)
+        out = {"rgb": rgb, "w_static": w_st, "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic,
+               "rgb_dynamic": rgb_dy, "depth_dynamic": vr.expected_value(w_dyo, rs.s),
+               "flow_fwd": dy.flow_fwd, "flow_bwd": dy.flow_bwd, "blend": rs.static.blend}
+
+        # Neighbours j = i-1, i+1 (clamped at the clip's ends; the batch's validity masks those terms out).
+        warped, disocc_w, pred_px, back, flows, disocc = [], [], [], [], [], []
+        neighbours = ((max(i - 1, 0), dy.flow_bwd, dy.disocc_bwd, "flow_fwd"),
+                      (min(i + 1, N - 1), dy.flow_fwd, dy.disocc_fwd, "flow_bwd"))
+        for j, f_ij, p_ij, back_flow in neighbours:
+            xj = rs.points + f_ij
+            wj = self.query_dynamic(xj, self.field_times[j], d, noise)
+            warped.append(vr.warped_composite(vr.alpha_from_density(wj.sigma, rs.delta), wj.rgb))
+            disocc_w.append(vr.disocclusion_weight(w_dyo, p_ij))
+            back.append(getattr(wj, back_flow))  # f_{j->i} at the warped points
+            flows.append(f_ij)
+            disocc.append(p_ij)
+            cj = self.c2w[j]
+            pred_px.append(vr.ray_points_to_pixels(
+                w_dyo, xj, lambda X, cj=cj: project(ndc_to_world(X, self.meta.ndc), cj, fx, fy, cx, cy)[0]))
+        out.update(warped=torch.stack(warped), disocc_weight=torch.stack(disocc_w), pred_pixels=torch.stack(pred_px),
+                   flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc))
+
+        if self.kernel is not None and step >= self.cfg.kernel.start_step:
+            out.update(self._kernel_pass(i, uv, noise))
+        return out
+
+    def _kernel_pass(self, i: int, uv: torch.Tensor, noise: float) -> dict[str, torch.Tensor]:
+        """The blurred colour of each pixel from N kernel rays (design note section 4)."""
+        intr = self.meta.intrinsics
+        kr = self.kernel(torch.full((uv.shape[0],), i, device=uv.device), uv, intr.width, intr.height)
+        R, K = kr.weights.shape
+        o, d = self.ndc_rays(self.c2w[i], (uv[:, None] + kr.pixel_offsets).reshape(-1, 2),
+                             intr.fx, intr.fy, intr.cx, intr.cy, kr.origin_offsets.reshape(-1, 2))
+        rs = self.sample_rays(o, d, self.field_times[i], perturb=True, noise=noise)
+        rgb, _, _ = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
+                                         rs.static.blend)
+        return {"rgb_blur": blur_composite(rgb.reshape(R, K, 3), kr.weights),
+                "kernel_point0": kr.point_offset_0, "kernel_origin0": kr.origin_offset_0}

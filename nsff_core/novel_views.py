@@ -1,0 +1,153 @@
+"""Novel views of a trained run: any camera, any time in [0, 1], four modes (design note section 6).
+
+At a training frame's time a view is a plain render of the model. Between frames n and n+1 (t = n + r) it
+is NSFF's splatting: the samples of frames n and n+1 are rendered from the target camera, dynamic samples
+move by r times the forward flow (from n) and (1 - r) times the backward flow (from n+1), both sets are
+splatted into the target view and composited front to back, and the two images are mixed (1 - r) : r.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nsff_core import rendering as vr
+from nsff_core.cameras import Intrinsics
+from nsff_core.checkpoints import latest_checkpoint, load_checkpoint
+from nsff_core.config import Config
+from nsff_core.model import NSFFModel
+from nsff_core.progress import Progress, silent
+from nsff_core.rays import ndc_to_world, project
+from nsff_core.scene_data import SceneMeta
+
+MODES = ("full", "static", "dynamic", "depth")
+_ALPHA_MIN = 1e-4  # samples more transparent than this are not splatted (they add nothing visible)
+
+
+def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
+                       checkpoint: str | Path | None = None) -> NSFFModel:
+    """The model of a run's newest checkpoint (or of `checkpoint`), in eval mode."""
+    path = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir)
+    if path is None or not path.exists():
+        raise FileNotFoundError(f"{run_dir} has no checkpoint yet: train it first (`bullettime train`)")
+    state = load_checkpoint(path, device)
+    cfg = Config.from_json(state["config"])
+    model = NSFFModel(cfg.model, SceneMeta.from_json(state["scene_meta"])).to(device)
+    model.load_state_dict(state["model"])
+    model.amp = cfg.train.amp
+    model.step = int(state["step"])
+    return model.eval()
+
+
+def _pixel_grid(intr: Intrinsics, device) -> torch.Tensor:
+    v, u = torch.meshgrid(torch.arange(intr.height, device=device), torch.arange(intr.width, device=device),
+                          indexing="ij")
+    return torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
+
+
+@torch.no_grad()
+def render_image(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t: float, chunk: int = 4096
+                 ) -> dict[str, torch.Tensor]:
+    """Plain render at one field time. c2w: [4, 4] normalised camera. Returns rgb, rgb_static, rgb_dynamic
+    [H, W, 3] and depth, depth_static [H, W] (NDC ray parameter: 0 at the near plane, 1 at infinity)."""
+    uv = _pixel_grid(intr, c2w.device)
+    parts: dict[str, list] = {}
+    for k in range(0, uv.shape[0], chunk):
+        o, d = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
+        for name, val in model.render_rays(o, d, field_t).items():
+            parts.setdefault(name, []).append(val)
+    return {k: torch.cat(v).reshape(intr.height, intr.width, -1).squeeze(-1) for k, v in parts.items()}
+
+
+@torch.no_grad()
+def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: int, r: float, mode: str,
+                    chunk: int = 4096) -> torch.Tensor:
+    """The view at time n + r (0 < r < 1) by scene-flow splatting; returns [H, W, 3] (mode full / dynamic /
+    depth)."""
+    meta = model.meta
+    t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
+    uv = _pixel_grid(intr, c2w.device)
+    frames = {0: [], 1: []}  # splats of the image at frame n (key 0) and n + 1 (key 1)
+
+    def to_pixels(x_ndc):
+        return project(ndc_to_world(x_ndc, meta.ndc), c2w, intr.fx, intr.fy, intr.cx, intr.cy)
+
+    for k in range(0, uv.shape[0], chunk):
+        o, d = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
+        rs = model.sample_rays(o, d, t0, perturb=False)
+        v = rs.static.blend
+        dy1 = model.query_dynamic(rs.points, t1, d, 0.0)
+        alpha1 = vr.alpha_from_density(dy1.sigma, rs.delta)
+        depth_value = (1.0 - rs.s)[..., None].expand(*rs.s.shape, 3)  # disparity-like, for mode "depth"
+        static = (rs.points, rs.alpha_static * (1 - v), rs.static.rgb if mode != "depth" else depth_value)
+        moved = {0: (rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic * v, rs.dynamic.rgb),
+                 1: (rs.points + (1 - r) * dy1.flow_bwd, alpha1 * v, dy1.rgb)}
+        for key, (pts, alpha, rgb) in moved.items():
+            if mode == "depth":
+                rgb = depth_value
+            sets = [(pts, alpha, rgb)] if mode == "dynamic" else [static, (pts, alpha, rgb)]
+            for p, a, c in sets:
+                keep = a > _ALPHA_MIN
+                px, z = to_pixels(p[keep])
+                frames[key].append((px, z, a[keep], c[keep]))
+    images = []
+    for key in (0, 1):
+        px, z, a, c = (torch.cat([s[i] for s in frames[key]]) for i in range(4))
+        images.append(vr.splat_composite(px, z, a, c, intr.width, intr.height)[0])
+    return (1 - r) * images[0] + r * images[1]
+
+
+def frame_interval(times: np.ndarray, t: float) -> tuple[int, float]:
+    """(n, r) with t = times[n] + r (times[n+1] - times[n]); r == 0 exactly at (or outside) a frame time."""
+    t = float(np.clip(t, times[0], times[-1]))
+    near = np.abs(times - t) < 1e-6
+    if near.any():
+        return int(np.argmax(near)), 0.0
+    n = int(np.searchsorted(times, t) - 1)
+    return n, float((t - times[n]) / (times[n + 1] - times[n]))
+
+
+@torch.no_grad()
+def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time: float, mode: str = "full",
+                chunk: int = 4096) -> np.ndarray:
+    """One view: c2w_world [4, 4] in the frame of the scene's transforms.json, time in [0, 1].
+
+    Returns [H, W, 3] float in [0, 1]: the blended render (full), the static field alone (static: dynamic
+    objects removed), the dynamic field alone (dynamic), or disparity 1 - s (depth: near bright)."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    dev = model.c2w.device
+    c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=dev)
+    n, r = frame_interval(model.meta.times, time)
+    if mode == "static" or r == 0.0:
+        out = render_image(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]), chunk)
+        img = {"full": out["rgb"], "static": out["rgb_static"], "dynamic": out["rgb_dynamic"],
+               "depth": (1 - out["depth"])[..., None].expand(-1, -1, 3)}[mode]
+    else:
+        img = render_splatted(model, c2w, intr, n, r, mode, chunk)
+    return img.clamp(0, 1).cpu().numpy()
+
+
+@dataclass
+class PathRender:
+    frames: list[Path]
+    video: Path
+
+
+def render_path(model: NSFFModel, path, out_dir: str | Path, mode: str = "full", chunk: int = 4096,
+                progress: Progress = silent) -> PathRender:
+    """Render a `camera_paths.CameraPath` into out_dir/frames/NNNNN.png and out_dir/video.mp4 (H.264)."""
+    from nsff_core.images import write_mp4, write_rgb
+    out_dir = Path(out_dir)
+    frames = []
+    for i in range(len(path)):
+        img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk)
+        p = out_dir / "frames" / f"{i:05d}.png"
+        write_rgb(p, img)
+        frames.append(p)
+        progress("render", (i + 1) / len(path), f"frame {i + 1}/{len(path)}")
+    from nsff_core.images import read_rgb
+    video = write_mp4(out_dir / "video.mp4", (read_rgb(p) for p in frames), path.fps)
+    return PathRender(frames, video)

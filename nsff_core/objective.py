@@ -1,0 +1,66 @@
+"""Eq. 17 of the paper: the weighted sum of the loss terms for one training batch.
+
+    L = L_cb + L_pho + b1 L_data + b2 L_ali + b3 L_dy + b4 L_Ds   [+ NSFF regularisers]
+"""
+from __future__ import annotations
+
+import torch
+
+from nsff_core import losses as L
+from nsff_core.config import LossConfig
+from nsff_core.scene_data import Batch
+
+
+def data_decay(step: int, decay_steps: int) -> float:
+    """L_data's schedule: divided by 10 every `decay_steps` steps (official NSFF)."""
+    return 0.1 ** (step // max(decay_steps, 1))
+
+
+def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step: int
+               ) -> tuple[torch.Tensor, dict[str, float]]:
+    """out: `NSFFModel.training_pass`; returns (the loss, each weighted term as a float for the log)."""
+    dev = out["rgb"].device
+    target = batch.rgb.to(dev)
+    flow_valid = batch.flow_valid.to(dev)
+    nb = batch.neighbour_valid.to(dev)[:, None].expand_as(flow_valid)
+    terms: dict[str, torch.Tensor] = {}
+
+    terms["cb"] = L.color_loss(out.get("rgb_blur", out["rgb"]), target)
+    if cfg.pho_dynamic:
+        terms["pho_dynamic"] = cfg.pho_dynamic * L.color_loss(out["rgb_dynamic"], target)
+    if cfg.pho_warped:
+        terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(out["warped"], target, out["disocc_weight"], nb)
+
+    decay = data_decay(step, cfg.data_decay_steps)
+    if cfg.flow:
+        terms["geo"] = cfg.flow * decay * L.flow_loss(out["pred_pixels"], batch.uv.to(dev), batch.flow.to(dev),
+                                                      flow_valid)
+    dv = batch.disparity_valid.to(dev)
+    if cfg.depth and int(dv.sum()) > 8:
+        terms["z"] = cfg.depth * decay * L.depth_loss(out["depth_dynamic"][dv], batch.disparity.to(dev)[dv])
+    if cfg.cycle:
+        terms["cyc"] = cfg.cycle * L.cycle_loss(out["flow_ij"], out["flow_ji"], out["disocc"], nb)
+
+    if cfg.disocclusion:
+        terms["disocc"] = cfg.disocclusion * L.disocclusion_reg(out["disocc"], nb)
+    if cfg.min_flow:
+        terms["min_flow"] = cfg.min_flow * L.min_flow_reg(out["flow_fwd"], out["flow_bwd"])
+    if cfg.spatial_smooth:
+        terms["smooth_s"] = cfg.spatial_smooth * L.spatial_smooth_reg(out["flow_fwd"], out["flow_bwd"])
+    if cfg.temporal_smooth:
+        terms["smooth_t"] = cfg.temporal_smooth * L.temporal_smooth_reg(out["flow_fwd"], out["flow_bwd"])
+    if cfg.blend_entropy:
+        terms["entropy"] = cfg.blend_entropy * L.blend_entropy_reg(out["blend"])
+
+    if "kernel_point0" in out and cfg.kernel_align:
+        terms["ali"] = cfg.kernel_align * L.kernel_alignment_loss(out["kernel_point0"], out["kernel_origin0"],
+                                                                  cfg.kernel_align_origin)
+    if cfg.dy:
+        terms["dy"] = cfg.dy * L.dynamic_suppression_loss(out["alpha_dynamic"], out["flow_fwd"], out["flow_bwd"],
+                                                          cfg.dy_flow_threshold)
+    if cfg.ds:
+        eps = max(1, round(cfg.ds_window * out["w_dynamic"].shape[-1]))
+        terms["ds"] = cfg.ds * L.dynamic_static_cross_entropy(out["w_dynamic"], out["w_static"], eps)
+
+    total = sum(terms.values())
+    return total, {k: float(v.detach()) for k, v in terms.items()}

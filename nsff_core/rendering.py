@@ -1,0 +1,127 @@
+"""Volume rendering: the compositing equations of NSFF (design note section 2), in one place.
+
+All functions are pure and batched over rays: R rays, S samples per ray.
+"""
+from __future__ import annotations
+
+import torch
+
+FAR_DELTA = 1e10  # the last sample's interval: it absorbs whatever light is left
+
+
+def sample_deltas(s: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """delta_k = (s_{k+1} - s_k) |d|, the last one 1e10.  s: [R, S] ray parameters; d: [R, 3] -> [R, S]."""
+    delta = torch.cat([s[:, 1:] - s[:, :-1], torch.full_like(s[:, :1], FAR_DELTA)], -1)
+    return delta * d.norm(dim=-1, keepdim=True)
+
+
+def alpha_from_density(sigma: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """alpha = 1 - exp(-sigma delta).  [R, S] -> [R, S]."""
+    return 1.0 - torch.exp(-sigma * delta)
+
+
+def transmittance(alpha: torch.Tensor) -> torch.Tensor:
+    """T_k = prod_{j<k} (1 - alpha_j) (exclusive).  alpha: [R, S] -> [R, S]."""
+    ones = torch.ones_like(alpha[:, :1])
+    return torch.cumprod(torch.cat([ones, 1.0 - alpha[:, :-1] + 1e-10], -1), -1)
+
+
+def composite(alpha: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ordinary front-to-back compositing of one field.
+
+    alpha: [R, S]; values: [R, S, C] -> (sum_k T_k alpha_k values_k: [R, C], weights T_k alpha_k: [R, S]).
+    """
+    w = transmittance(alpha) * alpha
+    return (w[..., None] * values).sum(-2), w
+
+
+def blended_weights(alpha_static: torch.Tensor, alpha_dynamic: torch.Tensor, blend: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """NSFF's blended compositing weights (design note section 2).
+
+    a_dy = alpha_dynamic v, a_st = alpha_static (1 - v), T_k = prod_{j<k} (1 - a_dy,j)(1 - a_st,j);
+    returns (W^s_k = T_k a_st,k, W^d_k = T_k a_dy,k), each [R, S]. All inputs [R, S].
+    """
+    a_st = alpha_static * (1.0 - blend)
+    a_dy = alpha_dynamic * blend
+    T = transmittance(1.0 - (1.0 - a_st) * (1.0 - a_dy))
+    return T * a_st, T * a_dy
+
+
+def blended_composite(alpha_static, rgb_static, alpha_dynamic, rgb_dynamic, blend
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """C = sum_k T_k (a_dy c_dy + a_st c_st).  alphas, blend: [R, S]; rgbs: [R, S, 3].
+
+    Returns (C: [R, 3], W^s: [R, S], W^d: [R, S]).
+    """
+    w_st, w_dy = blended_weights(alpha_static, alpha_dynamic, blend)
+    rgb = (w_st[..., None] * rgb_static + w_dy[..., None] * rgb_dynamic).sum(-2)
+    return rgb, w_st, w_dy
+
+
+def expected_value(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """sum_k w_k values_k: weights [R, S], values [R, S] or [R, S, C] -> [R] or [R, C] (depth, points, flow)."""
+    if values.dim() == weights.dim():
+        return (weights * values).sum(-1)
+    return (weights[..., None] * values).sum(-2)
+
+
+def disocclusion_weight(weights_ref: torch.Tensor, disocc: torch.Tensor) -> torch.Tensor:
+    """W_{j->i} = sum_k sg(w~_k) (1 - p_{i->j}(x_k)): how much of the ray the warp from frame j can explain.
+
+    weights_ref: [R, S] the reference ray's dynamic-only weights (gradient stopped); disocc: [R, S] -> [R].
+    """
+    return (weights_ref.detach() * (1.0 - disocc)).sum(-1)
+
+
+def warped_composite(alpha_warped: torch.Tensor, rgb_warped: torch.Tensor) -> torch.Tensor:
+    """C_{j->i}: the dynamic field queried at (x_k + f_{i->j}(x_k), t_j), composited with the original ray's
+    intervals (alpha computed from them by the caller).  alpha: [R, S]; rgb: [R, S, 3] -> [R, 3]."""
+    return composite(alpha_warped, rgb_warped)[0]
+
+
+def ray_points_to_pixels(weights: torch.Tensor, points: torch.Tensor, project_fn) -> torch.Tensor:
+    """The 2D position a ray's content moves to: X = sum_k w_k x_k (NDC), projected by `project_fn`.
+
+    weights: [R, S] dynamic-only weights; points: [R, S, 3] NDC points at the neighbour time (x_k + f_k);
+    project_fn: NDC [R, 3] -> pixels [R, 2]. Returns [R, 2].
+    """
+    return project_fn(expected_value(weights, points))
+
+
+def splat_composite(pixels: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, values: torch.Tensor,
+                    width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Splat M points into an image and composite each pixel front to back (fractional-time rendering, §6).
+
+    pixels: [M, 2] continuous coords (centres at col + 0.5); depth: [M] distance in front of the camera;
+    alpha: [M]; values: [M, C]. Each point spreads over its 4 nearest pixel centres with bilinear weights b,
+    contributing opacity b alpha there; every pixel then composites its contributions in depth order:
+    out = sum_k T_k a_k v_k with T_k = prod_{j<k} (1 - a_j). Returns (image [H, W, C], opacity [H, W]).
+    """
+    C = values.shape[-1]
+    x, y = pixels[:, 0] - 0.5, pixels[:, 1] - 0.5
+    x0, y0 = torch.floor(x), torch.floor(y)
+    fx, fy = x - x0, y - y0
+    taps = []
+    for dx, dy, b in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        cx, cy = x0.long() + dx, y0.long() + dy
+        ok = (cx >= 0) & (cx < width) & (cy >= 0) & (cy < height) & (b > 1e-6)
+        taps.append((cy[ok] * width + cx[ok], depth[ok], b[ok] * alpha[ok], values[ok]))
+    pix = torch.cat([t[0] for t in taps])
+    z = torch.cat([t[1] for t in taps])
+    a = torch.cat([t[2] for t in taps]).clamp(0.0, 1.0 - 1e-6)
+    v = torch.cat([t[3] for t in taps])
+    # group by pixel, nearest first: sort by depth, then (stably) by pixel
+    order = torch.argsort(z, stable=True)
+    order = order[torch.argsort(pix[order], stable=True)]
+    pix, a, v = pix[order], a[order], v[order]
+    log_t = torch.log1p(-a)
+    csum = torch.cumsum(log_t, 0) - log_t  # exclusive running sum over the whole list
+    _, counts = torch.unique_consecutive(pix, return_counts=True)
+    starts = torch.cumsum(counts, 0) - counts
+    T = torch.exp(csum - torch.repeat_interleave(csum[starts], counts))
+    w = T * a
+    image = torch.zeros(height * width, C, dtype=values.dtype, device=values.device)
+    image.index_add_(0, pix, w[:, None] * v)
+    acc = torch.zeros(height * width, dtype=values.dtype, device=values.device).index_add_(0, pix, w)
+    return image.reshape(height, width, C), acc.reshape(height, width)

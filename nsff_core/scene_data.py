@@ -1,0 +1,143 @@
+"""A prepared scene (see `prepare.pipeline`) as tensors for training, and batches of rays from it."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nsff_core.cameras import Intrinsics
+from nsff_core.files import read_json
+from nsff_core.images import read_mask, read_rgb
+from nsff_core.prepare.bounds import normalize_poses
+from nsff_core.rays import NDC
+
+
+class SceneError(ValueError):
+    """A scene folder that cannot be trained on; the message says what is missing and what to do."""
+
+
+@dataclass
+class SceneMeta:
+    """What rendering needs from a scene, without its images: saved in every checkpoint."""
+
+    intrinsics: Intrinsics
+    c2w: np.ndarray  # [N, 4, 4] normalised OpenGL camera-to-world
+    times: np.ndarray  # [N] in [0, 1], increasing
+    normalization: dict  # {"average_pose": 4x4, "scale": s}: world of transforms.json -> normalised
+    ndc: NDC
+    names: list[str]
+
+    def to_json(self) -> dict:
+        return {"intrinsics": self.intrinsics.as_dict(), "c2w": self.c2w.tolist(), "times": self.times.tolist(),
+                "normalization": self.normalization, "ndc": self.ndc.as_dict(), "names": self.names}
+
+    @staticmethod
+    def from_json(d: dict) -> "SceneMeta":
+        return SceneMeta(Intrinsics(**d["intrinsics"]), np.asarray(d["c2w"]), np.asarray(d["times"]),
+                         d["normalization"], NDC(**d["ndc"]), list(d["names"]))
+
+    def normalize(self, c2w_world: np.ndarray) -> np.ndarray:
+        """Cameras [..., 4, 4] in the frame of transforms.json -> the normalised training frame."""
+        c2w = np.asarray(c2w_world, dtype=np.float64).reshape(-1, 4, 4)
+        return normalize_poses(c2w, self.normalization).reshape(np.shape(c2w_world))
+
+    @staticmethod
+    def field_time(time) -> float:
+        """Scene time in [0, 1] -> the dynamic field's input in [-1, 1]."""
+        return 2.0 * time - 1.0
+
+
+@dataclass
+class Batch:
+    """R rays from one frame i; neighbour axis J = 2 is (i-1, i+1)."""
+
+    frame: int
+    uv: torch.Tensor  # [R, 2] pixel centres
+    rgb: torch.Tensor  # [R, 3] observed colour
+    flow: torch.Tensor  # [2, R, 2] measured optical flow to i-1 and i+1, pixels
+    flow_valid: torch.Tensor  # [2, R] consistent flow (0 where the neighbour does not exist)
+    neighbour_valid: torch.Tensor  # [2] 1 where frame i-1 / i+1 exists
+    disparity: torch.Tensor  # [R] depth prior as 1 / depth
+    disparity_valid: torch.Tensor  # [R] bool
+
+
+class SceneData:
+    """All frames of a prepared scene in memory (float32 tensors on the CPU)."""
+
+    def __init__(self, scene_dir: str | Path):
+        scene_dir = Path(scene_dir)
+        tp = scene_dir / "transforms.json"
+        if not tp.exists():
+            raise SceneError(f"{scene_dir} has no transforms.json: run `bullettime prepare` on the clip first")
+        tf = read_json(tp)
+        frames = tf.get("frames") or []
+        if len(frames) < 3:
+            raise SceneError(f"{tp} has {len(frames)} frames; training needs at least 3 (prepare a longer clip)")
+        if "normalization" not in tf or "fl_x" not in tf:
+            raise SceneError(f"{tp} lacks the shared intrinsics or the normalisation written by `bullettime "
+                             "prepare`; prepare the scene again with this version")
+        intr = Intrinsics.from_json(tf)
+        c2w = normalize_poses(np.array([f["transform_matrix"] for f in frames], dtype=np.float64),
+                              tf["normalization"])
+        times = np.array([f["time"] for f in frames], dtype=np.float64)
+        if np.any(np.diff(times) <= 0):
+            raise SceneError(f"{tp}: frame times must increase strictly")
+        self.meta = SceneMeta(intr, c2w, times, tf["normalization"],
+                              NDC(2 * intr.fx / intr.width, 2 * intr.fy / intr.height, 1.0),
+                              [Path(f["file_path"]).stem for f in frames])
+        imgs, ff, fb, fv, bv, masks, disp = [], [], [], [], [], [], []
+        for f in frames:
+            try:
+                img = read_rgb(scene_dir / f["file_path"])
+                fl = np.load(scene_dir / f["flow_path"])
+                depth = np.load(scene_dir / f["depth_file_path"])
+                mask = read_mask(scene_dir / f["mask_path"])
+            except (KeyError, OSError, ValueError) as e:
+                raise SceneError(f"frame {f.get('file_path')}: missing or unreadable prior ({e}); "
+                                 "prepare the scene again") from e
+            if img.shape[:2] != (intr.height, intr.width):
+                raise SceneError(f"{f['file_path']} is {img.shape[1]}x{img.shape[0]}, transforms.json says "
+                                 f"{intr.width}x{intr.height}")
+            imgs.append(img.astype(np.float32) / 255.0)
+            ff.append(fl["flow_fwd"].astype(np.float32))
+            fb.append(fl["flow_bwd"].astype(np.float32))
+            fv.append(fl["fwd_valid"])
+            bv.append(fl["bwd_valid"])
+            masks.append(mask)
+            with np.errstate(divide="ignore"):
+                disp.append(np.where(np.isfinite(depth) & (depth > 0), 1.0 / depth, 0.0).astype(np.float32))
+        t = lambda a, dt=torch.float32: torch.from_numpy(np.stack(a)).to(dt)  # noqa: E731
+        self.images = t(imgs)  # [N, H, W, 3]
+        self.flow_fwd, self.flow_bwd = t(ff), t(fb)  # [N, H, W, 2]
+        self.fwd_valid, self.bwd_valid = t(fv, torch.bool), t(bv, torch.bool)  # [N, H, W]
+        self.masks = t(masks, torch.bool)
+        self.disparity = t(disp)
+        self._mask_pixels = [torch.nonzero(m.reshape(-1)).squeeze(1) for m in self.masks]
+
+    @property
+    def n_frames(self) -> int:
+        return self.images.shape[0]
+
+    def sample(self, generator: torch.Generator, rays: int, mining_fraction: float = 0.0) -> Batch:
+        """R random rays from one random frame, `mining_fraction` of them from its motion-mask pixels."""
+        N, H, W = self.images.shape[:3]
+        i = int(torch.randint(N, (1,), generator=generator))
+        n_mine = int(rays * mining_fraction) if len(self._mask_pixels[i]) else 0
+        flat = torch.randint(H * W, (rays - n_mine,), generator=generator)
+        if n_mine:
+            pick = torch.randint(len(self._mask_pixels[i]), (n_mine,), generator=generator)
+            flat = torch.cat([flat, self._mask_pixels[i][pick]])
+        return self.batch_at(i, flat)
+
+    def batch_at(self, i: int, flat: torch.Tensor) -> Batch:
+        """The rays of frame i at flat pixel indices [R]."""
+        N, H, W = self.images.shape[:3]
+        rows, cols = flat // W, flat % W
+        uv = torch.stack([cols, rows], -1).float() + 0.5
+        has = torch.tensor([float(i > 0), float(i < N - 1)])
+        flow = torch.stack([self.flow_bwd[i, rows, cols], self.flow_fwd[i, rows, cols]])
+        valid = torch.stack([self.bwd_valid[i, rows, cols], self.fwd_valid[i, rows, cols]]).float() * has[:, None]
+        disp = self.disparity[i, rows, cols]
+        return Batch(i, uv, self.images[i, rows, cols], flow, valid, has, disp, disp > 0)

@@ -1,0 +1,255 @@
+"""Training a run: the optimisation loop, its log, previews, checkpoints and exact resume.
+
+Run folder:
+    config.json              the full Config (preset + overrides)
+    run.json                 the scene it trains on, the device, when it started
+    log.jsonl                one line per `log_every` steps: step, loss, each weighted term, PSNR, lr, time
+    previews/step_NNNNNNN.png, previews/latest.png   small renders of a training view
+    checkpoints/step_NNNNNNN.pt                       the newest `keep_checkpoints` checkpoints
+A run resumes from its newest checkpoint with the same step, optimiser and random state, so it continues
+as if it had never stopped. SIGTERM (and SIGINT) write a checkpoint before the process exits.
+"""
+from __future__ import annotations
+
+import json
+import math
+import random
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nsff_core.checkpoints import latest_checkpoint, load_checkpoint, save_checkpoint
+from nsff_core.config import Config
+from nsff_core.files import read_json, write_json
+from nsff_core.images import write_rgb
+from nsff_core.model import NSFFModel
+from nsff_core.objective import total_loss
+from nsff_core.progress import Progress, silent
+from nsff_core.scene_data import SceneData, SceneMeta
+
+
+class RunError(RuntimeError):
+    """A run folder that cannot be started or resumed as asked; the message says what to do."""
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    step: int
+    stopped: str  # "done", "time", "signal"
+    checkpoint: Path
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def learning_rate(step: int, cfg: Config) -> float:
+    """Exponential decay from lr to lr_final over the run's steps (the paper: 5e-4 -> 8e-5)."""
+    frac = min(step / max(cfg.train.steps, 1), 1.0)
+    return cfg.train.lr * (cfg.train.lr_final / cfg.train.lr) ** frac
+
+
+def _rng_state(generator: torch.Generator) -> dict:
+    s = {"torch": torch.get_rng_state(), "batch": generator.get_state(), "numpy": np.random.get_state(),
+         "python": random.getstate()}
+    if torch.cuda.is_available():
+        s["cuda"] = torch.cuda.get_rng_state_all()
+    return s
+
+
+def _set_rng_state(s: dict, generator: torch.Generator) -> None:
+    torch.set_rng_state(s["torch"])
+    generator.set_state(s["batch"])
+    np.random.set_state(s["numpy"])
+    random.setstate(s["python"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+class Trainer:
+    """Create a run (`resume=False`, the folder must be new or empty) or reopen one (`resume=True`)."""
+
+    def __init__(self, scene_dir: str | Path, run_dir: str | Path, cfg: Config | None = None, *,
+                 resume: bool = False, device: str = "auto", progress: Progress = silent):
+        self.run_dir = Path(run_dir)
+        self.progress = progress
+        self.device = pick_device(device)
+        ckpt = latest_checkpoint(self.run_dir) if resume else None
+        if resume:
+            if not (self.run_dir / "config.json").exists():
+                raise RunError(f"{self.run_dir} is not a run (no config.json); start it without --resume")
+            self.cfg = Config.load(self.run_dir / "config.json")
+            scene_dir = scene_dir or read_json(self.run_dir / "run.json")["scene"]
+        else:
+            if self.run_dir.exists() and any(self.run_dir.iterdir()):
+                raise RunError(f"{self.run_dir} already holds a run; pass --resume to continue it, or choose "
+                               "a new --out (runs are never overwritten)")
+            if cfg is None:
+                raise RunError("a new run needs a config (a preset)")
+            self.cfg = cfg
+        self.scene_dir = Path(scene_dir)
+        self.data = SceneData(self.scene_dir)
+        if ckpt is None:  # seed before building the model: a run's initial weights depend only on its config
+            torch.manual_seed(self.cfg.train.seed)
+            np.random.seed(self.cfg.train.seed)
+            random.seed(self.cfg.train.seed)
+        self.model = NSFFModel(self.cfg.model, self.data.meta).to(self.device)
+        self.model.amp = self.cfg.train.amp
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.train.lr)
+        self.generator = torch.Generator().manual_seed(self.cfg.train.seed)
+        self.step = 0
+        if ckpt is not None:
+            self._restore(load_checkpoint(ckpt, self.device))
+        if not resume:
+            self._start_new()
+        self._trim_log()
+        self._stop_signal: str | None = None
+
+    # -- run folder ----------------------------------------------------------------------------------------
+
+    def _start_new(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.cfg.save(self.run_dir / "config.json")
+        write_json(self.run_dir / "run.json", {"scene": str(self.scene_dir.resolve()), "preset": self.cfg.preset,
+                                               "device": str(self.device), "started": time.time()})
+
+    def _restore(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        _set_rng_state(state["rng"], self.generator)
+
+    def state(self) -> dict:
+        return {"step": self.step, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "rng": _rng_state(self.generator), "config": self.cfg.to_json(),
+                "scene_meta": self.data.meta.to_json()}
+
+    def checkpoint(self) -> Path:
+        return save_checkpoint(self.run_dir, self.step, self.state(), self.cfg.train.keep_checkpoints)
+
+    @property
+    def log_path(self) -> Path:
+        return self.run_dir / "log.jsonl"
+
+    def _trim_log(self) -> None:
+        """Drop log lines past the restored step: they are recomputed identically after a resume."""
+        if not self.log_path.exists():
+            return
+        lines = [ln for ln in self.log_path.read_text().splitlines() if ln.strip()]
+        kept = [ln for ln in lines if json.loads(ln)["step"] <= self.step]
+        if len(kept) != len(lines):
+            tmp = self.log_path.with_suffix(".tmp")
+            tmp.write_text("".join(ln + "\n" for ln in kept))
+            tmp.replace(self.log_path)
+
+    # -- loop ----------------------------------------------------------------------------------------------
+
+    def train_step(self) -> dict:
+        tc = self.cfg.train
+        lr = learning_rate(self.step, self.cfg)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        mining = tc.mining_fraction if self.step < tc.mining_steps else 0.0
+        batch = self.data.sample(self.generator, tc.rays, mining)
+        out = self.model.training_pass(batch, self.step)
+        loss, terms = total_loss(out, batch, self.cfg.loss, self.step)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        mse = float(((out["rgb"].detach() - batch.rgb.to(self.device)) ** 2).mean())
+        return {"step": self.step, "loss": float(loss.detach()), **terms,
+                "psnr": -10 * math.log10(max(mse, 1e-10)), "lr": lr}
+
+    def train(self, steps: int | None = None, minutes: float | None = None) -> TrainResult:
+        """Train up to `steps` total steps (default: the config's) or for `minutes` of wall time."""
+        tc = self.cfg.train
+        if steps is not None and steps != tc.steps:
+            tc.steps = steps  # a run may be given a longer (or shorter) budget, also on resume
+            self.cfg.save(self.run_dir / "config.json")
+        t0 = time.perf_counter()
+        deadline = t0 + minutes * 60 if minutes else None
+        start_step = self.step
+        handlers = self._install_signals()
+        stopped = "done"
+        try:
+            with open(self.log_path, "a") as log:
+                while self.step < tc.steps:
+                    row = self.train_step()
+                    elapsed = time.perf_counter() - t0
+                    if deadline and self.step - start_step == 10:
+                        self._fit_schedule_to_deadline(elapsed, deadline - t0, start_step)
+                    if self.step % tc.log_every == 0 or self.step == tc.steps:
+                        row["time_s"] = round(elapsed, 3)
+                        log.write(json.dumps(row) + "\n")
+                        log.flush()
+                        rate = (self.step - start_step) / max(elapsed, 1e-9)
+                        eta = (tc.steps - self.step) / max(rate, 1e-9)
+                        self.progress("train", self.step / tc.steps,
+                                      f"step {self.step}/{tc.steps} loss {row['loss']:.4f} "
+                                      f"psnr {row['psnr']:.2f} eta {eta:.0f}s")
+                    if self.step % tc.checkpoint_every == 0:
+                        self.checkpoint()
+                    if self.step % tc.preview_every == 0:
+                        self.preview()
+                    if self._stop_signal:
+                        stopped = "signal"
+                        break
+                    if deadline and time.perf_counter() >= deadline:
+                        stopped = "time"
+                        break
+        finally:
+            self._restore_signals(handlers)
+        path = self.checkpoint()
+        if stopped == "done":
+            self.preview()
+        return TrainResult(self.run_dir, self.step, stopped, path)
+
+    def _fit_schedule_to_deadline(self, elapsed: float, budget: float, start_step: int) -> None:
+        """With a time budget, set the run's length (and so its lr schedule) from the measured step rate."""
+        rate = (self.step - start_step) / max(elapsed, 1e-9)
+        self.cfg.train.steps = self.step + max(int(rate * (budget - elapsed)), 1)
+        self.cfg.save(self.run_dir / "config.json")
+
+    def _install_signals(self):
+        def stop(signum, frame):
+            self._stop_signal = signal.Signals(signum).name
+        try:
+            return {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
+        except ValueError:  # not the main thread: the caller handles stopping
+            return {}
+
+    @staticmethod
+    def _restore_signals(handlers) -> None:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+
+    def preview(self) -> Path:
+        """A small render of the middle training view at its own time."""
+        from nsff_core.novel_views import render_image
+        meta: SceneMeta = self.data.meta
+        k = len(meta.names) // 2
+        h = min(self.cfg.train.preview_height, meta.intrinsics.height)
+        intr = meta.intrinsics.scaled(round(meta.intrinsics.width * h / meta.intrinsics.height), h)
+        self.model.eval()
+        with torch.no_grad():
+            img = render_image(self.model, self.model.c2w[k], intr, SceneMeta.field_time(meta.times[k]),
+                               self.cfg.train.chunk)["rgb"]
+        self.model.train()
+        d = self.run_dir / "previews"
+        path = d / f"step_{self.step:07d}.png"
+        write_rgb(path, img.cpu().numpy())
+        write_rgb(d / "latest.png", img.cpu().numpy())
+        return path
+
+
+def read_log(run_dir: str | Path) -> list[dict]:
+    p = Path(run_dir) / "log.jsonl"
+    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []

@@ -1,0 +1,109 @@
+"""Every loss term of eq. 17 and NSFF's regularisers against numbers worked out by hand."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nsff_core import losses as L
+from nsff_core.objective import data_decay
+
+
+def test_color_loss():
+    assert L.color_loss(torch.tensor([[0.5, 0.5, 0.5]]), torch.tensor([[0.2, 0.5, 0.9]])).item() == \
+        pytest.approx((0.09 + 0 + 0.16) / 3)
+
+
+def test_photometric_consistency_weights_and_validity():
+    target = torch.zeros(1, 3)
+    warped = torch.tensor([[[0.3, 0.3, 0.3]], [[0.6, 0.6, 0.6]]])  # errors 0.09 and 0.36
+    w = torch.tensor([[1.0], [0.5]])
+    both = L.photometric_consistency_loss(warped, target, w, torch.ones(2, 1))
+    assert both.item() == pytest.approx((1.0 * 0.09 + 0.5 * 0.36) / 1.5)
+    # the previous frame does not exist: only the next one counts
+    assert L.photometric_consistency_loss(warped, target, w, torch.tensor([[0.0], [1.0]])).item() == \
+        pytest.approx(0.36)
+
+
+def test_flow_loss_known_flow():
+    pixels = torch.tensor([[10.0, 20.0]])
+    measured = torch.tensor([[[2.0, -1.0]], [[-3.0, 0.5]]])
+    pred = torch.tensor([[[12.0, 19.0]], [[8.0, 20.0]]])  # exact for j=0; |-2 - (-3)| + |0 - 0.5| = 1.5 for j=1
+    assert L.flow_loss(pred, pixels, measured, torch.ones(2, 1)).item() == pytest.approx(1.5 / 2)
+    assert L.flow_loss(pred, pixels, measured, torch.tensor([[1.0], [0.0]])).item() == pytest.approx(0.0)
+
+
+def test_depth_loss_scale_shift_invariant():
+    disp = torch.tensor([0.1, 0.5, 0.25, 0.9])
+    assert L.depth_loss(-(3.0 * disp + 7.0), disp).item() == pytest.approx(0.0, abs=1e-10)
+    # -pred = [1, 2, 3] -> [-1.5, 0, 1.5]; prior [1, 2, 4] -> [-1, 0, 2]: ((0.5)^2 + 0 + (0.5)^2) / 3
+    assert L.depth_loss(-torch.tensor([1.0, 2.0, 3.0]), torch.tensor([1.0, 2.0, 4.0])).item() == \
+        pytest.approx(1 / 6)
+
+
+def test_cycle_loss():
+    f = torch.tensor([0.1, 0.0, 0.0]).expand(2, 1, 2, 3)
+    assert L.cycle_loss(f, -f, torch.zeros(2, 1, 2), torch.ones(2, 1)).item() == pytest.approx(0.0)
+    # back-flow zero: error 0.1 everywhere, weights (1 - p) = 0.5 normalised away
+    assert L.cycle_loss(f, torch.zeros_like(f), torch.full((2, 1, 2), 0.5), torch.ones(2, 1)).item() == \
+        pytest.approx(0.1)
+    # an occluded sample (p = 1) does not count
+    p = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]])
+    err = torch.stack([torch.tensor([[[5.0, 0, 0], [0.1, 0, 0]]])] * 2)
+    assert L.cycle_loss(err, torch.zeros_like(err), p, torch.ones(2, 1)).item() == pytest.approx(0.1)
+
+
+def test_nsff_regularisers():
+    p = torch.tensor([[[0.2, 0.4]], [[0.6, 0.0]]])
+    assert L.disocclusion_reg(p, torch.ones(2, 1)).item() == pytest.approx(0.3)
+    fwd = torch.tensor([[[1.0, 0, 0], [0.0, 0.0, 0.0], [0.0, 0.5, 0.0]]])
+    bwd = torch.tensor([[[-0.5, 0, 0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    assert L.min_flow_reg(fwd, bwd).item() == pytest.approx((1 + 0 + 0.5) / 3 + 0.5 / 3)
+    # spatial: consecutive differences of fwd 1.0 then 0.5, of bwd 0.5 then 0 (keep = 1 keeps all samples)
+    assert L.spatial_smooth_reg(fwd, bwd, keep=1.0).item() == pytest.approx(0.75 + 0.25)
+    # temporal: |f_fwd + f_bwd|^2 = 0.25, 0, 0.25
+    assert L.temporal_smooth_reg(fwd, bwd).item() == pytest.approx(0.5 / 3)
+    assert L.blend_entropy_reg(torch.tensor([0.5, 1.0])).item() == pytest.approx(0.5 * math.log(2) / 2)
+
+
+def test_kernel_alignment_loss():
+    q0 = torch.tensor([[0.5, -0.5], [0.0, 1.0]])
+    o0 = torch.tensor([[0.01, 0.0], [0.0, -0.03]])
+    assert L.kernel_alignment_loss(q0, o0, 10.0).item() == pytest.approx(0.5 + 10 * 0.01)
+
+
+def test_dynamic_suppression_thresholds_on_flow():
+    alpha = torch.tensor([[0.3, 0.6]], requires_grad=True)
+    fwd = torch.tensor([[[0.001, 0.0, 0.0], [0.5, 0.0, 0.0]]])
+    bwd = torch.tensor([[[0.0, 0.002, 0.0], [0.0, 0.0, 0.0]]])
+    loss = L.dynamic_suppression_loss(alpha, fwd, bwd, threshold=0.01)
+    assert loss.item() == pytest.approx(0.3 / 2)
+    loss.backward()
+    assert torch.allclose(alpha.grad, torch.tensor([[0.5, 0.0]]))  # only the static-looking sample
+    # the larger of the two flows decides: a backward flow above threshold makes the sample dynamic
+    bwd2 = torch.tensor([[[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]])
+    assert L.dynamic_suppression_loss(alpha, fwd, bwd2, 0.01).item() == pytest.approx(0.0)
+
+
+def test_window_sum():
+    w = torch.tensor([[1.0, 2, 3, 4, 5]])
+    assert torch.equal(L.window_sum(w, 1), torch.tensor([[3.0, 6, 9, 12, 9]]))
+    assert torch.equal(L.window_sum(w, 0), w)
+    assert torch.equal(L.window_sum(w, 10), torch.full((1, 5), 15.0))
+
+
+def test_dynamic_static_cross_entropy():
+    w_dy = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+    far = torch.tensor([[0.0, 0.0, 0.0, 0.5]])  # static peak 2 samples from the dynamic one: outside eps = 1
+    assert L.dynamic_static_cross_entropy(w_dy, far, 1).item() == pytest.approx(0.0, abs=1e-5)
+    near = torch.tensor([[0.0, 0.0, 0.5, 0.0]])  # inside the window: -1 * log(1 - 0.5)
+    assert L.dynamic_static_cross_entropy(w_dy, near, 1).item() == pytest.approx(math.log(2), abs=1e-5)
+    assert L.dynamic_static_cross_entropy(w_dy, near, 1).item() >= 0
+
+
+def test_data_decay():
+    assert data_decay(0, 1000) == 1.0
+    assert data_decay(999, 1000) == 1.0
+    assert data_decay(1000, 1000) == pytest.approx(0.1)
+    assert data_decay(2500, 1000) == pytest.approx(0.01)

@@ -1,0 +1,165 @@
+"""Rendering functions against numbers worked out by hand (and NDC / projection against geometry)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nsff_core import rendering as vr
+from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
+from nsff_core.config import KernelConfig
+from nsff_core.encodings import positional_encoding
+from nsff_core.rays import NDC, camera_rays, ndc_to_world, project, stratified_depths, to_ndc, world_to_ndc
+
+RED, GREEN = torch.tensor([1.0, 0, 0]), torch.tensor([0, 1.0, 0])
+
+
+def test_deltas_and_alpha():
+    s = torch.tensor([[0.0, 0.25, 0.5]])
+    d = torch.tensor([[0.0, 0.0, 2.0]])
+    delta = vr.sample_deltas(s, d)
+    assert torch.allclose(delta[0, :2], torch.tensor([0.5, 0.5]))
+    assert delta[0, 2] == pytest.approx(2e10)
+    alpha = vr.alpha_from_density(torch.tensor([[math.log(2.0), 0.0]]), torch.tensor([[1.0, 1.0]]))
+    assert torch.allclose(alpha, torch.tensor([[0.5, 0.0]]))
+
+
+def test_two_sample_ray_composite():
+    # alpha 0.5 then 0.5: weights 0.5 and 0.5 * 0.5 = 0.25
+    rgb, w = vr.composite(torch.tensor([[0.5, 0.5]]), torch.stack([RED, GREEN])[None])
+    assert torch.allclose(w, torch.tensor([[0.5, 0.25]]), atol=1e-6)
+    assert torch.allclose(rgb, torch.tensor([[0.5, 0.25, 0.0]]), atol=1e-6)
+
+
+def test_blended_two_sample_ray():
+    # sample 1: a_st = 0.5 (1 - 0.5) = 0.25, a_dy = 1.0 * 0.5 = 0.5; T_1 = 1
+    # sample 2: a_st = 1.0 * 0.5 = 0.5, a_dy = 0.5 * 0.5 = 0.25; T_2 = (1 - 0.25)(1 - 0.5) = 0.375
+    a_st, a_dy, v = torch.tensor([[0.5, 1.0]]), torch.tensor([[1.0, 0.5]]), torch.tensor([[0.5, 0.5]])
+    rgb, w_st, w_dy = vr.blended_composite(a_st, RED.expand(1, 2, 3), a_dy, GREEN.expand(1, 2, 3), v)
+    assert torch.allclose(w_st, torch.tensor([[0.25, 0.375 * 0.5]]), atol=1e-6)
+    assert torch.allclose(w_dy, torch.tensor([[0.5, 0.375 * 0.25]]), atol=1e-6)
+    assert torch.allclose(rgb, torch.tensor([[0.25 + 0.1875, 0.5 + 0.09375, 0.0]]), atol=1e-6)
+
+
+def test_blend_one_is_the_dynamic_render():
+    a_st, a_dy = torch.rand(4, 6), torch.rand(4, 6)
+    c_dy = torch.rand(4, 6, 3)
+    rgb, w_st, _ = vr.blended_composite(a_st, torch.rand(4, 6, 3), a_dy, c_dy, torch.ones(4, 6))
+    assert torch.allclose(rgb, vr.composite(a_dy, c_dy)[0], atol=1e-6)
+    assert w_st.abs().max() == 0
+
+
+def test_disocclusion_weight_stops_gradient():
+    w = torch.tensor([[0.5, 0.25]], requires_grad=True)
+    p = torch.tensor([[0.2, 1.0]], requires_grad=True)
+    W = vr.disocclusion_weight(w, p)
+    assert W.item() == pytest.approx(0.5 * 0.8)
+    W.sum().backward()
+    assert w.grad is None or w.grad.abs().max() == 0
+    assert torch.allclose(p.grad, torch.tensor([[-0.5, -0.25]]))
+
+
+def test_ray_points_to_pixels_known_flow():
+    # One-hot weights pick the sample at world (0, 0, -2) moved by +0.5 in x. Camera i at the origin,
+    # camera j shifted by +1 in x; fx = 100, cx = 50: u_j = 100 (0.5 - 1) / 2 + 50 = 25.
+    ndc = NDC(ax=2.0, ay=2.0)
+    x = world_to_ndc(torch.tensor([[[0.0, 0.0, -4.0], [0.5, 0.0, -2.0]]]), ndc)
+    cj = torch.eye(4)
+    cj[0, 3] = 1.0
+    px = vr.ray_points_to_pixels(torch.tensor([[0.0, 1.0]]), x,
+                                 lambda X: project(ndc_to_world(X, ndc), cj, 100.0, 100.0, 50.0, 40.0)[0])
+    assert torch.allclose(px, torch.tensor([[25.0, 40.0]]), atol=1e-4)
+
+
+def test_ndc_round_trip_and_rays():
+    ndc = NDC(ax=1.7, ay=2.9)
+    x = torch.tensor([[0.3, -0.2, -1.5], [-2.0, 1.0, -30.0]])
+    assert torch.allclose(ndc_to_world(world_to_ndc(x, ndc), ndc), x, atol=1e-5)
+    c2w = torch.eye(4)
+    c2w[:3, 3] = torch.tensor([0.1, 0.2, 0.05])
+    o, d = camera_rays(c2w, 80.0, 80.0, 64.0, 36.0, torch.tensor([[10.0, 20.0], [64.0, 36.0]]))
+    on, dn = to_ndc(o, d, ndc)
+    assert torch.allclose(on[:, 2], torch.tensor([-1.0, -1.0]))
+    # a world point along each ray lands on the NDC ray o_ndc + s d_ndc
+    for k in range(2):
+        p = world_to_ndc(o[k] + 3.0 * d[k], ndc)
+        s = (p[2] - on[k, 2]) / dn[k, 2]
+        assert torch.allclose(on[k] + s * dn[k], p, atol=1e-5)
+        assert 0 < s < 1
+
+
+def test_camera_rays_project_back_to_their_pixels():
+    c2w = torch.tensor([[0.0, 0, 1, 0.5], [0, 1, 0, -0.2], [-1, 0, 0, 0.3], [0, 0, 0, 1]])
+    uv = torch.tensor([[3.5, 7.5], [100.25, 60.0]])
+    o, d = camera_rays(c2w, 90.0, 95.0, 64.0, 36.0, uv)
+    px, z = project(o + 2.5 * d, c2w, 90.0, 95.0, 64.0, 36.0)
+    assert torch.allclose(px, uv, atol=1e-4)
+    assert torch.allclose(z, torch.full((2,), 2.5), atol=1e-5)  # d has camera-z component -1
+
+
+def test_stratified_depths_bins():
+    s = stratified_depths(5, 4, perturb=True)
+    bins = torch.floor(s * 4)
+    assert torch.equal(bins, torch.arange(4.0).expand(5, 4))
+    assert torch.allclose(stratified_depths(1, 4, perturb=False), torch.tensor([[0.125, 0.375, 0.625, 0.875]]))
+
+
+def test_positional_encoding():
+    x = torch.tensor([[0.5, -1.0]])
+    pe = positional_encoding(x, 2)
+    expect = [0.5, -1.0, math.sin(0.5), math.sin(-1.0), math.cos(0.5), math.cos(-1.0),
+              math.sin(1.0), math.sin(-2.0), math.cos(1.0), math.cos(-2.0)]
+    assert torch.allclose(pe, torch.tensor([expect]), atol=1e-6)
+
+
+def test_blur_composite_known_kernel():
+    # two rays, weights 1/2: white and black average to 0.5 in linear light -> 0.5 ** (1 / 2.2) on screen
+    out = blur_composite(torch.tensor([[[1.0, 1, 1], [0.0, 0, 0]]]), torch.tensor([[0.5, 0.5]]))
+    assert torch.allclose(out, torch.full((1, 3), 0.5 ** (1 / 2.2)), atol=1e-5)
+    # one ray with all the weight passes its colour through
+    c = torch.tensor([[[0.3, 0.6, 0.9], [1.0, 0.0, 0.5]]])
+    assert torch.allclose(blur_composite(c, torch.tensor([[1.0, 0.0]])), c[:, 0], atol=1e-5)
+
+
+def test_kernel_outputs():
+    torch.manual_seed(0)
+    k = DeformableSparseKernel(3, KernelConfig(enabled=True, points=5))
+    kr = k(torch.tensor([0, 2]), torch.tensor([[10.5, 4.5], [100.5, 50.5]]), 128, 72)
+    assert kr.pixel_offsets.shape == (2, 5, 2) and kr.origin_offsets.shape == (2, 5, 2)
+    assert torch.allclose(kr.weights.sum(-1), torch.ones(2))
+    assert torch.equal(kr.point_offset_0, kr.pixel_offsets[:, 0])
+    # canonical points start near the pixel (randn * 0.1 through tanh * 10 px) and the origin moves little
+    assert kr.pixel_offsets.abs().max() < 10 + 2
+    assert kr.origin_offsets.abs().max() < 0.05
+
+
+def test_splat_two_points_on_one_pixel():
+    # listed back to front: the splat must still composite the nearer (green, depth 1) first
+    img, acc = vr.splat_composite(torch.tensor([[0.5, 0.5], [0.5, 0.5]]), torch.tensor([2.0, 1.0]),
+                                  torch.tensor([0.5, 0.5]), torch.stack([RED, GREEN]), 2, 1)
+    assert torch.allclose(img[0, 0], torch.tensor([0.25, 0.5, 0.0]), atol=1e-5)
+    assert acc[0, 0] == pytest.approx(0.75, abs=1e-5)
+    assert img[0, 1].abs().max() == 0
+
+
+def test_splat_between_pixels_is_bilinear():
+    # u = 1.0 lies halfway between the centres of columns 0 (0.5) and 1 (1.5): half the opacity on each
+    img, acc = vr.splat_composite(torch.tensor([[1.0, 0.5]]), torch.tensor([1.0]), torch.tensor([0.8]),
+                                  RED[None], 3, 1)
+    assert torch.allclose(acc[0], torch.tensor([0.4, 0.4, 0.0]), atol=1e-5)
+    assert torch.allclose(img[0, :, 0], torch.tensor([0.4, 0.4, 0.0]), atol=1e-5)
+
+
+def test_splat_on_grid_equals_ray_compositing():
+    torch.manual_seed(1)
+    R, S, W, H = 6, 9, 3, 2
+    alpha, rgb = torch.rand(R, S) * 0.6, torch.rand(R, S, 3)
+    ref, _ = vr.composite(alpha, rgb)
+    u = (torch.arange(R) % W).float() + 0.5
+    v = (torch.arange(R) // W).float() + 0.5
+    px = torch.stack([u, v], -1)[:, None].expand(R, S, 2).reshape(-1, 2)
+    depth = torch.linspace(1, 2, S).expand(R, S).reshape(-1)
+    perm = torch.randperm(R * S)  # order of the list must not matter
+    img, _ = vr.splat_composite(px[perm], depth[perm], alpha.reshape(-1)[perm], rgb.reshape(-1, 3)[perm], W, H)
+    assert torch.allclose(img.reshape(-1, 3), ref, atol=1e-5)
