@@ -153,7 +153,7 @@ def _nsff_cpu() -> Config:
                  model=ModelConfig(static=small, dynamic=dataclasses.replace(small), samples=32, sigma_noise=0.1,
                                    density_activation="softplus",
                                    kernel=KernelConfig(points=3, start_step=300, width=32)),
-                 train=TrainConfig(steps=3000, rays=256, lr=2e-3, lr_final=2e-4, mining_steps=1000,
+                 train=TrainConfig(steps=3000, rays=256, lr=5e-3, lr_final=5e-4, mining_steps=1000,
                                    checkpoint_every=250, preview_every=1000, log_every=10))
     cfg.loss.data_decay_steps = 1500
     return cfg

@@ -35,10 +35,11 @@ def read_views(transforms: str | Path) -> list[dict]:
 
 
 def evaluate(model: NSFFModel, transforms: str | Path, mode: str = "full", render_dir: str | Path | None = None,
-             progress: Progress = silent) -> dict:
-    """Per-view and mean PSNR / SSIM / LPIPS ("unavailable" without local AlexNet weights)."""
+             progress: Progress = silent, every: int = 1) -> dict:
+    """Per-view and mean PSNR / SSIM / LPIPS ("unavailable" without local AlexNet weights) over every
+    `every`-th view."""
     lpips = load_lpips(model.c2w.device)
-    views = read_views(transforms)
+    views = read_views(transforms)[::every]
     rows = []
     for k, v in enumerate(views):
         img = render_view(model, v["c2w"], v["intrinsics"], v["time"], mode)

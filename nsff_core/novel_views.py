@@ -65,38 +65,38 @@ def render_image(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
 def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: int, r: float, mode: str,
                     chunk: int = 4096) -> torch.Tensor:
     """The view at time n + r (0 < r < 1) by scene-flow splatting; returns [H, W, 3] (mode full / dynamic /
-    depth)."""
+    depth). Samples are splatted into one layer per sample index and composited with the blended rule, so at
+    r -> 0 (or 1) this is the plain render of frame n (or n + 1)."""
     meta = model.meta
     t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
     uv = _pixel_grid(intr, c2w.device)
-    frames = {0: [], 1: []}  # splats of the image at frame n (key 0) and n + 1 (key 1)
+    S, HW = model.cfg.samples, intr.width * intr.height
+    layers = [torch.zeros(S, HW, 5, device=c2w.device) for _ in range(2)]  # the images at frames n and n + 1
 
     def to_pixels(x_ndc):
-        return project(ndc_to_world(x_ndc, meta.ndc), c2w, intr.fx, intr.fy, intr.cx, intr.cy)
+        return project(ndc_to_world(x_ndc, meta.ndc), c2w, intr.fx, intr.fy, intr.cx, intr.cy)[0]
 
     for k in range(0, uv.shape[0], chunk):
         o, d = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
         rs = model.sample_rays(o, d, t0, perturb=False)
         v = rs.static.blend
         dy1 = model.query_dynamic(rs.points, t1, d, 0.0)
-        alpha1 = vr.alpha_from_density(dy1.sigma, rs.delta)
+        index = torch.arange(S, device=o.device).expand_as(rs.s)
         depth_value = (1.0 - rs.s)[..., None].expand(*rs.s.shape, 3)  # disparity-like, for mode "depth"
-        static = (rs.points, rs.alpha_static * (1 - v), rs.static.rgb if mode != "depth" else depth_value)
-        moved = {0: (rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic * v, rs.dynamic.rgb),
-                 1: (rs.points + (1 - r) * dy1.flow_bwd, alpha1 * v, dy1.rgb)}
-        for key, (pts, alpha, rgb) in moved.items():
-            if mode == "depth":
-                rgb = depth_value
-            sets = [(pts, alpha, rgb)] if mode == "dynamic" else [static, (pts, alpha, rgb)]
-            for p, a, c in sets:
+        share = v if mode != "dynamic" else torch.ones_like(v)  # the dynamic-only render ignores the blend
+        moved = ((rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic * share, rs.dynamic.rgb),
+                 (rs.points + (1 - r) * dy1.flow_bwd, vr.alpha_from_density(dy1.sigma, rs.delta) * share, dy1.rgb))
+        for buf, (pts, alpha, rgb) in zip(layers, moved):
+            sets = [(pts, alpha, rgb, False)]
+            if mode != "dynamic":
+                sets.append((rs.points, rs.alpha_static * (1 - v), rs.static.rgb, True))
+            for p, a, c, is_static in sets:
                 keep = a > _ALPHA_MIN
-                px, z = to_pixels(p[keep])
-                frames[key].append((px, z, a[keep], c[keep]))
-    images = []
-    for key in (0, 1):
-        px, z, a, c = (torch.cat([s[i] for s in frames[key]]) for i in range(4))
-        images.append(vr.splat_composite(px, z, a, c, intr.width, intr.height)[0])
-    return (1 - r) * images[0] + r * images[1]
+                c = depth_value if mode == "depth" else c
+                vr.splat_to_layers(buf, to_pixels(p[keep]), index[keep], a[keep], c[keep], intr.width, is_static)
+    img0 = vr.composite_layers(layers[0], intr.width)[0]
+    img1 = vr.composite_layers(layers[1], intr.width)[0]
+    return (1 - r) * img0 + r * img1
 
 
 def frame_interval(times: np.ndarray, t: float) -> tuple[int, float]:

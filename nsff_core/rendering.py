@@ -89,39 +89,46 @@ def ray_points_to_pixels(weights: torch.Tensor, points: torch.Tensor, project_fn
     return project_fn(expected_value(weights, points))
 
 
-def splat_composite(pixels: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, values: torch.Tensor,
-                    width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Splat M points into an image and composite each pixel front to back (fractional-time rendering, §6).
+def splat_to_layers(buffer: torch.Tensor, pixels: torch.Tensor, layer: torch.Tensor, alpha: torch.Tensor,
+                    values: torch.Tensor, width: int, static: bool) -> None:
+    """Splat M samples into per-sample-index image layers (fractional-time rendering, design note §6).
 
-    pixels: [M, 2] continuous coords (centres at col + 0.5); depth: [M] distance in front of the camera;
-    alpha: [M]; values: [M, C]. Each point spreads over its 4 nearest pixel centres with bilinear weights b,
-    contributing opacity b alpha there; every pixel then composites its contributions in depth order:
-    out = sum_k T_k a_k v_k with T_k = prod_{j<k} (1 - a_j). Returns (image [H, W, C], opacity [H, W]).
+    buffer: [L, H*W, C + 2] accumulated in place: premultiplied colour (C), static opacity, dynamic opacity;
+    pixels: [M, 2] continuous coords (centres at col + 0.5) in the target view; layer: [M] sample index k
+    along the ray (in NDC, index k is one depth for every ray, so layers are depth-ordered); alpha: [M];
+    values: [M, C]; static: whether these are static-field samples. Each sample spreads over its 4 nearest
+    pixel centres with bilinear weights b, adding b alpha values and b alpha there.
     """
-    C = values.shape[-1]
+    L, HW, _ = buffer.shape
+    height = HW // width
     x, y = pixels[:, 0] - 0.5, pixels[:, 1] - 0.5
     x0, y0 = torch.floor(x), torch.floor(y)
     fx, fy = x - x0, y - y0
-    taps = []
+    C = values.shape[-1]
     for dx, dy, b in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
         cx, cy = x0.long() + dx, y0.long() + dy
         ok = (cx >= 0) & (cx < width) & (cy >= 0) & (cy < height) & (b > 1e-6)
-        taps.append((cy[ok] * width + cx[ok], depth[ok], b[ok] * alpha[ok], values[ok]))
-    pix = torch.cat([t[0] for t in taps])
-    z = torch.cat([t[1] for t in taps])
-    a = torch.cat([t[2] for t in taps]).clamp(0.0, 1.0 - 1e-6)
-    v = torch.cat([t[3] for t in taps])
-    # group by pixel, nearest first: sort by depth, then (stably) by pixel
-    order = torch.argsort(z, stable=True)
-    order = order[torch.argsort(pix[order], stable=True)]
-    pix, a, v = pix[order], a[order], v[order]
-    log_t = torch.log1p(-a)
-    csum = torch.cumsum(log_t, 0) - log_t  # exclusive running sum over the whole list
-    _, counts = torch.unique_consecutive(pix, return_counts=True)
-    starts = torch.cumsum(counts, 0) - counts
-    T = torch.exp(csum - torch.repeat_interleave(csum[starts], counts))
-    w = T * a
-    image = torch.zeros(height * width, C, dtype=values.dtype, device=values.device)
-    image.index_add_(0, pix, w[:, None] * v)
-    acc = torch.zeros(height * width, dtype=values.dtype, device=values.device).index_add_(0, pix, w)
-    return image.reshape(height, width, C), acc.reshape(height, width)
+        a = (b * alpha)[ok]
+        row = torch.zeros(a.shape[0], C + 2, dtype=buffer.dtype, device=buffer.device)
+        row[:, :C] = a[:, None] * values[ok]
+        row[:, C if static else C + 1] = a
+        buffer.index_put_((layer[ok], cy[ok] * width + cx[ok]), row, accumulate=True)
+
+
+def composite_layers(buffer: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Composite splatted layers front to back with NSFF's blended rule (design note §2):
+    T_k = prod_{j<k} (1 - A^st_j)(1 - A^dy_j), out = sum_k T_k P_k, where P_k is layer k's premultiplied
+    colour; with every sample on its own pixel this is exactly `blended_composite`.
+    buffer: [L, H*W, C + 2] from `splat_to_layers` -> (image [H, W, C], opacity [H, W])."""
+    L, HW, C2 = buffer.shape
+    a_st, a_dy = buffer[..., -2], buffer[..., -1]
+    total = a_st + a_dy
+    # overlapping splats can add up past 1: scale the layer back to full opacity
+    scale = torch.where(total > 1, 1 / total.clamp_min(1e-12), torch.ones_like(total))
+    a_st, a_dy = a_st * scale, a_dy * scale
+    premult = buffer[..., :-2] * scale[..., None]
+    keep = (1 - a_st) * (1 - a_dy)
+    T = torch.cumprod(torch.cat([torch.ones_like(keep[:1]), keep[:-1] + 1e-10], 0), 0)
+    image = (T[..., None] * premult).sum(0)
+    acc = (T * (a_st + a_dy)).sum(0)
+    return image.reshape(HW // width, width, C2 - 2), acc.reshape(HW // width, width)

@@ -40,7 +40,7 @@ class RunError(RuntimeError):
 class TrainResult:
     run_dir: Path
     step: int
-    stopped: str  # "done", "time", "signal"
+    stopped: str  # "done", "time", "signal" (SIGTERM / SIGINT), "stopped" (request_stop)
     checkpoint: Path
 
 
@@ -200,7 +200,7 @@ class Trainer:
                     if self.step % tc.preview_every == 0:
                         self.preview()
                     if self._stop_signal:
-                        stopped = "signal"
+                        stopped = "signal" if self._stop_signal.startswith("SIG") else "stopped"
                         break
                     if deadline and time.perf_counter() >= deadline:
                         stopped = "time"
@@ -218,9 +218,13 @@ class Trainer:
         self.cfg.train.steps = self.step + max(int(rate * (budget - elapsed)), 1)
         self.cfg.save(self.run_dir / "config.json")
 
+    def request_stop(self, reason: str = "request") -> None:
+        """Stop after the current step with a checkpoint (signals, a cancelled job, a test)."""
+        self._stop_signal = reason
+
     def _install_signals(self):
         def stop(signum, frame):
-            self._stop_signal = signal.Signals(signum).name
+            self.request_stop(signal.Signals(signum).name)
         try:
             return {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
         except ValueError:  # not the main thread: the caller handles stopping

@@ -134,10 +134,17 @@ def test_kernel_outputs():
     assert kr.origin_offsets.abs().max() < 0.05
 
 
-def test_splat_two_points_on_one_pixel():
-    # listed back to front: the splat must still composite the nearer (green, depth 1) first
-    img, acc = vr.splat_composite(torch.tensor([[0.5, 0.5], [0.5, 0.5]]), torch.tensor([2.0, 1.0]),
-                                  torch.tensor([0.5, 0.5]), torch.stack([RED, GREEN]), 2, 1)
+def _splat(samples, L, W, H, C=3):
+    buf = torch.zeros(L, W * H, C + 2)
+    for px, layer, alpha, val, static in samples:
+        vr.splat_to_layers(buf, torch.tensor(px), torch.tensor(layer), torch.tensor(alpha), val, W, static)
+    return vr.composite_layers(buf, W)
+
+
+def test_splat_layers_composite_front_to_back():
+    # the nearer layer (0, green, alpha 0.5) in front of layer 1 (red, 0.5), listed back to front
+    img, acc = _splat([([[0.5, 0.5]], [1], [0.5], RED[None], False), ([[0.5, 0.5]], [0], [0.5], GREEN[None], False)],
+                      2, 2, 1)
     assert torch.allclose(img[0, 0], torch.tensor([0.25, 0.5, 0.0]), atol=1e-5)
     assert acc[0, 0] == pytest.approx(0.75, abs=1e-5)
     assert img[0, 1].abs().max() == 0
@@ -145,21 +152,30 @@ def test_splat_two_points_on_one_pixel():
 
 def test_splat_between_pixels_is_bilinear():
     # u = 1.0 lies halfway between the centres of columns 0 (0.5) and 1 (1.5): half the opacity on each
-    img, acc = vr.splat_composite(torch.tensor([[1.0, 0.5]]), torch.tensor([1.0]), torch.tensor([0.8]),
-                                  RED[None], 3, 1)
+    img, acc = _splat([([[1.0, 0.5]], [0], [0.8], RED[None], False)], 1, 3, 1)
     assert torch.allclose(acc[0], torch.tensor([0.4, 0.4, 0.0]), atol=1e-5)
     assert torch.allclose(img[0, :, 0], torch.tensor([0.4, 0.4, 0.0]), atol=1e-5)
 
 
-def test_splat_on_grid_equals_ray_compositing():
+def test_splat_on_grid_equals_the_blended_render():
     torch.manual_seed(1)
     R, S, W, H = 6, 9, 3, 2
-    alpha, rgb = torch.rand(R, S) * 0.6, torch.rand(R, S, 3)
-    ref, _ = vr.composite(alpha, rgb)
+    a_st, a_dy, v = torch.rand(R, S) * 0.6, torch.rand(R, S) * 0.6, torch.rand(R, S)
+    c_st, c_dy = torch.rand(R, S, 3), torch.rand(R, S, 3)
+    ref, _, _ = vr.blended_composite(a_st, c_st, a_dy, c_dy, v)
     u = (torch.arange(R) % W).float() + 0.5
-    v = (torch.arange(R) // W).float() + 0.5
-    px = torch.stack([u, v], -1)[:, None].expand(R, S, 2).reshape(-1, 2)
-    depth = torch.linspace(1, 2, S).expand(R, S).reshape(-1)
-    perm = torch.randperm(R * S)  # order of the list must not matter
-    img, _ = vr.splat_composite(px[perm], depth[perm], alpha.reshape(-1)[perm], rgb.reshape(-1, 3)[perm], W, H)
+    px = torch.stack([u, (torch.arange(R) // W).float() + 0.5], -1)[:, None].expand(R, S, 2).reshape(-1, 2)
+    layer = torch.arange(S).expand(R, S).reshape(-1)
+    buf = torch.zeros(S, W * H, 5)
+    vr.splat_to_layers(buf, px, layer, (a_dy * v).reshape(-1), c_dy.reshape(-1, 3), W, static=False)
+    vr.splat_to_layers(buf, px, layer, (a_st * (1 - v)).reshape(-1), c_st.reshape(-1, 3), W, static=True)
+    img, _ = vr.composite_layers(buf, W)
     assert torch.allclose(img.reshape(-1, 3), ref, atol=1e-5)
+
+
+def test_overlapping_splats_saturate_at_full_opacity():
+    # two opaque samples on one pixel and layer: the layer is opaque (not 2x), colour their average
+    img, acc = _splat([([[0.5, 0.5]], [0], [1.0], RED[None], False), ([[0.5, 0.5]], [0], [1.0], GREEN[None], True)],
+                      1, 1, 1)
+    assert acc[0, 0] == pytest.approx(1.0, abs=1e-5)
+    assert torch.allclose(img[0, 0], torch.tensor([0.5, 0.5, 0.0]), atol=1e-5)

@@ -8,13 +8,14 @@ Layout of the output folder:
     train_blur/                      motion-blurred frames (camera shake + object motion over the exposure),
                                      with the sharp frames' poses
     held_out/                        same times as some training frames, other camera angles (+ gt depth)
+    static/                          the held-out cameras with the moving objects removed
     orbit/                           the frozen-time bullet-time shot: time fixed, camera sweeping past the arc
     meta.json                        the configuration and a summary
 Times are normalised to [0, 1] over the clip (frame i of N: i / (N - 1)).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 import numpy as np
 
@@ -41,6 +42,7 @@ class SyntheticConfig:
     blur_subframes: int = 7
     exposure: float = 0.8  # fraction of the frame interval the shutter is open
     shake_degrees: float = 0.6  # camera rotation over one exposure in the blurred variant
+    texture_detail: float = 1.0  # texture frequency scale (below 1: smoother, for quick tests)
     seed: int = 0
 
 
@@ -101,7 +103,7 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
     if (out / "meta.json").exists():
         raise FileExistsError(f"{out} already holds a synthetic capture; choose another folder")
     say = progress
-    scene = default_set()
+    scene = default_set(cfg.texture_detail)
     intr = intrinsics(cfg)
     rng = np.random.default_rng(cfg.seed)
     N = cfg.frames
@@ -147,6 +149,13 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
             held.append({"file_path": f"images/{name}.png", "transform_matrix": c2w.tolist(), "time": times[k],
                          "frame_index": k})
     write_json(out / "held_out" / "transforms.json", _transforms(intr, held))
+
+    say("synthetic", 0.93, "static set")
+    # the held-out cameras again with the movers taken out: the reference for static-only renders (Fig. 6)
+    empty = replace(scene, spheres=tuple(s for s in scene.spheres if not s.dynamic))
+    for v in held:
+        write_rgb(out / "static" / v["file_path"], render(empty, np.asarray(v["transform_matrix"]), intr, v["time"]))
+    write_json(out / "static" / "transforms.json", _transforms(intr, held))
 
     say("synthetic", 0.95, "frozen-time orbit")
     mid = N // 2

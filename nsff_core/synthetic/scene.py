@@ -7,7 +7,7 @@ pairs and the dynamic mask. Shading is Lambertian (view independent), as a radia
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -94,8 +94,10 @@ class SceneSet:
         return flags[obj_id]
 
 
-def default_set() -> SceneSet:
-    """The standard set: cameras orbit the point (0, 0, -5) at radius ~5 (see synthetic.generate)."""
+def default_set(texture_detail: float = 1.0) -> SceneSet:
+    """The standard set: cameras orbit the point (0, 0, -5) at radius ~5 (see synthetic.generate).
+
+    texture_detail scales every texture's frequency (below 1: smoother, easier scenes for quick tests)."""
     planes = (
         Plane((0.0, 0.0, 1.0), -11.0, (0.85, 0.75, 0.55), 1.3),  # back wall, z = -11
         Plane((0.0, 1.0, 0.0), -1.6, (0.45, 0.6, 0.8), 1.6),  # floor, y = -1.6
@@ -109,6 +111,9 @@ def default_set() -> SceneSet:
         # A second mover, further back, travelling on a small loop.
         Sphere((-0.6, 0.6, -6.0), 0.45, (0.2, 0.75, 0.95), 4.0, (0.6, 0.4, 0.5), (1.0, 1.0, 1.0), (0.0, 0.25, 0.0)),
     )
+    if texture_detail != 1.0:
+        planes = tuple(replace(p, texture_scale=p.texture_scale * texture_detail) for p in planes)
+        spheres = tuple(replace(s, texture_scale=s.texture_scale * texture_detail) for s in spheres)
     return SceneSet(planes, spheres)
 
 

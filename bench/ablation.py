@@ -1,0 +1,155 @@
+"""Ablation of the NSFF-RFCT additions on the synthetic scene, in the form of the paper's Table I.
+
+    .venv/bin/python bench/ablation.py [--steps 1500] [--sets sharp,blur] [--variants ...] [--jobs 2]
+
+For each set (sharp frames, and the motion-blurred variant with the sharp frames' poses) it prepares the
+scene from its known poses, trains every variant with the same number of steps, and prints PSNR / SSIM /
+LPIPS on the held-out views (same times, other angles) and on the frozen-time orbit, plus the PSNR of the
+static-only render (dynamic objects removed) against the set rendered without its movers. Results go to
+bench/out/ablation/results.json; runs are kept under bench/out/ablation/runs/.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "bench" / "out" / "ablation"
+
+# variant name -> (preset, overrides); every addition on top of plain NSFF, then all of them together
+VARIANTS = {
+    "NSFF": ("nsff-cpu", []),
+    "+DSK": ("nsff-cpu", ["model.kernel.enabled=true", "loss.cycle=0"]),
+    "+L_dy": ("nsff-cpu", ["loss.dy=0.01"]),
+    "+L_Ds": ("nsff-cpu", ["loss.ds=0.001"]),
+    "NSFF-RFCT": ("rfct-cpu", []),
+}
+
+
+def _ensure_scenes(width: int, height: int, frames: int) -> dict[str, Path]:
+    from nsff_core.prepare.frames import FrameSelection
+    from nsff_core.prepare.pipeline import PrepareOptions, prepare
+    from nsff_core.synthetic import SyntheticConfig, generate
+
+    cap = OUT / f"synthetic_{width}x{height}_{frames}"
+    if not (cap / "meta.json").exists():
+        generate(cap, SyntheticConfig(width=width, height=height, frames=frames))
+    scenes = {}
+    for name, src in (("sharp", "train"), ("blur", "train_blur")):
+        scene = cap.parent / f"{cap.name}_scene_{name}"
+        if not (scene / "transforms.json").exists():
+            prepare(cap / src, scene, PrepareOptions(selection=FrameSelection(height=None), force=True))
+        scenes[name] = scene
+    scenes["capture"] = cap
+    return scenes
+
+
+def _worker(args) -> int:
+    """Train one variant and evaluate it (run in a subprocess so jobs share the cores fairly)."""
+    import torch
+
+    from nsff_core.config import apply_overrides, preset
+    from nsff_core.evaluation import evaluate
+    from nsff_core.novel_views import load_trained_model
+    from nsff_core.trainer import Trainer
+
+    torch.set_num_threads(args.threads)
+    name = args.variant
+    pre, overrides = VARIANTS[name]
+    cfg = apply_overrides(preset(pre), overrides + args.set)
+    cfg.train.preview_every = 10 ** 9
+    run = Path(args.run)
+    t0 = time.perf_counter()
+    if (run / "config.json").exists():
+        trainer = Trainer(None, run, resume=True)
+    else:
+        trainer = Trainer(args.scene, run, cfg)
+    trainer.train(steps=args.steps)
+    train_s = time.perf_counter() - t0
+    model = load_trained_model(run)
+    cap = Path(args.capture)
+    res = {"variant": name, "set": args.set_name, "steps": args.steps, "train_s": round(train_s, 1),
+           "preset": pre, "overrides": overrides + args.set}
+    # the orbit's 24 views are sampled every 3rd to keep CPU evaluation short
+    for key, views, mode, every in (("held_out", "held_out", "full", 1), ("orbit", "orbit", "full", 3),
+                                    ("static", "static", "static", 1)):
+        m = evaluate(model, cap / views / "transforms.json", mode, every=every)
+        res[key] = m["mean"]
+    (run / "ablation.json").write_text(json.dumps(res, indent=1))
+    return 0
+
+
+def _fmt(v) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=1500, help="training steps per variant (the shared budget)")
+    p.add_argument("--sets", default="sharp,blur")
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--width", type=int, default=256)
+    p.add_argument("--height", type=int, default=144)
+    p.add_argument("--frames", type=int, default=36)
+    p.add_argument("--jobs", type=int, default=2, help="variants trained at once (one thread each)")
+    p.add_argument("--set", action="append", default=[], help="extra override for every variant")
+    p.add_argument("--tag", default="", help="suffix for the runs folder (e.g. a sweep value)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--variant", help=argparse.SUPPRESS)
+    p.add_argument("--run", help=argparse.SUPPRESS)
+    p.add_argument("--scene", help=argparse.SUPPRESS)
+    p.add_argument("--capture", help=argparse.SUPPRESS)
+    p.add_argument("--set-name", help=argparse.SUPPRESS)
+    p.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.worker:
+        return _worker(a)
+
+    scenes = _ensure_scenes(a.width, a.height, a.frames)
+    jobs = []
+    for set_name in a.sets.split(","):
+        for v in a.variants.split(","):
+            run = OUT / "runs" / f"{set_name}_{v}{a.tag}_{a.steps}"
+            jobs.append((set_name, v, run))
+
+    def launch(job):
+        set_name, v, run = job
+        if (run / "ablation.json").exists():
+            return json.loads((run / "ablation.json").read_text())
+        cmd = [sys.executable, __file__, "--worker", "--variant", v, "--run", str(run), "--scene",
+               str(scenes[set_name]), "--capture", str(scenes["capture"]), "--set-name", set_name,
+               "--steps", str(a.steps), "--threads", "1"] + [f"--set={s}" for s in a.set]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if r.returncode != 0:
+            print(f"{set_name} {v} failed:\n{r.stderr[-2000:]}", file=sys.stderr)
+            return None
+        res = json.loads((run / "ablation.json").read_text())
+        print(f"done {set_name:5s} {v:10s} held-out PSNR {res['held_out']['psnr']:.2f} ({res['train_s']:.0f} s)",
+              flush=True)
+        return res
+
+    with ThreadPoolExecutor(a.jobs) as ex:
+        results = [r for r in ex.map(launch, jobs) if r]
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"results{a.tag}_{a.steps}.json").write_text(json.dumps(results, indent=1))
+
+    print(f"\nSynthetic scene {a.width}x{a.height}, {a.frames} frames; {a.steps} steps per variant; "
+          f"metrics PSNR (dB) / SSIM / LPIPS (AlexNet)")
+    print("| set | method | held-out PSNR | SSIM | LPIPS | orbit PSNR | SSIM | LPIPS | static-only PSNR | train s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        h, o, s = r["held_out"], r["orbit"], r["static"]
+        print(f"| {r['set']} | {r['variant']} | {_fmt(h['psnr'])} | {_fmt(h['ssim'])} | {_fmt(h['lpips'])} | "
+              f"{_fmt(o['psnr'])} | {_fmt(o['ssim'])} | {_fmt(o['lpips'])} | {_fmt(s['psnr'])} | {r['train_s']:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""Real training on a tiny synthetic scene: it learns, every term runs, runs resume exactly, renders work."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nsff_core.config import Config, apply_overrides, preset
+from nsff_core.evaluation import evaluate, mean_colour_baseline
+from nsff_core.metrics import psnr
+from nsff_core.novel_views import load_trained_model, render_image, render_splatted
+from nsff_core.prepare.pipeline import PrepareOptions, prepare
+from nsff_core.prepare.frames import FrameSelection
+from nsff_core.scene_data import SceneMeta
+from nsff_core.synthetic import SyntheticConfig, generate
+from nsff_core.trainer import RunError, Trainer, read_log
+
+TINY = SyntheticConfig(width=96, height=54, frames=12, held_out_every=4, orbit_frames=6, blur_subframes=3,
+                       texture_detail=0.35)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> tuple[Path, Path]:
+    """(capture, scene): a 96x54, 12-frame synthetic capture prepared with its known poses."""
+    root = tmp_path_factory.mktemp("tiny")
+    generate(root / "capture", TINY)
+    prepare(root / "capture" / "train", root / "scene", PrepareOptions(selection=FrameSelection(height=None)))
+    return root / "capture", root / "scene"
+
+
+def tiny_config(name: str = "nsff-cpu", *overrides: str) -> Config:
+    return apply_overrides(preset(name), ["train.preview_every=1000000000", "train.log_every=5", *overrides])
+
+
+def test_training_beats_the_mean_colour_baseline(tiny, tmp_path):
+    capture, scene = tiny
+    cfg = tiny_config("nsff-cpu", "train.steps=800", "train.checkpoint_every=800")
+    result = Trainer(scene, tmp_path / "run", cfg).train()
+    assert result.step == 800 and result.stopped == "done"
+    log = read_log(tmp_path / "run")
+    assert log[-1]["step"] == 800 and np.mean([r["loss"] for r in log[-5:]]) < np.mean([r["loss"] for r in log[:5]])
+    model = load_trained_model(tmp_path / "run")
+    metrics = evaluate(model, capture / "held_out" / "transforms.json")
+    baseline = mean_colour_baseline(capture / "train" / "transforms.json", capture / "held_out" / "transforms.json")
+    # "well above": at most about half the mean-colour baseline's squared error after 800 steps (~1 min)
+    assert metrics["mean"]["psnr"] > baseline + 2.5, (metrics["mean"], baseline)
+    assert len(metrics["views"]) == 6
+    assert (tmp_path / "run" / "config.json").exists() and Config.load(tmp_path / "run" / "config.json") == cfg
+
+
+def test_rfct_runs_every_term(tiny, tmp_path):
+    _, scene = tiny
+    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=3", "train.steps=6", "train.log_every=1")
+    Trainer(scene, tmp_path / "run", cfg).train()
+    log = read_log(tmp_path / "run")
+    first, last = log[0], log[-1]
+    for term in ("cb", "pho", "pho_dynamic", "geo", "z", "dy", "ds", "disocc", "min_flow", "smooth_s",
+                 "smooth_t", "entropy"):
+        assert term in last and np.isfinite(last[term]), term
+    assert "ali" not in first and "ali" in last  # the kernel switches on after its warm-up
+    assert "cyc" not in last  # NSFF-RFCT drops the cycle loss with the kernel
+    nsff = tiny_config("nsff-cpu", "train.steps=2", "train.log_every=1")
+    Trainer(scene, tmp_path / "nsff", nsff).train()
+    row = read_log(tmp_path / "nsff")[-1]
+    assert "cyc" in row and not {"ali", "dy", "ds"} & set(row)
+
+
+def test_resume_continues_exactly(tiny, tmp_path):
+    _, scene = tiny
+    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=4", "train.steps=10", "train.log_every=1")
+    Trainer(scene, tmp_path / "straight", cfg).train()
+    first = Trainer(scene, tmp_path / "split", cfg)
+    first.progress = lambda stage, frac, msg: first.request_stop() if first.step == 5 else None
+    assert first.train().stopped == "stopped"
+    resumed = Trainer(None, tmp_path / "split", resume=True)
+    assert resumed.step == 5
+    assert resumed.train().step == 10
+    a, b = read_log(tmp_path / "straight"), read_log(tmp_path / "split")
+    assert [r["step"] for r in b] == list(range(1, 11))
+    assert np.allclose([r["loss"] for r in a], [r["loss"] for r in b], rtol=1e-5, atol=1e-7)
+
+
+def test_a_run_is_never_overwritten(tiny, tmp_path):
+    _, scene = tiny
+    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=1")).train()
+    with pytest.raises(RunError, match="--resume"):
+        Trainer(scene, tmp_path / "run", tiny_config())
+    with pytest.raises(RunError, match="not a run"):
+        Trainer(scene, tmp_path / "empty", resume=True)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "bullettime.cli", *args]
+
+
+def _wait_for(cond, timeout: float):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_kill_and_resume(tiny, tmp_path, sig):
+    """A training process stopped mid-way (killed, or asked to stop) resumes to the same step count, its
+    loss curve continuing where it was."""
+    _, scene = tiny
+    run = tmp_path / "run"
+    args = ["train", str(scene), "--out", str(run), "--preset", "nsff-cpu", "--steps", "120",
+            "--set", "train.checkpoint_every=10", "--set", "train.log_every=5", "--set", "train.preview_every=50"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(_cli(*args), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    ckpts = run / "checkpoints"
+    assert _wait_for(lambda: len(list(ckpts.glob("step_*.pt"))) >= 2, 120), proc.communicate()
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    stopped = sorted(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.pt"))[-1]
+    assert 0 < stopped < 120
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143, err.decode()
+        assert b"--resume" in err  # it says how to continue
+    before = read_log(run)
+    r = subprocess.run(_cli("train", str(scene), "--out", str(run), "--resume"), env=env, capture_output=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    log = read_log(run)
+    steps = [row["step"] for row in log]
+    assert steps == list(range(5, 121, 5))  # every logged step once: nothing lost, nothing repeated
+    assert sorted(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.pt"))[-1] == 120
+    # the curve continues: the first losses after the resume are far below where the run started
+    after = [row["loss"] for row in log if row["step"] > stopped][:3]
+    assert np.mean(after) < np.mean([row["loss"] for row in before[:2]])
+    assert (run / "previews" / "latest.png").exists()
+
+
+def test_splatting_meets_the_frame_renders_at_its_ends(tiny, tmp_path):
+    """Fractional-time rendering: at r -> 0 and r -> 1 the splat reproduces the plain renders of frames n
+    and n+1 (an independent path through the model: moved samples, projection, per-pixel sorting)."""
+    _, scene = tiny
+    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=150")).train()
+    model = load_trained_model(tmp_path / "run")
+    meta, intr = model.meta, model.meta.intrinsics
+    n = 5
+    c2w = model.c2w[n]
+    with torch.no_grad():
+        plain0 = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n]))["rgb"]
+        plain1 = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n + 1]))["rgb"]
+        s0 = render_splatted(model, c2w, intr, n, 1e-4, "full")
+        s1 = render_splatted(model, c2w, intr, n, 1 - 1e-4, "full")
+        mid = render_splatted(model, c2w, intr, n, 0.5, "full")
+    assert psnr(s0.clamp(0, 1), plain0.clamp(0, 1)) > 30
+    assert psnr(s1.clamp(0, 1), plain1.clamp(0, 1)) > 30
+    assert psnr(mid.clamp(0, 1), plain0.clamp(0, 1)) > 20 and not torch.allclose(mid, s0, atol=1e-4)
+
+
+def test_cli_render_and_eval(tiny, tmp_path):
+    capture, scene = tiny
+    run = tmp_path / "run"
+    r = subprocess.run(_cli("train", str(scene), "--out", str(run), "--preset", "nsff-cpu", "--steps", "20"),
+                       capture_output=True, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    # a slow-motion preset path: fractional times go through the splatting renderer
+    out = tmp_path / "shot"
+    r = subprocess.run(_cli("render", str(run), "--preset", "slowmo", "--frames", "5", "--time", "0.4",
+                            "--time-end", "0.6", "--out", str(out)), capture_output=True, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    assert len(list((out / "frames").glob("*.png"))) == 5
+    path = json.loads((out / "camera_path.json").read_text())
+    assert len(path["camera_path"]) == 5 and path["camera_path"][0]["render_time"] == pytest.approx(0.4)
+    import cv2
+    cap = cv2.VideoCapture(str(out / "video.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    assert (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (96, 54)
+    # the same path JSON, edited by a studio, renders again; an existing output folder is refused
+    r = subprocess.run(_cli("render", str(run), "--path", str(out / "camera_path.json"), "--out", str(out)),
+                       capture_output=True, timeout=300)
+    assert r.returncode == 2 and b"not empty" in r.stderr
+    metrics = tmp_path / "metrics.json"
+    r = subprocess.run(_cli("eval", str(run), "--views", str(capture / "held_out" / "transforms.json"),
+                            "--out", str(metrics)), capture_output=True, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    m = json.loads(metrics.read_text())
+    assert len(m["views"]) == 6 and np.isfinite(m["mean"]["psnr"]) and 0 < m["mean"]["ssim"] <= 1
+    assert m["mean"]["lpips"] == "unavailable" or 0 <= m["mean"]["lpips"] <= 1
