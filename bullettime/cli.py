@@ -112,25 +112,14 @@ def cmd_train(a) -> int:
 
 
 def _load_path(a, model):
+    """The camera path to render: a studio's JSON, or a preset built from the run's own cameras."""
     from nsff_core.camera_paths import preset_path, read_camera_path
-    from nsff_core.cameras import Intrinsics
 
     if a.path:
         return read_camera_path(a.path)
     meta = model.meta
-    # preset paths are built in the world frame of transforms.json, like a studio's own path would be
-    import numpy as np
-    avg = np.asarray(meta.normalization["average_pose"])
-    world = avg @ _unscale(meta.c2w, meta.normalization["scale"])
-    intr: Intrinsics = meta.intrinsics
-    return preset_path(a.preset, world, meta.times, intr, frames=a.frames, fps=a.fps, time=a.time,
-                       time_end=a.time_end)
-
-
-def _unscale(c2w, scale):
-    out = c2w.copy()
-    out[:, :3, 3] /= scale
-    return out
+    return preset_path(a.preset, meta.world_cameras(), meta.times, meta.intrinsics, frames=a.frames, fps=a.fps,
+                       time=a.time, time_end=a.time_end)
 
 
 def cmd_path(a) -> int:
@@ -191,10 +180,15 @@ def cmd_eval(a) -> int:
 
 
 def cmd_demo(a) -> int:
-    """The main job on embedded defaults: a generated sample clip through every stage that exists."""
+    """The main job on embedded defaults: a generated sample clip -> scene -> trained run -> bullet-time shot."""
+    from nsff_core.camera_paths import preset_path
+    from nsff_core.config import preset
+    from nsff_core.novel_views import load_trained_model, render_path
     from nsff_core.prepare.errors import PrepareError
     from nsff_core.prepare.pipeline import PrepareOptions, prepare
+    from nsff_core.prepare.quality import against_synthetic
     from nsff_core.synthetic import SyntheticConfig, generate
+    from nsff_core.trainer import Trainer
 
     out = Path(a.out) / time.strftime("%Y%m%d-%H%M%S")
     print(f"demo: generating a sample bullet-time clip in {out / 'sample'}")
@@ -211,10 +205,21 @@ def cmd_demo(a) -> int:
         return 1
     bar.close()
     _print_prepare_summary(report, out / "scene")
-    from nsff_core.prepare.quality import against_synthetic
-
     q = against_synthetic(out / "scene", out / "sample")
     print("  against ground truth: " + json.dumps({k: round(v, 4) for k, v in q.items() if isinstance(v, float)}))
+
+    print(f"demo: training rfct-cpu for {a.minutes:g} minutes in {out / 'run'}")
+    bar = _Bar("train")
+    result = Trainer(out / "scene", out / "run", preset("rfct-cpu"), progress=bar).train(minutes=a.minutes)
+    bar.close()
+    model = load_trained_model(out / "run")
+    meta = model.meta
+    path = preset_path("bullet", meta.world_cameras(), meta.times, meta.intrinsics, frames=a.frames, time=0.5)
+    print(f"demo: rendering a {len(path)}-frame bullet-time shot (time frozen at 0.5)")
+    bar = _Bar("render")
+    shot = render_path(model, path, out / "shot", progress=bar)
+    bar.close()
+    print(f"  trained {result.step} steps; shot: {shot.video}")
     return 0
 
 
@@ -293,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     de = s.add_parser("demo", help="run the main job on a generated sample clip")
     de.add_argument("--out", default="demo_output", help="folder for the demo's runs (a new subfolder each time)")
+    de.add_argument("--minutes", type=float, default=4.0, help="training time")
+    de.add_argument("--frames", type=int, default=48, help="frames of the bullet-time shot")
     de.set_defaults(func=cmd_demo)
     return p
 

@@ -84,7 +84,7 @@ class TrainConfig:
     mining_fraction: float = 0.25  # share of rays drawn from motion-mask pixels ...
     mining_steps: int = 30000  # ... during the first this many steps
     chunk: int = 4096  # rays per forward pass when rendering images
-    amp: bool = False  # bf16 autocast (CPU) / fp16 (CUDA) for the field MLPs
+    amp: bool = False  # bf16 autocast of the field MLPs (CPU and CUDA)
     seed: int = 0
     log_every: int = 20
     checkpoint_every: int = 1000

@@ -51,7 +51,8 @@ class NSFFModel(nn.Module):
     def _autocast(self, device: torch.device):
         if not self.amp:
             return nullcontext()
-        return torch.autocast(device.type, dtype=torch.bfloat16 if device.type == "cpu" else torch.float16)
+        # bf16 on both CPU and CUDA: fp16 would need loss scaling for the small flow / disocclusion terms
+        return torch.autocast(device.type, dtype=torch.bfloat16)
 
     def query_dynamic(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, noise: float) -> DynamicOutput:
         """x: [R, S, 3]; t: [R] or scalar field time; d: [R, 3] -> outputs [R, S, ...] in float32."""

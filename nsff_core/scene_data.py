@@ -43,6 +43,12 @@ class SceneMeta:
         c2w = np.asarray(c2w_world, dtype=np.float64).reshape(-1, 4, 4)
         return normalize_poses(c2w, self.normalization).reshape(np.shape(c2w_world))
 
+    def world_cameras(self) -> np.ndarray:
+        """The training cameras [N, 4, 4] back in the frame of transforms.json (inverse of `normalize`)."""
+        c2w = self.c2w.copy()
+        c2w[:, :3, 3] /= self.normalization["scale"]
+        return np.asarray(self.normalization["average_pose"]) @ c2w
+
     @staticmethod
     def field_time(time) -> float:
         """Scene time in [0, 1] -> the dynamic field's input in [-1, 1]."""

@@ -208,7 +208,7 @@ class Trainer:
         finally:
             self._restore_signals(handlers)
         path = self.checkpoint()
-        if stopped == "done":
+        if stopped != "signal":  # a signalled process should exit promptly
             self.preview()
         return TrainResult(self.run_dir, self.step, stopped, path)
 

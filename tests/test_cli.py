@@ -23,3 +23,26 @@ def test_synthetic_then_prepare_from_the_command_line(tmp_path):
     r = _run("prepare", str(tmp_path / "cap" / "train"), "--out", str(tmp_path / "scene"))
     assert r.returncode == 1 and "--force" in r.stderr
     assert (tmp_path / "scene" / "transforms.json").read_bytes() == before
+
+
+def test_path_presets_and_train_errors_from_the_command_line(tmp_path):
+    r = _run("synthetic", str(tmp_path / "cap"), "--width", "64", "--height", "36", "--frames", "8")
+    assert r.returncode == 0, r.stderr
+    scene = tmp_path / "cap" / "train"
+    r = _run("path", str(scene), "--preset", "bullet", "--frames", "12", "--time", "0.25", "--out",
+             str(tmp_path / "bullet.json"))
+    assert r.returncode == 0, r.stderr
+    path = read_json(tmp_path / "bullet.json")
+    assert len(path["camera_path"]) == 12 and {c["render_time"] for c in path["camera_path"]} == {0.25}
+    assert (path["render_width"], path["render_height"]) == (64, 36)
+    r = _run("path", str(scene), "--preset", "replay", "--out", str(tmp_path / "replay.json"))
+    assert r.returncode == 0 and len(read_json(tmp_path / "replay.json")["camera_path"]) == 8
+    # training errors say what was wrong
+    r = _run("train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and "bullettime prepare" in r.stderr
+    r = _run("train", str(scene), "--out", str(tmp_path / "run"), "--set", "loss.b9=1")
+    assert r.returncode == 2 and "unknown config key 'loss.b9'" in r.stderr
+    r = _run("train", str(scene), "--out", str(tmp_path / "run"), "--resume", "--preset", "nsff-cpu")
+    assert r.returncode == 2 and "keeps its saved config" in r.stderr
+    r = _run("render", str(tmp_path / "run"), "--preset", "bullet", "--out", str(tmp_path / "shot"))
+    assert r.returncode == 2 and "no checkpoint" in r.stderr

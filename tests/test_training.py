@@ -192,3 +192,67 @@ def test_cli_render_and_eval(tiny, tmp_path):
     m = json.loads(metrics.read_text())
     assert len(m["views"]) == 6 and np.isfinite(m["mean"]["psnr"]) and 0 < m["mean"]["ssim"] <= 1
     assert m["mean"]["lpips"] == "unavailable" or 0 <= m["mean"]["lpips"] <= 1
+
+
+def test_scene_cameras_round_trip_to_the_world_frame(tiny):
+    capture, scene = tiny
+    from nsff_core.files import read_json
+    from nsff_core.scene_data import SceneData
+
+    meta = SceneData(scene).meta
+    given = np.array([f["transform_matrix"] for f in read_json(scene / "transforms.json")["frames"]])
+    assert np.allclose(meta.world_cameras(), given, atol=1e-9)
+    assert np.allclose(meta.normalize(given), meta.c2w, atol=1e-9)
+
+
+def test_mixed_precision_step(tiny, tmp_path):
+    """bf16 autocast trains: finite losses, float32 weights."""
+    _, scene = tiny
+    tr = Trainer(scene, tmp_path / "run", tiny_config("rfct-cpu", "train.amp=true", "model.kernel.start_step=0"))
+    rows = [tr.train_step() for _ in range(3)]
+    assert all(np.isfinite(r["loss"]) for r in rows)
+    assert all(p.dtype == torch.float32 for p in tr.model.parameters())
+
+
+class MovingBox(torch.nn.Module):
+    """An analytic dynamic field with a known scene flow: a textured box sliding along NDC x at speed v
+    (per unit of field time). The warped render from either neighbour must reproduce the reference ray."""
+
+    def __init__(self, v: float, dt: float, flow_scale: float = 1.0):
+        super().__init__()
+        self.v, self.dt, self.flow_scale = v, dt, flow_scale
+
+    def forward(self, x, t, d=None, noise_std=0.0):
+        from nsff_core.fields import DynamicOutput
+        rel = x[..., 0] - self.v * t
+        inside = (rel.abs() < 0.3) & (x[..., 2] > -0.2) & (x[..., 2] < 0.4)
+        rgb = torch.stack([torch.sigmoid(8 * rel), torch.sigmoid(-8 * rel), torch.full_like(rel, 0.5)], -1)
+        f = torch.zeros_like(x)
+        f[..., 0] = self.v * self.dt * self.flow_scale
+        zero = torch.zeros_like(rel)
+        return DynamicOutput(rgb, inside.float() * 30.0, f, -f, zero, zero)
+
+
+def test_warped_render_with_a_known_flow(tiny):
+    from nsff_core.model import NSFFModel
+    from nsff_core.scene_data import SceneData
+
+    _, scene = tiny
+    data = SceneData(scene)
+    model = NSFFModel(preset("nsff-cpu").model, data.meta)
+    dt = float(model.field_times[6] - model.field_times[5])
+    H, W = data.images.shape[1:3]
+    batch = data.batch_at(5, torch.arange(H * W))
+    model.dynamic = MovingBox(v=0.6, dt=dt)
+    with torch.no_grad():
+        out = model.training_pass(batch, step=0)
+    hit = out["disocc_weight"][1] > 0.5  # rays that see the box (p = 0: W_{j->i} is the ray's dynamic opacity)
+    assert hit.float().mean() > 0.05
+    for j in (0, 1):  # warped from i-1 and from i+1
+        assert torch.allclose(out["warped"][j], out["rgb_dynamic"], atol=1e-5)
+    assert torch.allclose(out["flow_ij"] + out["flow_ji"], torch.zeros(()), atol=1e-7)  # the cycle closes
+    # with a wrong flow (half the true one) the warp no longer explains the rays that see the box
+    model.dynamic = MovingBox(v=0.6, dt=dt, flow_scale=0.5)
+    with torch.no_grad():
+        wrong = model.training_pass(batch, step=0)
+    assert (wrong["warped"][1][hit] - wrong["rgb_dynamic"][hit]).abs().max() > 0.05

@@ -1,0 +1,54 @@
+"""Presets and overrides: the paper's settings where the paper gives them, JSON round trips, clear errors."""
+from __future__ import annotations
+
+import pytest
+
+from nsff_core.config import PRESETS, Config, apply_overrides, preset
+
+
+def test_paper_presets_match_the_paper():
+    for name in ("nsff-paper", "rfct-paper"):
+        cfg = preset(name)
+        for f in (cfg.model.static, cfg.model.dynamic):
+            assert (f.depth, f.width) == (8, 256)
+        assert cfg.model.samples == 128 and cfg.train.rays == 1024
+        assert (cfg.train.lr, cfg.train.lr_final) == (5e-4, 8e-5)
+    nsff, rfct = preset("nsff-paper"), preset("rfct-paper")
+    assert not nsff.model.kernel.enabled and nsff.loss.cycle > 0 and nsff.loss.dy == 0 and nsff.loss.ds == 0
+    assert rfct.model.kernel.enabled and rfct.model.kernel.points == 5 and rfct.loss.cycle == 0
+    assert rfct.loss.dy > 0 and rfct.loss.ds > 0
+
+
+def test_cpu_presets_differ_from_nsff_only_by_the_rfct_switches():
+    nsff, rfct = preset("nsff-cpu").to_json(), preset("rfct-cpu").to_json()
+    diff = {(sec, k) for sec in ("model", "loss", "train") for k in nsff[sec] if nsff[sec][k] != rfct[sec][k]}
+    assert diff == {("model", "kernel"), ("loss", "cycle"), ("loss", "dy"), ("loss", "ds")}
+
+
+def test_json_round_trip_and_save(tmp_path):
+    for name in PRESETS:
+        cfg = preset(name)
+        assert Config.from_json(cfg.to_json()) == cfg
+    cfg = apply_overrides(preset("rfct-cpu"), ["loss.dy=0.05", "model.kernel.enabled=false", "train.steps=7"])
+    cfg.save(tmp_path / "config.json")
+    back = Config.load(tmp_path / "config.json")
+    assert back == cfg and back.loss.dy == 0.05 and back.model.kernel.enabled is False and back.train.steps == 7
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("loss.nope=1", "unknown config key 'loss.nope'"),
+    ("nope.dy=1", "unknown config section"),
+    ("loss.dy", "key=value"),
+    ("train.steps=ten", "expected a int"),
+    ("model.kernel.enabled=maybe", "expected a bool"),
+])
+def test_bad_overrides_say_what_is_wrong(bad, message):
+    with pytest.raises(ValueError, match=message):
+        apply_overrides(preset("nsff-cpu"), [bad])
+
+
+def test_unknown_preset_lists_the_choices():
+    with pytest.raises(ValueError, match="rfct-cpu"):
+        preset("rfct-fastest")
+    with pytest.raises(ValueError, match="unknown config keys"):
+        Config.from_json({"preset": "x", "colour": 1})
