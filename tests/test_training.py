@@ -143,12 +143,18 @@ def test_kill_and_resume(tiny, tmp_path, sig):
     assert (run / "previews" / "latest.png").exists()
 
 
-def test_splatting_meets_the_frame_renders_at_its_ends(tiny, tmp_path):
+@pytest.fixture(scope="module")
+def trained(tiny, tmp_path_factory) -> Path:
+    """A run of the tiny scene trained for 150 steps."""
+    run = tmp_path_factory.mktemp("trained") / "run"
+    Trainer(tiny[1], run, tiny_config("nsff-cpu", "train.steps=150")).train()
+    return run
+
+
+def test_splatting_meets_the_frame_renders_at_its_ends(trained):
     """Fractional-time rendering: at r -> 0 and r -> 1 the splat reproduces the plain renders of frames n
-    and n+1 (an independent path through the model: moved samples, projection, per-pixel sorting)."""
-    _, scene = tiny
-    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=150")).train()
-    model = load_trained_model(tmp_path / "run")
+    and n+1 (an independent path through the model: moved samples, projection, layer compositing)."""
+    model = load_trained_model(trained)
     meta, intr = model.meta, model.meta.intrinsics
     n = 5
     c2w = model.c2w[n]
@@ -161,6 +167,30 @@ def test_splatting_meets_the_frame_renders_at_its_ends(tiny, tmp_path):
     assert psnr(s0.clamp(0, 1), plain0.clamp(0, 1)) > 30
     assert psnr(s1.clamp(0, 1), plain1.clamp(0, 1)) > 30
     assert psnr(mid.clamp(0, 1), plain0.clamp(0, 1)) > 20 and not torch.allclose(mid, s0, atol=1e-4)
+
+
+def test_render_modes(trained):
+    from nsff_core.novel_views import render_view
+
+    model = load_trained_model(trained)
+    meta = model.meta
+    c2w, t = meta.world_cameras()[4], float(meta.times[4])
+    with torch.no_grad():
+        plain = render_image(model, model.c2w[4], meta.intrinsics, SceneMeta.field_time(t))
+    imgs = {m: render_view(model, c2w, meta.intrinsics, t, m) for m in ("full", "static", "dynamic", "depth")}
+    for m, img in imgs.items():
+        assert img.shape == (54, 96, 3) and img.min() >= 0 and img.max() <= 1, m
+    assert np.allclose(imgs["full"], plain["rgb"].clamp(0, 1).numpy(), atol=1e-5)
+    assert np.allclose(imgs["static"], plain["rgb_static"].clamp(0, 1).numpy(), atol=1e-5)
+    assert np.allclose(imgs["depth"][..., 0], 1 - plain["depth"].numpy(), atol=1e-5)
+    assert not np.allclose(imgs["static"], imgs["dynamic"], atol=1e-3)
+    # between frames every mode goes through the splatting path
+    mid = 0.5 * (meta.times[4] + meta.times[5])
+    for m in ("full", "dynamic", "depth"):
+        img = render_view(model, c2w, meta.intrinsics, float(mid), m)
+        assert img.shape == (54, 96, 3) and np.isfinite(img).all()
+    with pytest.raises(ValueError, match="choose one of"):
+        render_view(model, c2w, meta.intrinsics, t, "xray")
 
 
 def test_cli_render_and_eval(tiny, tmp_path):
