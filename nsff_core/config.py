@@ -58,6 +58,7 @@ class LossConfig:
 
     pho_dynamic: float = 1.0  # MSE of the dynamic-only render (official NSFF, part of L_pho)
     pho_warped: float = 1.0  # L_pho, warped neighbours (eq. 1-2)
+    pho_share_step: int = 30000  # from this step on, L_pho is weighted by each pixel's dynamic share (official)
     flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
     depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
     data_decay_steps: int = 30000  # L_data is divided by 10 every this many steps
@@ -156,6 +157,7 @@ def _nsff_cpu() -> Config:
                  train=TrainConfig(steps=3000, rays=256, lr=5e-3, lr_final=5e-4, mining_steps=1000,
                                    checkpoint_every=250, preview_every=1000, log_every=10))
     cfg.loss.data_decay_steps = 1500
+    cfg.loss.pho_share_step = 1500
     return cfg
 
 

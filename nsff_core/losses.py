@@ -20,6 +20,15 @@ def color_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return ((pred - target) ** 2).mean()
 
 
+def dynamic_color_loss(pred: torch.Tensor, target: torch.Tensor, share: torch.Tensor | None = None) -> torch.Tensor:
+    """Official NSFF's part of L_pho: MSE of the dynamic-only render against the observed colour, optionally
+    weighted per ray by its dynamic share (so the dynamic field need not explain static pixels).
+
+    pred, target: [R, 3]; share: [R] (e.g. sum_k W^d_k, gradient stopped) or None for a plain MSE."""
+    err = ((pred - target) ** 2).mean(-1)
+    return err.mean() if share is None else weighted_mean(err, share)
+
+
 def photometric_consistency_loss(warped: torch.Tensor, target: torch.Tensor, disocc_weight: torch.Tensor,
                                  valid: torch.Tensor) -> torch.Tensor:
     """L_pho (eq. 1-2): sum over neighbours j of W_{j->i} |C_{j->i} - C_i|^2, averaged over rays.

@@ -17,6 +17,7 @@ from nsff_core import rendering as vr
 from nsff_core.cameras import Intrinsics
 from nsff_core.checkpoints import latest_checkpoint, load_checkpoint
 from nsff_core.config import Config
+from nsff_core.images import read_rgb, write_mp4, write_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import ndc_to_world, project
@@ -139,7 +140,6 @@ class PathRender:
 def render_path(model: NSFFModel, path, out_dir: str | Path, mode: str = "full", chunk: int = 4096,
                 progress: Progress = silent) -> PathRender:
     """Render a `camera_paths.CameraPath` into out_dir/frames/NNNNN.png and out_dir/video.mp4 (H.264)."""
-    from nsff_core.images import write_mp4, write_rgb
     out_dir = Path(out_dir)
     frames = []
     for i in range(len(path)):
@@ -148,6 +148,5 @@ def render_path(model: NSFFModel, path, out_dir: str | Path, mode: str = "full",
         write_rgb(p, img)
         frames.append(p)
         progress("render", (i + 1) / len(path), f"frame {i + 1}/{len(path)}")
-    from nsff_core.images import read_rgb
     video = write_mp4(out_dir / "video.mp4", (read_rgb(p) for p in frames), path.fps)
     return PathRender(frames, video)

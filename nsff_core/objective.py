@@ -26,10 +26,13 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     terms: dict[str, torch.Tensor] = {}
 
     terms["cb"] = L.color_loss(out.get("rgb_blur", out["rgb"]), target)
+    # after `pho_share_step`, L_pho counts each pixel by its dynamic share sum_k W^d_k (official NSFF)
+    share = out["w_dynamic"].detach().sum(-1) if step >= cfg.pho_share_step else None
     if cfg.pho_dynamic:
-        terms["pho_dynamic"] = cfg.pho_dynamic * L.color_loss(out["rgb_dynamic"], target)
+        terms["pho_dynamic"] = cfg.pho_dynamic * L.dynamic_color_loss(out["rgb_dynamic"], target, share)
     if cfg.pho_warped:
-        terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(out["warped"], target, out["disocc_weight"], nb)
+        w = out["disocc_weight"] if share is None else out["disocc_weight"] * share[None]
+        terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(out["warped"], target, w, nb)
 
     decay = data_decay(step, cfg.data_decay_steps)
     if cfg.flow:

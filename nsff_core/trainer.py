@@ -27,6 +27,7 @@ from nsff_core.config import Config
 from nsff_core.files import read_json, write_json
 from nsff_core.images import write_rgb
 from nsff_core.model import NSFFModel
+from nsff_core.novel_views import render_image
 from nsff_core.objective import total_loss
 from nsff_core.progress import Progress, silent
 from nsff_core.scene_data import SceneData, SceneMeta
@@ -237,7 +238,6 @@ class Trainer:
 
     def preview(self) -> Path:
         """A small render of the middle training view at its own time."""
-        from nsff_core.novel_views import render_image
         meta: SceneMeta = self.data.meta
         k = len(meta.names) // 2
         h = min(self.cfg.train.preview_height, meta.intrinsics.height)

@@ -107,3 +107,12 @@ def test_data_decay():
     assert data_decay(999, 1000) == 1.0
     assert data_decay(1000, 1000) == pytest.approx(0.1)
     assert data_decay(2500, 1000) == pytest.approx(0.01)
+
+
+def test_dynamic_color_loss_share_weighting():
+    pred, target = torch.tensor([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0]]), torch.tensor([[0.2, 0.2, 0.2], [0.0, 0.0, 0.3]])
+    assert L.dynamic_color_loss(pred, target).item() == pytest.approx((0.09 + 0.03) / 2)
+    # a pixel with no dynamic share does not count at all
+    assert L.dynamic_color_loss(pred, target, torch.tensor([1.0, 0.0])).item() == pytest.approx(0.09)
+    assert L.dynamic_color_loss(pred, target, torch.tensor([0.25, 0.75])).item() == \
+        pytest.approx(0.25 * 0.09 + 0.75 * 0.03)

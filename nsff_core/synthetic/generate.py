@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+
 import numpy as np
 
 from nsff_core.cameras import Intrinsics, look_at, pixel_rays
@@ -26,6 +27,7 @@ from nsff_core.progress import Progress, silent
 from nsff_core.synthetic.scene import (
     SceneSet, default_set, flow_between, geometry, intersect, linear_to_srgb, render, shade,
 )
+
 
 @dataclass(frozen=True)
 class SyntheticConfig:
