@@ -19,8 +19,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "bench" / "out" / "ablation"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from scenes import OUT as BENCH_OUT  # noqa: E402
+from scenes import synthetic_scenes  # noqa: E402
+
+OUT = BENCH_OUT / "ablation"
 
 # variant name -> (preset, overrides); every addition on top of plain NSFF, then all of them together
 VARIANTS = {
@@ -30,24 +35,6 @@ VARIANTS = {
     "+L_Ds": ("nsff-cpu", ["loss.ds=0.001"]),
     "NSFF-RFCT": ("rfct-cpu", []),
 }
-
-
-def _ensure_scenes(width: int, height: int, frames: int) -> dict[str, Path]:
-    from nsff_core.prepare.frames import FrameSelection
-    from nsff_core.prepare.pipeline import PrepareOptions, prepare
-    from nsff_core.synthetic import SyntheticConfig, generate
-
-    cap = OUT / f"synthetic_{width}x{height}_{frames}"
-    if not (cap / "meta.json").exists():
-        generate(cap, SyntheticConfig(width=width, height=height, frames=frames))
-    scenes = {}
-    for name, src in (("sharp", "train"), ("blur", "train_blur")):
-        scene = cap.parent / f"{cap.name}_scene_{name}"
-        if not (scene / "transforms.json").exists():
-            prepare(cap / src, scene, PrepareOptions(selection=FrameSelection(height=None), force=True))
-        scenes[name] = scene
-    scenes["capture"] = cap
-    return scenes
 
 
 def _worker(args) -> int:
@@ -111,7 +98,7 @@ def main() -> int:
     if a.worker:
         return _worker(a)
 
-    scenes = _ensure_scenes(a.width, a.height, a.frames)
+    scenes = synthetic_scenes(a.width, a.height, a.frames)
     jobs = []
     for set_name in a.sets.split(","):
         for v in a.variants.split(","):

@@ -151,10 +151,12 @@ def _rfct(cfg: Config, name: str) -> Config:
 def _nsff_cpu() -> Config:
     small = FieldConfig(depth=4, width=96, skip=2, pos_freqs=8, dir_freqs=2, use_viewdirs=False)
     cfg = Config(preset="nsff-cpu",
+                 # ReLU density (official) keeps empty space exactly empty: with softplus the static field
+                 # smeared faint density along every ray (static-only renders 3.5 dB worse in a trial)
                  model=ModelConfig(static=small, dynamic=dataclasses.replace(small), samples=32, sigma_noise=0.1,
-                                   density_activation="softplus",
                                    kernel=KernelConfig(points=3, start_step=300, width=32)),
-                 train=TrainConfig(steps=3000, rays=256, lr=5e-3, lr_final=5e-4, mining_steps=1000,
+                 # bf16 autocast: 1.7x faster steps on this CPU (AMX), the same PSNR after 600 steps in a trial
+                 train=TrainConfig(steps=3000, rays=256, lr=5e-3, lr_final=5e-4, mining_steps=1000, amp=True,
                                    checkpoint_every=250, preview_every=1000, log_every=10))
     cfg.loss.data_decay_steps = 1500
     cfg.loss.pho_share_step = 1500
