@@ -37,8 +37,8 @@ def main() -> int:
         mags = []
         with torch.no_grad():
             for k in range(0, uv.shape[0], 4096):
-                o, d = model.ndc_rays(model.c2w[i], uv[k:k + 4096], intr.fx, intr.fy, intr.cx, intr.cy)
-                rs = model.sample_rays(o, d, model.field_times[i], perturb=False)
+                rays = model.ndc_rays(model.c2w[i], uv[k:k + 4096], intr.fx, intr.fy, intr.cx, intr.cy)
+                rs = model.sample_rays(rays, model.field_times[i], perturb=False)
                 w = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)[1]
                 mag = torch.maximum(rs.dynamic.flow_fwd.norm(dim=-1), rs.dynamic.flow_bwd.norm(dim=-1))
                 mags.append((w * mag).sum(-1) / w.sum(-1).clamp_min(1e-6))

@@ -95,12 +95,15 @@ def cmd_train(a) -> int:
         print("error: a resumed run keeps its saved config.json; drop --preset/--set (only --steps or --minutes "
               "may change)", file=sys.stderr)
         return 2
+    bar = None
     try:
         cfg = None if a.resume else apply_overrides(preset(a.preset or "rfct-cpu"), a.set)
         bar = _Bar("train")
         trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=bar)
         result = trainer.train(steps=a.steps, minutes=a.minutes)
     except (RunError, SceneError, ValueError) as e:
+        if bar is not None:
+            bar.close()
         print(f"error: {e}", file=sys.stderr)
         return 2
     bar.close()
@@ -188,7 +191,7 @@ def cmd_demo(a) -> int:
     from nsff_core.prepare.pipeline import PrepareOptions, prepare
     from nsff_core.prepare.quality import against_synthetic
     from nsff_core.synthetic import SyntheticConfig, generate
-    from nsff_core.trainer import Trainer
+    from nsff_core.trainer import Trainer, pick_device
 
     out = Path(a.out) / time.strftime("%Y%m%d-%H%M%S")
     print(f"demo: generating a sample bullet-time clip in {out / 'sample'}")
@@ -212,7 +215,7 @@ def cmd_demo(a) -> int:
     bar = _Bar("train")
     result = Trainer(out / "scene", out / "run", preset("rfct-cpu"), progress=bar).train(minutes=a.minutes)
     bar.close()
-    model = load_trained_model(out / "run")
+    model = load_trained_model(out / "run", pick_device())
     meta = model.meta
     path = preset_path("bullet", meta.world_cameras(), meta.times, meta.intrinsics, frames=a.frames, time=0.5)
     print(f"demo: rendering a {len(path)}-frame bullet-time shot (time frozen at 0.5)")

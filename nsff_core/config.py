@@ -58,10 +58,10 @@ class LossConfig:
 
     pho_dynamic: float = 1.0  # MSE of the dynamic-only render (official NSFF, part of L_pho)
     pho_warped: float = 1.0  # L_pho, warped neighbours (eq. 1-2)
-    pho_share_step: int = 30000  # from this step on, L_pho is weighted by each pixel's dynamic share (official)
+    pho_share_step: int = 0  # from this step on L_pho counts pixels by their dynamic share (0: the first decay)
     flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
     depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
-    data_decay_steps: int = 30000  # L_data is divided by 10 every this many steps
+    data_decay_steps: int = 0  # L_data / 10 every this many steps (0: official 1000 min(max(30, N), 250))
     cycle: float = 1.0  # L_cyc (eq. 3); the paper drops it when the kernel is on
     kernel_align: float = 0.1  # b2 on L_ali (eq. 13)
     kernel_align_origin: float = 10.0  # lambda_o in eq. 13
@@ -132,6 +132,15 @@ def _from_dict(cls, d: dict):
 def _field_type(cls, name: str):
     import typing
     return typing.get_type_hints(cls)[name]
+
+
+def resolve_schedule(cfg: Config, n_frames: int) -> Config:
+    """Fill the schedule values left at 0 (automatic) from the clip length, as the official NSFF does."""
+    if cfg.loss.data_decay_steps <= 0:
+        cfg.loss.data_decay_steps = 1000 * min(max(30, n_frames), 250)
+    if cfg.loss.pho_share_step <= 0:
+        cfg.loss.pho_share_step = cfg.loss.data_decay_steps
+    return cfg
 
 
 def _nsff_paper() -> Config:

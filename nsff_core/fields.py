@@ -39,7 +39,11 @@ def activate_density(raw: torch.Tensor, activation: str, noise_std: float) -> to
     """sigma = act(raw + noise); noise only while training (noise_std > 0), as in NeRF / NSFF."""
     if noise_std > 0:
         raw = raw + torch.randn_like(raw) * noise_std
-    return torch.relu(raw) if activation == "relu" else nn.functional.softplus(raw)
+    if activation == "relu":
+        return torch.relu(raw)
+    if activation == "softplus":
+        return nn.functional.softplus(raw)
+    raise ValueError(f"model.density_activation must be 'relu' or 'softplus', not {activation!r}")
 
 
 class _Field(nn.Module):

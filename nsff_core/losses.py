@@ -148,7 +148,8 @@ def dynamic_static_cross_entropy(w_dynamic: torch.Tensor, w_static: torch.Tensor
     The printed form sum_i W^D_i log W^s_i has no lower bound; this is the bounded form with the same
     minimum (no static mass within eps samples of dynamic mass):
         L_Ds = mean over rays of  -sum_i W^D_i log(1 - W^s_i + 1e-6),   W^D_i = sum_{|j-i|<=eps} W^d_j.
-    w_dynamic, w_static: [R, S] blended compositing weights W^d, W^s.
+    w_dynamic, w_static: [R, S] blended compositing weights W^d, W^s. W^D is a stop-gradient target: the
+    loss moves static mass away from dynamic peaks, never the dynamic mass away from static surfaces.
     """
-    WD = window_sum(w_dynamic, eps)
+    WD = window_sum(w_dynamic.detach(), eps)
     return (-(WD * torch.log(1.0 - w_static + 1e-6)).sum(-1)).mean()

@@ -16,7 +16,7 @@ from nsff_core import rendering as vr
 from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
 from nsff_core.config import ModelConfig
 from nsff_core.fields import DynamicField, DynamicOutput, StaticField, StaticOutput
-from nsff_core.rays import camera_rays, ndc_to_world, project, stratified_depths, to_ndc
+from nsff_core.rays import NDCRays, camera_rays, ndc_to_world, project, stratified_depths, to_ndc
 from nsff_core.scene_data import Batch, SceneMeta
 
 
@@ -36,6 +36,8 @@ class RaySamples:
 class NSFFModel(nn.Module):
     def __init__(self, cfg: ModelConfig, meta: SceneMeta):
         super().__init__()
+        if cfg.density_activation not in ("relu", "softplus"):
+            raise ValueError(f"model.density_activation must be 'relu' or 'softplus', not {cfg.density_activation!r}")
         self.cfg = cfg
         self.meta = meta
         self.static = StaticField(cfg.static, cfg.density_activation)
@@ -55,7 +57,7 @@ class NSFFModel(nn.Module):
         return torch.autocast(device.type, dtype=torch.bfloat16)
 
     def query_dynamic(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor, noise: float) -> DynamicOutput:
-        """x: [R, S, 3]; t: [R] or scalar field time; d: [R, 3] -> outputs [R, S, ...] in float32."""
+        """x: [R, S, 3]; t: [R] or scalar field time; d: [R, 3] view directions -> outputs [R, S, ...], float32."""
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[0])
         with self._autocast(x.device):
             out = self.dynamic(x, t[:, None].expand(x.shape[:2]), d[:, None].expand_as(x), noise)
@@ -66,28 +68,30 @@ class NSFFModel(nn.Module):
             out = self.static(x, d[:, None].expand_as(x), noise)
         return StaticOutput(*(v.float() for v in vars(out).values()))
 
-    def sample_rays(self, o_ndc: torch.Tensor, d_ndc: torch.Tensor, t: torch.Tensor | float, perturb: bool,
-                    noise: float = 0.0) -> RaySamples:
-        """Both fields along NDC rays o_ndc, d_ndc: [R, 3] at field time t ([R] or scalar)."""
-        s = stratified_depths(o_ndc.shape[0], self.cfg.samples, perturb, device=o_ndc.device)
-        x = o_ndc[:, None] + s[..., None] * d_ndc[:, None]
-        delta = vr.sample_deltas(s, d_ndc)
-        st = self.query_static(x, d_ndc, noise)
-        dy = self.query_dynamic(x, t, d_ndc, noise)
+    def sample_rays(self, rays: NDCRays, t: torch.Tensor | float, perturb: bool, noise: float = 0.0) -> RaySamples:
+        """Both fields along R NDC rays at field time t ([R] or scalar)."""
+        o, d = rays.origins, rays.directions
+        s = stratified_depths(o.shape[0], self.cfg.samples, perturb, device=o.device)
+        x = o[:, None] + s[..., None] * d[:, None]
+        delta = vr.sample_deltas(s, d)
+        st = self.query_static(x, rays.viewdirs, noise)
+        dy = self.query_dynamic(x, t, rays.viewdirs, noise)
         return RaySamples(s, x, delta, st, dy, vr.alpha_from_density(st.sigma, delta),
                           vr.alpha_from_density(dy.sigma, delta))
 
-    def ndc_rays(self, c2w: torch.Tensor, uv: torch.Tensor, fx, fy, cx, cy, origin_offset=None):
-        """Rays of a normalised camera c2w: [4, 4] (or [R, 4, 4]) through uv: [R, 2] -> NDC (o, d) [R, 3]."""
+    def ndc_rays(self, c2w: torch.Tensor, uv: torch.Tensor, fx, fy, cx, cy, origin_offset=None) -> NDCRays:
+        """Rays of a normalised camera c2w: [4, 4] (or [R, 4, 4]) through uv: [R, 2], in NDC."""
         o, d = camera_rays(c2w, fx, fy, cx, cy, uv, origin_offset)
-        return to_ndc(o, d, self.meta.ndc)
+        o_ndc, d_ndc = to_ndc(o, d, self.meta.ndc)
+        # view directions are world directions: the NDC direction also depends on the ray's origin
+        return NDCRays(o_ndc, d_ndc, d / d.norm(dim=-1, keepdim=True))
 
     # -- inference -----------------------------------------------------------------------------------------
 
-    def render_rays(self, o_ndc: torch.Tensor, d_ndc: torch.Tensor, t: float) -> dict[str, torch.Tensor]:
+    def render_rays(self, rays: NDCRays, t: float) -> dict[str, torch.Tensor]:
         """Render R rays at field time t: rgb (blended), rgb_static, rgb_dynamic [R, 3]; depth (expected NDC
         ray parameter of the blended render), depth_static [R]."""
-        rs = self.sample_rays(o_ndc, d_ndc, t, perturb=False)
+        rs = self.sample_rays(rays, t, perturb=False)
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
                                                rs.static.blend)
         rgb_st, w_so = vr.composite(rs.alpha_static, rs.static.rgb)
@@ -104,8 +108,8 @@ class NSFFModel(nn.Module):
         i, N = batch.frame, len(self.meta.names)
         uv = batch.uv.to(dev)
         noise = self.cfg.sigma_noise
-        o, d = self.ndc_rays(self.c2w[i], uv, fx, fy, cx, cy)
-        rs = self.sample_rays(o, d, self.field_times[i], perturb=True, noise=noise)
+        rays = self.ndc_rays(self.c2w[i], uv, fx, fy, cx, cy)
+        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise)
         dy = rs.dynamic
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, dy.rgb,
                                                rs.static.blend)
@@ -120,7 +124,7 @@ class NSFFModel(nn.Module):
                       (min(i + 1, N - 1), dy.flow_fwd, dy.disocc_fwd, "flow_bwd"))
         for j, f_ij, p_ij, back_flow in neighbours:
             xj = rs.points + f_ij
-            wj = self.query_dynamic(xj, self.field_times[j], d, noise)
+            wj = self.query_dynamic(xj, self.field_times[j], rays.viewdirs, noise)
             warped.append(vr.warped_composite(vr.alpha_from_density(wj.sigma, rs.delta), wj.rgb))
             disocc_w.append(vr.disocclusion_weight(w_dyo, p_ij))
             back.append(getattr(wj, back_flow))  # f_{j->i} at the warped points
@@ -141,9 +145,9 @@ class NSFFModel(nn.Module):
         intr = self.meta.intrinsics
         kr = self.kernel(torch.full((uv.shape[0],), i, device=uv.device), uv, intr.width, intr.height)
         R, K = kr.weights.shape
-        o, d = self.ndc_rays(self.c2w[i], (uv[:, None] + kr.pixel_offsets).reshape(-1, 2),
+        rays = self.ndc_rays(self.c2w[i], (uv[:, None] + kr.pixel_offsets).reshape(-1, 2),
                              intr.fx, intr.fy, intr.cx, intr.cy, kr.origin_offsets.reshape(-1, 2))
-        rs = self.sample_rays(o, d, self.field_times[i], perturb=True, noise=noise)
+        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise)
         rgb, _, _ = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
                                          rs.static.blend)
         return {"rgb_blur": blur_composite(rgb.reshape(R, K, 3), kr.weights),

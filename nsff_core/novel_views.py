@@ -33,7 +33,7 @@ def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
     path = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir)
     if path is None or not path.exists():
         raise FileNotFoundError(f"{run_dir} has no checkpoint yet: train it first (`bullettime train`)")
-    state = load_checkpoint(path, device)
+    state = load_checkpoint(path)
     cfg = Config.from_json(state["config"])
     model = NSFFModel(cfg.model, SceneMeta.from_json(state["scene_meta"])).to(device)
     model.load_state_dict(state["model"])
@@ -56,8 +56,8 @@ def render_image(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
     uv = _pixel_grid(intr, c2w.device)
     parts: dict[str, list] = {}
     for k in range(0, uv.shape[0], chunk):
-        o, d = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
-        for name, val in model.render_rays(o, d, field_t).items():
+        rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
+        for name, val in model.render_rays(rays, field_t).items():
             parts.setdefault(name, []).append(val)
     return {k: torch.cat(v).reshape(intr.height, intr.width, -1).squeeze(-1) for k, v in parts.items()}
 
@@ -75,14 +75,14 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
     layers = [torch.zeros(S, HW, 5, device=c2w.device) for _ in range(2)]  # the images at frames n and n + 1
 
     def to_pixels(x_ndc):
-        return project(ndc_to_world(x_ndc, meta.ndc), c2w, intr.fx, intr.fy, intr.cx, intr.cy)[0]
+        return project(ndc_to_world(x_ndc, meta.ndc), c2w, intr.fx, intr.fy, intr.cx, intr.cy)
 
     for k in range(0, uv.shape[0], chunk):
-        o, d = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
-        rs = model.sample_rays(o, d, t0, perturb=False)
+        rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
+        rs = model.sample_rays(rays, t0, perturb=False)
         v = rs.static.blend
-        dy1 = model.query_dynamic(rs.points, t1, d, 0.0)
-        index = torch.arange(S, device=o.device).expand_as(rs.s)
+        dy1 = model.query_dynamic(rs.points, t1, rays.viewdirs, 0.0)
+        index = torch.arange(S, device=c2w.device).expand_as(rs.s)
         depth_value = (1.0 - rs.s)[..., None].expand(*rs.s.shape, 3)  # disparity-like, for mode "depth"
         share = v if mode != "dynamic" else torch.ones_like(v)  # the dynamic-only render ignores the blend
         moved = ((rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic * share, rs.dynamic.rgb),
@@ -92,9 +92,10 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
             if mode != "dynamic":
                 sets.append((rs.points, rs.alpha_static * (1 - v), rs.static.rgb, True))
             for p, a, c, is_static in sets:
-                keep = a > _ALPHA_MIN
+                px, z = to_pixels(p)
+                keep = (a > _ALPHA_MIN) & (z > 0)  # moved samples behind the camera must not splat mirrored
                 c = depth_value if mode == "depth" else c
-                vr.splat_to_layers(buf, to_pixels(p[keep]), index[keep], a[keep], c[keep], intr.width, is_static)
+                vr.splat_to_layers(buf, px[keep], index[keep], a[keep], c[keep], intr.width, is_static)
     img0 = vr.composite_layers(layers[0], intr.width)[0]
     img1 = vr.composite_layers(layers[1], intr.width)[0]
     return (1 - r) * img0 + r * img1

@@ -25,6 +25,15 @@ class NDC:
         return asdict(self)
 
 
+@dataclass
+class NDCRays:
+    """R rays in NDC, with the world view direction the fields' colour branch sees."""
+
+    origins: torch.Tensor  # [R, 3] on the near plane (z_ndc = -1)
+    directions: torch.Tensor  # [R, 3] o + s d, s in [0, 1], spans the near plane to infinity
+    viewdirs: torch.Tensor  # [R, 3] unit world directions
+
+
 def camera_rays(c2w: torch.Tensor, fx: float, fy: float, cx: float, cy: float, uv: torch.Tensor,
                 origin_offset: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Rays through pixel positions.
@@ -66,8 +75,11 @@ def world_to_ndc(x: torch.Tensor, ndc: NDC) -> torch.Tensor:
 
 
 def ndc_to_world(x: torch.Tensor, ndc: NDC) -> torch.Tensor:
-    """Points [..., 3] NDC -> world (inverse of `world_to_ndc`; z_ndc < 1)."""
-    Z = 2 * ndc.near / (x[..., 2] - 1)
+    """Points [..., 3] NDC -> world (inverse of `world_to_ndc`; z_ndc < 1 is in front of the near plane)."""
+    w = x[..., 2] - 1
+    # z_ndc = 1 is infinitely far: keep the sign, avoid 0 / 0 (one NaN ray would poison the whole step)
+    w = torch.where(w.abs() < 1e-6, torch.full_like(w, -1e-6), w)
+    Z = 2 * ndc.near / w
     return torch.stack([-x[..., 0] * Z / ndc.ax, -x[..., 1] * Z / ndc.ay, Z], -1)
 
 

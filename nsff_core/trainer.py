@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from nsff_core.checkpoints import latest_checkpoint, load_checkpoint, save_checkpoint
-from nsff_core.config import Config
+from nsff_core.config import Config, resolve_schedule
 from nsff_core.files import read_json, write_json
 from nsff_core.images import write_rgb
 from nsff_core.model import NSFFModel
@@ -87,7 +87,11 @@ class Trainer:
             if not (self.run_dir / "config.json").exists():
                 raise RunError(f"{self.run_dir} is not a run (no config.json); start it without --resume")
             self.cfg = Config.load(self.run_dir / "config.json")
-            scene_dir = scene_dir or read_json(self.run_dir / "run.json")["scene"]
+            trained_on = read_json(self.run_dir / "run.json")["scene"]
+            if scene_dir is not None and Path(scene_dir).resolve() != Path(trained_on).resolve():
+                raise RunError(f"{self.run_dir} was trained on {trained_on}, not {scene_dir}: resume it on its own "
+                               "scene, or start a new run for this one")
+            scene_dir = trained_on
         else:
             if self.run_dir.exists() and any(self.run_dir.iterdir()):
                 raise RunError(f"{self.run_dir} already holds a run; pass --resume to continue it, or choose "
@@ -97,6 +101,8 @@ class Trainer:
             self.cfg = cfg
         self.scene_dir = Path(scene_dir)
         self.data = SceneData(self.scene_dir)
+        if not resume:
+            self.cfg = resolve_schedule(self.cfg, self.data.n_frames)
         if ckpt is None:  # seed before building the model: a run's initial weights depend only on its config
             torch.manual_seed(self.cfg.train.seed)
             np.random.seed(self.cfg.train.seed)
@@ -107,7 +113,7 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(self.cfg.train.seed)
         self.step = 0
         if ckpt is not None:
-            self._restore(load_checkpoint(ckpt, self.device))
+            self._restore(load_checkpoint(ckpt))  # on the CPU: RNG states must stay CPU tensors
         if not resume:
             self._start_new()
         self._trim_log()
@@ -162,12 +168,17 @@ class Trainer:
         out = self.model.training_pass(batch, self.step)
         loss, terms = total_loss(out, batch, self.cfg.loss, self.step)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        finite = bool(torch.isfinite(loss))
+        if finite:  # a non-finite batch is skipped: one bad step must not poison every weight
+            loss.backward()
+            self.optimizer.step()
         self.step += 1
         mse = float(((out["rgb"].detach() - batch.rgb.to(self.device)) ** 2).mean())
-        return {"step": self.step, "loss": float(loss.detach()), **terms,
-                "psnr": -10 * math.log10(max(mse, 1e-10)), "lr": lr}
+        row = {"step": self.step, "loss": float(loss.detach()), **terms,
+               "psnr": -10 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan"), "lr": lr}
+        if not finite:
+            row["skipped"] = True
+        return row
 
     def train(self, steps: int | None = None, minutes: float | None = None) -> TrainResult:
         """Train up to `steps` total steps (default: the config's) or for `minutes` of wall time."""

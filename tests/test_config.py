@@ -52,3 +52,13 @@ def test_unknown_preset_lists_the_choices():
         preset("rfct-fastest")
     with pytest.raises(ValueError, match="unknown config keys"):
         Config.from_json({"preset": "x", "colour": 1})
+
+
+def test_schedule_follows_the_clip_length():
+    from nsff_core.config import resolve_schedule
+
+    for n, d in ((10, 30_000), (36, 36_000), (400, 250_000)):  # official: 1000 * min(max(30, N), 250)
+        cfg = resolve_schedule(preset("nsff-paper"), n)
+        assert cfg.loss.data_decay_steps == d and cfg.loss.pho_share_step == d
+    cpu = resolve_schedule(preset("rfct-cpu"), 36)  # explicit values are kept
+    assert cpu.loss.data_decay_steps == 1500 and cpu.loss.pho_share_step == 1500

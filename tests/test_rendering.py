@@ -76,6 +76,9 @@ def test_ndc_round_trip_and_rays():
     ndc = NDC(ax=1.7, ay=2.9)
     x = torch.tensor([[0.3, -0.2, -1.5], [-2.0, 1.0, -30.0]])
     assert torch.allclose(ndc_to_world(world_to_ndc(x, ndc), ndc), x, atol=1e-5)
+    # z_ndc = 1 is infinitely far: finite, far away and in front (no 0 / 0 for a ray that sees only sky)
+    far = ndc_to_world(torch.tensor([[0.1, 0.0, 1.0]]), ndc)
+    assert torch.isfinite(far).all() and far[0, 2] < -1e5
     c2w = torch.eye(4)
     c2w[:3, 3] = torch.tensor([0.1, 0.2, 0.05])
     o, d = camera_rays(c2w, 80.0, 80.0, 64.0, 36.0, torch.tensor([[10.0, 20.0], [64.0, 36.0]]))

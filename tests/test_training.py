@@ -95,6 +95,8 @@ def test_a_run_is_never_overwritten(tiny, tmp_path):
         Trainer(scene, tmp_path / "run", tiny_config())
     with pytest.raises(RunError, match="not a run"):
         Trainer(scene, tmp_path / "empty", resume=True)
+    with pytest.raises(RunError, match="was trained on"):
+        Trainer(tmp_path, tmp_path / "run", resume=True)
 
 
 def _cli(*args: str) -> list[str]:
