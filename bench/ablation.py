@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scenes import OUT as BENCH_OUT  # noqa: E402
-from scenes import synthetic_scenes  # noqa: E402
+from scenes import evaluate_sets, print_table, synthetic_scenes  # noqa: E402
 
 OUT = BENCH_OUT / "ablation"
 
@@ -42,7 +42,6 @@ def _worker(args) -> int:
     import torch
 
     from nsff_core.config import apply_overrides, preset
-    from nsff_core.evaluation import evaluate
     from nsff_core.novel_views import load_trained_model
     from nsff_core.trainer import Trainer
 
@@ -63,17 +62,9 @@ def _worker(args) -> int:
     cap = Path(args.capture)
     res = {"variant": name, "set": args.set_name, "steps": args.steps, "train_s": round(train_s, 1),
            "preset": pre, "overrides": overrides + args.set}
-    # the orbit's 24 views are sampled every 3rd to keep CPU evaluation short
-    for key, views, mode, every in (("held_out", "held_out", "full", 1), ("orbit", "orbit", "full", 3),
-                                    ("static", "static", "static", 1)):
-        m = evaluate(model, cap / views / "transforms.json", mode, every=every)
-        res[key] = m["mean"]
+    res.update(evaluate_sets(model, cap, orbit_every=3))  # every 3rd orbit view keeps CPU evaluation short
     (run / "ablation.json").write_text(json.dumps(res, indent=1))
     return 0
-
-
-def _fmt(v) -> str:
-    return f"{v:.3f}" if isinstance(v, float) else str(v)
 
 
 def main() -> int:
@@ -129,12 +120,7 @@ def main() -> int:
 
     print(f"\nSynthetic scene {a.width}x{a.height}, {a.frames} frames; {a.steps} steps per variant; "
           f"metrics PSNR (dB) / SSIM / LPIPS (AlexNet)")
-    print("| set | method | held-out PSNR | SSIM | LPIPS | orbit PSNR | SSIM | LPIPS | static-only PSNR | train s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for r in results:
-        h, o, s = r["held_out"], r["orbit"], r["static"]
-        print(f"| {r['set']} | {r['variant']} | {_fmt(h['psnr'])} | {_fmt(h['ssim'])} | {_fmt(h['lpips'])} | "
-              f"{_fmt(o['psnr'])} | {_fmt(o['ssim'])} | {_fmt(o['lpips'])} | {_fmt(s['psnr'])} | {r['train_s']:.0f} |")
+    print_table(["set", "method"], "train s", [([r["set"], r["variant"]], r, f"{r['train_s']:.0f}") for r in results])
     return 0
 
 

@@ -5,14 +5,13 @@
 Trains each preset on the sharp synthetic scene (256x144, 36 frames, known poses) for the given minutes
 on this machine, then prints PSNR / SSIM / LPIPS on the held-out views and on the frozen-time orbit, the
 static-only PSNR against the set without its movers, the steps reached and the render time of one frame.
-Runs are kept under bench/out/quality/.
+Runs are kept under bench/out/quality/ (a new folder per run).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import platform
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -20,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import OUT, synthetic_scenes  # noqa: E402
+from scenes import OUT, evaluate_sets, print_table, synthetic_scenes  # noqa: E402
 
 
 def main() -> int:
@@ -34,7 +33,6 @@ def main() -> int:
     import torch
 
     from nsff_core.config import apply_overrides, preset
-    from nsff_core.evaluation import evaluate
     from nsff_core.novel_views import load_trained_model, render_view
     from nsff_core.trainer import Trainer, pick_device
 
@@ -42,17 +40,14 @@ def main() -> int:
     cap = scenes["capture"]
     rows = []
     for name in a.presets.split(","):
-        run = OUT / "quality" / f"{name}_{a.minutes:g}min"
-        shutil.rmtree(run, ignore_errors=True)
+        run = OUT / "quality" / f"{name}_{a.minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
         cfg = apply_overrides(preset(name), a.set)
         t0 = time.perf_counter()
         result = Trainer(scenes["sharp"], run, cfg, device=a.device).train(minutes=a.minutes)
         train_s = time.perf_counter() - t0
         model = load_trained_model(run, pick_device(a.device))
         row = {"preset": name, "steps": result.step, "train_s": round(train_s, 1), "overrides": a.set}
-        for key, views, mode in (("held_out", "held_out", "full"), ("orbit", "orbit", "full"),
-                                 ("static", "static", "static")):
-            row[key] = evaluate(model, cap / views / "transforms.json", mode)["mean"]
+        row.update(evaluate_sets(model, cap))
         meta = model.meta
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -63,13 +58,8 @@ def main() -> int:
 
     print(f"synthetic 256x144, 36 frames (sharp, known poses); {a.minutes:g} min training per preset on "
           f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} threads), device {a.device}")
-    print("| preset | steps | held-out PSNR | SSIM | LPIPS | orbit PSNR | SSIM | LPIPS | static-only PSNR | render s/frame |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    f = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
-    for r in rows:
-        h, o, s = r["held_out"], r["orbit"], r["static"]
-        print(f"| {r['preset']} | {r['steps']} | {f(h['psnr'])} | {f(h['ssim'])} | {f(h['lpips'])} | {f(o['psnr'])} | "
-              f"{f(o['ssim'])} | {f(o['lpips'])} | {f(s['psnr'])} | {r['render_s_per_frame']} |")
+    print_table(["preset", "steps"], "render s/frame", [([r["preset"], r["steps"]], r, str(r["render_s_per_frame"]))
+                                                          for r in rows])
     return 0
 
 

@@ -24,3 +24,25 @@ def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36) -> d
             prepare(cap / src, scene, PrepareOptions(selection=FrameSelection(height=None), force=True))
         scenes[name] = scene
     return scenes
+
+
+def evaluate_sets(model, capture: Path, orbit_every: int = 1) -> dict:
+    """Mean metrics on the capture's held-out views, its frozen-time orbit and (static-only) its static set."""
+    from nsff_core.evaluation import evaluate
+
+    sets = (("held_out", "full", 1), ("orbit", "full", orbit_every), ("static", "static", 1))
+    return {name: evaluate(model, capture / name / "transforms.json", mode, every=every)["mean"]
+            for name, mode, every in sets}
+
+
+def print_table(head: list[str], tail: str, rows: list[tuple[list, dict, str]]) -> None:
+    """A markdown table: the `head` columns, the metrics of `evaluate_sets`, then `tail`."""
+    f = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
+    print("| " + " | ".join(head) + " | held-out PSNR | SSIM | LPIPS | orbit PSNR | SSIM | LPIPS | static-only PSNR"
+          f" | {tail} |")
+    print("|---" * (len(head) + 8) + "|")
+    for lead, m, last in rows:
+        h, o, s = m["held_out"], m["orbit"], m["static"]
+        cells = [*map(str, lead), f(h["psnr"]), f(h["ssim"]), f(h["lpips"]), f(o["psnr"]), f(o["ssim"]),
+                 f(o["lpips"]), f(s["psnr"]), last]
+        print("| " + " | ".join(cells) + " |")
