@@ -2,36 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import sys
 import time
 from pathlib import Path
 
-
-class _Bar:
-    """Progress callbacks (stage, fraction, message) shown as a tqdm bar on a terminal, or as one line
-    per stage in a log (a repainted bar would flood it)."""
-
-    def __init__(self, desc: str):
-        from tqdm import tqdm
-
-        self._tty = sys.stderr.isatty()
-        self._bar = tqdm(total=1000, desc=desc, bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}",
-                         disable=not self._tty)
-        self._stage = None
-
-    def __call__(self, stage: str, fraction: float, message: str) -> None:
-        if stage != self._stage:
-            self._stage = stage
-            self._bar.set_description(stage)
-            if not self._tty:
-                print(f"[{100 * fraction:3.0f}%] {stage}: {message}", file=sys.stderr, flush=True)
-        self._bar.n = int(1000 * min(max(fraction, 0.0), 1.0))
-        self._bar.set_postfix_str(message[:60])
-        self._bar.refresh()
-
-    def close(self):
-        self._bar.close()
+from bullettime.bars import Bar
 
 
 def _prepare_options(a):
@@ -48,7 +24,7 @@ def cmd_prepare(a) -> int:
     from nsff_core.prepare.errors import PrepareError
     from nsff_core.prepare.pipeline import prepare
 
-    bar = _Bar("prepare")
+    bar = Bar("prepare")
     try:
         report = prepare(a.input, a.out, _prepare_options(a), bar)
     except PrepareError as e:
@@ -79,7 +55,7 @@ def _print_prepare_summary(report: dict, out) -> None:
 def cmd_synthetic(a) -> int:
     from nsff_core.synthetic import SyntheticConfig, generate
 
-    bar = _Bar("synthetic")
+    bar = Bar("synthetic")
     meta = generate(a.out, SyntheticConfig(width=a.width, height=a.height, frames=a.frames, seed=a.seed), bar)
     bar.close()
     print(f"synthetic capture in {a.out}: {meta['frames']} frames, clip {Path(a.out) / 'clip.mp4'}")
@@ -98,7 +74,7 @@ def cmd_train(a) -> int:
     bar = None
     try:
         cfg = None if a.resume else apply_overrides(preset(a.preset or "rfct-cpu"), a.set)
-        bar = _Bar("train")
+        bar = Bar("train")
         trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=bar)
         result = trainer.train(steps=a.steps, minutes=a.minutes)
     except (RunError, SceneError, ValueError) as e:
@@ -154,7 +130,7 @@ def cmd_render(a) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     write_camera_path(out / "camera_path.json", cp)
-    bar = _Bar("render")
+    bar = Bar("render")
     result = render_path(model, cp, out, a.mode, progress=bar)
     bar.close()
     print(f"rendered {len(result.frames)} frames ({a.mode}) to {out / 'frames'}; video {result.video}")
@@ -169,7 +145,7 @@ def cmd_eval(a) -> int:
 
     try:
         model = load_trained_model(a.run, pick_device(a.device))
-        bar = _Bar("eval")
+        bar = Bar("eval")
         metrics = evaluate(model, a.views, a.mode, a.render_dir, bar)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -183,46 +159,71 @@ def cmd_eval(a) -> int:
 
 
 def cmd_demo(a) -> int:
-    """The main job on embedded defaults: a generated sample clip -> scene -> trained run -> bullet-time shot."""
-    from nsff_core.camera_paths import preset_path
-    from nsff_core.config import preset
-    from nsff_core.novel_views import load_trained_model, render_path
-    from nsff_core.prepare.errors import PrepareError
-    from nsff_core.prepare.pipeline import PrepareOptions, prepare
-    from nsff_core.prepare.quality import against_synthetic
-    from nsff_core.synthetic import SyntheticConfig, generate
-    from nsff_core.trainer import Trainer, pick_device
+    """The main job on embedded defaults, over HTTP: serve + worker, sample clip -> scene -> bullet-time shot."""
+    from bullettime.demo import DemoError, run_demo
 
-    out = Path(a.out) / time.strftime("%Y%m%d-%H%M%S")
-    print(f"demo: generating a sample bullet-time clip in {out / 'sample'}")
-    bar = _Bar("synthetic")
-    generate(out / "sample", SyntheticConfig(), bar)
-    bar.close()
-    print(f"demo: preparing the scene from {out / 'sample' / 'clip.mp4'}")
-    bar = _Bar("prepare")
     try:
-        report = prepare(out / "sample" / "clip.mp4", out / "scene", PrepareOptions(), bar)
-    except PrepareError as e:
-        bar.close()
+        run_demo(Path(a.out), a.minutes, a.frames, url=a.url, api_key=a.api_key)
+    except DemoError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    bar.close()
-    _print_prepare_summary(report, out / "scene")
-    q = against_synthetic(out / "scene", out / "sample")
-    print("  against ground truth: " + json.dumps({k: round(v, 4) for k, v in q.items() if isinstance(v, float)}))
+    return 0
 
-    print(f"demo: training rfct-cpu for {a.minutes:g} minutes in {out / 'run'}")
-    bar = _Bar("train")
-    result = Trainer(out / "scene", out / "run", preset("rfct-cpu"), progress=bar).train(minutes=a.minutes)
-    bar.close()
-    model = load_trained_model(out / "run", pick_device())
-    meta = model.meta
-    path = preset_path("bullet", meta.world_cameras(), meta.times, meta.intrinsics, frames=a.frames, time=0.5)
-    print(f"demo: rendering a {len(path)}-frame bullet-time shot (time frozen at 0.5)")
-    bar = _Bar("render")
-    shot = render_path(model, path, out / "shot", progress=bar)
-    bar.close()
-    print(f"  trained {result.step} steps; shot: {shot.video}")
+
+def cmd_serve(a) -> int:
+    from bullettime.serve import serve
+
+    return serve(a.host, a.port, Path(a.storage), a.workers, a.queues)
+
+
+def cmd_worker(a) -> int:
+    from worker.connection import redis_for
+    from worker.runner import run_worker
+    from worker.settings import Settings
+
+    settings = Settings.from_env(**({"storage_root": Path(a.storage)} if a.storage else {}))
+    if not settings.redis_url and not a.storage:
+        print("error: set REDIS_URL (the queue's Redis), or --storage of a running `bullettime serve`",
+              file=sys.stderr)
+        return 2
+    queues = [q.strip() for q in a.queues.split(",") if q.strip()]
+    bad = [q for q in queues if q not in ("cpu", "gpu")]
+    if bad or not queues:
+        print(f"error: --queues takes cpu, gpu or cpu,gpu; got {a.queues!r}", file=sys.stderr)
+        return 2
+    with redis_for(settings) as url:
+        run_worker(url, queues, settings, burst=a.burst, name=a.name)
+    return 0
+
+
+def cmd_keys(a) -> int:
+    from worker.connection import connect, redis_for
+    from worker.records import Records
+    from worker.settings import Settings
+
+    settings = Settings.from_env(**({"storage_root": Path(a.storage)} if a.storage else {}))
+    with redis_for(settings) as url:
+        records = Records(connect(url))
+        if a.action == "create":
+            if not a.name:
+                print("error: give the key a name: bullettime keys create NAME", file=sys.stderr)
+                return 2
+            try:
+                secret, rec = records.create_key(a.name, a.tenant)
+            except ValueError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            print(f"API key {rec['name']!r} for tenant {rec['tenant']!r} (shown once, only its hash is kept):")
+            print(secret)
+            print(f"webhook signing secret of tenant {rec['tenant']!r}: {records.webhook_secret(rec['tenant'])}")
+        elif a.action == "list":
+            for k in records.list_keys():
+                print(f"{k['name']}\ttenant={k['tenant']}\tcreated={time.strftime('%Y-%m-%d %H:%M', time.gmtime(k['created_at']))}")
+        elif not a.name or not records.revoke_key(a.name):
+            print(f"error: no key named {a.name!r}; `bullettime keys list` shows them", file=sys.stderr)
+            return 2
+        else:
+            print(f"revoked {a.name!r}")
     return 0
 
 
@@ -299,11 +300,36 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--device", default="auto")
     ev.set_defaults(func=cmd_eval)
 
-    de = s.add_parser("demo", help="run the main job on a generated sample clip")
+    de = s.add_parser("demo", help="run the main job over HTTP on a generated sample clip")
     de.add_argument("--out", default="demo_output", help="folder for the demo's runs (a new subfolder each time)")
     de.add_argument("--minutes", type=float, default=4.0, help="training time")
     de.add_argument("--frames", type=int, default=48, help="frames of the bullet-time shot")
+    de.add_argument("--url", help="use this running server instead of starting one (with --api-key)")
+    de.add_argument("--api-key", default=os.environ.get("BULLETTIME_API_KEY"), help="key for --url")
     de.set_defaults(func=cmd_demo)
+
+    storage_help = "storage root shared by API and workers (env BULLETTIME_STORAGE, default bullettime_data)"
+    se = s.add_parser("serve", help="the HTTP API, with an embedded Redis (no REDIS_URL) and local workers")
+    se.add_argument("--host", default="127.0.0.1")
+    se.add_argument("--port", type=int, default=8000)
+    se.add_argument("--storage", default=os.environ.get("BULLETTIME_STORAGE", "bullettime_data"), help=storage_help)
+    se.add_argument("--workers", type=int, default=1, help="local worker processes (0: run workers elsewhere)")
+    se.add_argument("--queues", default="cpu,gpu", help="queues the local workers take")
+    se.set_defaults(func=cmd_serve)
+
+    wo = s.add_parser("worker", help="a queue worker (REDIS_URL): prepare on cpu, train and render on gpu")
+    wo.add_argument("--queues", default="cpu,gpu", help="cpu, gpu or cpu,gpu (a CPU-only host can serve both)")
+    wo.add_argument("--storage", help=storage_help)
+    wo.add_argument("--name", help="worker name (default: RQ's)")
+    wo.add_argument("--burst", action="store_true", help="exit once the queues are empty")
+    wo.set_defaults(func=cmd_worker)
+
+    ke = s.add_parser("keys", help="API keys: create NAME, list, revoke NAME")
+    ke.add_argument("action", choices=["create", "list", "revoke"])
+    ke.add_argument("name", nargs="?")
+    ke.add_argument("--tenant", help="the tenant the key acts for (default: the key's name)")
+    ke.add_argument("--storage", help=storage_help)
+    ke.set_defaults(func=cmd_keys)
     return p
 
 

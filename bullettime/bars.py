@@ -1,0 +1,30 @@
+"""Progress bars for the command line."""
+from __future__ import annotations
+
+import sys
+
+
+class Bar:
+    """Progress callbacks (stage, fraction, message) shown as a tqdm bar on a terminal, or as one line
+    per stage in a log (a repainted bar would flood it)."""
+
+    def __init__(self, desc: str):
+        from tqdm import tqdm
+
+        self._tty = sys.stderr.isatty()
+        self._bar = tqdm(total=1000, desc=desc, bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}",
+                         disable=not self._tty)
+        self._stage = None
+
+    def __call__(self, stage: str, fraction: float, message: str) -> None:
+        if stage != self._stage:
+            self._stage = stage
+            self._bar.set_description(stage)
+            if not self._tty:
+                print(f"[{100 * fraction:3.0f}%] {stage}: {message}", file=sys.stderr, flush=True)
+        self._bar.n = int(1000 * min(max(fraction, 0.0), 1.0))
+        self._bar.set_postfix_str(message[:60])
+        self._bar.refresh()
+
+    def close(self):
+        self._bar.close()

@@ -1,0 +1,101 @@
+"""`bullettime serve`: the API with, on one machine, everything it needs: an embedded Redis when REDIS_URL is
+not set, and local worker processes (restarted if they die). In production each piece runs on its own
+(docker/compose.yaml): redis-server, `bullettime serve --workers 0`, and `bullettime worker` per GPU."""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from worker.connection import URL_FILE, EmbeddedRedis, running_embedded_url
+from worker.settings import Settings
+
+log = logging.getLogger("bullettime.serve")
+
+
+class LocalWorkers:
+    """N `bullettime worker` child processes, each in its own session; a dead one is started again."""
+
+    def __init__(self, n: int, queues: str, env: dict[str, str], log_dir: Path):
+        self.n, self.queues, self.env, self.log_dir = n, queues, env, log_dir
+        self.procs: list[subprocess.Popen] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._supervise, name="bullettime-workers", daemon=True)
+
+    def _spawn(self, i: int) -> subprocess.Popen:
+        with open(self.log_dir / f"worker-{i}.log", "ab") as out:  # the child keeps its own descriptor
+            return subprocess.Popen([sys.executable, "-m", "bullettime.cli", "worker", "--queues", self.queues,
+                                     "--name", f"local-{os.getpid()}-{i}-{int(time.time())}"],
+                                    env=self.env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs = [self._spawn(i) for i in range(self.n)]
+        self._thread.start()
+
+    def _supervise(self) -> None:
+        while not self._stop.wait(2.0):
+            for i, p in enumerate(self.procs):
+                if p.poll() is not None and not self._stop.is_set():
+                    log.warning("local worker %d exited with %s; starting another", i, p.returncode)
+                    self.procs[i] = self._spawn(i)
+
+    def stop(self, grace_s: float = 15.0) -> None:
+        """SIGTERM (RQ's warm shutdown; a training job checkpoints and is retried later), then force."""
+        self._stop.set()
+        for sig, wait_s in ((signal.SIGTERM, grace_s), (signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+            alive = [p for p in self.procs if p.poll() is None]
+            if not alive:
+                return
+            for p in alive:
+                p.send_signal(sig)
+            deadline = time.monotonic() + wait_s
+            for p in alive:
+                try:
+                    p.wait(max(deadline - time.monotonic(), 0.1))
+                except subprocess.TimeoutExpired:
+                    pass
+
+
+def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import ApiSettings
+
+    storage = storage.resolve()
+    storage.mkdir(parents=True, exist_ok=True)
+    settings = Settings.from_env(storage_root=storage)
+    embedded = None
+    url = settings.redis_url
+    if not url:
+        if running_embedded_url(storage):
+            print(f"error: another `bullettime serve` runs an embedded Redis on {storage}; stop it, or set "
+                  "REDIS_URL to share one Redis", file=sys.stderr)
+            return 2
+        embedded = EmbeddedRedis(storage / "redis")
+        url = embedded.url
+        (storage / URL_FILE).write_text(url + "\n")
+        print(f"embedded redis-server at {url} (data in {storage / 'redis'})", flush=True)
+    local = None
+    try:
+        if workers > 0:
+            env = os.environ | {"REDIS_URL": url, "BULLETTIME_STORAGE": str(storage)}
+            local = LocalWorkers(workers, queues, env, storage / "logs")
+            local.start()
+            print(f"{workers} local worker(s) on queues {queues}; logs in {storage / 'logs'}", flush=True)
+        app = create_app(ApiSettings.from_env(url, storage_root=storage))
+        print(f"API on http://{host}:{port} (docs at /docs); storage {storage}", flush=True)
+        uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="info")).run()
+    finally:
+        if local is not None:
+            local.stop()
+        if embedded is not None:
+            (storage / URL_FILE).unlink(missing_ok=True)
+            embedded.stop()
+    return 0

@@ -1,0 +1,45 @@
+"""The FastAPI application: /v1 routers, health checks, one error shape, and the maintenance loop (re-queue
+jobs of dead workers, deliver webhooks) running beside the API."""
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
+
+from service.deps import Context
+from service.errors import ApiError, api_error_handler, validation_error_handler
+from service.routers import health, renders, scenes
+from service.settings import ApiSettings
+from worker import maintenance
+from worker.connection import connect
+from worker.records import Records
+from worker.storage import Storage
+
+DESCRIPTION = """Bullet-time shots from one moving camera. Upload a clip (`POST /v1/scenes`, the file as the
+body), poll the scene until it is `ready`, then `POST /v1/scenes/{id}/renders` with a camera path or a preset
+and download `video.mp4`. Send your API key in the `X-API-Key` header."""
+
+
+def create_app(settings: ApiSettings) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        conn = connect(settings.redis_url)
+        storage = Storage(settings.worker.storage_root)
+        storage.root.mkdir(parents=True, exist_ok=True)
+        app.state.ctx = Context(settings, conn, Records(conn), storage)
+        thread, stop = maintenance.start_thread(conn)
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join(timeout=10)
+            conn.close()
+
+    app = FastAPI(title="BulletTime", version="1", description=DESCRIPTION, lifespan=lifespan)
+    app.add_exception_handler(ApiError, api_error_handler)
+    app.add_exception_handler(RequestValidationError, validation_error_handler)
+    app.include_router(health.router)
+    app.include_router(scenes.router)
+    app.include_router(renders.router)
+    return app

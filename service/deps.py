@@ -1,0 +1,58 @@
+"""FastAPI dependencies: the shared context (settings, Redis, records, storage) and the caller's API key,
+with its per-key request rate limit."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+import redis
+from fastapi import Depends, Header, Request
+
+from service.errors import ApiError
+from service.settings import ApiSettings
+from worker.records import Records
+from worker.storage import Storage
+
+
+@dataclass
+class Context:
+    settings: ApiSettings
+    conn: redis.Redis
+    records: Records
+    storage: Storage
+
+
+@dataclass(frozen=True)
+class Caller:
+    tenant: str
+    key_name: str
+    key_hash: str
+
+
+def get_context(request: Request) -> Context:
+    return request.app.state.ctx
+
+
+def get_caller(ctx: Annotated[Context, Depends(get_context)],
+               x_api_key: Annotated[str | None, Header(description="your API key (or `Authorization: Bearer`)")] = None,
+               authorization: Annotated[str | None, Header(include_in_schema=False)] = None) -> Caller:
+    secret = x_api_key
+    if secret is None and authorization and authorization.lower().startswith("bearer "):
+        secret = authorization[7:].strip()
+    if not secret:
+        raise ApiError(401, "missing_api_key", "no API key: send it in the X-API-Key header (create one with "
+                       "`bullettime keys create NAME`)", headers={"WWW-Authenticate": "Bearer"})
+    key = ctx.records.key(secret)
+    if key is None:
+        raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked); check for a typo or "
+                       "create a new one with `bullettime keys create NAME`", headers={"WWW-Authenticate": "Bearer"})
+    n, reset_s = ctx.records.hit_rate(key["hash"])
+    limit = ctx.settings.rate_limit_per_minute
+    if n > limit:
+        raise ApiError(429, "rate_limited", f"more than {limit} requests a minute with this key; retry in "
+                       f"{reset_s} s", headers={"Retry-After": str(reset_s)})
+    return Caller(tenant=key["tenant"], key_name=key["name"], key_hash=key["hash"])
+
+
+CtxDep = Annotated[Context, Depends(get_context)]
+CallerDep = Annotated[Caller, Depends(get_caller)]

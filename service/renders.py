@@ -1,0 +1,158 @@
+"""What the render endpoints do: validate a camera path (or preset), queue the render behind its scene's
+training, read, cancel, delete, and find the result files."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from service import scenes
+from service.deps import Caller, Context
+from service.errors import ApiError, not_found
+from service.schemas import RenderRequest
+from worker import queue
+from worker.records import TERMINAL, new_id
+
+ACTIVE = {"queued", "rendering"}
+
+
+def _validated_path(ctx: Context, d: dict):
+    """The posted nerfstudio camera path as a CameraPath; 422 naming the field that is wrong."""
+    from nsff_core.camera_paths import CameraPathError, parse_camera_path
+
+    try:
+        cp = parse_camera_path(d)
+    except CameraPathError as e:
+        field = "camera_path" + (f".{e.field}" if e.field else "")
+        raise ApiError(422, "invalid_camera_path", f"{field}: {e.message}", field=field) from None
+    s = ctx.settings
+    if len(cp) > s.max_render_frames:
+        raise ApiError(422, "invalid_camera_path", f"camera_path.camera_path: {len(cp)} cameras is over this "
+                       f"server's limit of {s.max_render_frames} frames per render; split the shot",
+                       field="camera_path.camera_path")
+    if cp.width * cp.height > s.max_render_pixels:
+        raise ApiError(422, "invalid_camera_path", f"camera_path.render_width: {cp.width}x{cp.height} is over "
+                       f"this server's limit of {s.max_render_pixels} pixels a frame", field="camera_path.render_width")
+    return cp
+
+
+def _check_scene(scene: dict) -> None:
+    if scene["state"] == "failed":
+        err = scene.get("error") or {}
+        raise ApiError(409, "scene_failed", f"scene {scene['id']} failed ({err.get('code')}: {err.get('message')}); "
+                       "it cannot be rendered: fix the input and create a new scene")
+    if scene["state"] == "canceled":
+        raise ApiError(409, "scene_canceled", f"scene {scene['id']} was canceled; it cannot be rendered: create "
+                       "a new scene")
+
+
+def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key: str | None) -> tuple[dict, bool]:
+    """(record, created): a render queued now when the scene is trained, else when its training ends."""
+    from nsff_core.camera_paths import write_camera_path
+
+    scene = scenes.get(ctx, caller, sid)
+    _check_scene(scene)
+    cp = _validated_path(ctx, req.camera_path) if req.camera_path is not None else None
+    spec = req.preset.model_dump() if req.preset is not None else None
+    if spec and (spec["width"] or 1) * (spec["height"] or 1) > ctx.settings.max_render_pixels:
+        raise ApiError(422, "invalid_request", f"preset.width: {spec['width']}x{spec['height']} is over this "
+                       f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
+    fp = scenes.fingerprint("render", sid, req.model_dump(mode="json"))
+    earlier = scenes.idempotent(ctx, caller, idem_key, fp, "render")
+    if earlier is not None:
+        return earlier, False
+    try:
+        scenes.check_capacity(ctx, caller)
+        rid = new_id("render")
+        if cp is not None:
+            write_camera_path(ctx.storage.render_dir(rid) / "camera_path.json", cp)
+        waiting = scene["state"] != "ready"
+        ctx.records.create("render", {
+            "id": rid, "tenant": caller.tenant, "scene_id": sid, "state": "queued",
+            "stage": "waiting_for_training" if waiting else "render", "mode": req.mode, "preset": spec,
+            "frames": len(cp) if cp is not None else (None if spec["name"] == "replay" else spec["frames"]),
+            "webhook_url": str(req.webhook_url) if req.webhook_url else None,
+            "progress": {"fraction": 0.0, "eta_s": None, "message": "waiting for the scene's training" if waiting
+                         else "waiting for a gpu worker"}})
+        # park it on the scene first, then look: whoever takes it off (we or the train job) enqueues it
+        ctx.records.add_waiting(sid, rid)
+        now = ctx.records.get("scene", sid)
+        if now is None or now["state"] in ("failed", "canceled"):
+            if ctx.records.claim_waiting(sid, rid):
+                ctx.records.transition("render", rid, "failed", only_from={"queued"}, error={
+                    "code": "scene_failed", "message": f"its scene {sid} is {now['state'] if now else 'gone'}"})
+        elif now["state"] == "ready" and ctx.records.claim_waiting(sid, rid):
+            queue.enqueue_render(ctx.conn, ctx.settings.worker, rid)
+    except BaseException:
+        if idem_key:
+            ctx.records.idempotency_release(caller.tenant, idem_key)
+        raise
+    if idem_key:
+        ctx.records.idempotency_store(caller.tenant, idem_key, fp, rid)
+    return ctx.records.get("render", rid), True
+
+
+def get(ctx: Context, caller: Caller, rid: str) -> dict:
+    rec = ctx.records.get("render", rid)
+    if rec is None or rec["tenant"] != caller.tenant:
+        raise not_found("render", rid)
+    return rec
+
+
+def cancel(ctx: Context, caller: Caller, rid: str) -> dict:
+    rec = get(ctx, caller, rid)
+    if rec["state"] in TERMINAL["render"]:
+        raise ApiError(409, "not_cancelable", f"render {rid} is {rec['state']} already; only a queued or rendering "
+                       "render can be canceled (DELETE removes it)")
+    ctx.records.claim_waiting(rec["scene_id"], rid)
+    new = ctx.records.transition("render", rid, "canceled", only_from=ACTIVE,
+                                 error={"code": "canceled", "message": "canceled by the API"})
+    queue.stop(ctx.conn, "render", rid)
+    return new or ctx.records.get("render", rid)
+
+
+def remove(ctx: Context, rid: str) -> None:
+    ctx.records.claim_waiting((ctx.records.get("render", rid) or {}).get("scene_id", ""), rid)
+    queue.stop(ctx.conn, "render", rid)
+    queue.delete_job(ctx.conn, "render", rid)
+    ctx.records.delete("render", rid)
+    ctx.storage.delete_render(rid)
+
+
+def delete(ctx: Context, caller: Caller, rid: str) -> None:
+    get(ctx, caller, rid)
+    remove(ctx, rid)
+
+
+def page(ctx: Context, caller: Caller, sid: str, limit: int, cursor: str | None) -> tuple[list[dict], str | None]:
+    scenes.get(ctx, caller, sid)
+    items, nxt = ctx.records.page("render", caller.tenant, limit, scenes.parse_cursor(cursor), scene_id=sid)
+    return items, (repr(nxt) if nxt is not None else None)
+
+
+# -- results -------------------------------------------------------------------------------------------------
+
+def result_file(ctx: Context, caller: Caller, rid: str, name: str) -> Path:
+    rec = get(ctx, caller, rid)
+    if rec["state"] != "ready":
+        raise ApiError(409, "render_not_ready", f"render {rid} is {rec['state']}; its files are there once it is "
+                       "ready: poll the render and retry")
+    p = ctx.storage.render_dir(rid) / "result" / name
+    if not p.is_file():
+        raise ApiError(404, "not_found", f"render {rid} has no {name}")
+    return p
+
+
+def frame_file(ctx: Context, caller: Caller, rid: str, index: int) -> Path:
+    rec = get(ctx, caller, rid)
+    n = (rec.get("result") or {}).get("frames")
+    if rec["state"] == "ready" and n is not None and not 0 <= index < n:
+        raise ApiError(404, "not_found", f"render {rid} has frames 0..{n - 1}; there is no frame {index}")
+    return result_file(ctx, caller, rid, f"frames/{index:05d}.png")
+
+
+def view(rec: dict) -> dict:
+    rid = rec["id"]
+    links = {"self": f"/v1/renders/{rid}", "scene": f"/v1/scenes/{rec['scene_id']}"}
+    if rec["state"] == "ready":
+        links |= {"video": f"/v1/renders/{rid}/video.mp4", "frames_zip": f"/v1/renders/{rid}/frames.zip",
+                  "frame": f"/v1/renders/{rid}/frames/{{index}}.png"}
+    return {k: v for k, v in rec.items() if k not in ("tenant", "kind")} | {"links": links}

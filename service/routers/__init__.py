@@ -1,0 +1,1 @@
+"""The /v1 routers (scenes, renders) and the unauthenticated health checks."""

@@ -1,0 +1,75 @@
+"""/v1/scenes: upload a clip (or frames plus poses), poll it, its cameras, preset paths and preview."""
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Path, Query, Request, Response
+from fastapi.responses import FileResponse
+
+from service import scenes
+from service.deps import CallerDep, CtxDep
+from service.schemas import PRESET_NAMES, PresetSpec, SceneOptions, ScenePage, SceneView
+from service.uploads import receive
+
+router = APIRouter(prefix="/v1/scenes", tags=["scenes"])
+SceneId = Annotated[str, Path(description="a scene id, scn_...")]
+IdemKey = Annotated[str | None, Header(alias="Idempotency-Key", description="repeat a create safely")]
+
+UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself (mp4, mov, mkv, webm, avi), or a "
+               "zip of frames with transforms.json or poses_bounds.npy", "content": {
+                   "video/mp4": {"schema": {"type": "string", "format": "binary"}},
+                   "application/zip": {"schema": {"type": "string", "format": "binary"}},
+                   "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
+
+
+@router.post("", status_code=202, response_model=SceneView, openapi_extra=UPLOAD_BODY,
+             summary="upload a clip: queues prepare, then training",
+             responses={200: {"description": "an Idempotency-Key replay: the scene created before"}})
+async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
+                       options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
+    scenes.check_capacity(ctx, caller)  # before receiving gigabytes
+    upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
+    rec, created = scenes.create(ctx, caller, options, upload, idempotency_key)
+    response.status_code = 202 if created else 200
+    response.headers["Location"] = f"/v1/scenes/{rec['id']}"
+    return scenes.view(rec, ctx.storage)
+
+
+@router.get("", response_model=ScenePage, summary="your scenes, newest first")
+def list_scenes(ctx: CtxDep, caller: CallerDep, limit: Annotated[int, Query(ge=1, le=100)] = 20,
+                cursor: str | None = None):
+    items, nxt = scenes.page(ctx, caller, limit, cursor)
+    return {"items": [scenes.view(r, ctx.storage) for r in items], "next_cursor": nxt}
+
+
+@router.get("/{scene_id}", response_model=SceneView, summary="state, stage, progress with ETA, error")
+def get_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    return scenes.view(scenes.get(ctx, caller, scene_id), ctx.storage)
+
+
+@router.post("/{scene_id}/cancel", response_model=SceneView, summary="stop preparing or training")
+def cancel_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    return scenes.view(scenes.cancel(ctx, caller, scene_id), ctx.storage)
+
+
+@router.delete("/{scene_id}", status_code=204, summary="delete the scene, its renders and all their files")
+def delete_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    scenes.delete(ctx, caller, scene_id)
+    return Response(status_code=204)
+
+
+@router.get("/{scene_id}/cameras", summary="the scene's cameras (transforms.json), to design a path in a DCC tool")
+def get_cameras(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    return FileResponse(scenes.transforms_path(ctx, caller, scene_id), media_type="application/json")
+
+
+@router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras")
+def get_preset_path(scene_id: SceneId, name: PRESET_NAMES, ctx: CtxDep, caller: CallerDep,
+                    spec: Annotated[PresetSpec, Query()]):
+    return scenes.preset_path(ctx, caller, scene_id, spec.model_copy(update={"name": name}))
+
+
+@router.get("/{scene_id}/preview.png", summary="the latest training preview", response_class=FileResponse)
+def get_preview(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    return FileResponse(scenes.preview_path(ctx, caller, scene_id), media_type="image/png",
+                        headers={"Cache-Control": "no-store"})

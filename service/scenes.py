@@ -1,0 +1,177 @@
+"""What the scene endpoints do: create (upload -> records -> prepare queued), read, cancel, delete, and the
+scene's cameras and preset paths. Route functions only call these."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from service.deps import Caller, Context
+from service.errors import ApiError, not_found
+from service.schemas import PresetSpec, SceneOptions
+from service.uploads import Upload
+from worker import queue
+from worker.records import TERMINAL, new_id
+
+ACTIVE = {"queued", "preparing", "training"}
+
+
+def fingerprint(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def check_capacity(ctx: Context, caller: Caller) -> None:
+    """429 when the tenant already has its limit of queued or running scenes and renders."""
+    limit = ctx.settings.max_active_jobs
+    if ctx.records.active_count(caller.tenant) >= limit:
+        raise ApiError(429, "too_many_active_jobs", f"this key's tenant already has {limit} scenes or renders queued "
+                       "or running; wait for one to finish (or cancel one) and retry",
+                       headers={"Retry-After": "30"})
+
+
+def idempotent(ctx: Context, caller: Caller, key: str | None, fp: str, kind: str) -> dict | None:
+    """With an Idempotency-Key: the record an earlier identical request created (None: go on and create)."""
+    if not key:
+        return None
+    if len(key) > 255:
+        raise ApiError(400, "invalid_idempotency_key", "the Idempotency-Key header is over 255 characters")
+    seen = ctx.records.idempotency_claim(caller.tenant, key, fp)
+    if seen is None:
+        return None
+    if seen["fingerprint"] != fp:
+        raise ApiError(422, "idempotency_key_reused", "this Idempotency-Key was used for a different request; "
+                       "use a new key for a new request")
+    if seen["id"] is None:
+        raise ApiError(409, "idempotency_in_progress", "a request with this Idempotency-Key is still being "
+                       "processed; retry in a moment", headers={"Retry-After": "2"})
+    rec = ctx.records.get(kind, seen["id"])
+    if rec is None:
+        raise ApiError(410, "idempotent_resource_deleted", f"the {kind} this Idempotency-Key created "
+                       f"({seen['id']}) was deleted since; use a new key to create another")
+    return rec
+
+
+def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, idem_key: str | None) -> tuple[dict, bool]:
+    """(record, created): a new scene with the upload kept as sent and its prepare stage queued."""
+    options = opts.model_dump(mode="json", exclude={"name", "webhook_url"})
+    fp = fingerprint("scene", options, opts.name, str(opts.webhook_url or ""), upload.sha256)
+    try:
+        earlier = idempotent(ctx, caller, idem_key, fp, "scene")
+    except ApiError:
+        upload.path.unlink(missing_ok=True)
+        raise
+    if earlier is not None:
+        upload.path.unlink(missing_ok=True)
+        return earlier, False
+    try:
+        sid = new_id("scene")
+        name = "clip" + upload.ext if upload.kind == "video" else "capture.zip"
+        ctx.storage.commit(upload.path, ctx.storage.upload_dir(sid) / name)
+        rec = ctx.records.create("scene", {
+            "id": sid, "tenant": caller.tenant, "name": opts.name, "state": "queued", "stage": "prepare",
+            "options": options, "webhook_url": str(opts.webhook_url) if opts.webhook_url else None,
+            "input": {"kind": upload.kind, "file": name, "bytes": upload.size, "sha256": upload.sha256,
+                      "content_type": upload.content_type},
+            "progress": {"fraction": 0.0, "message": "waiting for a cpu worker", "eta_s": None}})
+        queue.enqueue_prepare(ctx.conn, ctx.settings.worker, sid)
+    except BaseException:
+        upload.path.unlink(missing_ok=True)
+        if idem_key:
+            ctx.records.idempotency_release(caller.tenant, idem_key)
+        raise
+    if idem_key:
+        ctx.records.idempotency_store(caller.tenant, idem_key, fp, sid)
+    return rec, True
+
+
+def get(ctx: Context, caller: Caller, sid: str) -> dict:
+    rec = ctx.records.get("scene", sid)
+    if rec is None or rec["tenant"] != caller.tenant:  # another tenant's scene does not exist for this key
+        raise not_found("scene", sid)
+    return rec
+
+
+def cancel(ctx: Context, caller: Caller, sid: str) -> dict:
+    rec = get(ctx, caller, sid)
+    if rec["state"] in TERMINAL["scene"]:
+        raise ApiError(409, "not_cancelable", f"scene {sid} is {rec['state']} already; only a queued, preparing or "
+                       "training scene can be canceled (DELETE removes it)")
+    new = ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE, stage=rec.get("stage"),
+                                 error={"code": "canceled", "message": "canceled by the API"})
+    for stage in ("prepare", "train"):
+        queue.stop(ctx.conn, stage, sid)
+    for rid in ctx.records.waiting(sid):
+        if ctx.records.claim_waiting(sid, rid):
+            ctx.records.transition("render", rid, "canceled", only_from={"queued"}, error={
+                "code": "scene_canceled", "message": f"its scene {sid} was canceled"})
+    return new or ctx.records.get("scene", sid)
+
+
+def delete(ctx: Context, caller: Caller, sid: str) -> None:
+    """Stop whatever runs for the scene and its renders, then remove their records and files."""
+    from service import renders
+
+    get(ctx, caller, sid)
+    for rid in ctx.records.render_ids(sid):
+        renders.remove(ctx, rid)
+    for stage in ("prepare", "train"):
+        queue.stop(ctx.conn, stage, sid)
+        queue.delete_job(ctx.conn, stage, sid)
+    ctx.records.delete("scene", sid)
+    ctx.storage.delete_scene(sid)
+
+
+def page(ctx: Context, caller: Caller, limit: int, cursor: str | None) -> tuple[list[dict], str | None]:
+    items, nxt = ctx.records.page("scene", caller.tenant, limit, parse_cursor(cursor))
+    return items, (repr(nxt) if nxt is not None else None)
+
+
+def parse_cursor(cursor: str | None) -> float | None:
+    if cursor is None:
+        return None
+    try:
+        return float(cursor)
+    except ValueError:
+        raise ApiError(422, "invalid_request", f"cursor: {cursor!r} is not a cursor from a previous page",
+                       field="cursor") from None
+
+
+# -- files ---------------------------------------------------------------------------------------------------
+
+def transforms_path(ctx: Context, caller: Caller, sid: str) -> Path:
+    rec = get(ctx, caller, sid)
+    p = ctx.storage.prepared_dir(sid) / "transforms.json"
+    if rec["state"] in ("queued", "preparing") or not p.is_file():
+        raise ApiError(409, "scene_not_prepared", f"scene {sid} is {rec['state']}: its cameras are known once "
+                       "prepare has finished; poll the scene and retry")
+    return p
+
+
+def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dict:
+    """A preset camera path (nerfstudio JSON) from the scene's cameras, to edit and post back as a render."""
+    from nsff_core.camera_paths import preset_path as build
+    from nsff_core.camera_paths import scene_cameras
+
+    c2w, times, intr = scene_cameras(transforms_path(ctx, caller, sid))
+    cp = build(spec.name, c2w, times, intr, frames=spec.frames, fps=spec.fps, time=spec.time,
+               time_end=spec.time_end, width=spec.width, height=spec.height)
+    return cp.to_json()
+
+
+def preview_path(ctx: Context, caller: Caller, sid: str) -> Path:
+    get(ctx, caller, sid)
+    p = ctx.storage.run_dir(sid) / "previews" / "latest.png"
+    if not p.is_file():
+        raise ApiError(404, "no_preview", f"scene {sid} has no preview yet; one appears during training")
+    return p
+
+
+def view(rec: dict, storage) -> dict:
+    sid = rec["id"]
+    links = {"self": f"/v1/scenes/{sid}", "renders": f"/v1/scenes/{sid}/renders"}
+    if os.path.isfile(storage.prepared_dir(sid) / "transforms.json"):
+        links["cameras"] = f"/v1/scenes/{sid}/cameras"
+    if os.path.isfile(storage.run_dir(sid) / "previews" / "latest.png"):
+        links["preview"] = f"/v1/scenes/{sid}/preview.png"
+    return {k: v for k, v in rec.items() if k not in ("tenant", "kind")} | {"links": links}

@@ -1,0 +1,129 @@
+"""Request and response models of the /v1 API (pydantic); what the OpenAPI docs at /docs show."""
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, model_validator
+
+PRESET_NAMES = Literal["bullet", "slowmo", "spiral", "replay"]
+TRAIN_PRESETS = Literal["rfct-cpu", "nsff-cpu", "rfct-paper", "nsff-paper"]
+RENDER_MODES = Literal["full", "static", "dynamic", "depth"]
+
+
+class SceneOptions(BaseModel):
+    """Query parameters of `POST /v1/scenes` (the body is the clip or the frames-plus-poses zip itself)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(None, max_length=200, description="a label for your own use")
+    fps: float | None = Field(None, gt=0, le=240, description="subsample the clip to this frame rate")
+    start: float | None = Field(None, ge=0, description="first second of the clip to use")
+    end: float | None = Field(None, gt=0, description="last second of the clip to use")
+    max_frames: int | None = Field(None, ge=8, le=2000, description="keep at most this many frames")
+    height: int = Field(288, ge=0, le=4320, description="working height in pixels; 0 keeps the source size")
+    camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"] = "SIMPLE_RADIAL"
+    preset: TRAIN_PRESETS | None = Field(None, description="training preset (default: the server's)")
+    train_minutes: float | None = Field(None, gt=0, le=24 * 60, description="training wall time")
+    train_steps: int | None = Field(None, ge=1, le=1_000_000, description="train this many steps instead")
+    config: list[str] = Field(default_factory=list, max_length=50,
+                              description="training config overrides KEY=VALUE, e.g. loss.dy=0.02 (repeatable)")
+    webhook_url: AnyHttpUrl | None = Field(None, description="called (signed) on every state change")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.start is not None and self.end is not None and self.end <= self.start:
+            raise ValueError(f"end ({self.end}) must come after start ({self.start})")
+        if self.train_minutes is not None and self.train_steps is not None:
+            raise ValueError("give train_minutes or train_steps, not both")
+        for kv in self.config:
+            if "=" not in kv:
+                raise ValueError(f"config entries are KEY=VALUE, got {kv!r}")
+        return self
+
+
+class PresetSpec(BaseModel):
+    """A camera path built from the scene's own cameras (see GET /v1/scenes/{id}/paths/{name})."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: PRESET_NAMES = "bullet"
+    frames: int = Field(60, ge=1, le=2000, description="frames of the shot (replay: the captured frames)")
+    fps: float = Field(30.0, gt=0, le=240)
+    time: float = Field(0.5, ge=0, le=1, description="the frozen moment (bullet, spiral) or the start (slowmo)")
+    time_end: float | None = Field(None, ge=0, le=1, description="slowmo: the moment reached at the end")
+    width: int | None = Field(None, ge=16, le=4096, description="default: the scene's working size")
+    height: int | None = Field(None, ge=16, le=4096)
+
+
+class RenderRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    camera_path: dict[str, Any] | None = Field(
+        None, description="a nerfstudio camera path (camera_to_world, fov, render_time per camera)")
+    preset: PresetSpec | None = None
+    mode: RENDER_MODES = Field("full", description="full, or the static / dynamic field alone, or depth")
+    webhook_url: AnyHttpUrl | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.camera_path is None) == (self.preset is None):
+            raise ValueError("give exactly one of camera_path (nerfstudio JSON) or preset")
+        return self
+
+
+class Progress(BaseModel):
+    fraction: float
+    message: str
+    eta_s: float | None = None
+    updated_at: float | None = None
+
+
+class ErrorInfo(BaseModel):
+    code: str
+    message: str
+
+
+class SceneView(BaseModel):
+    id: str
+    name: str | None = None
+    state: Literal["queued", "preparing", "training", "ready", "failed", "canceled"]
+    stage: str | None = None
+    progress: Progress | None = None
+    error: ErrorInfo | None = None
+    last_attempt_error: str | None = None
+    options: dict[str, Any]
+    input: dict[str, Any]
+    prepare: dict[str, Any] | None = None
+    train: dict[str, Any] | None = None
+    webhook_url: str | None = None
+    created_at: float
+    updated_at: float
+    links: dict[str, str]
+
+
+class RenderView(BaseModel):
+    id: str
+    scene_id: str
+    state: Literal["queued", "rendering", "ready", "failed", "canceled"]
+    stage: str | None = None
+    progress: Progress | None = None
+    error: ErrorInfo | None = None
+    last_attempt_error: str | None = None
+    mode: str
+    preset: dict[str, Any] | None = None
+    frames: int | None = None
+    result: dict[str, Any] | None = None
+    webhook_url: str | None = None
+    created_at: float
+    updated_at: float
+    links: dict[str, str]
+
+
+class ScenePage(BaseModel):
+    items: list[SceneView]
+    next_cursor: str | None = Field(None, description="pass as `cursor` for the next (older) page")
+
+
+class RenderPage(BaseModel):
+    items: list[RenderView]
+    next_cursor: str | None = None

@@ -1,0 +1,100 @@
+"""Receiving an upload: the raw request body streamed to a temp file under the storage root (never held in
+memory), with the size limit enforced while it arrives, then checked for what it claims to be."""
+from __future__ import annotations
+
+import hashlib
+import re
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastapi import Request
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+from service.errors import ApiError
+
+VIDEO_HINT = "upload an mp4, mov, mkv, webm or avi clip, or a .zip of frames with transforms.json / poses_bounds.npy"
+
+
+@dataclass
+class Upload:
+    path: Path  # the temp file; the caller moves it into place or deletes it
+    size: int
+    sha256: str
+    kind: str  # "video" or "capture" (frames plus poses, zipped)
+    ext: str
+    content_type: str
+
+
+def _sniff(head: bytes) -> tuple[str, str] | None:
+    """(kind, extension) from a file's first bytes, or None when it is neither a video container nor a zip."""
+    if head[4:8] == b"ftyp":
+        return ("video", ".mov") if head[8:10] == b"qt" else ("video", ".mp4")
+    if head[:4] == b"\x1a\x45\xdf\xa3":
+        return "video", ".mkv"
+    if head[:4] == b"RIFF" and head[8:12] == b"AVI ":
+        return "video", ".avi"
+    if head[:4] in (b"PK\x03\x04", b"PK\x05\x06"):
+        return "capture", ".zip"
+    return None
+
+
+def _probe_video(path: Path) -> str | None:
+    """None when ffmpeg reads every packet of the first video stream cleanly, else what it said."""
+    import imageio_ffmpeg
+
+    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-nostdin", "-i", str(path), "-map", "0:v:0",
+           "-c", "copy", "-f", "null", "-"]
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    except subprocess.TimeoutExpired:
+        return "reading the clip took over 2 minutes"
+    err = p.stderr.strip()
+    if p.returncode != 0 or any(s in err for s in ("partial file", "Invalid data", "moov atom not found",
+                                                    "Truncat", "matches no streams")):
+        # ffmpeg prefixes lines with "[demuxer @ 0x...]": keep what it says, not where
+        return re.sub(r"^\[[^\]]*\]\s*", "", err.splitlines()[-1]) if err else f"ffmpeg exited with {p.returncode}"
+    return None
+
+
+async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
+    """Stream the body to `tmp` and check it; raises ApiError (413, 400, 415) and leaves no file behind."""
+    length = request.headers.get("content-length")
+    if length is not None and length.isdigit() and int(length) > max_bytes:
+        raise ApiError(413, "upload_too_large", f"the upload is {int(length)} bytes, over this server's limit of "
+                       f"{max_bytes} bytes; trim the clip (or lower its resolution) and upload again")
+    digest, size = hashlib.sha256(), 0
+    try:
+        # plain file writes: local-disk chunks are brief, and a thread hop per chunk would cost more
+        with open(tmp, "wb") as f:  # noqa: ASYNC230
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > max_bytes:
+                    raise ApiError(413, "upload_too_large", f"the upload passed this server's limit of {max_bytes} "
+                                   "bytes; trim the clip (or lower its resolution) and upload again")
+                digest.update(chunk)
+                f.write(chunk)
+        if size == 0:
+            raise ApiError(400, "empty_upload", f"the request body is empty; send the file itself as the body "
+                           f"(e.g. curl --data-binary @clip.mp4); {VIDEO_HINT}")
+        if length is not None and length.isdigit() and size != int(length):
+            raise ApiError(400, "truncated_upload", f"received {size} of the {length} bytes announced; upload "
+                           "the file again")
+        with open(tmp, "rb") as f:  # noqa: ASYNC230
+            kind = _sniff(f.read(16))
+        if kind is None:
+            raise ApiError(415, "not_a_video", f"the upload is not a video container or a zip; {VIDEO_HINT}")
+        if kind[0] == "video":
+            problem = await run_in_threadpool(_probe_video, tmp)
+            if problem:
+                raise ApiError(400, "unreadable_video", f"the clip cannot be read to its end ({problem}); it may be "
+                               "truncated or corrupt: export or copy it again and upload the whole file")
+    except ClientDisconnect:
+        tmp.unlink(missing_ok=True)
+        raise ApiError(400, "truncated_upload", "the connection closed before the upload finished; upload the "
+                       "file again") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return Upload(tmp, size, digest.hexdigest(), kind[0], kind[1], request.headers.get("content-type", ""))

@@ -1,0 +1,297 @@
+"""The RQ jobs: prepare, train and render one scene or render, writing progress into the records.
+
+Each job re-reads its record and stops quietly when the resource was canceled or deleted meanwhile. Errors a
+user can act on (a bad clip, too little camera motion, a bad path) fail the resource with a code and message
+at once; anything else raises, and RQ retries the stage (training resumes from its newest checkpoint). The
+last failed attempt, or a job whose worker died, reaches `on_stage_failure`. nsff_core (torch) is imported
+inside the jobs only, in the work horse, never in the worker's parent process.
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import shutil
+import signal
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+from rq import get_current_job
+
+from worker import queue
+from worker.records import Records
+from worker.settings import Settings
+from worker.storage import Storage
+
+log = logging.getLogger("bullettime.jobs")
+ACTIVE_SCENE = {"queued", "preparing", "training"}
+ACTIVE_RENDER = {"queued", "rendering"}
+
+
+class Canceled(Exception):
+    """The resource left the state this job serves (canceled or deleted): stop without touching it."""
+
+
+def _die_with_worker() -> None:
+    """A work horse must not outlive its worker: the job of a SIGKILLed worker is re-queued, and an orphaned
+    horse would go on writing beside the retry. Linux delivers SIGKILL to us when the worker dies."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+
+
+class _Context:
+    def __init__(self):
+        _die_with_worker()
+        job = get_current_job()
+        self.job = job
+        self.conn = job.connection
+        self.settings = Settings.from_env()
+        self.records = Records(self.conn)
+        self.storage = Storage(self.settings.storage_root)
+
+
+class Reporter:
+    """The progress callback handed to nsff_core: writes {fraction, message, eta_s} into the record and the
+    job's meta at most once a second, and raises Canceled once the record is no longer in `state`."""
+
+    def __init__(self, ctx: _Context, kind: str, rid: str, state: str, stage: str, interval_s: float = 1.0):
+        self.ctx, self.kind, self.rid, self.state, self.stage = ctx, kind, rid, state, stage
+        self.interval_s = interval_s
+        self.t0 = time.monotonic()
+        self.f0: float | None = None
+        self.last = 0.0
+
+    def __call__(self, step: str, fraction: float, message: str) -> None:
+        t = time.monotonic()
+        if self.f0 is None:
+            self.f0, self.t0 = fraction, t
+        if t - self.last < self.interval_s and fraction < 1.0:
+            return
+        self.last = t
+        rate = (fraction - self.f0) / max(t - self.t0, 1e-6)
+        eta = round((1.0 - fraction) / rate, 1) if rate > 0 else None
+        progress = {"fraction": round(min(max(fraction, 0.0), 1.0), 4), "message": f"{step}: {message}",
+                    "eta_s": eta, "updated_at": round(time.time(), 3)}
+        rec = self.ctx.records.transition(self.kind, self.rid, only_from={self.state}, stage=self.stage,
+                                          progress=progress)
+        if rec is None:
+            raise Canceled(self.rid)
+        self.ctx.job.meta["progress"] = progress
+        self.ctx.job.save_meta()
+
+
+def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
+    active = ACTIVE_SCENE if kind == "scene" else ACTIVE_RENDER
+    rec = ctx.records.transition(kind, rid, "failed", only_from=active, error={"code": code, "message": message})
+    if rec is not None and kind == "scene":
+        fail_waiting_renders(ctx.records, rid, message)
+
+
+def fail_waiting_renders(records: Records, scene_id: str, why: str) -> None:
+    """A failed scene fails the renders queued behind it, saying why."""
+    for render_id in records.waiting(scene_id):
+        if records.claim_waiting(scene_id, render_id):
+            records.transition("render", render_id, "failed", only_from=ACTIVE_RENDER, error={
+                "code": "scene_failed", "message": f"its scene {scene_id} failed: {why}"})
+
+
+# -- prepare --------------------------------------------------------------------------------------------------
+
+def _extract_capture(archive: Path, dest: Path) -> Path:
+    """Unpack a frames-plus-poses zip (refusing paths that leave `dest`); returns the folder holding
+    transforms.json or poses_bounds.npy (the archive's top level or its single top folder)."""
+    from nsff_core.prepare.errors import PrepareError
+
+    if not dest.exists():
+        tmp = dest.with_name(dest.name + ".partial")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            with zipfile.ZipFile(archive) as z:
+                for name in z.namelist():
+                    target = (tmp / name).resolve()
+                    if not target.is_relative_to(tmp.resolve()):
+                        raise PrepareError("frames", "invalid_archive", f"the archive entry {name!r} points outside "
+                                           "the archive", "zip the frames folder itself, with relative paths")
+                z.extractall(tmp)
+        except zipfile.BadZipFile as e:
+            raise PrepareError("frames", "invalid_archive", f"the upload is not a readable zip ({e})",
+                               "upload a .zip of the frames with transforms.json or poses_bounds.npy") from None
+        os.replace(tmp, dest)
+    for d in [dest, *sorted(p for p in dest.iterdir() if p.is_dir())]:
+        if (d / "transforms.json").is_file() or (d / "poses_bounds.npy").is_file():
+            return d
+    raise PrepareError("frames", "no_poses", "the archive holds no transforms.json or poses_bounds.npy",
+                       "put the frames and transforms.json (or poses_bounds.npy) at the top of the zip")
+
+
+def prepare_job(scene_id: str) -> str:
+    ctx = _Context()
+    scene = ctx.records.transition("scene", scene_id, "preparing", only_from={"queued", "preparing"},
+                                   stage="prepare", error=None)
+    if scene is None:
+        return "skipped: not queued"
+    from nsff_core.prepare.errors import PrepareError
+    from nsff_core.prepare.frames import FrameSelection
+    from nsff_core.prepare.pipeline import PrepareOptions, prepare
+
+    opt = scene["options"]
+    upload = ctx.storage.upload_dir(scene_id) / scene["input"]["file"]
+    report = Reporter(ctx, "scene", scene_id, "preparing", "prepare")
+    try:
+        inp = upload if scene["input"]["kind"] == "video" else _extract_capture(
+            upload, ctx.storage.scene_dir(scene_id) / "capture")
+        options = PrepareOptions(
+            selection=FrameSelection(fps=opt.get("fps"), start=opt.get("start"), end=opt.get("end"),
+                                     max_frames=opt.get("max_frames"),
+                                     height=None if opt.get("height", 288) == 0 else opt.get("height", 288)),
+            camera_model=opt.get("camera_model", "SIMPLE_RADIAL"), force=True)  # force: a retried attempt's leftovers
+        result = prepare(inp, ctx.storage.prepared_dir(scene_id), options, report)
+    except PrepareError as e:
+        _fail(ctx, "scene", scene_id, e.code, str(e))
+        return f"failed: {e.code}"
+    except Canceled:
+        return "canceled"
+    p = result["poses"]
+    summary = {"frames": p["total"], "registered": p["registered"], "pose_source": p["source"],
+               "warnings": result["warnings"]}
+    budget = _train_budget_s(ctx.settings, scene["options"])
+    if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
+                              prepare=summary, progress={"fraction": 0.0, "message": "waiting for a gpu worker",
+                                                         "eta_s": None, "updated_at": round(time.time(), 3)}):
+        queue.enqueue_train(ctx.conn, ctx.settings, scene_id, budget)
+    return "prepared"
+
+
+# -- train ----------------------------------------------------------------------------------------------------
+
+def _train_budget_s(settings: Settings, opt: dict) -> float:
+    if opt.get("train_steps"):
+        return 3.0 * opt["train_steps"]  # a generous per-step bound for the stage timeout on a CPU
+    return 60.0 * (opt.get("train_minutes") or settings.train_minutes)
+
+
+def train_job(scene_id: str) -> str:
+    ctx = _Context()
+    scene = ctx.records.get("scene", scene_id)
+    if scene is None or scene["state"] != "training":
+        return "skipped: not training"
+    from nsff_core.checkpoints import latest_checkpoint
+    from nsff_core.config import apply_overrides, preset
+    from nsff_core.scene_data import SceneError
+    from nsff_core.trainer import RunError, Trainer
+
+    opt, s = scene["options"], ctx.settings
+    run = ctx.storage.run_dir(scene_id)
+    report = Reporter(ctx, "scene", scene_id, "training", "train")
+    try:
+        if latest_checkpoint(run) is not None:  # a retry, or a job whose worker died: go on from there
+            trainer = Trainer(None, run, resume=True, device=s.device, progress=report)
+            result = trainer.train()
+        else:
+            if run.exists():  # an attempt that died before its first checkpoint: keep it, start afresh
+                os.replace(run, run.with_name(f"run.incomplete-{int(time.time())}"))
+            cfg = apply_overrides(preset(opt.get("preset") or s.train_preset), [
+                f"train.checkpoint_every={s.checkpoint_every}", f"train.preview_every={s.preview_every}",
+                *opt.get("config", [])])
+            trainer = Trainer(ctx.storage.prepared_dir(scene_id), run, cfg, device=s.device, progress=report)
+            steps = opt.get("train_steps")
+            result = trainer.train(steps=steps, minutes=None if steps else (opt.get("train_minutes") or s.train_minutes))
+    except (SceneError, RunError, ValueError) as e:
+        _fail(ctx, "scene", scene_id, "train_failed", str(e))
+        return "failed: train_failed"
+    except Canceled:
+        return "canceled"
+    if result.stopped == "signal":  # SIGTERM from a worker shutting down: let RQ retry, which resumes
+        raise RuntimeError(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
+    if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
+                              train={"steps": result.step, "checkpoint": result.checkpoint.name},
+                              progress={"fraction": 1.0, "message": f"trained {result.step} steps", "eta_s": 0.0,
+                                        "updated_at": round(time.time(), 3)}):
+        release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
+    return f"trained {result.step} steps"
+
+
+def release_waiting_renders(records: Records, conn, settings: Settings, scene_id: str) -> None:
+    for render_id in records.waiting(scene_id):
+        if records.claim_waiting(scene_id, render_id):
+            queue.enqueue_render(conn, settings, render_id)
+
+
+# -- render ---------------------------------------------------------------------------------------------------
+
+def render_job(render_id: str) -> str:
+    ctx = _Context()
+    r = ctx.records.transition("render", render_id, "rendering", only_from={"queued", "rendering"}, stage="render",
+                               error=None)
+    if r is None:
+        return "skipped: not queued"
+    from nsff_core.camera_paths import (
+        CameraPathError,
+        preset_path,
+        read_camera_path,
+        write_camera_path,
+    )
+    from nsff_core.novel_views import load_trained_model, render_path
+    from nsff_core.trainer import pick_device
+
+    out = ctx.storage.render_dir(render_id)
+    work = out / f"work-{int(time.time() * 1000)}"
+    report = Reporter(ctx, "render", render_id, "rendering", "render")
+    try:
+        model = load_trained_model(ctx.storage.run_dir(r["scene_id"]), pick_device(ctx.settings.device))
+        path_file = out / "camera_path.json"
+        if path_file.exists():
+            cp = read_camera_path(path_file)
+        else:
+            p, meta = r["preset"], model.meta
+            cp = preset_path(p["name"], meta.world_cameras(), meta.times, meta.intrinsics, frames=p["frames"],
+                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"), width=p.get("width"),
+                             height=p.get("height"))
+            write_camera_path(path_file, cp)
+        result = render_path(model, cp, work, r.get("mode", "full"), progress=report)
+        tmp_zip = work / "frames.zip.tmp"
+        with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
+            for f in result.frames:
+                z.write(f, f"frames/{f.name}")
+        os.replace(tmp_zip, work / "frames.zip")
+    except (CameraPathError, FileNotFoundError, ValueError) as e:
+        _fail(ctx, "render", render_id, "render_failed", str(e))
+        return "failed: render_failed"
+    except Canceled:
+        shutil.rmtree(work, ignore_errors=True)
+        return "canceled"
+    final = out / "result"
+    if final.exists():  # an earlier attempt finished but its record was not updated: keep the first
+        shutil.rmtree(work)
+    else:
+        os.replace(work, final)
+    ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
+        "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
+        "video_bytes": (final / "video.mp4").stat().st_size},
+        progress={"fraction": 1.0, "message": f"rendered {len(result.frames)} frames", "eta_s": 0.0,
+                  "updated_at": round(time.time(), 3)})
+    return f"rendered {len(result.frames)} frames"
+
+
+# -- failures RQ reports --------------------------------------------------------------------------------------
+
+def on_stage_failure(job, connection, exc_type, exc_value, tb) -> None:
+    """RQ's failure callback (also for a job whose worker died). Marks the resource failed once no retry is
+    left; before that it records the failed attempt, and RQ re-queues the job."""
+    stage, rid = job.id.split("-", 1)
+    kind = "render" if stage == "render" else "scene"
+    records = Records(connection)
+    active = ACTIVE_SCENE if kind == "scene" else ACTIVE_RENDER
+    name = exc_type.__name__ if exc_type else "AbandonedJobError"
+    why = {"AbandonedJobError": "its worker stopped responding (killed or lost)",
+           "JobTimeoutException": "it ran past its stage time limit"}.get(name, f"{name}: {exc_value}")
+    if job.retries_left:
+        records.transition(kind, rid, only_from=active, last_attempt_error=f"{stage} attempt failed: {why}; retrying")
+        return
+    code = {"AbandonedJobError": "worker_lost", "JobTimeoutException": "timeout"}.get(name, "internal_error")
+    rec = records.transition(kind, rid, "failed", only_from=active, error={
+        "code": code, "message": f"{stage} failed and no retry is left: {why}"})
+    if rec is not None and kind == "scene":
+        fail_waiting_renders(records, rid, why)

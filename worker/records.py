@@ -1,0 +1,202 @@
+"""Records in Redis, as JSON: API keys and tenants, scenes, renders, and the indices that list them.
+
+Every state change goes through `Records.transition`, an optimistic (WATCH/MULTI) transaction, so a worker's
+progress update can never undo a cancel made by the API a moment earlier; each change also queues the
+resource's webhook (see webhooks.py).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import secrets
+import time
+
+import redis
+
+from worker import webhooks
+
+P = "bt:"
+SCENE_STATES = ("queued", "preparing", "training", "ready", "failed", "canceled")
+RENDER_STATES = ("queued", "rendering", "ready", "failed", "canceled")
+TERMINAL = {"scene": {"ready", "failed", "canceled"}, "render": {"ready", "failed", "canceled"}}
+
+
+def now() -> float:
+    return round(time.time(), 3)
+
+
+def hash_key(secret: str) -> str:
+    # API keys are 256-bit random tokens, so one SHA-256 is enough (no dictionary to slow down)
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def new_id(kind: str) -> str:
+    return {"scene": "scn_", "render": "rnd_"}[kind] + secrets.token_hex(8)
+
+
+class Records:
+    def __init__(self, conn: redis.Redis):
+        self.r = conn
+
+    # -- keys and tenants ----------------------------------------------------------------------------------
+    def create_key(self, name: str, tenant: str | None = None) -> tuple[str, dict]:
+        """A new API key; returns (the secret, shown once, and its record). Only the hash is stored."""
+        tenant = tenant or name
+        secret = "bt_" + secrets.token_urlsafe(32)
+        rec = {"name": name, "tenant": tenant, "created_at": now()}
+        if not self.r.hsetnx(P + "keynames", name, hash_key(secret)):
+            raise ValueError(f"a key named {name!r} exists; choose another name or revoke it first")
+        self.r.hset(P + "keys", hash_key(secret), json.dumps(rec))
+        self.r.setnx(P + f"tenant:{tenant}:webhook_secret", "whsec_" + secrets.token_urlsafe(32))
+        return secret, rec
+
+    def key(self, secret: str) -> dict | None:
+        raw = self.r.hget(P + "keys", hash_key(secret))
+        return json.loads(raw) | {"hash": hash_key(secret)} if raw else None
+
+    def list_keys(self) -> list[dict]:
+        return sorted((json.loads(v) for v in self.r.hvals(P + "keys")), key=lambda k: k["created_at"])
+
+    def revoke_key(self, name: str) -> bool:
+        h = self.r.hget(P + "keynames", name)
+        if h is None:
+            return False
+        self.r.hdel(P + "keys", h)
+        self.r.hdel(P + "keynames", name)
+        return True
+
+    def webhook_secret(self, tenant: str) -> str | None:
+        v = self.r.get(P + f"tenant:{tenant}:webhook_secret")
+        return v.decode() if v else None
+
+    # -- scenes and renders --------------------------------------------------------------------------------
+    @staticmethod
+    def _key(kind: str, rid: str) -> str:
+        return P + f"{kind}:{rid}"
+
+    def create(self, kind: str, rec: dict) -> dict:
+        rec = rec | {"kind": kind, "created_at": now(), "updated_at": now()}
+        score = rec["created_at"]
+        with self.r.pipeline() as p:
+            p.set(self._key(kind, rec["id"]), json.dumps(rec))
+            p.zadd(P + f"t:{rec['tenant']}:{kind}s", {rec["id"]: score})
+            if kind == "render":
+                p.zadd(P + f"scene:{rec['scene_id']}:renders", {rec["id"]: score})
+            if rec["state"] not in TERMINAL[kind]:
+                p.sadd(P + f"t:{rec['tenant']}:active", f"{kind}:{rec['id']}")
+            p.execute()
+        self._notify(rec)
+        return rec
+
+    def get(self, kind: str, rid: str) -> dict | None:
+        raw = self.r.get(self._key(kind, rid))
+        return json.loads(raw) if raw else None
+
+    def transition(self, kind: str, rid: str, state: str | None = None, *, only_from: set[str] | None = None,
+                   **fields) -> dict | None:
+        """Set fields (and maybe a new state) atomically. Returns the new record, or None when the record is
+        gone or its state is not in `only_from` (e.g. a worker finding its scene canceled)."""
+        key = self._key(kind, rid)
+        out: dict = {}
+
+        def tx(pipe: redis.client.Pipeline):
+            raw = pipe.get(key)
+            if raw is None:
+                out["rec"] = None
+                return
+            rec = json.loads(raw)
+            if only_from is not None and rec["state"] not in only_from:
+                out["rec"] = None
+                return
+            changed = state is not None and state != rec["state"]
+            new = rec | fields | ({"state": state} if state else {}) | {"updated_at": now()}
+            pipe.multi()
+            pipe.set(key, json.dumps(new))
+            if new["state"] in TERMINAL[kind]:
+                pipe.srem(P + f"t:{rec['tenant']}:active", f"{kind}:{rid}")
+            out["rec"], out["changed"] = new, changed
+
+        self.r.transaction(tx, key)
+        rec = out["rec"]
+        if rec is not None and out.get("changed"):
+            self._notify(rec)
+        return rec
+
+    def page(self, kind: str, tenant: str, limit: int, before: float | None = None,
+             scene_id: str | None = None) -> tuple[list[dict], float | None]:
+        """Newest first; `before` is the created_at cursor of the previous page's last item (exclusive)."""
+        index = P + (f"scene:{scene_id}:renders" if scene_id else f"t:{tenant}:{kind}s")
+        hi = f"({before}" if before is not None else "+inf"
+        ids = self.r.zrevrangebyscore(index, hi, "-inf", start=0, num=limit + 1, withscores=True)
+        items = [rec for rid, _ in ids[:limit] if (rec := self.get(kind, rid.decode())) and rec["tenant"] == tenant]
+        more = len(ids) > limit
+        return items, (ids[limit - 1][1] if more and limit > 0 else None)
+
+    def active_count(self, tenant: str) -> int:
+        return self.r.scard(P + f"t:{tenant}:active")
+
+    def delete(self, kind: str, rid: str) -> None:
+        rec = self.get(kind, rid)
+        if rec is None:
+            return
+        with self.r.pipeline() as p:
+            p.delete(self._key(kind, rid))
+            p.zrem(P + f"t:{rec['tenant']}:{kind}s", rid)
+            p.srem(P + f"t:{rec['tenant']}:active", f"{kind}:{rid}")
+            if kind == "render":
+                p.zrem(P + f"scene:{rec['scene_id']}:renders", rid)
+                p.srem(P + f"scene:{rec['scene_id']}:waiting", rid)
+            else:
+                p.delete(P + f"scene:{rid}:renders", P + f"scene:{rid}:waiting")
+            p.execute()
+
+    def render_ids(self, scene_id: str) -> list[str]:
+        return [x.decode() for x in self.r.zrange(P + f"scene:{scene_id}:renders", 0, -1)]
+
+    # -- renders waiting for their scene's training ------------------------------------------------------
+    def add_waiting(self, scene_id: str, render_id: str) -> None:
+        self.r.sadd(P + f"scene:{scene_id}:waiting", render_id)
+
+    def claim_waiting(self, scene_id: str, render_id: str) -> bool:
+        """True for exactly one caller: whoever takes the render off the waiting set enqueues it."""
+        return bool(self.r.srem(P + f"scene:{scene_id}:waiting", render_id))
+
+    def waiting(self, scene_id: str) -> list[str]:
+        return [x.decode() for x in self.r.smembers(P + f"scene:{scene_id}:waiting")]
+
+    # -- idempotency ---------------------------------------------------------------------------------------
+    def idempotency_claim(self, tenant: str, key: str, fingerprint: str, ttl_s: int = 86400) -> dict | None:
+        """None if this key is new (now claimed); else the stored {fingerprint, id} (id None while pending)."""
+        k = P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
+        if self.r.set(k, json.dumps({"fingerprint": fingerprint, "id": None}), nx=True, ex=ttl_s):
+            return None
+        raw = self.r.get(k)
+        return json.loads(raw) if raw else None
+
+    def idempotency_store(self, tenant: str, key: str, fingerprint: str, rid: str, ttl_s: int = 86400) -> None:
+        k = P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
+        self.r.set(k, json.dumps({"fingerprint": fingerprint, "id": rid}), ex=ttl_s)
+
+    def idempotency_release(self, tenant: str, key: str) -> None:
+        self.r.delete(P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}")
+
+    # -- rate limiting -------------------------------------------------------------------------------------
+    def hit_rate(self, key_hash: str, window_s: int = 60) -> tuple[int, int]:
+        """Count a request in the key's fixed window; returns (requests so far, seconds until it resets)."""
+        window = int(time.time() // window_s)
+        k = P + f"rate:{key_hash}:{window}"
+        with self.r.pipeline() as p:
+            p.incr(k)
+            p.expire(k, window_s + 5)
+            n, _ = p.execute()
+        return int(n), int(window_s - time.time() % window_s) + 1
+
+    # -- webhooks ------------------------------------------------------------------------------------------
+    def _notify(self, rec: dict) -> None:
+        if rec.get("webhook_url"):
+            webhooks.enqueue(self.r, rec["webhook_url"], rec["tenant"], event_payload(rec))
+
+
+def event_payload(rec: dict) -> dict:
+    return {"event": f"{rec['kind']}.{rec['state']}", "id": rec["id"], "kind": rec["kind"], "state": rec["state"],
+            "stage": rec.get("stage"), "error": rec.get("error"), "at": rec["updated_at"]}
