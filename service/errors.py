@@ -30,7 +30,11 @@ async def api_error_handler(request: Request, exc: ApiError) -> JSONResponse:
 
 async def validation_error_handler(request: Request, exc: RequestValidationError) -> JSONResponse:
     first = exc.errors()[0]
-    loc = [str(x) for x in first.get("loc", ()) if x not in ("body", "query", "path")]
-    field = ".".join(loc)
-    msg = first.get("msg", "invalid value")
+    if first.get("type") == "json_invalid":
+        ctx = first.get("ctx") or {}
+        return JSONResponse(_body("invalid_request", f"the request body is not valid JSON "
+                                  f"({ctx.get('error', 'decode error')}); send a JSON object", None), status_code=422)
+    loc = [str(x) for x in first.get("loc", ()) if x not in ("body", "query", "path", "header")]
+    field = ".".join(loc).replace(".[", "[")
+    msg = first.get("msg", "invalid value").removeprefix("Value error, ")
     return JSONResponse(_body("invalid_request", f"{field or 'request'}: {msg}", field or None), status_code=422)

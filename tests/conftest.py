@@ -32,3 +32,14 @@ def synthetic_scene(synthetic, tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("prepared") / "scene"
     report = prepare(synthetic / "clip.mp4", out, PrepareOptions())
     return out, report
+
+
+# a clip small enough for the service tests: prepares from the video alone in seconds
+SMALL_CLIP = SyntheticConfig(width=160, height=90, frames=16, held_out_every=4, orbit_frames=6, blur_subframes=3)
+
+
+@pytest.fixture(scope="session")
+def small_clip(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("small_clip") / "capture"
+    generate(out, SMALL_CLIP)
+    return out / "clip.mp4"

@@ -1,0 +1,127 @@
+"""A real deployment for the service tests: a redis-server process, `bullettime serve --workers 0` (uvicorn)
+and `bullettime worker` processes, all as subprocesses talking over TCP, with keys made by the CLI."""
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import imageio_ffmpeg
+
+from worker.connection import EmbeddedRedis, connect
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Stack:
+    def __init__(self, root: Path, **env: str):
+        self.root = root
+        self.redis = EmbeddedRedis(root / "redis")
+        self.conn = connect(self.redis.url)
+        self.storage = root / "storage"
+        self.env = os.environ | {"REDIS_URL": self.redis.url, "BULLETTIME_STORAGE": str(self.storage),
+                                 "BULLETTIME_RETRY_INTERVALS_S": "1"} | env
+        self.env.pop("BULLETTIME_DEVICE", None)
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.workers: list[subprocess.Popen] = []
+        self.api = self._spawn("api", ["serve", "--port", str(self.port), "--workers", "0"])
+        self._wait_ready()
+
+    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        with open(self.root / f"{name}.log", "ab") as log:
+            return subprocess.Popen([sys.executable, "-m", "bullettime.cli", *args], env=self.env, cwd=ROOT,
+                                    stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def _wait_ready(self, timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert self.api.poll() is None, f"the API exited: {self.log('api')}"
+            with contextlib.suppress(httpx.TransportError):
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return
+            time.sleep(0.2)
+        raise AssertionError(f"the API was not ready in {timeout} s: {self.log('api')}")
+
+    def log(self, name: str) -> str:
+        p = self.root / f"{name}.log"
+        return p.read_text(errors="replace")[-4000:] if p.exists() else ""
+
+    def start_worker(self, queues: str = "cpu,gpu") -> subprocess.Popen:
+        w = self._spawn(f"worker-{len(self.workers)}", ["worker", "--queues", queues])
+        self.workers.append(w)
+        return w
+
+    def create_key(self, name: str, tenant: str | None = None) -> tuple[str, str]:
+        """(API key, the tenant's webhook secret) from the real `bullettime keys create`."""
+        args = [sys.executable, "-m", "bullettime.cli", "keys", "create", name] + (["--tenant", tenant] if tenant else [])
+        out = subprocess.run(args, env=self.env, cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        lines = out.splitlines()
+        return lines[1].strip(), lines[2].rsplit(" ", 1)[1]
+
+    def client(self, key: str | None) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"X-API-Key": key} if key else {}, timeout=60)
+
+    def close(self) -> None:
+        for p in [*self.workers, self.api]:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+        self.conn.close()
+        self.redis.stop()
+
+
+def upload(client: httpx.Client, path: Path, **params) -> httpx.Response:
+    with open(path, "rb") as f:
+        return client.post("/v1/scenes", params=params, content=f, headers={"Content-Type": "video/mp4"})
+
+
+def wait_for(client: httpx.Client, url: str, states: set[str], timeout: float, stack: Stack | None = None) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        rec = client.get(url).json()
+        if rec["state"] in states:
+            return rec
+        time.sleep(0.25)
+    logs = "\n".join(stack.log(f"worker-{i}") for i in range(len(stack.workers))) if stack else ""
+    raise AssertionError(f"{url} stayed {rec['state']} ({rec.get('progress')}, {rec.get('error')}) for "
+                         f"{timeout} s\n{logs}")
+
+
+def probe_video(path: Path) -> dict:
+    """Codec, size and decoded frame count of a video, from ffmpeg itself."""
+    p = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path), "-map", "0:v:0",
+                        "-f", "null", "-"], capture_output=True, text=True, check=False)
+    m = re.search(r"Video: (\w+).*?, (\d+)x(\d+)", p.stderr)
+    frames = re.findall(r"frame=\s*(\d+)", p.stderr)
+    assert m and p.returncode == 0, p.stderr[-2000:]
+    return {"codec": m.group(1), "width": int(m.group(2)), "height": int(m.group(3)),
+            "frames": int(frames[-1]) if frames else 0, "pix_fmt": "yuv420p" if "yuv420p" in p.stderr else "?"}
+
+
+def write_static_clip(path: Path, frames: int = 12) -> Path:
+    """A real, readable H.264 clip filmed by a camera that never moves (prepare must refuse it)."""
+    import numpy as np
+
+    img = (np.random.default_rng(0).random((90, 160, 3)) * 255).astype(np.uint8)
+    w = imageio_ffmpeg.write_frames(str(path), (160, 90), fps=10, codec="libx264", pix_fmt_out="yuv420p",
+                                    macro_block_size=1)
+    w.send(None)
+    for _ in range(frames):
+        w.send(img.tobytes())
+    w.close()
+    return path

@@ -1,0 +1,266 @@
+"""The HTTP API against a real stack (redis-server, uvicorn, no workers: jobs stay queued): auth, tenant
+isolation, bad inputs with their codes, idempotency, paging, cancel, delete and the per-key limits."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+
+import pytest
+from rq import Queue
+from rq.job import Job, JobStatus
+
+from tests.stack import ROOT, Stack, upload
+
+pytestmark = pytest.mark.service
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("api"), BULLETTIME_MAX_UPLOAD_BYTES=str(2_000_000),
+              BULLETTIME_MAX_ACTIVE_JOBS="100", BULLETTIME_RATE_LIMIT_PER_MINUTE="10000")
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def keys(stack):
+    return {t: stack.create_key(f"key-{t}", tenant=t)[0] for t in ("a", "b")}
+
+
+def error(resp, status: int, code: str) -> dict:
+    assert resp.status_code == status, resp.text
+    body = resp.json()["error"]
+    assert body["code"] == code, body
+    assert len(body["message"]) > 20  # a sentence a person can act on
+    return body
+
+
+def test_health_needs_no_key(stack):
+    with stack.client(None) as c:
+        assert c.get("/healthz").json() == {"status": "ok"}
+        r = c.get("/readyz").json()
+        assert r["status"] == "ready" and r["checks"]["redis"] == "ok" and r["checks"]["workers"] == 0
+        assert "/v1/scenes" in c.get("/openapi.json").json()["paths"]
+        assert c.get("/docs").status_code == 200
+
+
+def test_auth(stack, keys):
+    with stack.client(None) as c:
+        error(c.get("/v1/scenes"), 401, "missing_api_key")
+        error(c.get("/v1/scenes", headers={"X-API-Key": "bt_wrong"}), 401, "invalid_api_key")
+        assert c.get("/v1/scenes", headers={"Authorization": f"Bearer {keys['a']}"}).status_code == 200
+    # keys are stored hashed: the secret itself is nowhere in Redis
+    dump = b"".join(stack.conn.dump(k) or b"" for k in stack.conn.keys("bt:key*"))
+    assert keys["a"].encode() not in dump and len(dump) > 0
+    secret, _ = stack.create_key("to-revoke")
+    with stack.client(secret) as c:
+        assert c.get("/v1/scenes").status_code == 200
+        subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "revoke", "to-revoke"], env=stack.env,
+                       cwd=ROOT, check=True, capture_output=True)
+        error(c.get("/v1/scenes"), 401, "invalid_api_key")
+
+
+def test_bad_uploads(stack, keys, small_clip, tmp_path):
+    with stack.client(keys["a"]) as c:
+        readme = ROOT / "README.md"
+        error(upload(c, readme), 415, "not_a_video")
+        error(c.post("/v1/scenes", content=b""), 400, "empty_upload")
+        cut = tmp_path / "cut.mp4"
+        cut.write_bytes(small_clip.read_bytes()[: small_clip.stat().st_size * 3 // 4])
+        err = error(upload(c, cut), 400, "unreadable_video")
+        assert "truncated" in err["message"]
+        big = tmp_path / "big.mp4"
+        big.write_bytes(small_clip.read_bytes() + bytes(2_000_000))
+        error(upload(c, big), 413, "upload_too_large")
+
+        def chunks():  # no Content-Length: the limit holds while the body streams in
+            for _ in range(40):
+                yield bytes(100_000)
+        error(c.post("/v1/scenes", content=chunks()), 413, "upload_too_large")
+        body = error(c.post("/v1/scenes?fps=-2", content=small_clip.read_bytes()), 422, "invalid_request")
+        assert body["field"] == "fps"
+        body = error(c.post("/v1/scenes?start=4&end=2", content=small_clip.read_bytes()), 422, "invalid_request")
+        assert "end" in body["message"]
+        assert c.get("/v1/scenes").json()["items"] == []  # nothing was created by any of these
+    assert not list((stack.storage / "tmp").glob("*"))  # and no partial upload is left behind
+
+
+@pytest.fixture(scope="module")
+def scene(stack, keys, small_clip):
+    with stack.client(keys["a"]) as c:
+        r = upload(c, small_clip, name="mine", train_steps=5)
+        assert r.status_code == 202, r.text
+        assert r.headers["location"] == f"/v1/scenes/{r.json()['id']}"
+        return r.json()
+
+
+def test_create_queues_prepare_and_keeps_the_upload(stack, scene, small_clip):
+    assert scene["state"] == "queued" and scene["stage"] == "prepare"
+    assert scene["options"]["train_steps"] == 5 and scene["input"]["bytes"] == small_clip.stat().st_size
+    kept = stack.storage / "scenes" / scene["id"] / "upload" / "clip.mp4"
+    assert kept.read_bytes() == small_clip.read_bytes()
+    job = Job.fetch(f"prepare-{scene['id']}", connection=stack.conn)
+    assert job.get_status() == JobStatus.QUEUED and job.origin == "cpu"
+    assert job.func_name == "worker.jobs.prepare_job"
+
+
+def test_tenant_isolation(stack, keys, scene):
+    sid = scene["id"]
+    with stack.client(keys["b"]) as b:
+        error(b.get(f"/v1/scenes/{sid}"), 404, "not_found")
+        assert b.get("/v1/scenes").json()["items"] == []
+        error(b.get(f"/v1/scenes/{sid}/renders"), 404, "not_found")
+        error(b.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet"}}), 404, "not_found")
+        error(b.get(f"/v1/scenes/{sid}/cameras"), 404, "not_found")
+        error(b.post(f"/v1/scenes/{sid}/cancel"), 404, "not_found")
+        error(b.delete(f"/v1/scenes/{sid}"), 404, "not_found")
+    with stack.client(keys["a"]) as a:
+        assert a.get(f"/v1/scenes/{sid}").json()["state"] == "queued"  # untouched by b
+        assert [s["id"] for s in a.get("/v1/scenes").json()["items"]] == [sid]
+
+
+def test_unknown_ids_and_unready_files(stack, keys, scene):
+    with stack.client(keys["a"]) as c:
+        error(c.get("/v1/scenes/scn_0000000000000000"), 404, "not_found")
+        error(c.get("/v1/renders/rnd_0000000000000000"), 404, "not_found")
+        error(c.get("/v1/renders/rnd_0000000000000000/video.mp4"), 404, "not_found")
+        error(c.get(f"/v1/scenes/{scene['id']}/cameras"), 409, "scene_not_prepared")
+        error(c.get(f"/v1/scenes/{scene['id']}/preview.png"), 404, "no_preview")
+
+
+BAD_PATHS = [
+    ({"render_width": 64, "render_height": 36, "fps": 30}, "camera_path.camera_path"),
+    ({"render_width": 64, "render_height": 36, "fps": 30, "camera_path": [
+        {"camera_to_world": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], "fov": 50}]},
+     "camera_path.camera_path[0].render_time"),
+    ({"render_width": 64, "render_height": 36, "fps": 30, "camera_path": [
+        {"camera_to_world": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], "fov": 50, "render_time": 1.5}]},
+     "camera_path.camera_path[0].render_time"),
+    ({"render_width": 64, "render_height": 36, "fps": 30, "camera_path": [
+        {"camera_to_world": [1, 0, 0], "fov": 50, "render_time": 0.5}]}, "camera_path.camera_path[0].camera_to_world"),
+    ({"render_width": -3, "render_height": 36, "fps": 30, "camera_path": []}, "camera_path.render_width"),
+]
+
+
+@pytest.mark.parametrize("path,field", BAD_PATHS)
+def test_bad_camera_paths_name_the_field(stack, keys, scene, path, field):
+    with stack.client(keys["a"]) as c:
+        body = error(c.post(f"/v1/scenes/{scene['id']}/renders", json={"camera_path": path}), 422,
+                     "invalid_camera_path")
+        assert body["field"] == field
+
+
+def test_bad_render_requests(stack, keys, scene):
+    url = f"/v1/scenes/{scene['id']}/renders"
+    with stack.client(keys["a"]) as c:
+        error(c.post(url, content=b"{not json", headers={"Content-Type": "application/json"}), 422, "invalid_request")
+        error(c.post(url, json={}), 422, "invalid_request")  # neither a path nor a preset
+        error(c.post(url, json={"preset": {"name": "bullet"}, "camera_path": {}}), 422, "invalid_request")
+        body = error(c.post(url, json={"preset": {"name": "orbit"}}), 422, "invalid_request")
+        assert body["field"] == "preset.name"
+        body = error(c.post(url, json={"preset": {"name": "bullet", "frames": 0}}), 422, "invalid_request")
+        assert body["field"] == "preset.frames"
+        assert c.get(url).json()["items"] == []
+
+
+def test_render_waits_for_training(stack, keys, scene):
+    with stack.client(keys["a"]) as c:
+        r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"preset": {"name": "bullet", "frames": 4}})
+        assert r.status_code == 202, r.text
+        rec = r.json()
+        assert rec["state"] == "queued" and rec["stage"] == "waiting_for_training" and rec["frames"] == 4
+        assert Queue("gpu", connection=stack.conn).count == 0  # not on the queue before the scene is trained
+        error(c.get(f"/v1/renders/{rec['id']}/video.mp4"), 409, "render_not_ready")
+        assert c.delete(f"/v1/renders/{rec['id']}").status_code == 204
+        error(c.get(f"/v1/renders/{rec['id']}"), 404, "not_found")
+
+
+def test_idempotency_key(stack, keys, small_clip):
+    with stack.client(keys["a"]) as c:
+        first = c.post(
+            "/v1/scenes?name=idem", content=small_clip.read_bytes(), headers={"Idempotency-Key": "k-1"})
+        again = c.post("/v1/scenes?name=idem", content=small_clip.read_bytes(), headers={"Idempotency-Key": "k-1"})
+        assert first.status_code == 202 and again.status_code == 200
+        assert again.json()["id"] == first.json()["id"]
+        error(c.post("/v1/scenes?name=other", content=small_clip.read_bytes(), headers={"Idempotency-Key": "k-1"}),
+              422, "idempotency_key_reused")
+        with stack.client(keys["b"]) as b:  # keys are per tenant
+            other = b.post("/v1/scenes?name=idem", content=small_clip.read_bytes(), headers={"Idempotency-Key": "k-1"})
+            assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
+        assert sum(s["name"] == "idem" for s in c.get("/v1/scenes?limit=100").json()["items"]) == 1
+
+
+def test_paging(stack, small_clip):
+    key, _ = stack.create_key("pager")
+    with stack.client(key) as c:
+        ids = [c.post("/v1/scenes", content=small_clip.read_bytes()).json()["id"] for _ in range(3)]
+        p1 = c.get("/v1/scenes?limit=2").json()
+        p2 = c.get(f"/v1/scenes?limit=2&cursor={p1['next_cursor']}").json()
+        assert [s["id"] for s in p1["items"] + p2["items"]] == ids[::-1]  # newest first, each once
+        assert p2["next_cursor"] is None
+        error(c.get("/v1/scenes?cursor=abc"), 422, "invalid_request")
+        error(c.get("/v1/scenes?limit=0"), 422, "invalid_request")
+
+
+def test_cancel_and_delete_a_queued_scene(stack, small_clip):
+    key, _ = stack.create_key("canceler")
+    with stack.client(key) as c:
+        sid = c.post("/v1/scenes", content=small_clip.read_bytes()).json()["id"]
+        rid = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "spiral", "frames": 3}}).json()["id"]
+        rec = c.post(f"/v1/scenes/{sid}/cancel").json()
+        assert rec["state"] == "canceled"
+        assert Job.fetch(f"prepare-{sid}", connection=stack.conn).get_status() == JobStatus.CANCELED
+        assert c.get(f"/v1/renders/{rid}").json()["state"] == "canceled"  # its waiting render goes with it
+        error(c.post(f"/v1/scenes/{sid}/cancel"), 409, "not_cancelable")
+        error(c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet"}}), 409, "scene_canceled")
+        assert (stack.storage / "scenes" / sid).is_dir()
+        assert c.delete(f"/v1/scenes/{sid}").status_code == 204
+        error(c.get(f"/v1/scenes/{sid}"), 404, "not_found")
+        error(c.get(f"/v1/renders/{rid}"), 404, "not_found")
+        assert not (stack.storage / "scenes" / sid).exists()
+
+
+def test_frames_and_poses_zip_is_accepted(stack, small_clip, tmp_path):
+    key, _ = stack.create_key("zipper")
+    z = tmp_path / "capture.zip"
+    with zipfile.ZipFile(z, "w") as f:
+        f.writestr("capture/transforms.json", json.dumps({"frames": []}))
+    with stack.client(key) as c:
+        r = c.post("/v1/scenes", content=z.read_bytes(), headers={"Content-Type": "application/zip"})
+        assert r.status_code == 202, r.text
+        assert r.json()["input"]["kind"] == "capture"
+        assert (stack.storage / "scenes" / r.json()["id"] / "upload" / "capture.zip").read_bytes() == z.read_bytes()
+
+
+def test_limits(tmp_path, small_clip):
+    s = Stack(tmp_path, BULLETTIME_MAX_ACTIVE_JOBS="2", BULLETTIME_RATE_LIMIT_PER_MINUTE="12")
+    try:
+        key, _ = s.create_key("limited")
+        with s.client(key) as c:
+            for _ in range(2):
+                assert c.post("/v1/scenes", content=small_clip.read_bytes()).status_code == 202
+            r = c.post("/v1/scenes", content=small_clip.read_bytes())
+            error(r, 429, "too_many_active_jobs")
+            assert int(r.headers["retry-after"]) > 0
+            codes = [c.get("/v1/scenes").status_code for _ in range(12)]
+            assert codes[-1] == 429 and 200 in codes
+            r = c.get("/v1/scenes")
+            error(r, 429, "rate_limited")
+            assert 0 < int(r.headers["retry-after"]) <= 61
+        other, _ = s.create_key("neighbour")
+        with s.client(other) as c:  # limits are per key
+            assert c.get("/v1/scenes").status_code == 200
+    finally:
+        s.close()
+
+
+def test_the_service_never_imports_torch():
+    code = ("import sys; from service.app import create_app; from service.settings import ApiSettings; "
+            "import service.renders, service.scenes, worker.queue, worker.jobs, bullettime.serve; "
+            "create_app(ApiSettings.from_env('redis://localhost:1')).openapi(); "
+            "from service.renders import _validated_path; import nsff_core.camera_paths; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
