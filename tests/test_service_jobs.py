@@ -1,0 +1,173 @@
+"""The product end to end on a real stack: upload a clip over HTTP, a real worker prepares and trains it,
+renders come back as H.264 mp4 (with Range), PNG frames and a zip; signed webhooks; a failed scene; cancel
+during training stops the job within seconds and frees the worker."""
+from __future__ import annotations
+
+import io
+import json
+import struct
+import threading
+import time
+import zipfile
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+from rq import Worker
+from rq.job import Job, JobStatus
+
+from tests.stack import Stack, probe_video, upload, wait_for, write_static_clip
+from worker import webhooks
+
+pytestmark = pytest.mark.service
+
+
+class Receiver:
+    """A webhook endpoint that answers 500 to the first delivery (to be retried) and 200 after."""
+
+    def __init__(self):
+        self.calls: list = []  # (headers, body)
+        outer = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self):
+                body = self.rfile.read(int(self.headers["Content-Length"]))
+                outer.calls.append((self.headers, body))  # case-insensitive lookup
+                self.send_response(500 if len(outer.calls) == 1 else 200)
+                self.end_headers()
+
+            def log_message(self, *a):
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def events(self) -> list[str]:
+        return [json.loads(b)["event"] for _, b in self.calls]
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("jobs"))
+    s.start_worker()
+    yield s
+    s.close()
+
+
+def png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", data[16:24])
+
+
+def test_upload_train_render_download(stack, small_clip, tmp_path):
+    key, hook_secret = stack.create_key("studio")
+    hooks = Receiver()
+    with stack.client(key) as c:
+        r = upload(c, small_clip, name="e2e", train_steps=60, webhook_url=hooks.url,
+                   config=["train.preview_every=20", "train.checkpoint_every=20"])
+        assert r.status_code == 202, r.text
+        sid = r.json()["id"]
+        seen = set()
+        deadline = time.monotonic() + 240
+        while (scene := c.get(f"/v1/scenes/{sid}").json())["state"] not in ("ready", "failed"):
+            seen.add((scene["state"], scene["stage"]))
+            assert time.monotonic() < deadline, scene
+            time.sleep(0.2)
+        assert scene["state"] == "ready", scene["error"]
+        assert ("training", "train") in seen
+        assert scene["prepare"]["registered"] == scene["prepare"]["frames"] == 16
+        assert scene["train"]["steps"] == 60 and scene["progress"]["fraction"] == 1.0
+        assert png_size(c.get(scene["links"]["preview"]).content)[0] > 0
+        cams = c.get(f"/v1/scenes/{sid}/cameras").json()
+        assert len(cams["frames"]) == 16 and "transform_matrix" in cams["frames"][0]
+
+        # a path designed from the preset, posted back; and a preset by name: many renders per scene
+        path = c.get(f"/v1/scenes/{sid}/paths/bullet", params={"frames": 8, "width": 96, "height": 54}).json()
+        assert len(path["camera_path"]) == 8 and path["render_width"] == 96
+        r1 = c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": path}, headers={"Idempotency-Key": "r1"})
+        r2 = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "slowmo", "frames": 5, "width": 64,
+                                                                   "height": 36}})
+        assert r1.status_code == r2.status_code == 202
+        rid = r1.json()["id"]
+        render = wait_for(c, f"/v1/renders/{rid}", {"ready", "failed"}, 180, stack)
+        assert render["state"] == "ready", render["error"]
+        assert render["result"]["frames"] == 8
+        other = wait_for(c, f"/v1/renders/{r2.json()['id']}", {"ready", "failed"}, 180, stack)
+        assert other["state"] == "ready" and other["result"]["frames"] == 5
+        assert [x["id"] for x in c.get(f"/v1/scenes/{sid}/renders").json()["items"]] == [r2.json()["id"], rid]
+
+        video = c.get(render["links"]["video"])
+        assert video.headers["content-type"] == "video/mp4"
+        (tmp_path / "shot.mp4").write_bytes(video.content)
+        info = probe_video(tmp_path / "shot.mp4")
+        assert info == {"codec": "h264", "width": 96, "height": 54, "frames": 8, "pix_fmt": "yuv420p"}
+        assert video.content.find(b"moov") < video.content.find(b"mdat")  # +faststart: plays while loading
+        part = c.get(render["links"]["video"], headers={"Range": "bytes=100-299"})
+        assert part.status_code == 206 and part.content == video.content[100:300]
+        assert part.headers["content-range"] == f"bytes 100-299/{len(video.content)}"
+
+        z = zipfile.ZipFile(io.BytesIO(c.get(render["links"]["frames_zip"]).content))
+        assert sorted(z.namelist()) == [f"frames/{i:05d}.png" for i in range(8)]
+        assert png_size(z.read("frames/00003.png")) == (96, 54)
+        frame = c.get(f"/v1/renders/{rid}/frames/3.png")
+        assert frame.headers["content-type"] == "image/png" and frame.content == z.read("frames/00003.png")
+        assert c.get(f"/v1/renders/{rid}/frames/8.png").status_code == 404
+
+        again = c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": path}, headers={"Idempotency-Key": "r1"})
+        assert again.status_code == 200 and again.json()["id"] == rid
+
+    # every state change was posted, signed with the tenant's secret; the refused first one was retried
+    deadline = time.monotonic() + 30
+    while "scene.ready" not in hooks.events() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    hooks.server.shutdown()
+    events = hooks.events()
+    assert events.count("scene.queued") == 2  # the first answer was 500, so it came again
+    # deliveries are not ordered (a retry comes later); each says when its change happened
+    by_time = sorted({json.loads(b)["event"]: json.loads(b)["at"] for _, b in hooks.calls}.items(), key=lambda x: x[1])
+    assert [e for e, _ in by_time] == ["scene.queued", "scene.preparing", "scene.training", "scene.ready"]
+    for headers, body in hooks.calls:
+        assert webhooks.verify(hook_secret, body, headers[webhooks.HEADER])
+        assert not webhooks.verify("whsec_other", body, headers[webhooks.HEADER])
+
+
+def test_a_failed_scene_says_why_and_cannot_be_rendered(stack, tmp_path):
+    key, _ = stack.create_key("static-filmer")
+    with stack.client(key) as c:
+        r = upload(c, write_static_clip(tmp_path / "static.mp4"))
+        assert r.status_code == 202, r.text
+        scene = wait_for(c, f"/v1/scenes/{r.json()['id']}", {"failed", "ready"}, 120, stack)
+        assert scene["state"] == "failed" and scene["stage"] == "prepare"
+        assert scene["error"]["code"] == "camera_static"
+        assert "camera does not move" in scene["error"]["message"]
+        r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"preset": {"name": "bullet"}})
+        assert r.status_code == 409 and r.json()["error"]["code"] == "scene_failed"
+        assert "camera does not move" in r.json()["error"]["message"]
+
+
+def test_cancel_during_training_stops_it_and_frees_the_worker(stack, small_clip, tmp_path):
+    key, _ = stack.create_key("impatient")
+    with stack.client(key) as c:
+        sid = upload(c, small_clip, train_steps=100000, config=["train.log_every=1"]).json()["id"]
+        deadline = time.monotonic() + 120
+        while "step" not in ((scene := c.get(f"/v1/scenes/{sid}").json())["progress"] or {}).get("message", ""):
+            assert time.monotonic() < deadline and scene["state"] in ("queued", "preparing", "training"), scene
+            time.sleep(0.2)
+        job = Job.fetch(f"train-{sid}", connection=stack.conn)
+        assert job.get_status() == JobStatus.STARTED
+        t0 = time.monotonic()
+        assert c.post(f"/v1/scenes/{sid}/cancel").json()["state"] == "canceled"
+        while Worker.all(connection=stack.conn)[0].get_state() != "idle":
+            assert time.monotonic() - t0 < 10, "the worker is still busy 10 s after the cancel"
+            time.sleep(0.1)
+        stopped_s = time.monotonic() - t0
+        print(f"cancel -> worker idle in {stopped_s:.2f} s")
+        assert job.get_status(refresh=True) != JobStatus.STARTED
+        log = stack.storage / "scenes" / sid / "run" / "log.jsonl"
+        n = len(log.read_text().splitlines())
+        time.sleep(2)
+        assert len(log.read_text().splitlines()) == n  # no more steps
+        assert c.get(f"/v1/scenes/{sid}").json()["state"] == "canceled"  # nothing wrote over the cancel
+        # the freed worker takes the next job at once
+        nxt = upload(c, write_static_clip(tmp_path / "next.mp4")).json()["id"]
+        assert wait_for(c, f"/v1/scenes/{nxt}", {"failed", "ready"}, 60, stack)["state"] == "failed"
