@@ -32,8 +32,7 @@ class Stack:
         self.redis = EmbeddedRedis(root / "redis")
         self.conn = connect(self.redis.url)
         self.storage = root / "storage"
-        self.env = os.environ | {"REDIS_URL": self.redis.url, "BULLETTIME_STORAGE": str(self.storage),
-                                 "BULLETTIME_RETRY_INTERVALS_S": "1"} | env
+        self.env = os.environ | {"REDIS_URL": self.redis.url, "BULLETTIME_STORAGE": str(self.storage)} | env
         self.env.pop("BULLETTIME_DEVICE", None)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"

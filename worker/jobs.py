@@ -34,7 +34,7 @@ class Canceled(Exception):
     """The resource left the state this job serves (canceled or deleted): stop without touching it."""
 
 
-def _die_with_worker() -> None:
+def die_with_worker() -> None:
     """A work horse must not outlive its worker: the job of a SIGKILLed worker is re-queued, and an orphaned
     horse would go on writing beside the retry. Linux delivers SIGKILL to us when the worker dies."""
     if sys.platform.startswith("linux"):
@@ -43,7 +43,7 @@ def _die_with_worker() -> None:
 
 class _Context:
     def __init__(self):
-        _die_with_worker()
+        die_with_worker()
         job = get_current_job()
         self.job = job
         self.conn = job.connection

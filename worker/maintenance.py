@@ -9,6 +9,7 @@ import threading
 import redis
 from rq import Queue
 from rq.registry import StartedJobRegistry
+from rq.timeouts import TimerDeathPenalty
 
 from worker import webhooks
 from worker.queue import CPU, GPU
@@ -20,7 +21,9 @@ def requeue_abandoned(conn: redis.Redis) -> None:
     """Jobs whose execution heartbeat lapsed go back on their queue (or fail, when out of retries)."""
     for name in (CPU, GPU):
         q = Queue(name, connection=conn)
-        StartedJobRegistry(q.name, connection=conn, job_class=q.job_class).cleanup()
+        # timer-based: the failure callback's time limit cannot use SIGALRM outside the main thread
+        StartedJobRegistry(q.name, connection=conn, job_class=q.job_class,
+                           death_penalty_class=TimerDeathPenalty).cleanup()
 
 
 def run_forever(conn: redis.Redis, stop: threading.Event, interval_s: float = 5.0, reap_every_s: float = 15.0):

@@ -24,7 +24,7 @@ def job_id(stage: str, rid: str) -> str:
 def _enqueue(conn: redis.Redis, settings: Settings, stage: str, rid: str, timeout_s: int) -> Job:
     q = Queue(STAGE_QUEUE[stage], connection=conn)
     return q.enqueue_call(f"worker.jobs.{stage}_job", args=(rid,), job_id=job_id(stage, rid), timeout=timeout_s,
-                          retry=Retry(max=settings.retries, interval=list(settings.retry_intervals_s)),
+                          retry=Retry(max=settings.retries),
                           on_failure=ON_FAILURE, result_ttl=86400, failure_ttl=7 * 86400,
                           description=f"{stage} {rid}")
 

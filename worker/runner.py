@@ -20,4 +20,4 @@ def run_worker(redis_url: str, queues: list[str], settings: Settings, burst: boo
                job_monitoring_interval=settings.monitor_interval_s,
                maintenance_interval=settings.maintenance_interval_s)
     logging.getLogger("bullettime").setLevel(logging.INFO)
-    return w.work(burst=burst, with_scheduler=True, logging_level="INFO")
+    return w.work(burst=burst, with_scheduler=False, logging_level="INFO")
