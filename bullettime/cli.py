@@ -177,22 +177,21 @@ def cmd_serve(a) -> int:
 
 
 def cmd_worker(a) -> int:
-    from worker.connection import redis_for
+    from worker.connection import running_embedded_url
     from worker.runner import run_worker
     from worker.settings import Settings
 
     settings = Settings.from_env(**({"storage_root": Path(a.storage)} if a.storage else {}))
-    if not settings.redis_url and not a.storage:
-        print("error: set REDIS_URL (the queue's Redis), or --storage of a running `bullettime serve`",
-              file=sys.stderr)
-        return 2
     queues = [q.strip() for q in a.queues.split(",") if q.strip()]
-    bad = [q for q in queues if q not in ("cpu", "gpu")]
-    if bad or not queues:
+    if not queues or any(q not in ("cpu", "gpu") for q in queues):
         print(f"error: --queues takes cpu, gpu or cpu,gpu; got {a.queues!r}", file=sys.stderr)
         return 2
-    with redis_for(settings) as url:
-        run_worker(url, queues, settings, burst=a.burst, name=a.name)
+    url = settings.redis_url or running_embedded_url(settings.storage_root)
+    if not url:
+        print(f"error: no Redis: set REDIS_URL, or start `bullettime serve --storage {settings.storage_root}` "
+              "first (its embedded Redis is then found through the storage folder)", file=sys.stderr)
+        return 2
+    run_worker(url, queues, settings, burst=a.burst, name=a.name)
     return 0
 
 

@@ -171,3 +171,22 @@ def test_cancel_during_training_stops_it_and_frees_the_worker(stack, small_clip,
         # the freed worker takes the next job at once
         nxt = upload(c, write_static_clip(tmp_path / "next.mp4")).json()["id"]
         assert wait_for(c, f"/v1/scenes/{nxt}", {"failed", "ready"}, 60, stack)["state"] == "failed"
+
+
+def test_frames_with_known_poses_skip_sfm(stack, small_clip, tmp_path):
+    """A zip of frames plus transforms.json (the synthetic capture's training views) prepares with its own poses."""
+    train = small_clip.parent / "train"
+    z = tmp_path / "capture.zip"
+    with zipfile.ZipFile(z, "w") as f:
+        for p in sorted(train.rglob("*")):
+            if p.is_file() and "gt" not in p.relative_to(train).parts:
+                f.write(p, f"take/{p.relative_to(train)}")
+    key, _ = stack.create_key("posed")
+    with stack.client(key) as c:
+        r = c.post("/v1/scenes", params={"train_steps": 3}, content=z.read_bytes(),
+                   headers={"Content-Type": "application/zip"})
+        assert r.status_code == 202, r.text
+        scene = wait_for(c, f"/v1/scenes/{r.json()['id']}", {"ready", "failed"}, 120, stack)
+        assert scene["state"] == "ready", scene["error"]
+        assert scene["prepare"]["pose_source"] != "colmap"
+        assert scene["prepare"]["frames"] == len(json.loads((train / "transforms.json").read_text())["frames"])
