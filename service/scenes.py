@@ -21,6 +21,16 @@ def fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def check_options(ctx: Context, opts: SceneOptions) -> None:
+    """422 now, not a failed training later, for a config override the training preset does not have."""
+    from nsff_core.config import apply_overrides, preset
+
+    try:
+        apply_overrides(preset(opts.preset or ctx.settings.worker.train_preset), opts.config)
+    except ValueError as e:
+        raise ApiError(422, "invalid_request", f"config: {e}", field="config") from None
+
+
 def check_capacity(ctx: Context, caller: Caller) -> None:
     """429 when the tenant already has its limit of queued or running scenes and renders."""
     limit = ctx.settings.max_active_jobs

@@ -83,6 +83,8 @@ def test_bad_uploads(stack, keys, small_clip, tmp_path):
         assert body["field"] == "fps"
         body = error(c.post("/v1/scenes?start=4&end=2", content=small_clip.read_bytes()), 422, "invalid_request")
         assert "end" in body["message"]
+        body = error(c.post("/v1/scenes?config=loss.nope=1", content=small_clip.read_bytes()), 422, "invalid_request")
+        assert body["field"] == "config" and "loss.nope" in body["message"]
         assert c.get("/v1/scenes").json()["items"] == []  # nothing was created by any of these
     assert not list((stack.storage / "tmp").glob("*"))  # and no partial upload is left behind
 
@@ -260,7 +262,7 @@ def test_the_service_never_imports_torch():
     code = ("import sys; from service.app import create_app; from service.settings import ApiSettings; "
             "import service.renders, service.scenes, worker.queue, worker.jobs, bullettime.serve; "
             "create_app(ApiSettings.from_env('redis://localhost:1')).openapi(); "
-            "from service.renders import _validated_path; import nsff_core.camera_paths; "
+            "from service.renders import _validated_path; import nsff_core.camera_paths, nsff_core.config; "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
