@@ -105,7 +105,7 @@ class Config:
         return asdict(self)
 
     @staticmethod
-    def from_json(d: dict) -> "Config":
+    def from_json(d: dict) -> Config:
         return _from_dict(Config, d)
 
     def save(self, path: str | Path) -> None:
@@ -113,7 +113,7 @@ class Config:
         write_json(path, self.to_json())
 
     @staticmethod
-    def load(path: str | Path) -> "Config":
+    def load(path: str | Path) -> Config:
         return Config.from_json(json.loads(Path(path).read_text()))
 
 
@@ -202,8 +202,19 @@ def apply_overrides(cfg: Config, assignments: list[str]) -> Config:
         if name not in {f.name for f in fields(obj)}:
             valid = ", ".join(f.name for f in fields(obj))
             raise ValueError(f"unknown config key {key!r}; valid keys here: {valid}")
-        setattr(obj, name, _coerce(_field_type(type(obj), name), raw.strip(), key))
+        if dataclasses.is_dataclass(getattr(obj, name)):
+            valid = ", ".join(f"{key}.{f.name}" for f in fields(getattr(obj, name)))
+            raise ValueError(f"{key!r} is a config section, not a value; set one of its keys: {valid}")
+        value = _coerce(_field_type(type(obj), name), raw.strip(), key)
+        if obj is cfg.train and name in _POSITIVE_TRAIN and not value > 0:
+            raise ValueError(f"{key}={raw.strip()}: must be positive")
+        setattr(obj, name, value)
     return cfg
+
+
+# train.* values that break a run when zero or negative (a zero checkpoint_every would end resuming)
+_POSITIVE_TRAIN = {"steps", "rays", "lr", "chunk", "checkpoint_every", "keep_checkpoints", "preview_every",
+                   "preview_height", "log_every"}
 
 
 def _coerce(t, raw: str, key: str) -> Any:

@@ -6,9 +6,16 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException
 
 from service.deps import Context
-from service.errors import ApiError, api_error_handler, validation_error_handler
+from service.errors import (
+    ApiError,
+    api_error_handler,
+    http_error_handler,
+    unexpected_error_handler,
+    validation_error_handler,
+)
 from service.routers import health, renders, scenes
 from service.settings import ApiSettings
 from worker import maintenance
@@ -28,17 +35,21 @@ def create_app(settings: ApiSettings) -> FastAPI:
         storage = Storage(settings.worker.storage_root)
         storage.root.mkdir(parents=True, exist_ok=True)
         app.state.ctx = Context(settings, conn, Records(conn), storage)
-        thread, stop = maintenance.start_thread(conn)
+        storage.sweep_tmp()
+        threads, stop = maintenance.start(conn, settings.allow_private_webhooks)
         try:
             yield
         finally:
             stop.set()
-            thread.join(timeout=10)
+            for t in threads:
+                t.join(timeout=10)
             conn.close()
 
     app = FastAPI(title="BulletTime", version="1", description=DESCRIPTION, lifespan=lifespan)
     app.add_exception_handler(ApiError, api_error_handler)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
+    app.add_exception_handler(HTTPException, http_error_handler)
+    app.add_exception_handler(Exception, unexpected_error_handler)
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(renders.router)

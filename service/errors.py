@@ -1,9 +1,15 @@
 """One error shape for every failure: {"error": {"code", "message", "field"?}} with a fitting status."""
 from __future__ import annotations
 
+import logging
+
+import redis
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
+
+log = logging.getLogger("bullettime.api")
 
 
 class ApiError(Exception):
@@ -14,7 +20,8 @@ class ApiError(Exception):
 
 
 def not_found(kind: str, rid: str) -> ApiError:
-    return ApiError(404, "not_found", f"no {kind} {rid!r} for this API key; list yours with GET /v1/{kind}s")
+    where = "GET /v1/scenes" if kind == "scene" else "GET /v1/scenes/{scene_id}/renders"
+    return ApiError(404, "not_found", f"no {kind} {rid!r} for this API key; list yours with {where}")
 
 
 def _body(code: str, message: str, field: str | None) -> dict:
@@ -38,3 +45,20 @@ async def validation_error_handler(request: Request, exc: RequestValidationError
     field = ".".join(loc).replace(".[", "[")
     msg = first.get("msg", "invalid value").removeprefix("Value error, ")
     return JSONResponse(_body("invalid_request", f"{field or 'request'}: {msg}", field or None), status_code=422)
+
+
+async def http_error_handler(request: Request, exc: HTTPException) -> JSONResponse:
+    code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+    msg = {404: f"there is no {request.url.path}; the API is under /v1 (see /docs)",
+           405: f"{request.method} is not allowed on {request.url.path} (see /docs)"}.get(exc.status_code,
+                                                                                        str(exc.detail))
+    return JSONResponse(_body(code, msg, None), status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+
+async def unexpected_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    if isinstance(exc, redis.RedisError):
+        return JSONResponse(_body("unavailable", "the queue's database cannot be reached right now; retry in a "
+                                  "few seconds", None), status_code=503, headers={"Retry-After": "5"})
+    log.exception("unexpected error on %s %s", request.method, request.url.path)
+    return JSONResponse(_body("internal_error", "the server failed on this request; it is logged. Retry, and "
+                              "if it happens again report the time and request", None), status_code=500)

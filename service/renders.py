@@ -49,19 +49,20 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
     from nsff_core.camera_paths import write_camera_path
 
     scene = scenes.get(ctx, caller, sid)
-    _check_scene(scene)
-    cp = _validated_path(ctx, req.camera_path) if req.camera_path is not None else None
-    spec = req.preset.model_dump() if req.preset is not None else None
-    if spec and (spec["width"] or 1) * (spec["height"] or 1) > ctx.settings.max_render_pixels:
-        raise ApiError(422, "invalid_request", f"preset.width: {spec['width']}x{spec['height']} is over this "
-                       f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
     fp = scenes.fingerprint("render", sid, req.model_dump(mode="json"))
     earlier = scenes.idempotent(ctx, caller, idem_key, fp, "render")
     if earlier is not None:
         return earlier, False
+    rid = new_id("render")
     try:
+        _check_scene(scene)
+        scenes.check_webhook(ctx, req.webhook_url)
+        cp = _validated_path(ctx, req.camera_path) if req.camera_path is not None else None
+        spec = req.preset.model_dump() if req.preset is not None else None
+        if spec and (spec["width"] or 1) * (spec["height"] or 1) > ctx.settings.max_render_pixels:
+            raise ApiError(422, "invalid_request", f"preset.width: {spec['width']}x{spec['height']} is over this "
+                           f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
         scenes.check_capacity(ctx, caller)
-        rid = new_id("render")
         if cp is not None:
             write_camera_path(ctx.storage.render_dir(rid) / "camera_path.json", cp)
         waiting = scene["state"] != "ready"
@@ -81,7 +82,10 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
                     "code": "scene_failed", "message": f"its scene {sid} is {now['state'] if now else 'gone'}"})
         elif now["state"] == "ready" and ctx.records.claim_waiting(sid, rid):
             queue.enqueue_render(ctx.conn, ctx.settings.worker, rid)
-    except BaseException:
+    except BaseException:  # not accepted: leave nothing half-made behind
+        ctx.records.claim_waiting(sid, rid)
+        ctx.records.delete("render", rid)
+        ctx.storage.delete_render(rid)
         if idem_key:
             ctx.records.idempotency_release(caller.tenant, idem_key)
         raise
@@ -102,16 +106,21 @@ def cancel(ctx: Context, caller: Caller, rid: str) -> dict:
     if rec["state"] in TERMINAL["render"]:
         raise ApiError(409, "not_cancelable", f"render {rid} is {rec['state']} already; only a queued or rendering "
                        "render can be canceled (DELETE removes it)")
-    ctx.records.claim_waiting(rec["scene_id"], rid)
     new = ctx.records.transition("render", rid, "canceled", only_from=ACTIVE,
                                  error={"code": "canceled", "message": "canceled by the API"})
+    if new is None:
+        raise ApiError(409, "not_cancelable", f"render {rid} became {get(ctx, caller, rid)['state']} before the "
+                       "cancel arrived; DELETE removes it")
+    ctx.records.claim_waiting(rec["scene_id"], rid)
     queue.stop(ctx.conn, "render", rid)
-    return new or ctx.records.get("render", rid)
+    return new
 
 
 def remove(ctx: Context, rid: str) -> None:
     ctx.records.claim_waiting((ctx.records.get("render", rid) or {}).get("scene_id", ""), rid)
+    ctx.records.transition("render", rid, "canceled", only_from=ACTIVE)
     queue.stop(ctx.conn, "render", rid)
+    queue.wait_stopped(ctx.conn, "render", rid)  # its horse may be writing frames for a moment
     queue.delete_job(ctx.conn, "render", rid)
     ctx.records.delete("render", rid)
     ctx.storage.delete_render(rid)
@@ -125,13 +134,17 @@ def delete(ctx: Context, caller: Caller, rid: str) -> None:
 def page(ctx: Context, caller: Caller, sid: str, limit: int, cursor: str | None) -> tuple[list[dict], str | None]:
     scenes.get(ctx, caller, sid)
     items, nxt = ctx.records.page("render", caller.tenant, limit, scenes.parse_cursor(cursor), scene_id=sid)
-    return items, (repr(nxt) if nxt is not None else None)
+    return items, (str(nxt) if nxt is not None else None)
 
 
 # -- results -------------------------------------------------------------------------------------------------
 
 def result_file(ctx: Context, caller: Caller, rid: str, name: str) -> Path:
     rec = get(ctx, caller, rid)
+    if rec["state"] in ("failed", "canceled"):
+        err = rec.get("error") or {}
+        raise ApiError(409, "render_not_ready", f"render {rid} is {rec['state']} ({err.get('message')}); it has no "
+                       "files: post a new render")
     if rec["state"] != "ready":
         raise ApiError(409, "render_not_ready", f"render {rid} is {rec['state']}; its files are there once it is "
                        "ready: poll the render and retry")
@@ -155,4 +168,4 @@ def view(rec: dict) -> dict:
     if rec["state"] == "ready":
         links |= {"video": f"/v1/renders/{rid}/video.mp4", "frames_zip": f"/v1/renders/{rid}/frames.zip",
                   "frame": f"/v1/renders/{rid}/frames/{{index}}.png"}
-    return {k: v for k, v in rec.items() if k not in ("tenant", "kind")} | {"links": links}
+    return {k: v for k, v in rec.items() if k not in ("tenant", "kind", "seq")} | {"links": links}

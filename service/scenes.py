@@ -11,7 +11,7 @@ from service.deps import Caller, Context
 from service.errors import ApiError, not_found
 from service.schemas import PresetSpec, SceneOptions
 from service.uploads import Upload
-from worker import queue
+from worker import queue, webhooks
 from worker.records import TERMINAL, new_id
 
 ACTIVE = {"queued", "preparing", "training"}
@@ -21,14 +21,22 @@ def fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
+def check_webhook(ctx: Context, url) -> None:
+    if url is not None and (problem := webhooks.url_problem(str(url), ctx.settings.allow_private_webhooks)):
+        raise ApiError(422, "invalid_request", f"webhook_url: {problem}; give a URL this server may call",
+                       field="webhook_url")
+
+
 def check_options(ctx: Context, opts: SceneOptions) -> None:
-    """422 now, not a failed training later, for a config override the training preset does not have."""
+    """422 now, not a failed training later: config overrides the training preset does not take, or a
+    webhook URL that will not be called. (May resolve DNS: call it off the event loop.)"""
     from nsff_core.config import apply_overrides, preset
 
     try:
         apply_overrides(preset(opts.preset or ctx.settings.worker.train_preset), opts.config)
     except ValueError as e:
         raise ApiError(422, "invalid_request", f"config: {e}", field="config") from None
+    check_webhook(ctx, opts.webhook_url)
 
 
 def check_capacity(ctx: Context, caller: Caller) -> None:
@@ -38,6 +46,11 @@ def check_capacity(ctx: Context, caller: Caller) -> None:
         raise ApiError(429, "too_many_active_jobs", f"this key's tenant already has {limit} scenes or renders queued "
                        "or running; wait for one to finish (or cancel one) and retry",
                        headers={"Retry-After": "30"})
+
+
+def is_replay(ctx: Context, caller: Caller, key: str | None) -> bool:
+    """Whether an Idempotency-Key already names a created resource (a replay skips the capacity check)."""
+    return bool(key) and (ctx.records.idempotency_peek(caller.tenant, key) or {}).get("id") is not None
 
 
 def idempotent(ctx: Context, caller: Caller, key: str | None, fp: str, kind: str) -> dict | None:
@@ -74,8 +87,8 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, ide
     if earlier is not None:
         upload.path.unlink(missing_ok=True)
         return earlier, False
+    sid = new_id("scene")
     try:
-        sid = new_id("scene")
         name = "clip" + upload.ext if upload.kind == "video" else "capture.zip"
         ctx.storage.commit(upload.path, ctx.storage.upload_dir(sid) / name)
         rec = ctx.records.create("scene", {
@@ -85,8 +98,10 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, ide
                       "content_type": upload.content_type},
             "progress": {"fraction": 0.0, "message": "waiting for a cpu worker", "eta_s": None}})
         queue.enqueue_prepare(ctx.conn, ctx.settings.worker, sid)
-    except BaseException:
+    except BaseException:  # not accepted (the client gets a 5xx): leave nothing half-made behind
         upload.path.unlink(missing_ok=True)
+        ctx.records.delete("scene", sid)
+        ctx.storage.delete_scene(sid)
         if idem_key:
             ctx.records.idempotency_release(caller.tenant, idem_key)
         raise
@@ -107,15 +122,19 @@ def cancel(ctx: Context, caller: Caller, sid: str) -> dict:
     if rec["state"] in TERMINAL["scene"]:
         raise ApiError(409, "not_cancelable", f"scene {sid} is {rec['state']} already; only a queued, preparing or "
                        "training scene can be canceled (DELETE removes it)")
-    new = ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE, stage=rec.get("stage"),
+    new = ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE,
                                  error={"code": "canceled", "message": "canceled by the API"})
+    if new is None:  # it finished (or failed) a moment ago
+        now = get(ctx, caller, sid)
+        raise ApiError(409, "not_cancelable", f"scene {sid} became {now['state']} before the cancel arrived; "
+                       "DELETE removes it")
     for stage in ("prepare", "train"):
         queue.stop(ctx.conn, stage, sid)
     for rid in ctx.records.waiting(sid):
         if ctx.records.claim_waiting(sid, rid):
             ctx.records.transition("render", rid, "canceled", only_from={"queued"}, error={
                 "code": "scene_canceled", "message": f"its scene {sid} was canceled"})
-    return new or ctx.records.get("scene", sid)
+    return new
 
 
 def delete(ctx: Context, caller: Caller, sid: str) -> None:
@@ -125,8 +144,11 @@ def delete(ctx: Context, caller: Caller, sid: str) -> None:
     get(ctx, caller, sid)
     for rid in ctx.records.render_ids(sid):
         renders.remove(ctx, rid)
+    ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE)  # a running job stops writing
     for stage in ("prepare", "train"):
         queue.stop(ctx.conn, stage, sid)
+    for stage in ("prepare", "train"):  # its horse may still be writing a checkpoint for a moment
+        queue.wait_stopped(ctx.conn, stage, sid)
         queue.delete_job(ctx.conn, stage, sid)
     ctx.records.delete("scene", sid)
     ctx.storage.delete_scene(sid)
@@ -134,14 +156,14 @@ def delete(ctx: Context, caller: Caller, sid: str) -> None:
 
 def page(ctx: Context, caller: Caller, limit: int, cursor: str | None) -> tuple[list[dict], str | None]:
     items, nxt = ctx.records.page("scene", caller.tenant, limit, parse_cursor(cursor))
-    return items, (repr(nxt) if nxt is not None else None)
+    return items, (str(nxt) if nxt is not None else None)
 
 
-def parse_cursor(cursor: str | None) -> float | None:
+def parse_cursor(cursor: str | None) -> int | None:
     if cursor is None:
         return None
     try:
-        return float(cursor)
+        return int(cursor)
     except ValueError:
         raise ApiError(422, "invalid_request", f"cursor: {cursor!r} is not a cursor from a previous page",
                        field="cursor") from None
@@ -153,8 +175,10 @@ def transforms_path(ctx: Context, caller: Caller, sid: str) -> Path:
     rec = get(ctx, caller, sid)
     p = ctx.storage.prepared_dir(sid) / "transforms.json"
     if rec["state"] in ("queued", "preparing") or not p.is_file():
+        hint = ("create a new scene" if rec["state"] in ("failed", "canceled") else
+                "poll the scene and retry")
         raise ApiError(409, "scene_not_prepared", f"scene {sid} is {rec['state']}: its cameras are known once "
-                       "prepare has finished; poll the scene and retry")
+                       f"prepare has finished; {hint}")
     return p
 
 
@@ -184,4 +208,4 @@ def view(rec: dict, storage) -> dict:
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
     if os.path.isfile(storage.run_dir(sid) / "previews" / "latest.png"):
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
-    return {k: v for k, v in rec.items() if k not in ("tenant", "kind")} | {"links": links}
+    return {k: v for k, v in rec.items() if k not in ("tenant", "kind", "seq")} | {"links": links}

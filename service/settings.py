@@ -15,10 +15,12 @@ class ApiSettings:
     max_active_jobs: int = 4  # scenes + renders queued or running, per tenant
     max_render_frames: int = 2000
     max_render_pixels: int = 3840 * 2160
+    allow_private_webhooks: bool = False  # webhooks to private/loopback addresses (a studio's own network)
 
     @classmethod
     def from_env(cls, redis_url: str, **worker_overrides) -> ApiSettings:
         return cls(worker=Settings.from_env(**worker_overrides), redis_url=redis_url,
                    max_upload_bytes=_env("BULLETTIME_MAX_UPLOAD_BYTES", 2 * 1024**3, int),
                    rate_limit_per_minute=_env("BULLETTIME_RATE_LIMIT_PER_MINUTE", 600, int),
-                   max_active_jobs=_env("BULLETTIME_MAX_ACTIVE_JOBS", 4, int))
+                   max_active_jobs=_env("BULLETTIME_MAX_ACTIVE_JOBS", 4, int),
+                   allow_private_webhooks=_env("BULLETTIME_ALLOW_PRIVATE_WEBHOOKS", "0") in ("1", "true", "yes"))

@@ -38,7 +38,11 @@ class Stack:
         self.url = f"http://127.0.0.1:{self.port}"
         self.workers: list[subprocess.Popen] = []
         self.api = self._spawn("api", ["serve", "--port", str(self.port), "--workers", "0"])
-        self._wait_ready()
+        try:
+            self._wait_ready()
+        except BaseException:
+            self.close()
+            raise
 
     def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
         with open(self.root / f"{name}.log", "ab") as log:

@@ -54,6 +54,10 @@ def test_auth(stack, keys):
     # keys are stored hashed: the secret itself is nowhere in Redis
     dump = b"".join(stack.conn.dump(k) or b"" for k in stack.conn.keys("bt:key*"))
     assert keys["a"].encode() not in dump and len(dump) > 0
+    # a key never joins an existing tenant (and sees its scenes) unless told to
+    r = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "a"], env=stack.env, cwd=ROOT,
+                       capture_output=True, text=True, check=False)
+    assert r.returncode == 2 and "--tenant a" in r.stderr
     secret, _ = stack.create_key("to-revoke")
     with stack.client(secret) as c:
         assert c.get("/v1/scenes").status_code == 200
@@ -85,6 +89,14 @@ def test_bad_uploads(stack, keys, small_clip, tmp_path):
         assert "end" in body["message"]
         body = error(c.post("/v1/scenes?config=loss.nope=1", content=small_clip.read_bytes()), 422, "invalid_request")
         assert body["field"] == "config" and "loss.nope" in body["message"]
+        body = error(c.post("/v1/scenes?config=train.checkpoint_every=0", content=small_clip.read_bytes()), 422,
+                     "invalid_request")
+        assert "must be positive" in body["message"]
+        # a webhook may not point the server at its own network (unless BULLETTIME_ALLOW_PRIVATE_WEBHOOKS)
+        for url in ("http://127.0.0.1:6379/", "http://169.254.169.254/latest", "ftp://example.com/"):
+            body = error(c.post("/v1/scenes", params={"webhook_url": url}, content=small_clip.read_bytes()), 422,
+                         "invalid_request")
+            assert body["field"] == "webhook_url"
         assert c.get("/v1/scenes").json()["items"] == []  # nothing was created by any of these
     assert not list((stack.storage / "tmp").glob("*"))  # and no partial upload is left behind
 
@@ -125,6 +137,8 @@ def test_tenant_isolation(stack, keys, scene):
 
 def test_unknown_ids_and_unready_files(stack, keys, scene):
     with stack.client(keys["a"]) as c:
+        error(c.get("/v2/scenes"), 404, "not_found")  # the same error shape off the routes too
+        error(c.put("/v1/scenes"), 405, "method_not_allowed")
         error(c.get("/v1/scenes/scn_0000000000000000"), 404, "not_found")
         error(c.get("/v1/renders/rnd_0000000000000000"), 404, "not_found")
         error(c.get("/v1/renders/rnd_0000000000000000/video.mp4"), 404, "not_found")

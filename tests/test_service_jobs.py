@@ -48,7 +48,7 @@ class Receiver:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    s = Stack(tmp_path_factory.mktemp("jobs"))
+    s = Stack(tmp_path_factory.mktemp("jobs"), BULLETTIME_ALLOW_PRIVATE_WEBHOOKS="1")  # the receiver is local
     s.start_worker()
     yield s
     s.close()

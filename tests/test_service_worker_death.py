@@ -84,3 +84,56 @@ def test_sigkilled_worker_job_resumes_from_its_checkpoint(tmp_path, small_clip):
         assert (s.storage / "scenes" / sid / "scene" / "transforms.json").is_file()
     finally:
         s.close()
+
+
+def test_killed_horse_is_retried_and_shutdown_checkpoints_without_spending_a_retry(tmp_path, small_clip):
+    from rq.job import Job
+
+    s = Stack(tmp_path)
+    try:
+        w = s.start_worker()
+        key, _ = s.create_key("resilient")
+        with s.client(key) as c:
+            sid = upload(c, small_clip, train_steps=200,
+                         config=["train.checkpoint_every=10", "train.log_every=5"]).json()["id"]
+            run = s.storage / "scenes" / sid / "run"
+            ckpts = run / "checkpoints"
+
+            def newest() -> int:
+                return max((int(p.stem[5:]) for p in ckpts.glob("step_*.pt")), default=0)
+
+            def wait(cond, what: str, timeout: float = 120):
+                deadline = time.monotonic() + timeout
+                while not cond():
+                    assert time.monotonic() < deadline, (what, c.get(f"/v1/scenes/{sid}").json())
+                    time.sleep(0.2)
+
+            # 1. the horse alone is SIGKILLed (the OOM killer's way): the failure is recorded, the same
+            #    worker takes the job again and goes on from the checkpoint
+            wait(lambda: newest() >= 20, "a checkpoint")
+            (horse,) = children(w.pid)
+            os.kill(horse, signal.SIGKILL)
+            wait(lambda: "signal 9" in (c.get(f"/v1/scenes/{sid}").json().get("last_attempt_error") or ""),
+                 "the killed attempt recorded")
+            wait(lambda: bool(children(w.pid)) and children(w.pid) != [horse], "a new horse", 30)
+            job = Job.fetch(f"train-{sid}", connection=s.conn)
+            assert job.retries_left == 1
+
+            # 2. the worker is asked to stop (SIGTERM): training checkpoints at once, the worker exits, and
+            #    the stage is back on the queue with its retries untouched
+            before = newest()
+            wait(lambda: newest() > before, "training going on after the retry")
+            w.send_signal(signal.SIGTERM)
+            w.wait(30)
+            scene = c.get(f"/v1/scenes/{sid}").json()
+            assert scene["state"] == "training" and "interrupted" in scene["last_attempt_error"]
+            logged = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
+            assert newest() >= logged[-1]  # the checkpoint on SIGTERM holds every logged step
+            job = Job.fetch(f"train-{sid}", connection=s.conn)
+            assert job.get_status() == "queued" and job.retries_left == 1
+
+            s.start_worker()
+            scene = wait_for(c, f"/v1/scenes/{sid}", {"ready", "failed"}, 300, s)
+            assert scene["state"] == "ready" and scene["train"]["steps"] == 200, scene
+    finally:
+        s.close()

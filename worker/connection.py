@@ -46,7 +46,7 @@ class EmbeddedRedis:
             self.proc = subprocess.Popen(
                 [redis_server_binary(), "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.data_dir),
                  "--appendonly", "yes", "--maxmemory-policy", "noeviction", "--save", "", "--daemonize", "no"],
-                stdout=log, stderr=subprocess.STDOUT)
+                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)  # Ctrl+C is for serve to handle
         self._wait()
 
     def _wait(self, timeout: float = 20.0) -> None:

@@ -34,6 +34,15 @@ class Canceled(Exception):
     """The resource left the state this job serves (canceled or deleted): stop without touching it."""
 
 
+class Interrupted(Exception):
+    """The worker is shutting down (SIGTERM): training checkpointed; the stage goes back on the queue
+    without spending one of its retries."""
+
+
+MAX_ARCHIVE_BYTES = 64 * 1024**3  # unpacked size of a frames-plus-poses zip
+MAX_ARCHIVE_ENTRIES = 100_000
+
+
 def die_with_worker() -> None:
     """A work horse must not outlive its worker: the job of a SIGKILLed worker is re-queued, and an orphaned
     horse would go on writing beside the retry. Linux delivers SIGKILL to us when the worker dies."""
@@ -109,6 +118,12 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             with zipfile.ZipFile(archive) as z:
+                infos = z.infolist()
+                total = sum(i.file_size for i in infos)
+                if len(infos) > MAX_ARCHIVE_ENTRIES or total > MAX_ARCHIVE_BYTES:
+                    raise PrepareError("frames", "archive_too_large", f"the archive unpacks to {len(infos)} files, "
+                                       f"{total / 1024**3:.1f} GiB; the limit is {MAX_ARCHIVE_ENTRIES} files, "
+                                       f"{MAX_ARCHIVE_BYTES / 1024**3:.0f} GiB", "upload fewer or smaller frames")
                 for name in z.namelist():
                     target = (tmp / name).resolve()
                     if not target.is_relative_to(tmp.resolve()):
@@ -131,6 +146,11 @@ def prepare_job(scene_id: str) -> str:
     scene = ctx.records.transition("scene", scene_id, "preparing", only_from={"queued", "preparing"},
                                    stage="prepare", error=None)
     if scene is None:
+        done = ctx.records.get("scene", scene_id)
+        if done and done["state"] == "training" and not queue.is_pending(ctx.conn, "train", scene_id):
+            # an earlier attempt prepared the scene but died before queuing its training
+            queue.enqueue_train(ctx.conn, ctx.settings, scene_id, _train_budget_s(ctx.settings, done["options"]))
+            return "prepared earlier; training queued"
         return "skipped: not queued"
     from nsff_core.prepare.errors import PrepareError
     from nsff_core.prepare.frames import FrameSelection
@@ -175,6 +195,8 @@ def _train_budget_s(settings: Settings, opt: dict) -> float:
 def train_job(scene_id: str) -> str:
     ctx = _Context()
     scene = ctx.records.get("scene", scene_id)
+    if scene is not None and scene["state"] == "ready":  # an earlier attempt finished; release its renders
+        release_waiting_renders(ctx.records, ctx.conn, ctx.settings, scene_id)
     if scene is None or scene["state"] != "training":
         return "skipped: not training"
     from nsff_core.checkpoints import latest_checkpoint
@@ -203,8 +225,8 @@ def train_job(scene_id: str) -> str:
         return "failed: train_failed"
     except Canceled:
         return "canceled"
-    if result.stopped == "signal":  # SIGTERM from a worker shutting down: let RQ retry, which resumes
-        raise RuntimeError(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
+    if result.stopped == "signal":  # SIGTERM from a worker shutting down: back on the queue, resumes there
+        raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                               train={"steps": result.step, "checkpoint": result.checkpoint.name},
                               progress={"fraction": 1.0, "message": f"trained {result.step} steps", "eta_s": 0.0,
@@ -216,7 +238,11 @@ def train_job(scene_id: str) -> str:
 def release_waiting_renders(records: Records, conn, settings: Settings, scene_id: str) -> None:
     for render_id in records.waiting(scene_id):
         if records.claim_waiting(scene_id, render_id):
-            queue.enqueue_render(conn, settings, render_id)
+            try:
+                queue.enqueue_render(conn, settings, render_id)
+            except BaseException:
+                records.add_waiting(scene_id, render_id)  # still owed a render: the next release enqueues it
+                raise
 
 
 # -- render ---------------------------------------------------------------------------------------------------
@@ -237,6 +263,8 @@ def render_job(render_id: str) -> str:
     from nsff_core.trainer import pick_device
 
     out = ctx.storage.render_dir(render_id)
+    for old in out.glob("work-*"):  # what a killed earlier attempt left half-done
+        shutil.rmtree(old, ignore_errors=True)
     work = out / f"work-{int(time.time() * 1000)}"
     report = Reporter(ctx, "render", render_id, "rendering", "render")
     try:
@@ -285,13 +313,35 @@ def on_stage_failure(job, connection, exc_type, exc_value, tb) -> None:
     records = Records(connection)
     active = ACTIVE_SCENE if kind == "scene" else ACTIVE_RENDER
     name = exc_type.__name__ if exc_type else "AbandonedJobError"
+    if name == "Interrupted" and job.retries_left is not None:
+        job.retries_left += 1  # RQ takes one off as it re-queues: a shutdown is not a failed attempt
+        records.transition(kind, rid, only_from=active, last_attempt_error=f"{stage} interrupted by a worker "
+                           "shutdown; it starts again (training from its checkpoint) on the next worker")
+        return
     why = {"AbandonedJobError": "its worker stopped responding (killed or lost)",
-           "JobTimeoutException": "it ran past its stage time limit"}.get(name, f"{name}: {exc_value}")
+           "JobTimeoutException": "it ran past its stage time limit",
+           "WorkHorseKilled": f"its process was killed ({exc_value}; out of memory?)"}.get(name, f"{name}: {exc_value}")
     if job.retries_left:
         records.transition(kind, rid, only_from=active, last_attempt_error=f"{stage} attempt failed: {why}; retrying")
         return
-    code = {"AbandonedJobError": "worker_lost", "JobTimeoutException": "timeout"}.get(name, "internal_error")
+    code = {"AbandonedJobError": "worker_lost", "JobTimeoutException": "timeout",
+            "WorkHorseKilled": "worker_lost"}.get(name, "internal_error")
     rec = records.transition(kind, rid, "failed", only_from=active, error={
         "code": code, "message": f"{stage} failed and no retry is left: {why}"})
     if rec is not None and kind == "scene":
         fail_waiting_renders(records, rid, why)
+
+
+class WorkHorseKilled(Exception):
+    pass
+
+
+def on_horse_killed(job, retpid: int, ret_val: int, rusage) -> None:
+    """RQ's hook for a work horse that died without raising (SIGKILL, OOM, segfault, RQ's hard time limit):
+    RQ skips the failure callback then, so call it here (before RQ re-queues or fails the job)."""
+    sig = os.WTERMSIG(ret_val) if os.WIFSIGNALED(ret_val) else None
+    if sig == signal.SIGTERM:  # passed on by a worker shutting down (runner.BulletTimeWorker)
+        on_stage_failure(job, job.connection, Interrupted, Interrupted("worker shutdown"), None)
+        return
+    what = f"signal {sig}" if sig else f"exit status {os.WEXITSTATUS(ret_val)}"
+    on_stage_failure(job, job.connection, WorkHorseKilled, WorkHorseKilled(what), None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import redis
 from rq import Queue
@@ -26,24 +27,28 @@ def requeue_abandoned(conn: redis.Redis) -> None:
                            death_penalty_class=TimerDeathPenalty).cleanup()
 
 
-def run_forever(conn: redis.Redis, stop: threading.Event, interval_s: float = 5.0, reap_every_s: float = 15.0):
-    waited = reap_every_s
+def _loop(stop: threading.Event, every_s: float, name: str, work) -> None:
     while not stop.is_set():
+        t0 = time.monotonic()
         try:
-            if waited >= reap_every_s:
-                requeue_abandoned(conn)
-                waited = 0.0
-            webhooks.dispatch_due(conn)
+            work()
         except redis.RedisError as e:  # Redis restarting: try again next round
-            log.warning("maintenance pass failed: %s", e)
+            log.warning("%s failed: %s", name, e)
         except Exception:
-            log.exception("maintenance pass failed")
-        stop.wait(interval_s)
-        waited += interval_s
+            log.exception("%s failed", name)
+        stop.wait(max(every_s - (time.monotonic() - t0), 0.5))
 
 
-def start_thread(conn: redis.Redis) -> tuple[threading.Thread, threading.Event]:
+def start(conn: redis.Redis, allow_private_webhooks: bool = False, reap_every_s: float = 15.0,
+          deliver_every_s: float = 1.0) -> tuple[list[threading.Thread], threading.Event]:
+    """Two daemon threads, so a slow webhook receiver never delays re-queuing a dead worker's job."""
     stop = threading.Event()
-    t = threading.Thread(target=run_forever, args=(conn, stop), name="bullettime-maintenance", daemon=True)
-    t.start()
-    return t, stop
+    threads = [
+        threading.Thread(target=_loop, args=(stop, reap_every_s, "re-queue", lambda: requeue_abandoned(conn)),
+                         name="bullettime-requeue", daemon=True),
+        threading.Thread(target=_loop, args=(stop, deliver_every_s, "webhooks",
+                                             lambda: webhooks.dispatch_due(conn, allow_private_webhooks)),
+                         name="bullettime-webhooks", daemon=True)]
+    for t in threads:
+        t.start()
+    return threads, stop

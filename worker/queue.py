@@ -3,6 +3,7 @@ stopped. Jobs are named by dotted path, so enqueuing never imports the job code 
 from __future__ import annotations
 
 import contextlib
+import time
 
 import redis
 from rq import Callback, Queue, Retry
@@ -24,7 +25,7 @@ def job_id(stage: str, rid: str) -> str:
 def _enqueue(conn: redis.Redis, settings: Settings, stage: str, rid: str, timeout_s: int) -> Job:
     q = Queue(STAGE_QUEUE[stage], connection=conn)
     return q.enqueue_call(f"worker.jobs.{stage}_job", args=(rid,), job_id=job_id(stage, rid), timeout=timeout_s,
-                          retry=Retry(max=settings.retries),
+                          retry=Retry(max=settings.retries) if settings.retries > 0 else None,
                           on_failure=ON_FAILURE, result_ttl=86400, failure_ttl=7 * 86400,
                           description=f"{stage} {rid}")
 
@@ -46,9 +47,9 @@ def stop(conn: redis.Redis, stage: str, rid: str) -> str:
     Returns what was done: 'canceled', 'stopped' or 'none'."""
     try:
         job = Job.fetch(job_id(stage, rid), connection=conn)
-    except NoSuchJobError:
+        status = job.get_status()
+    except (NoSuchJobError, InvalidJobOperation):
         return "none"
-    status = job.get_status()
     if status == JobStatus.STARTED:
         with contextlib.suppress(InvalidJobOperation, NoSuchJobError):
             send_stop_job_command(conn, job.id)
@@ -63,3 +64,25 @@ def stop(conn: redis.Redis, stage: str, rid: str) -> str:
 def delete_job(conn: redis.Redis, stage: str, rid: str) -> None:
     with contextlib.suppress(NoSuchJobError):
         Job.fetch(job_id(stage, rid), connection=conn).delete()
+
+
+def is_pending(conn: redis.Redis, stage: str, rid: str) -> bool:
+    """Whether the stage's job is queued, scheduled or running."""
+    try:
+        status = Job.fetch(job_id(stage, rid), connection=conn).get_status()
+    except (NoSuchJobError, InvalidJobOperation):
+        return False
+    return status in (JobStatus.QUEUED, JobStatus.SCHEDULED, JobStatus.DEFERRED, JobStatus.STARTED)
+
+
+def wait_stopped(conn: redis.Redis, stage: str, rid: str, timeout_s: float = 10.0) -> bool:
+    """After `stop`: wait until the job no longer runs (its horse is gone), so its files can be removed."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if Job.fetch(job_id(stage, rid), connection=conn).get_status() != JobStatus.STARTED:
+                return True
+        except (NoSuchJobError, InvalidJobOperation):
+            return True
+        time.sleep(0.1)
+    return False

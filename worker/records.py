@@ -40,9 +40,16 @@ class Records:
 
     # -- keys and tenants ----------------------------------------------------------------------------------
     def create_key(self, name: str, tenant: str | None = None) -> tuple[str, dict]:
-        """A new API key; returns (the secret, shown once, and its record). Only the hash is stored."""
-        tenant = tenant or name
+        """A new API key; returns (the secret, shown once, and its record). Only the hash is stored.
+        Without `tenant` the key gets a new tenant of its own name; joining an existing tenant (and seeing
+        its scenes) takes naming it."""
         secret = "bt_" + secrets.token_urlsafe(32)
+        if tenant is None:
+            tenant = name
+            if not self.r.sadd(P + "tenants", tenant):
+                raise ValueError(f"a tenant {name!r} exists; to add a key to it pass --tenant {name} (the key "
+                                 "will see that tenant's scenes), else choose another name")
+        self.r.sadd(P + "tenants", tenant)
         rec = {"name": name, "tenant": tenant, "created_at": now()}
         if not self.r.hsetnx(P + "keynames", name, hash_key(secret)):
             raise ValueError(f"a key named {name!r} exists; choose another name or revoke it first")
@@ -75,8 +82,9 @@ class Records:
         return P + f"{kind}:{rid}"
 
     def create(self, kind: str, rec: dict) -> dict:
-        rec = rec | {"kind": kind, "created_at": now(), "updated_at": now()}
-        score = rec["created_at"]
+        # listed by a creation sequence number: unique, so paging never skips records made in the same instant
+        rec = rec | {"kind": kind, "created_at": now(), "updated_at": now(), "seq": self.r.incr(P + "seq")}
+        score = rec["seq"]
         with self.r.pipeline() as p:
             p.set(self._key(kind, rec["id"]), json.dumps(rec))
             p.zadd(P + f"t:{rec['tenant']}:{kind}s", {rec["id"]: score})
@@ -122,15 +130,15 @@ class Records:
             self._notify(rec)
         return rec
 
-    def page(self, kind: str, tenant: str, limit: int, before: float | None = None,
-             scene_id: str | None = None) -> tuple[list[dict], float | None]:
-        """Newest first; `before` is the created_at cursor of the previous page's last item (exclusive)."""
+    def page(self, kind: str, tenant: str, limit: int, before: int | None = None,
+             scene_id: str | None = None) -> tuple[list[dict], int | None]:
+        """Newest first; `before` is the cursor (the `seq`) of the previous page's last item (exclusive)."""
         index = P + (f"scene:{scene_id}:renders" if scene_id else f"t:{tenant}:{kind}s")
         hi = f"({before}" if before is not None else "+inf"
         ids = self.r.zrevrangebyscore(index, hi, "-inf", start=0, num=limit + 1, withscores=True)
         items = [rec for rid, _ in ids[:limit] if (rec := self.get(kind, rid.decode())) and rec["tenant"] == tenant]
         more = len(ids) > limit
-        return items, (ids[limit - 1][1] if more and limit > 0 else None)
+        return items, (int(ids[limit - 1][1]) if more and limit > 0 else None)
 
     def active_count(self, tenant: str) -> int:
         return self.r.scard(P + f"t:{tenant}:active")
@@ -165,12 +173,16 @@ class Records:
         return [x.decode() for x in self.r.smembers(P + f"scene:{scene_id}:waiting")]
 
     # -- idempotency ---------------------------------------------------------------------------------------
-    def idempotency_claim(self, tenant: str, key: str, fingerprint: str, ttl_s: int = 86400) -> dict | None:
-        """None if this key is new (now claimed); else the stored {fingerprint, id} (id None while pending)."""
+    def idempotency_claim(self, tenant: str, key: str, fingerprint: str, pending_ttl_s: int = 120) -> dict | None:
+        """None if this key is new (now claimed); else the stored {fingerprint, id} (id None while pending).
+        A claim whose request died unfinished lapses after `pending_ttl_s`."""
         k = P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
-        if self.r.set(k, json.dumps({"fingerprint": fingerprint, "id": None}), nx=True, ex=ttl_s):
+        if self.r.set(k, json.dumps({"fingerprint": fingerprint, "id": None}), nx=True, ex=pending_ttl_s):
             return None
-        raw = self.r.get(k)
+        return self.idempotency_peek(tenant, key)
+
+    def idempotency_peek(self, tenant: str, key: str) -> dict | None:
+        raw = self.r.get(P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}")
         return json.loads(raw) if raw else None
 
     def idempotency_store(self, tenant: str, key: str, fingerprint: str, rid: str, ttl_s: int = 86400) -> None:

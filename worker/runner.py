@@ -2,13 +2,28 @@
 never imports torch or touches CUDA; a killed horse frees the worker at once."""
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import signal
 
 from rq import Queue, Worker
 
 from worker.connection import connect
+from worker.jobs import on_horse_killed
 from worker.settings import Settings
+
+
+class BulletTimeWorker(Worker):
+    """RQ's worker, except that a warm shutdown (SIGTERM, SIGINT) passes SIGTERM on to the work horse: a
+    training stage checkpoints and goes back on the queue at once instead of the shutdown waiting for it
+    (RQ alone would wait, then SIGKILL it and lose the steps since the last checkpoint)."""
+
+    def request_stop(self, signum, frame):
+        super().request_stop(signum, frame)
+        if self.horse_pid:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.horse_pid, signal.SIGTERM)
 
 
 def run_worker(redis_url: str, queues: list[str], settings: Settings, burst: bool = False,
@@ -16,8 +31,9 @@ def run_worker(redis_url: str, queues: list[str], settings: Settings, burst: boo
     conn = connect(redis_url)
     settings.storage_root.mkdir(parents=True, exist_ok=True)
     os.environ["BULLETTIME_STORAGE"] = str(settings.storage_root.resolve())  # the jobs read it
-    w = Worker([Queue(q, connection=conn) for q in queues], connection=conn, name=name,
-               job_monitoring_interval=settings.monitor_interval_s,
-               maintenance_interval=settings.maintenance_interval_s)
+    w = BulletTimeWorker([Queue(q, connection=conn) for q in queues], connection=conn, name=name,
+                         job_monitoring_interval=settings.monitor_interval_s,
+                         maintenance_interval=settings.maintenance_interval_s,
+                         work_horse_killed_handler=on_horse_killed)
     logging.getLogger("bullettime").setLevel(logging.INFO)
     return w.work(burst=burst, with_scheduler=False, logging_level="INFO")

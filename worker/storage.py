@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 import uuid
 from pathlib import Path
 
@@ -58,6 +59,15 @@ class Storage:
             os.fsync(f.fileno())
         os.replace(tmp, final)
         return final
+
+    def sweep_tmp(self, older_than_s: float = 86400) -> int:
+        """Remove temp files a crashed process left (an upload cut off by an API restart)."""
+        n, cutoff = 0, time.time() - older_than_s
+        for p in self.tmp_dir().iterdir():
+            if p.is_file() and p.stat().st_mtime < cutoff:
+                p.unlink(missing_ok=True)
+                n += 1
+        return n
 
     def delete_scene(self, scene_id: str) -> None:
         shutil.rmtree(self.scene_dir(scene_id), ignore_errors=True)

@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import ipaddress
 import json
 import logging
 import secrets
+import socket
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 
 import redis
@@ -51,17 +54,45 @@ def enqueue(conn: redis.Redis, url: str, tenant: str, payload: dict) -> str:
     return did
 
 
+def url_problem(url: str, allow_private: bool) -> str | None:
+    """Why a webhook URL may not be called, or None. Unless `allow_private`, its host must resolve to public
+    addresses only: a webhook must not let a tenant make the server call its own network."""
+    p = urllib.parse.urlsplit(url)
+    if p.scheme not in ("http", "https") or not p.hostname:
+        return "it must be an http(s) URL with a host"
+    if allow_private:
+        return None
+    try:
+        infos = socket.getaddrinfo(p.hostname, p.port or (443 if p.scheme == "https" else 80),
+                                   proto=socket.IPPROTO_TCP)
+    except (socket.gaierror, UnicodeError) as e:
+        return f"its host {p.hostname} does not resolve ({e})"
+    for info in infos:
+        ip = ipaddress.ip_address(info[4][0])
+        if not ip.is_global:
+            return f"its host {p.hostname} is {ip}, not a public address"
+    return None
+
+
+class _NoRedirects(urllib.request.HTTPRedirectHandler):
+    def redirect_request(self, *args, **kwargs):
+        return None  # a 3xx counts as a failed delivery: redirects could lead past url_problem
+
+
+_opener = urllib.request.build_opener(_NoRedirects)
+
+
 def _post(url: str, body: bytes, signature: str, timeout_s: float) -> int:
     req = urllib.request.Request(url, data=body, method="POST", headers={
         "Content-Type": "application/json", HEADER: signature, "User-Agent": "bullettime-webhooks"})
     try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as resp:
+        with _opener.open(req, timeout=timeout_s) as resp:
             return resp.status
     except urllib.error.HTTPError as e:
         return e.code
 
 
-def dispatch_due(conn: redis.Redis, timeout_s: float = 5.0, batch: int = 20) -> int:
+def dispatch_due(conn: redis.Redis, allow_private: bool = False, timeout_s: float = 5.0, batch: int = 20) -> int:
     """Deliver the deliveries that are due; returns how many were attempted."""
     from worker.records import Records
 
@@ -79,12 +110,16 @@ def dispatch_due(conn: redis.Redis, timeout_s: float = 5.0, batch: int = 20) -> 
         d["attempt"] += 1
         body = json.dumps(d["payload"], sort_keys=True).encode()
         secret = records.webhook_secret(d["tenant"]) or ""
-        try:
-            status = _post(d["url"], body, sign(secret, body, int(time.time())), timeout_s)
-            ok = 200 <= status < 300
-            d["last"] = f"HTTP {status}"
-        except (urllib.error.URLError, OSError, ValueError) as e:
-            ok, d["last"] = False, f"{type(e).__name__}: {e}"
+        problem = url_problem(d["url"], allow_private)  # again at delivery: DNS may have changed
+        if problem:
+            ok, d["last"], d["attempt"] = False, f"refused: {problem}", MAX_ATTEMPTS
+        else:
+            try:
+                status = _post(d["url"], body, sign(secret, body, int(time.time())), timeout_s)
+                ok = 200 <= status < 300
+                d["last"] = f"HTTP {status}"
+            except (urllib.error.URLError, OSError, ValueError) as e:
+                ok, d["last"] = False, f"{type(e).__name__}: {e}"
         done += 1
         if ok:
             conn.delete(P + f"hook:{did}")

@@ -5,6 +5,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse
+from starlette.concurrency import run_in_threadpool
 
 from service import scenes
 from service.deps import CallerDep, CtxDep
@@ -27,8 +28,9 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
              responses={200: {"description": "an Idempotency-Key replay: the scene created before"}})
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
-    scenes.check_options(ctx, options)  # both before receiving gigabytes
-    scenes.check_capacity(ctx, caller)
+    await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
+    if not scenes.is_replay(ctx, caller, idempotency_key):
+        scenes.check_capacity(ctx, caller)
     upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
     rec, created = scenes.create(ctx, caller, options, upload, idempotency_key)
     response.status_code = 202 if created else 200
