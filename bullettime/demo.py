@@ -45,7 +45,7 @@ def start_server(storage: Path, log_path: Path, workers: int = 1) -> tuple[subpr
         except httpx.TransportError:
             pass
         time.sleep(0.3)
-    proc.kill()
+    stop_server(proc)  # SIGINT: serve stops its workers and Redis too
     raise DemoError(f"`bullettime serve` was not ready within 90 s; see {log_path}")
 
 
@@ -55,7 +55,7 @@ def stop_server(proc: subprocess.Popen) -> None:
         try:
             proc.wait(60)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            proc.kill()  # last resort; its Redis and workers run in their own sessions
 
 
 def _check(resp: httpx.Response) -> dict:
@@ -119,7 +119,7 @@ def run_demo(out_root: Path, minutes: float, frames: int, url: str | None = None
 
             proc, url = start_server(out / "storage", out / "serve.log")
             print(f"demo: `bullettime serve` is up at {url} (API docs {url}/docs; log {out / 'serve.log'})")
-            redis_url = (out / "storage" / URL_FILE).read_text().strip()
+            redis_url = (out / "storage" / URL_FILE).read_text().split()[0]
             api_key, _ = Records(connect(redis_url)).create_key("demo")
         if not api_key:
             raise DemoError("give the server's API key (--api-key or BULLETTIME_API_KEY) with --url")

@@ -75,12 +75,14 @@ def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int
     url = settings.redis_url
     if not url:
         if running_embedded_url(storage):
-            print(f"error: another `bullettime serve` runs an embedded Redis on {storage}; stop it, or set "
-                  "REDIS_URL to share one Redis", file=sys.stderr)
+            pid = (storage / URL_FILE).read_text().split()[1:2]
+            print(f"error: an embedded Redis (pid {pid[0] if pid else '?'}) already serves {storage}: another "
+                  "`bullettime serve` runs on it (stop it first), or one was killed and left its Redis running "
+                  "(stop that pid); or set REDIS_URL to share one Redis", file=sys.stderr)
             return 2
         embedded = EmbeddedRedis(storage / "redis")
         url = embedded.url
-        (storage / URL_FILE).write_text(url + "\n")
+        (storage / URL_FILE).write_text(f"{url} {embedded.proc.pid}\n")
         print(f"embedded redis-server at {url} (data in {storage / 'redis'})", flush=True)
     local = None
     try:

@@ -59,3 +59,23 @@ def test_llff_round_trip(tmp_path):
     assert abs(out["fl_x"] - pb[0, 14] * out["w"] / pb[0, 9]) < 1e-6
     assert [f["near"] for f in out["frames"]] == list(pb[:, 15])
     assert report["poses"]["source"] == "llff"
+
+
+def test_a_frame_outside_the_capture_folder_is_refused(tmp_path):
+    import json
+
+    import pytest
+
+    from nsff_core.images import write_rgb
+    from nsff_core.prepare.errors import PrepareError
+    from nsff_core.prepare.known_poses import read_transforms
+
+    write_rgb(tmp_path / "secret.png", np.zeros((8, 8, 3), np.float32))  # exists, but not in the capture
+    cap = tmp_path / "capture"
+    cap.mkdir()
+    eye = np.eye(4).tolist()
+    (cap / "transforms.json").write_text(json.dumps({"fl_x": 8, "frames": [
+        {"file_path": "../secret.png", "transform_matrix": eye}]}))
+    with pytest.raises(PrepareError, match="outside the capture folder") as e:
+        read_transforms(cap)
+    assert e.value.code == "transforms_mismatch"

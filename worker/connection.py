@@ -74,7 +74,10 @@ def running_embedded_url(storage_root: str | Path) -> str | None:
     f = Path(storage_root) / URL_FILE
     if not f.is_file():
         return None
-    url = f.read_text().strip()
+    parts = f.read_text().split()  # "<url> <pid>"
+    if not parts:
+        return None
+    url = parts[0]
     with contextlib.suppress(redis.RedisError):
         if connect(url).ping():
             return url

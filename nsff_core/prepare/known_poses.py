@@ -34,13 +34,16 @@ def _mismatch(cause: str, hint: str = "fix transforms.json so each frame names a
 
 def _resolve_image(root: Path, file_path: str) -> Path:
     p = (root / file_path).resolve()
+    if not p.is_relative_to(root.resolve()):  # an uploaded capture must not read the server's other files
+        raise _mismatch(f"frame file_path '{file_path}' points outside the capture folder",
+                        "give file_path relative to transforms.json, inside its folder (e.g. images/0001.png)")
     if p.is_file():
         return p
     for ext in IMAGE_EXTENSIONS:  # Blender-style file paths omit the extension
         q = p.with_name(p.name + ext)
         if q.is_file():
             return q
-    raise _mismatch(f"frame file_path '{file_path}' does not exist under {root}")
+    raise _mismatch(f"frame file_path '{file_path}' does not exist in the capture folder {root.name}/")
 
 
 def _intrinsics_of(d: dict, fallback: dict, w: int, h: int) -> Intrinsics:
