@@ -137,3 +137,18 @@ def test_killed_horse_is_retried_and_shutdown_checkpoints_without_spending_a_ret
             assert scene["state"] == "ready" and scene["train"]["steps"] == 200, scene
     finally:
         s.close()
+
+
+def test_a_stage_past_its_time_limit_fails_with_timeout(tmp_path, small_clip):
+    s = Stack(tmp_path, BULLETTIME_PREPARE_TIMEOUT_S="1", BULLETTIME_RETRIES="0")
+    try:
+        s.start_worker()
+        key, _ = s.create_key("slowpoke")
+        with s.client(key) as c:
+            sid = upload(c, small_clip).json()["id"]
+            scene = wait_for(c, f"/v1/scenes/{sid}", {"failed", "ready"}, 60, s)
+            assert scene["state"] == "failed" and scene["error"]["code"] == "timeout", scene
+            assert "time limit" in scene["error"]["message"]
+            assert c.get("/readyz").json()["checks"]["workers"] == 1  # the worker itself lives on
+    finally:
+        s.close()
