@@ -6,10 +6,11 @@ from pathlib import Path
 
 from service import scenes
 from service.deps import Caller, Context
-from service.errors import ApiError, not_found
+from service.errors import ApiError
+from service.resources import mark_canceled, owned
 from service.schemas import RenderRequest
 from worker import queue
-from worker.records import TERMINAL, new_id
+from worker.records import new_id
 
 ACTIVE = {"queued", "rendering"}
 
@@ -95,23 +96,12 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
 
 
 def get(ctx: Context, caller: Caller, rid: str) -> dict:
-    rec = ctx.records.get("render", rid)
-    if rec is None or rec["tenant"] != caller.tenant:
-        raise not_found("render", rid)
-    return rec
+    return owned(ctx, caller, "render", rid)
 
 
 def cancel(ctx: Context, caller: Caller, rid: str) -> dict:
-    rec = get(ctx, caller, rid)
-    if rec["state"] in TERMINAL["render"]:
-        raise ApiError(409, "not_cancelable", f"render {rid} is {rec['state']} already; only a queued or rendering "
-                       "render can be canceled (DELETE removes it)")
-    new = ctx.records.transition("render", rid, "canceled", only_from=ACTIVE,
-                                 error={"code": "canceled", "message": "canceled by the API"})
-    if new is None:
-        raise ApiError(409, "not_cancelable", f"render {rid} became {get(ctx, caller, rid)['state']} before the "
-                       "cancel arrived; DELETE removes it")
-    ctx.records.claim_waiting(rec["scene_id"], rid)
+    new = mark_canceled(ctx, caller, "render", rid, ACTIVE)
+    ctx.records.claim_waiting(new["scene_id"], rid)
     queue.stop(ctx.conn, "render", rid)
     return new
 

@@ -8,11 +8,12 @@ import os
 from pathlib import Path
 
 from service.deps import Caller, Context
-from service.errors import ApiError, not_found
+from service.errors import ApiError
+from service.resources import mark_canceled, owned
 from service.schemas import PresetSpec, SceneOptions
 from service.uploads import Upload
 from worker import queue, webhooks
-from worker.records import TERMINAL, new_id
+from worker.records import new_id
 
 ACTIVE = {"queued", "preparing", "training"}
 
@@ -111,23 +112,11 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, ide
 
 
 def get(ctx: Context, caller: Caller, sid: str) -> dict:
-    rec = ctx.records.get("scene", sid)
-    if rec is None or rec["tenant"] != caller.tenant:  # another tenant's scene does not exist for this key
-        raise not_found("scene", sid)
-    return rec
+    return owned(ctx, caller, "scene", sid)
 
 
 def cancel(ctx: Context, caller: Caller, sid: str) -> dict:
-    rec = get(ctx, caller, sid)
-    if rec["state"] in TERMINAL["scene"]:
-        raise ApiError(409, "not_cancelable", f"scene {sid} is {rec['state']} already; only a queued, preparing or "
-                       "training scene can be canceled (DELETE removes it)")
-    new = ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE,
-                                 error={"code": "canceled", "message": "canceled by the API"})
-    if new is None:  # it finished (or failed) a moment ago
-        now = get(ctx, caller, sid)
-        raise ApiError(409, "not_cancelable", f"scene {sid} became {now['state']} before the cancel arrived; "
-                       "DELETE removes it")
+    new = mark_canceled(ctx, caller, "scene", sid, ACTIVE)
     for stage in ("prepare", "train"):
         queue.stop(ctx.conn, stage, sid)
     for rid in ctx.records.waiting(sid):

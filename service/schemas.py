@@ -83,40 +83,36 @@ class ErrorInfo(BaseModel):
     message: str
 
 
-class SceneView(BaseModel):
+class _ResourceView(BaseModel):
+    """What scenes and renders both show: where they are, how far, what went wrong, where to go next."""
+
     id: str
-    name: str | None = None
-    state: Literal["queued", "preparing", "training", "ready", "failed", "canceled"]
     stage: str | None = None
     progress: Progress | None = None
     error: ErrorInfo | None = None
-    last_attempt_error: str | None = None
+    last_attempt_error: str | None = Field(None, description="why the last attempt failed, while it is retried")
+    webhook_url: str | None = None
+    created_at: float
+    updated_at: float
+    links: dict[str, str]
+
+
+class SceneView(_ResourceView):
+    name: str | None = None
+    state: Literal["queued", "preparing", "training", "ready", "failed", "canceled"]
     options: dict[str, Any]
     input: dict[str, Any]
     prepare: dict[str, Any] | None = None
     train: dict[str, Any] | None = None
-    webhook_url: str | None = None
-    created_at: float
-    updated_at: float
-    links: dict[str, str]
 
 
-class RenderView(BaseModel):
-    id: str
+class RenderView(_ResourceView):
     scene_id: str
     state: Literal["queued", "rendering", "ready", "failed", "canceled"]
-    stage: str | None = None
-    progress: Progress | None = None
-    error: ErrorInfo | None = None
-    last_attempt_error: str | None = None
     mode: str
     preset: dict[str, Any] | None = None
     frames: int | None = None
     result: dict[str, Any] | None = None
-    webhook_url: str | None = None
-    created_at: float
-    updated_at: float
-    links: dict[str, str]
 
 
 class ScenePage(BaseModel):
