@@ -5,6 +5,8 @@ Presets:
     rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
+    nsff-fast    the CPU sizes with grid encodings (hash grid static field, K-planes dynamic field)
+    rfct-fast    NSFF-RFCT with the grid encodings (issue 5, in progress: not yet the service default)
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
 """
@@ -27,6 +29,18 @@ class FieldConfig:
     pos_freqs: int = 10
     dir_freqs: int = 4
     use_viewdirs: bool = True
+    # how points are encoded: "frequency" (NeRF's, the paper's), "hash" (multi-resolution hash grid, 3D
+    # only: the static field) or "planes" (K-planes: tri-planes in 3D, + space-time planes in 4D)
+    encoding: str = "frequency"
+    hash_levels: int = 16
+    hash_features: int = 2
+    hash_log2_size: int = 16
+    hash_min_res: int = 16
+    hash_max_res: int = 512
+    plane_features: int = 16
+    plane_min_res: int = 32
+    plane_scales: int = 3
+    plane_time_res: int = 0  # rows of the time planes (0: the number of frames)
 
 
 @dataclass
@@ -140,6 +154,8 @@ def resolve_schedule(cfg: Config, n_frames: int) -> Config:
         cfg.loss.data_decay_steps = 1000 * min(max(30, n_frames), 250)
     if cfg.loss.pho_share_step <= 0:
         cfg.loss.pho_share_step = cfg.loss.data_decay_steps
+    if cfg.model.dynamic.plane_time_res <= 0:  # one row per frame: each frame gets its own time features
+        cfg.model.dynamic.plane_time_res = max(n_frames, 2)
     return cfg
 
 
@@ -172,11 +188,27 @@ def _nsff_cpu() -> Config:
     return cfg
 
 
+def _nsff_fast() -> Config:
+    """The CPU sizes, with grid encodings: a hash grid for the static field, K-planes (space-time planes)
+    for the dynamic field and its scene flow; small heads, grid-sized learning rates. Every loss and the
+    kernel are the same as the CPU presets'."""
+    cfg = _nsff_cpu()
+    cfg.preset = "nsff-fast"
+    head = {"depth": 2, "width": 64, "skip": 2, "use_viewdirs": False}  # skip >= depth - 1: no re-concat
+    cfg.model.static = FieldConfig(**head, encoding="hash", hash_levels=16, hash_features=2, hash_log2_size=16,
+                                   hash_min_res=16, hash_max_res=512)
+    cfg.model.dynamic = FieldConfig(**head, encoding="planes", plane_features=16, plane_min_res=32, plane_scales=3)
+    cfg.train.lr, cfg.train.lr_final = 1e-2, 1e-3
+    return cfg
+
+
 PRESETS = {
     "nsff-paper": _nsff_paper,
     "rfct-paper": lambda: _rfct(_nsff_paper(), "rfct-paper"),
     "nsff-cpu": _nsff_cpu,
     "rfct-cpu": lambda: _rfct(_nsff_cpu(), "rfct-cpu"),
+    "nsff-fast": _nsff_fast,
+    "rfct-fast": lambda: _rfct(_nsff_fast(), "rfct-fast"),
 }
 
 

@@ -11,7 +11,13 @@ import torch
 from torch import nn
 
 from nsff_core.config import FieldConfig
-from nsff_core.encodings import encoded_size, positional_encoding
+from nsff_core.encodings import (
+    FrequencyEncoding,
+    HashEncoding,
+    PlaneEncoding,
+    encoded_size,
+    positional_encoding,
+)
 
 
 class Trunk(nn.Module):
@@ -46,11 +52,24 @@ def activate_density(raw: torch.Tensor, activation: str, noise_std: float) -> to
     raise ValueError(f"model.density_activation must be 'relu' or 'softplus', not {activation!r}")
 
 
+def make_encoder(cfg: FieldConfig, channels: int) -> nn.Module:
+    """The point encoding a field config names; the module's `out_dim` is its width."""
+    if cfg.encoding == "frequency":
+        return FrequencyEncoding(channels, cfg.pos_freqs)
+    if cfg.encoding == "hash" and channels == 3:
+        return HashEncoding(cfg.hash_levels, cfg.hash_features, cfg.hash_log2_size, cfg.hash_min_res,
+                            cfg.hash_max_res)
+    if cfg.encoding == "planes":
+        return PlaneEncoding(channels, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales, cfg.plane_time_res)
+    raise ValueError(f"encoding {cfg.encoding!r} is not one of frequency, hash (static field only), planes")
+
+
 class _Field(nn.Module):
     def __init__(self, cfg: FieldConfig, in_channels: int, extra_outputs: int):
         super().__init__()
         self.cfg = cfg
-        self.trunk = Trunk(encoded_size(in_channels, cfg.pos_freqs), cfg.depth, cfg.width, cfg.skip)
+        self.encoder = make_encoder(cfg, in_channels)
+        self.trunk = Trunk(self.encoder.out_dim, cfg.depth, cfg.width, cfg.skip)
         self.sigma_extra = nn.Linear(cfg.width, 1 + extra_outputs)
         if cfg.use_viewdirs:
             self.feature = nn.Linear(cfg.width, cfg.width)
@@ -60,7 +79,7 @@ class _Field(nn.Module):
             self.rgb = nn.Linear(cfg.width, 3)
 
     def _run(self, x_in: torch.Tensor, d: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        h = self.trunk(positional_encoding(x_in, self.cfg.pos_freqs))
+        h = self.trunk(self.encoder(x_in))
         out = self.sigma_extra(h)
         if self.cfg.use_viewdirs:
             d = d / d.norm(dim=-1, keepdim=True)

@@ -6,7 +6,7 @@ from typing import Any, Literal
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, model_validator
 
 PRESET_NAMES = Literal["bullet", "slowmo", "spiral", "replay"]
-TRAIN_PRESETS = Literal["rfct-cpu", "nsff-cpu", "rfct-paper", "nsff-paper"]
+TRAIN_PRESETS = Literal["rfct-cpu", "nsff-cpu", "rfct-fast", "nsff-fast", "rfct-paper", "nsff-paper"]
 RENDER_MODES = Literal["full", "static", "dynamic", "depth"]
 
 

@@ -56,9 +56,10 @@ def test_training_beats_the_mean_colour_baseline(tiny, tmp_path):
     assert (tmp_path / "run" / "config.json").exists() and Config.load(tmp_path / "run" / "config.json") == cfg
 
 
-def test_rfct_runs_every_term(tiny, tmp_path):
+@pytest.mark.parametrize("name", ["rfct-cpu", "rfct-fast"])
+def test_rfct_runs_every_term(tiny, tmp_path, name):
     _, scene = tiny
-    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=3", "train.steps=6", "train.log_every=1")
+    cfg = tiny_config(name, "model.kernel.start_step=3", "train.steps=6", "train.log_every=1")
     Trainer(scene, tmp_path / "run", cfg).train()
     log = read_log(tmp_path / "run")
     first, last = log[0], log[-1]
