@@ -5,7 +5,7 @@ Presets:
     rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
-    nsff-fast    the CPU sizes with grid encodings (hash grid static field, K-planes dynamic field)
+    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field)
     rfct-fast    NSFF-RFCT with the grid encodings (issue 5, in progress: not yet the service default)
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
@@ -189,14 +189,15 @@ def _nsff_cpu() -> Config:
 
 
 def _nsff_fast() -> Config:
-    """The CPU sizes, with grid encodings: a hash grid for the static field, K-planes (space-time planes)
+    """The CPU sizes, with grid encodings: tri-planes for the static field, K-planes (+ space-time planes)
     for the dynamic field and its scene flow; small heads, grid-sized learning rates. Every loss and the
     kernel are the same as the CPU presets'."""
     cfg = _nsff_cpu()
     cfg.preset = "nsff-fast"
     head = {"depth": 2, "width": 64, "skip": 2, "use_viewdirs": False}  # skip >= depth - 1: no re-concat
-    cfg.model.static = FieldConfig(**head, encoding="hash", hash_levels=16, hash_features=2, hash_log2_size=16,
-                                   hash_min_res=16, hash_max_res=512)
+    # tri-planes, not the hash grid, for the static field: on this CPU a hash lookup in pure PyTorch costs 6x
+    # a tri-plane one (bench notes in issue 5); the hash grid stays selectable (`encoding=hash`)
+    cfg.model.static = FieldConfig(**head, encoding="planes", plane_features=16, plane_min_res=32, plane_scales=3)
     cfg.model.dynamic = FieldConfig(**head, encoding="planes", plane_features=16, plane_min_res=32, plane_scales=3)
     cfg.train.lr, cfg.train.lr_final = 1e-2, 1e-3
     return cfg

@@ -104,14 +104,16 @@ class PlaneEncoding(nn.Module):
             raise ValueError(f"PlaneEncoding takes 3D or 4D points, not {dims}D")
         self.pairs = list(itertools.combinations(range(dims), 2))
         self.dims, self.scales, self.out_dim = dims, scales, features * scales
+        # per scale, the space planes in one tensor and the time planes in another: one grid_sample each
+        space = [(a, b) for a, b in self.pairs if b != 3]
+        timed = [(a, b) for a, b in self.pairs if b == 3]
+        self.groups = [g for g in (space, timed) if g]
         planes = []
         for k in range(scales):
             r = min_res * 2 ** k
-            for _, b in self.pairs:
-                if b == 3:  # rows: time
-                    planes.append(nn.Parameter(torch.ones(features, time_res, r)))
-                else:
-                    planes.append(nn.Parameter(torch.empty(features, r, r).uniform_(0.1, 0.5)))
+            planes.append(nn.Parameter(torch.empty(len(space), features, r, r).uniform_(0.1, 0.5)))
+            if timed:
+                planes.append(nn.Parameter(torch.ones(len(timed), features, time_res, r)))
         self.planes = nn.ParameterList(planes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -120,11 +122,11 @@ class PlaneEncoding(nn.Module):
         out = []
         for k in range(self.scales):
             f = 1.0
-            for j, (a, b) in enumerate(self.pairs):
-                grid = torch.stack([p[:, a], p[:, b]], -1)[None, :, None, :]  # [1, P, 1, 2] as (column, row)
-                plane = self.planes[len(self.pairs) * k + j][None]  # [1, F, rows, columns]
-                v = nn.functional.grid_sample(plane, grid, mode="bilinear", align_corners=True)
-                f = f * v[0, :, :, 0].t()  # [P, F]
+            for g, pairs in enumerate(self.groups):
+                plane = self.planes[len(self.groups) * k + g]  # [G, F, rows, columns]
+                grid = torch.stack([torch.stack([p[:, a], p[:, b]], -1) for a, b in pairs])[:, :, None]  # [G, P, 1, 2]
+                v = nn.functional.grid_sample(plane, grid, mode="bilinear", align_corners=True)  # [G, F, P, 1]
+                f = f * v[..., 0].prod(0).t()  # [P, F]
             out.append(f)
         return torch.cat(out, -1).reshape(*lead, self.out_dim)
 

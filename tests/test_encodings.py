@@ -77,9 +77,9 @@ def test_planes_multiply_bilinear_lookups():
     enc = PlaneEncoding(dims=3, features=1, min_res=5, scales=1)
     coords = torch.linspace(-1, 1, 5)
     with torch.no_grad():  # planes linear in their coordinates: bilinear interpolation is then exact
-        for plane, (a, b) in zip(enc.planes, enc.pairs, strict=True):
+        for g, (a, b) in enumerate(enc.groups[0]):
             col, row = coords[None, :], coords[:, None]
-            plane[0] = 2 + 0.5 * col + 0.25 * row + 0.1 * a + 0.05 * b
+            enc.planes[0][g, 0] = 2 + 0.5 * col + 0.25 * row + 0.1 * a + 0.05 * b
     x = torch.tensor(np.random.default_rng(1).uniform(-1, 1, (30, 3)), dtype=torch.float32)
     want = torch.ones(30)
     for a, b in enc.pairs:

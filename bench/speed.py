@@ -1,0 +1,142 @@
+"""Fast-mode figures (issue 5), every preset in one run on the same machine and scene:
+
+    .venv/bin/python bench/speed.py [--presets rfct-cpu,rfct-fast] [--minutes 6] [--marks 6] [--device auto]
+
+For each preset, on the sharp synthetic scene (256x144, 36 frames, known poses): trains for `--minutes`,
+checkpointing at `--marks` evenly spaced wall times, then prints the held-out PSNR at each mark (the PSNR
+against wall-time curve), training throughput (rays/s), peak memory (RSS of the process that trained it,
+or CUDA peak), and the time to render one 512x288 frame. Each preset trains in its own child process, so
+its memory figure is its own. Runs are kept under bench/out/speed/.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from scenes import OUT, synthetic_scenes  # noqa: E402
+
+
+def train_one(name: str, minutes: float, marks: int, device: str, overrides: list[str]) -> dict:
+    """Train one preset with checkpoints at the marks; returns its figures (run in a child process)."""
+    import numpy as np
+    import torch
+
+    from nsff_core.config import apply_overrides, preset
+    from nsff_core.evaluation import evaluate
+    from nsff_core.novel_views import load_trained_model, render_view
+    from nsff_core.trainer import Trainer, pick_device
+
+    scenes = synthetic_scenes()
+    run = OUT / "speed" / f"{name}_{minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
+    cfg = apply_overrides(preset(name), [f"train.keep_checkpoints={marks + 2}", "train.log_every=1", *overrides])
+    times = [minutes * 60 * (k + 1) / marks for k in range(marks - 1)]
+    t0 = time.perf_counter()
+    holder: dict = {}
+
+    def progress(stage: str, fraction: float, message: str) -> None:  # called every step (log_every=1)
+        if times and time.perf_counter() - t0 >= times[0]:
+            times.pop(0)
+            holder["trainer"].checkpoint()
+
+    holder["trainer"] = trainer = Trainer(scenes["sharp"], run, cfg, device=device, progress=progress)
+    result = trainer.train(minutes=minutes)
+    train_s = time.perf_counter() - t0
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    step_time = {r["step"]: r["time_s"] for r in log}
+    dev = pick_device(device)
+    curve = []
+    for ckpt in sorted((run / "checkpoints").glob("step_*.pt")):
+        model = load_trained_model(run, dev, ckpt)
+        m = evaluate(model, scenes["capture"] / "held_out" / "transforms.json")["mean"]
+        curve.append({"step": model.step, "wall_s": step_time.get(model.step), "psnr": round(m["psnr"], 3)})
+    meta = model.meta
+    intr = meta.intrinsics.scaled(512, 288)
+    render_s = []
+    with torch.no_grad():
+        for _ in range(2):  # the first includes warm-up
+            t = time.perf_counter()
+            render_view(model, meta.world_cameras()[0], intr, float(meta.times[0]))
+            render_s.append(time.perf_counter() - t)
+    peak = (torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda"
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    return {"preset": name, "steps": result.step, "train_s": round(train_s, 1),
+            "rays_per_s": round(result.step * cfg.train.rays / float(np.max([r["time_s"] for r in log])), 1),
+            "peak_mb": round(peak), "peak_kind": "cuda allocated" if dev.type == "cuda" else "process RSS",
+            "render_512x288_s": round(render_s[-1], 2), "curve": curve, "run": str(run)}
+
+
+def reach_time(curve: list[dict], psnr: float) -> float | None:
+    """The first wall time at which a curve reaches `psnr` (linear between marks), or None."""
+    prev = None
+    for p in curve:
+        if p["psnr"] >= psnr:
+            if prev is None or p["wall_s"] is None or prev["wall_s"] is None:
+                return p["wall_s"]
+            f = (psnr - prev["psnr"]) / max(p["psnr"] - prev["psnr"], 1e-9)
+            return prev["wall_s"] + f * (p["wall_s"] - prev["wall_s"])
+        prev = p
+    return None
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--presets", default="rfct-cpu,rfct-fast")
+    p.add_argument("--minutes", type=float, default=6.0)
+    p.add_argument("--marks", type=int, default=6)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--set", action="append", default=[], help="config override for every preset")
+    p.add_argument("--one", help=argparse.SUPPRESS)  # child process: train this preset, print JSON
+    a = p.parse_args()
+    if a.one:
+        print("RESULT " + json.dumps(train_one(a.one, a.minutes, a.marks, a.device, a.set)))
+        return 0
+
+    import torch
+
+    synthetic_scenes()  # prepare once, before the children
+    rows = []
+    for name in a.presets.split(","):
+        cmd = [sys.executable, __file__, "--one", name, "--minutes", str(a.minutes), "--marks", str(a.marks),
+               "--device", a.device] + [x for s in a.set for x in ("--set", s)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
+        if out.returncode != 0 or not line:
+            print(f"{name} failed:\n{out.stderr[-3000:]}", file=sys.stderr)
+            return 1
+        rows.append(json.loads(line[0][7:]))
+
+    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() and a.device != "cpu" else "none"
+    print(f"synthetic 256x144, 36 frames (sharp, known poses); {a.minutes:g} min per preset; "
+          f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, GPU {gpu}")
+    print("| preset | step | wall s | held-out PSNR |\n|---|---|---|---|")
+    for r in rows:
+        for c in r["curve"]:
+            print(f"| {r['preset']} | {c['step']} | {c['wall_s']} | {c['psnr']:.2f} |")
+    print("\n| preset | steps | rays/s | peak MB | render 512x288 s | final PSNR |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['preset']} | {r['steps']} | {r['rays_per_s']} | {r['peak_mb']} ({r['peak_kind']}) | "
+              f"{r['render_512x288_s']} | {r['curve'][-1]['psnr']:.2f} |")
+    if len(rows) >= 2:
+        base, fast = rows[0], rows[-1]
+        target = base["curve"][-1]["psnr"]
+        t = reach_time(fast["curve"], target)
+        print(f"\n{fast['preset']} reaches {base['preset']}'s final {target:.2f} dB "
+              + (f"after {t:.0f} s" if t is not None else "not within its budget")
+              + f"; render time ratio {base['preset']}/{fast['preset']}: "
+              f"{base['render_512x288_s'] / max(fast['render_512x288_s'], 1e-9):.2f}")
+    for r in rows:
+        print(f"run: {r['run']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
