@@ -197,9 +197,11 @@ def _nsff_fast() -> Config:
     head = {"depth": 2, "width": 64, "skip": 2, "use_viewdirs": False}  # skip >= depth - 1: no re-concat
     # tri-planes, not the hash grid, for the static field: on this CPU a hash lookup in pure PyTorch costs 6x
     # a tri-plane one (bench notes in issue 5); the hash grid stays selectable (`encoding=hash`)
-    cfg.model.static = FieldConfig(**head, encoding="planes", plane_features=16, plane_min_res=32, plane_scales=3)
-    cfg.model.dynamic = FieldConfig(**head, encoding="planes", plane_features=16, plane_min_res=32, plane_scales=3)
-    cfg.train.lr, cfg.train.lr_final = 1e-2, 1e-3
+    # 8 features a plane: 908 steps and 16.11 dB in 3 minutes against 545 and 15.94 with 16 (bench/speed.py)
+    cfg.model.static = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
+    cfg.model.dynamic = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
+    # grids want a high lr: 16.73 dB after 3 minutes at 3e-2 -> 3e-3 against 16.11 at 1e-2 -> 1e-3 (bench/speed.py)
+    cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3
     return cfg
 
 
