@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,21 +13,16 @@ from pathlib import Path
 import httpx
 
 from bullettime.bars import Bar
+from worker.connection import free_port
 
 
 class DemoError(RuntimeError):
     pass
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def start_server(storage: Path, log_path: Path, workers: int = 1) -> tuple[subprocess.Popen, str]:
     """`bullettime serve` in a child process on a free port; returns (process, base URL) once it is ready."""
-    port = _free_port()
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"}  # the demo brings its own Redis
     with open(log_path, "ab") as log:  # the child keeps its own descriptor
         proc = subprocess.Popen([sys.executable, "-m", "bullettime.cli", "serve", "--port", str(port), "--storage",

@@ -59,13 +59,6 @@ class HashEncoding(nn.Module):
         self.register_buffer("offsets", torch.arange(levels)[:, None] * self.size, persistent=False)  # [L, 1] rows
         self.out_dim = levels * features
 
-    def vertex_index(self, c: torch.Tensor) -> torch.Tensor:
-        """Integer vertex coordinates c [..., L, 3] -> table rows [..., L] (dense below, hashed above)."""
-        r1 = self.res.long() + 1  # [L]
-        dense = c[..., 0] + r1 * (c[..., 1] + r1 * c[..., 2])
-        h = (c[..., 0] * _PRIMES[0]) ^ (c[..., 1] * _PRIMES[1]) ^ (c[..., 2] * _PRIMES[2])
-        return torch.where(self.dense, dense, h & (self.size - 1))
-
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
         u = ((x.reshape(-1, 3).float() + 1) / 2).clamp(0, 1)  # [P, 3] in [0, 1]

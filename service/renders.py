@@ -7,12 +7,10 @@ from pathlib import Path
 from service import scenes
 from service.deps import Caller, Context
 from service.errors import ApiError
-from service.resources import mark_canceled, owned
+from service.resources import mark_canceled, owned, public
 from service.schemas import RenderRequest
 from worker import queue
-from worker.records import new_id
-
-ACTIVE = {"queued", "rendering"}
+from worker.records import ACTIVE, new_id
 
 
 def _validated_path(ctx: Context, d: dict):
@@ -100,7 +98,7 @@ def get(ctx: Context, caller: Caller, rid: str) -> dict:
 
 
 def cancel(ctx: Context, caller: Caller, rid: str) -> dict:
-    new = mark_canceled(ctx, caller, "render", rid, ACTIVE)
+    new = mark_canceled(ctx, caller, "render", rid)
     ctx.records.claim_waiting(new["scene_id"], rid)
     queue.stop(ctx.conn, "render", rid)
     return new
@@ -108,7 +106,7 @@ def cancel(ctx: Context, caller: Caller, rid: str) -> dict:
 
 def remove(ctx: Context, rid: str) -> None:
     ctx.records.claim_waiting((ctx.records.get("render", rid) or {}).get("scene_id", ""), rid)
-    ctx.records.transition("render", rid, "canceled", only_from=ACTIVE)
+    ctx.records.transition("render", rid, "canceled", only_from=ACTIVE["render"])
     queue.stop(ctx.conn, "render", rid)
     queue.wait_stopped(ctx.conn, "render", rid)  # its horse may be writing frames for a moment
     queue.delete_job(ctx.conn, "render", rid)
@@ -158,4 +156,4 @@ def view(rec: dict) -> dict:
     if rec["state"] == "ready":
         links |= {"video": f"/v1/renders/{rid}/video.mp4", "frames_zip": f"/v1/renders/{rid}/frames.zip",
                   "frame": f"/v1/renders/{rid}/frames/{{index}}.png"}
-    return {k: v for k, v in rec.items() if k not in ("tenant", "kind", "seq")} | {"links": links}
+    return public(rec) | {"links": links}

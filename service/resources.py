@@ -3,6 +3,12 @@ from __future__ import annotations
 
 from service.deps import Caller, Context
 from service.errors import ApiError, not_found
+from worker.records import ACTIVE
+
+
+def public(rec: dict) -> dict:
+    """A record as the API shows it: without the internal tenant, kind and listing sequence."""
+    return {k: v for k, v in rec.items() if k not in ("tenant", "kind", "seq")}
 
 
 def owned(ctx: Context, caller: Caller, kind: str, rid: str) -> dict:
@@ -13,8 +19,9 @@ def owned(ctx: Context, caller: Caller, kind: str, rid: str) -> dict:
     return rec
 
 
-def mark_canceled(ctx: Context, caller: Caller, kind: str, rid: str, active: set[str]) -> dict:
+def mark_canceled(ctx: Context, caller: Caller, kind: str, rid: str) -> dict:
     """Move an active resource to canceled; 409 when it is finished (or finished a moment ago)."""
+    active = ACTIVE[kind]
     rec = owned(ctx, caller, kind, rid)
     if rec["state"] not in active:
         raise ApiError(409, "not_cancelable", f"{kind} {rid} is {rec['state']} already; only a "

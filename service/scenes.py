@@ -9,13 +9,11 @@ from pathlib import Path
 
 from service.deps import Caller, Context
 from service.errors import ApiError
-from service.resources import mark_canceled, owned
+from service.resources import mark_canceled, owned, public
 from service.schemas import PresetSpec, SceneOptions
 from service.uploads import Upload
 from worker import queue, webhooks
-from worker.records import new_id
-
-ACTIVE = {"queued", "preparing", "training"}
+from worker.records import ACTIVE, new_id
 
 
 def fingerprint(*parts) -> str:
@@ -116,7 +114,7 @@ def get(ctx: Context, caller: Caller, sid: str) -> dict:
 
 
 def cancel(ctx: Context, caller: Caller, sid: str) -> dict:
-    new = mark_canceled(ctx, caller, "scene", sid, ACTIVE)
+    new = mark_canceled(ctx, caller, "scene", sid)
     for stage in ("prepare", "train"):
         queue.stop(ctx.conn, stage, sid)
     for rid in ctx.records.waiting(sid):
@@ -133,7 +131,7 @@ def delete(ctx: Context, caller: Caller, sid: str) -> None:
     get(ctx, caller, sid)
     for rid in ctx.records.render_ids(sid):
         renders.remove(ctx, rid)
-    ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE)  # a running job stops writing
+    ctx.records.transition("scene", sid, "canceled", only_from=ACTIVE["scene"])  # a running job stops writing
     for stage in ("prepare", "train"):
         queue.stop(ctx.conn, stage, sid)
     for stage in ("prepare", "train"):  # its horse may still be writing a checkpoint for a moment
@@ -197,4 +195,4 @@ def view(rec: dict, storage) -> dict:
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
     if os.path.isfile(storage.run_dir(sid) / "previews" / "latest.png"):
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
-    return {k: v for k, v in rec.items() if k not in ("tenant", "kind", "seq")} | {"links": links}
+    return public(rec) | {"links": links}

@@ -21,13 +21,11 @@ from pathlib import Path
 from rq import get_current_job
 
 from worker import queue
-from worker.records import Records
+from worker.records import ACTIVE, Records
 from worker.settings import Settings
 from worker.storage import Storage
 
 log = logging.getLogger("bullettime.jobs")
-ACTIVE_SCENE = {"queued", "preparing", "training"}
-ACTIVE_RENDER = {"queued", "rendering"}
 
 
 class Canceled(Exception):
@@ -61,6 +59,12 @@ class _Context:
         self.storage = Storage(self.settings.storage_root)
 
 
+def progress_info(fraction: float, message: str, eta_s: float | None = None) -> dict:
+    """A record's `progress`: fraction in [0, 1], what is happening, seconds left (None: unknown), when."""
+    return {"fraction": round(min(max(fraction, 0.0), 1.0), 4), "message": message, "eta_s": eta_s,
+            "updated_at": round(time.time(), 3)}
+
+
 class Reporter:
     """The progress callback handed to nsff_core: writes {fraction, message, eta_s} into the record and the
     job's meta at most once a second, and raises Canceled once the record is no longer in `state`."""
@@ -81,8 +85,7 @@ class Reporter:
         self.last = t
         rate = (fraction - self.f0) / max(t - self.t0, 1e-6)
         eta = round((1.0 - fraction) / rate, 1) if rate > 0 else None
-        progress = {"fraction": round(min(max(fraction, 0.0), 1.0), 4), "message": f"{step}: {message}",
-                    "eta_s": eta, "updated_at": round(time.time(), 3)}
+        progress = progress_info(fraction, f"{step}: {message}", eta)
         rec = self.ctx.records.transition(self.kind, self.rid, only_from={self.state}, stage=self.stage,
                                           progress=progress)
         if rec is None:
@@ -92,8 +95,7 @@ class Reporter:
 
 
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
-    active = ACTIVE_SCENE if kind == "scene" else ACTIVE_RENDER
-    rec = ctx.records.transition(kind, rid, "failed", only_from=active, error={"code": code, "message": message})
+    rec = ctx.records.transition(kind, rid, "failed", only_from=ACTIVE[kind], error={"code": code, "message": message})
     if rec is not None and kind == "scene":
         fail_waiting_renders(ctx.records, rid, message)
 
@@ -102,7 +104,7 @@ def fail_waiting_renders(records: Records, scene_id: str, why: str) -> None:
     """A failed scene fails the renders queued behind it, saying why."""
     for render_id in records.waiting(scene_id):
         if records.claim_waiting(scene_id, render_id):
-            records.transition("render", render_id, "failed", only_from=ACTIVE_RENDER, error={
+            records.transition("render", render_id, "failed", only_from=ACTIVE["render"], error={
                 "code": "scene_failed", "message": f"its scene {scene_id} failed: {why}"})
 
 
@@ -178,8 +180,7 @@ def prepare_job(scene_id: str) -> str:
                "warnings": result["warnings"]}
     budget = _train_budget_s(ctx.settings, scene["options"])
     if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
-                              prepare=summary, progress={"fraction": 0.0, "message": "waiting for a gpu worker",
-                                                         "eta_s": None, "updated_at": round(time.time(), 3)}):
+                              prepare=summary, progress=progress_info(0.0, "waiting for a gpu worker")):
         queue.enqueue_train(ctx.conn, ctx.settings, scene_id, budget)
     return "prepared"
 
@@ -229,8 +230,7 @@ def train_job(scene_id: str) -> str:
         raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                               train={"steps": result.step, "checkpoint": result.checkpoint.name},
-                              progress={"fraction": 1.0, "message": f"trained {result.step} steps", "eta_s": 0.0,
-                                        "updated_at": round(time.time(), 3)}):
+                              progress=progress_info(1.0, f"trained {result.step} steps", 0.0)):
         release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
     return f"trained {result.step} steps"
 
@@ -298,8 +298,7 @@ def render_job(render_id: str) -> str:
     ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
         "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
         "video_bytes": (final / "video.mp4").stat().st_size},
-        progress={"fraction": 1.0, "message": f"rendered {len(result.frames)} frames", "eta_s": 0.0,
-                  "updated_at": round(time.time(), 3)})
+        progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0))
     return f"rendered {len(result.frames)} frames"
 
 
@@ -311,7 +310,7 @@ def on_stage_failure(job, connection, exc_type, exc_value, tb) -> None:
     stage, rid = job.id.split("-", 1)
     kind = "render" if stage == "render" else "scene"
     records = Records(connection)
-    active = ACTIVE_SCENE if kind == "scene" else ACTIVE_RENDER
+    active = ACTIVE[kind]
     name = exc_type.__name__ if exc_type else "AbandonedJobError"
     if name == "Interrupted" and job.retries_left is not None:
         job.retries_left += 1  # RQ takes one off as it re-queues: a shutdown is not a failed attempt

@@ -66,23 +66,24 @@ def delete_job(conn: redis.Redis, stage: str, rid: str) -> None:
         Job.fetch(job_id(stage, rid), connection=conn).delete()
 
 
+def _status(conn: redis.Redis, stage: str, rid: str) -> JobStatus | None:
+    """The stage job's status, None when there is no such job (or it expired)."""
+    try:
+        return Job.fetch(job_id(stage, rid), connection=conn).get_status()
+    except (NoSuchJobError, InvalidJobOperation):
+        return None
+
+
 def is_pending(conn: redis.Redis, stage: str, rid: str) -> bool:
     """Whether the stage's job is queued, scheduled or running."""
-    try:
-        status = Job.fetch(job_id(stage, rid), connection=conn).get_status()
-    except (NoSuchJobError, InvalidJobOperation):
-        return False
-    return status in (JobStatus.QUEUED, JobStatus.SCHEDULED, JobStatus.DEFERRED, JobStatus.STARTED)
+    return _status(conn, stage, rid) in (JobStatus.QUEUED, JobStatus.SCHEDULED, JobStatus.DEFERRED, JobStatus.STARTED)
 
 
 def wait_stopped(conn: redis.Redis, stage: str, rid: str, timeout_s: float = 10.0) -> bool:
     """After `stop`: wait until the job no longer runs (its horse is gone), so its files can be removed."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        try:
-            if Job.fetch(job_id(stage, rid), connection=conn).get_status() != JobStatus.STARTED:
-                return True
-        except (NoSuchJobError, InvalidJobOperation):
+        if _status(conn, stage, rid) != JobStatus.STARTED:
             return True
         time.sleep(0.1)
     return False

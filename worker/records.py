@@ -19,6 +19,7 @@ P = "bt:"
 SCENE_STATES = ("queued", "preparing", "training", "ready", "failed", "canceled")
 RENDER_STATES = ("queued", "rendering", "ready", "failed", "canceled")
 TERMINAL = {"scene": {"ready", "failed", "canceled"}, "render": {"ready", "failed", "canceled"}}
+ACTIVE = {"scene": set(SCENE_STATES) - TERMINAL["scene"], "render": set(RENDER_STATES) - TERMINAL["render"]}
 
 
 def now() -> float:
@@ -28,6 +29,10 @@ def now() -> float:
 def hash_key(secret: str) -> str:
     # API keys are 256-bit random tokens, so one SHA-256 is enough (no dictionary to slow down)
     return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def _idem_key(tenant: str, key: str) -> str:
+    return P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
 
 
 def new_id(kind: str) -> str:
@@ -51,15 +56,17 @@ class Records:
                                  "will see that tenant's scenes), else choose another name")
         self.r.sadd(P + "tenants", tenant)
         rec = {"name": name, "tenant": tenant, "created_at": now()}
-        if not self.r.hsetnx(P + "keynames", name, hash_key(secret)):
+        h = hash_key(secret)
+        if not self.r.hsetnx(P + "keynames", name, h):
             raise ValueError(f"a key named {name!r} exists; choose another name or revoke it first")
-        self.r.hset(P + "keys", hash_key(secret), json.dumps(rec))
+        self.r.hset(P + "keys", h, json.dumps(rec))
         self.r.setnx(P + f"tenant:{tenant}:webhook_secret", "whsec_" + secrets.token_urlsafe(32))
         return secret, rec
 
     def key(self, secret: str) -> dict | None:
-        raw = self.r.hget(P + "keys", hash_key(secret))
-        return json.loads(raw) | {"hash": hash_key(secret)} if raw else None
+        h = hash_key(secret)
+        raw = self.r.hget(P + "keys", h)
+        return json.loads(raw) | {"hash": h} if raw else None
 
     def list_keys(self) -> list[dict]:
         return sorted((json.loads(v) for v in self.r.hvals(P + "keys")), key=lambda k: k["created_at"])
@@ -176,21 +183,21 @@ class Records:
     def idempotency_claim(self, tenant: str, key: str, fingerprint: str, pending_ttl_s: int = 120) -> dict | None:
         """None if this key is new (now claimed); else the stored {fingerprint, id} (id None while pending).
         A claim whose request died unfinished lapses after `pending_ttl_s`."""
-        k = P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
+        k = _idem_key(tenant, key)
         if self.r.set(k, json.dumps({"fingerprint": fingerprint, "id": None}), nx=True, ex=pending_ttl_s):
             return None
         return self.idempotency_peek(tenant, key)
 
     def idempotency_peek(self, tenant: str, key: str) -> dict | None:
-        raw = self.r.get(P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}")
+        raw = self.r.get(_idem_key(tenant, key))
         return json.loads(raw) if raw else None
 
     def idempotency_store(self, tenant: str, key: str, fingerprint: str, rid: str, ttl_s: int = 86400) -> None:
-        k = P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
+        k = _idem_key(tenant, key)
         self.r.set(k, json.dumps({"fingerprint": fingerprint, "id": rid}), ex=ttl_s)
 
     def idempotency_release(self, tenant: str, key: str) -> None:
-        self.r.delete(P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}")
+        self.r.delete(_idem_key(tenant, key))
 
     # -- rate limiting -------------------------------------------------------------------------------------
     def hit_rate(self, key_hash: str, window_s: int = 60) -> tuple[int, int]:
