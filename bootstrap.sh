@@ -22,6 +22,14 @@ fi
 
 cmd=${1:-}
 [ $# -gt 0 ] && shift
+
+# The web page's browser tests drive Debian's chromium through Playwright (no browser download); without it
+# they skip, saying why.
+if [ "$cmd" = test ] && ! command -v chromium >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 &&
+        apt-get install -y -q chromium >/dev/null 2>&1; } || echo "could not install chromium: the browser tests will skip" >&2
+fi
 case "$cmd" in
     demo) exec .venv/bin/bullettime demo "$@" ;;
     test) exec .venv/bin/python -m pytest "$@" ;;

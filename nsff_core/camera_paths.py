@@ -128,7 +128,7 @@ def _finite(d: dict, key: str, field: str, hint: str) -> float:
 
 
 def _size(d: dict, key: str) -> int:
-    hint = f"give the output size in pixels as an integer in 1..{MAX_RENDER_SIZE}"
+    hint = f"give the output size in pixels as an even integer in 2..{MAX_RENDER_SIZE}"
     x = d.get(key)
     if key not in d:
         raise CameraPathError(key, f"missing; {hint}")
@@ -136,6 +136,8 @@ def _size(d: dict, key: str) -> int:
         raise CameraPathError(key, f"must be an integer, got {x!r}; {hint}")
     if not 1 <= int(x) <= MAX_RENDER_SIZE:
         raise CameraPathError(key, f"{int(x)} is out of range; {hint}")
+    if int(x) % 2:  # H.264 yuv420p stores colour at half resolution: the mp4 needs even sizes
+        raise CameraPathError(key, f"{int(x)} is odd; the H.264 video needs even sizes: use {int(x) + 1}")
     return int(x)
 
 

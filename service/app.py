@@ -16,7 +16,7 @@ from service.errors import (
     unexpected_error_handler,
     validation_error_handler,
 )
-from service.routers import health, renders, scenes
+from service.routers import health, renders, scenes, session, web
 from service.settings import ApiSettings
 from worker import maintenance
 from worker.connection import connect
@@ -53,4 +53,7 @@ def create_app(settings: ApiSettings) -> FastAPI:
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(renders.router)
+    app.include_router(session.router)
+    app.include_router(web.router)
+    app.mount("/web", web.static_files(), name="web")
     return app

@@ -33,12 +33,19 @@ def get_context(request: Request) -> Context:
     return request.app.state.ctx
 
 
-def get_caller(ctx: Annotated[Context, Depends(get_context)],
+# The web page's <video>, <img> and download links cannot send a header: POST /v1/session puts the key in an
+# HttpOnly, SameSite=Strict cookie, honoured for reads only (GET/HEAD), so it cannot be used for cross-site writes.
+SESSION_COOKIE = "bt_key"
+
+
+def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
                x_api_key: Annotated[str | None, Header(description="your API key (or `Authorization: Bearer`)")] = None,
                authorization: Annotated[str | None, Header(include_in_schema=False)] = None) -> Caller:
     secret = x_api_key
     if secret is None and authorization and authorization.lower().startswith("bearer "):
         secret = authorization[7:].strip()
+    if not secret and request.method in ("GET", "HEAD"):
+        secret = request.cookies.get(SESSION_COOKIE)
     if not secret:
         raise ApiError(401, "missing_api_key", "no API key: send it in the X-API-Key header (create one with "
                        "`bullettime keys create NAME`)", headers={"WWW-Authenticate": "Bearer"})

@@ -176,8 +176,16 @@ def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dic
 
     c2w, times, intr = scene_cameras(transforms_path(ctx, caller, sid))
     cp = build(spec.name, c2w, times, intr, frames=spec.frames, fps=spec.fps, time=spec.time,
-               time_end=spec.time_end, width=spec.width, height=spec.height)
+               time_end=spec.time_end, extend=spec.extend, width=spec.width, height=spec.height)
     return cp.to_json()
+
+
+def points_path(ctx: Context, caller: Caller, sid: str) -> Path:
+    """The static 3D points (binary PLY) in the cameras' world frame, to draw the scene in a shot designer."""
+    p = transforms_path(ctx, caller, sid).parent / "sparse" / "points3D.ply"
+    if not p.is_file():
+        raise ApiError(404, "no_points", f"scene {sid} has no point cloud")
+    return p
 
 
 def preview_path(ctx: Context, caller: Caller, sid: str) -> Path:
@@ -193,6 +201,7 @@ def view(rec: dict, storage) -> dict:
     links = {"self": f"/v1/scenes/{sid}", "renders": f"/v1/scenes/{sid}/renders"}
     if os.path.isfile(storage.prepared_dir(sid) / "transforms.json"):
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
+        links["points"] = f"/v1/scenes/{sid}/points.ply"
     if os.path.isfile(storage.run_dir(sid) / "previews" / "latest.png"):
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
     return public(rec) | {"links": links}

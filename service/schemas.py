@@ -51,8 +51,11 @@ class PresetSpec(BaseModel):
     fps: float = Field(30.0, gt=0, le=240)
     time: float = Field(0.5, ge=0, le=1, description="the frozen moment (bullet, spiral) or the start (slowmo)")
     time_end: float | None = Field(None, ge=0, le=1, description="slowmo: the moment reached at the end")
-    width: int | None = Field(None, ge=16, le=4096, description="default: the scene's working size")
-    height: int | None = Field(None, ge=16, le=4096)
+    extend: float = Field(0.15, ge=0, le=1, description="bullet, slowmo: how far the sweep goes past each end of "
+                          "the captured arc, as a fraction of its length")
+    width: int | None = Field(None, ge=16, le=4096, multiple_of=2,
+                              description="default: the scene's working size (even: H.264 needs it)")
+    height: int | None = Field(None, ge=16, le=4096, multiple_of=2)
 
 
 class RenderRequest(BaseModel):
@@ -62,6 +65,7 @@ class RenderRequest(BaseModel):
         None, description="a nerfstudio camera path (camera_to_world, fov, render_time per camera)")
     preset: PresetSpec | None = None
     mode: RENDER_MODES = Field("full", description="full, or the static / dynamic field alone, or depth")
+    label: str | None = Field(None, max_length=100, description="a label for your own use, e.g. preview")
     webhook_url: AnyHttpUrl | None = None
 
     @model_validator(mode="after")
@@ -110,9 +114,15 @@ class RenderView(_ResourceView):
     scene_id: str
     state: Literal["queued", "rendering", "ready", "failed", "canceled"]
     mode: str
+    label: str | None = None
     preset: dict[str, Any] | None = None
     frames: int | None = None
     result: dict[str, Any] | None = None
+
+
+class SessionView(BaseModel):
+    tenant: str
+    key_name: str
 
 
 class ScenePage(BaseModel):

@@ -143,6 +143,7 @@ INVALID = [
     (_set(["render_width"], True), "render_width"),
     (_set(["render_width"], "150"), "render_width"),
     (_set(["render_width"], 100000), "render_width"),
+    (_set(["render_width"], 151), "render_width"),  # odd: H.264 yuv420p cannot hold it
     (_set(["render_height"], -100), "render_height"),
     (_set(["render_height"], _DELETE), "render_height"),
     (_set(["fps"], 0), "fps"),

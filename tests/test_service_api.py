@@ -66,6 +66,36 @@ def test_auth(stack, keys):
         error(c.get("/v1/scenes"), 401, "invalid_api_key")
 
 
+def test_session_cookie_is_for_reads_only(stack, keys):
+    """POST /v1/session checks the key and sets the page's media cookie: HttpOnly, SameSite=Strict, read-only."""
+    with stack.client(None) as c:
+        error(c.post("/v1/session", headers={"X-API-Key": "bt_wrong"}), 401, "invalid_api_key")
+        assert "bt_key" not in c.cookies
+        r = c.post("/v1/session", headers={"X-API-Key": keys["a"]})
+        assert r.status_code == 200 and r.json() == {"tenant": "a", "key_name": "key-a"}
+        cookie = r.headers["set-cookie"].lower()
+        assert "httponly" in cookie and "samesite=strict" in cookie and "path=/v1" in cookie
+        assert c.get("/v1/scenes").status_code == 200  # the cookie alone is enough to read
+        error(c.post("/v1/scenes", content=b"x"), 401, "missing_api_key")  # ... but never to write
+        assert c.delete("/v1/session").status_code == 204
+        error(c.get("/v1/scenes"), 401, "missing_api_key")
+
+
+def test_the_page_and_its_files_are_served(stack):
+    with stack.client(None) as c:
+        page = c.get("/")
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert "script-src 'self'" in page.headers["content-security-policy"]
+        for src in ("/web/app.js", "/web/style.css"):
+            assert src in page.text and c.get(src).status_code == 200
+        js = c.get("/web/designer.js").text
+        vendored = js.split("from './vendor/", 1)[1].split("'", 1)[0]
+        three = c.get(f"/web/vendor/{vendored}")
+        assert three.status_code == 200 and "Three.js Authors" in three.text[:200]
+        assert "javascript" in three.headers["content-type"]
+        error(c.get("/web/nothing.js"), 404, "not_found")
+
+
 def test_bad_uploads(stack, keys, small_clip, tmp_path):
     with stack.client(keys["a"]) as c:
         readme = ROOT / "README.md"
@@ -157,6 +187,7 @@ BAD_PATHS = [
     ({"render_width": 64, "render_height": 36, "fps": 30, "camera_path": [
         {"camera_to_world": [1, 0, 0], "fov": 50, "render_time": 0.5}]}, "camera_path.camera_path[0].camera_to_world"),
     ({"render_width": -3, "render_height": 36, "fps": 30, "camera_path": []}, "camera_path.render_width"),
+    ({"render_width": 64, "render_height": 35, "fps": 30, "camera_path": []}, "camera_path.render_height"),
 ]
 
 
@@ -178,6 +209,8 @@ def test_bad_render_requests(stack, keys, scene):
         assert body["field"] == "preset.name"
         body = error(c.post(url, json={"preset": {"name": "bullet", "frames": 0}}), 422, "invalid_request")
         assert body["field"] == "preset.frames"
+        body = error(c.post(url, json={"preset": {"name": "bullet", "width": 97}}), 422, "invalid_request")
+        assert body["field"] == "preset.width" and "multiple of 2" in body["message"]
         assert c.get(url).json()["items"] == []
 
 

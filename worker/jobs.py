@@ -177,7 +177,9 @@ def prepare_job(scene_id: str) -> str:
         return "canceled"
     p = result["poses"]
     summary = {"frames": p["total"], "registered": p["registered"], "pose_source": p["source"],
-               "warnings": result["warnings"]}
+               "points": p.get("points", p.get("triangulated_points")),  # COLMAP's, or from known poses
+               "flow": result["flow"]["method"], "depth_prior": result["depth_prior"]["source"],
+               "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"]}
     budget = _train_budget_s(ctx.settings, scene["options"])
     if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
                               prepare=summary, progress=progress_info(0.0, "waiting for a gpu worker")):
@@ -229,7 +231,8 @@ def train_job(scene_id: str) -> str:
     if result.stopped == "signal":  # SIGTERM from a worker shutting down: back on the queue, resumes there
         raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
-                              train={"steps": result.step, "checkpoint": result.checkpoint.name},
+                              train={"steps": result.step, "checkpoint": result.checkpoint.name,
+                                     "preset": opt.get("preset") or s.train_preset},
                               progress=progress_info(1.0, f"trained {result.step} steps", 0.0)):
         release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
     return f"trained {result.step} steps"
@@ -275,8 +278,8 @@ def render_job(render_id: str) -> str:
         else:
             p, meta = r["preset"], model.meta
             cp = preset_path(p["name"], meta.world_cameras(), meta.times, meta.intrinsics, frames=p["frames"],
-                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"), width=p.get("width"),
-                             height=p.get("height"))
+                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"), extend=p.get("extend", 0.15),
+                             width=p.get("width"), height=p.get("height"))
             write_camera_path(path_file, cp)
         result = render_path(model, cp, work, r.get("mode", "full"), progress=report)
         tmp_zip = work / "frames.zip.tmp"

@@ -66,6 +66,12 @@ def get_cameras(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return FileResponse(scenes.transforms_path(ctx, caller, scene_id), media_type="application/json")
 
 
+@router.get("/{scene_id}/points.ply", summary="the static 3D points (binary PLY, the cameras' frame)",
+            response_class=FileResponse)
+def get_points(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    return FileResponse(scenes.points_path(ctx, caller, scene_id), media_type="application/octet-stream")
+
+
 @router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras")
 def get_preset_path(scene_id: SceneId, name: PRESET_NAMES, ctx: CtxDep, caller: CallerDep,
                     spec: Annotated[PresetSpec, Query()]):

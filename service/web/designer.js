@@ -1,0 +1,324 @@
+// The shot designer: the scene's captured cameras and static points in 3D (three.js), the chosen camera
+// path drawn over them, preset controls (bullet, slowmo, spiral, replay), path JSON download/upload, a
+// quick low-resolution preview render and the full render.
+import * as THREE from './vendor/three-0.187.0.min.js';
+import { get, key } from './api.js';
+import { field, h, replace } from './dom.js';
+
+const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
+const PRESET_HINTS = {
+  bullet: 'time frozen at one moment while the camera sweeps the captured arc',
+  slowmo: 'the same sweep while time runs slowly from one moment to another',
+  spiral: 'a loop around the average camera, time frozen',
+  replay: 'the captured cameras at their own times',
+};
+
+// Line segments [a, b, ...] of a camera frustum: apex at the centre, image plane `size` in front (OpenGL: -z).
+function frustum(c2w, fovDeg, aspect, size) {
+  const y = size * Math.tan(THREE.MathUtils.degToRad(fovDeg) / 2);
+  const x = y * aspect;
+  const p = [[0, 0, 0], [-x, -y, -size], [x, -y, -size], [x, y, -size], [-x, y, -size], [0, 1.5 * y, -size]]
+    .map(([a, b, c]) => new THREE.Vector3(a, b, c).applyMatrix4(c2w));
+  const [o, bl, br, tr, tl, up] = p;
+  return [o, bl, o, br, o, tr, o, tl, bl, br, br, tr, tr, tl, tl, bl, tl, up, up, tr];
+}
+
+function matrix(rows) { // 4x4 nested rows or 16 numbers, row-major (as transforms.json and camera paths store them)
+  return new THREE.Matrix4().set(...rows.flat());
+}
+
+function timeColour(t) { return new THREE.Color().setHSL(0.62 - 0.62 * t, 0.85, 0.55); } // blue (0) -> red (1)
+
+function segments(points, colours) {
+  const g = new THREE.BufferGeometry().setFromPoints(points);
+  g.setAttribute('color', new THREE.Float32BufferAttribute(colours.flatMap((c) => [c.r, c.g, c.b]), 3));
+  return new THREE.LineSegments(g, new THREE.LineBasicMaterial({ vertexColors: true }));
+}
+
+// A preview's size: a quarter of the shot's, the aspect kept, at least 16 px, even (H.264 needs it).
+function previewSize(w, ht) {
+  const s = Math.min(1, Math.max(0.25, 16 / Math.min(w, ht)));
+  return [Math.max(16, 2 * Math.round(w * s / 2)), Math.max(16, 2 * Math.round(ht * s / 2))];
+}
+
+function median(values) {
+  const s = [...values].sort((a, b) => a - b);
+  return s.length ? s[Math.floor(s.length / 2)] : 0;
+}
+
+class View3D {
+  constructor(canvas) {
+    this.canvas = canvas;
+    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true }); // throws without WebGL
+    this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+    this.scene = new THREE.Scene();
+    this.scene.background = new THREE.Color(0x10141b);
+    this.camera = new THREE.PerspectiveCamera(50, 1, 0.001, 1000);
+    this.controls = new THREE.OrbitControls(this.camera, canvas);
+    this.controls.listenToKeyEvents(canvas); // arrow keys pan once the canvas has the focus
+    this.controls.addEventListener('change', () => this.draw());
+    this.path = null;
+    this.resize = new ResizeObserver(() => this.fit());
+    this.resize.observe(canvas);
+  }
+
+  fit() {
+    const w = this.canvas.clientWidth, hgt = this.canvas.clientHeight;
+    if (!w || !hgt) return;
+    this.renderer.setSize(w, hgt, false);
+    this.camera.aspect = w / hgt;
+    this.camera.updateProjectionMatrix();
+    this.draw();
+  }
+
+  draw() { this.renderer.render(this.scene, this.camera); }
+
+  // Captured cameras (grey frustums) and points; frames the view on them with the capture's up direction.
+  setCapture(cams, points) {
+    const centres = cams.map((c) => new THREE.Vector3().setFromMatrixPosition(c.m));
+    const up = cams.reduce((u, c) => u.add(new THREE.Vector3().setFromMatrixColumn(c.m, 1)), new THREE.Vector3())
+      .normalize();
+    const pos = points?.getAttribute('position');
+    const src = pos && pos.count ? Array.from({ length: pos.count }, (_, i) => new THREE.Vector3().fromBufferAttribute(pos, i))
+      : centres;
+    const target = new THREE.Vector3(median(src.map((v) => v.x)), median(src.map((v) => v.y)), median(src.map((v) => v.z)));
+    const radius = Math.max(1e-3, median(centres.map((c) => c.distanceTo(target))));
+    this.size = 0.06 * radius;
+    const lines = cams.flatMap((c) => frustum(c.m, c.fov, c.aspect, this.size));
+    this.scene.add(segments(lines, lines.map(() => new THREE.Color(0x8893a5))));
+    if (pos && pos.count) {
+      this.scene.add(new THREE.Points(points, new THREE.PointsMaterial({
+        size: 0.02 * radius, vertexColors: points.hasAttribute('color'), color: points.hasAttribute('color') ? 0xffffff : 0xb0b8c4 })));
+    }
+    const mean = centres.reduce((a, c) => a.add(c), new THREE.Vector3()).divideScalar(centres.length);
+    const back = mean.clone().sub(target);
+    if (back.length() < 1e-6) back.set(0, 0, radius);
+    this.camera.up.copy(up.lengthSq() ? up : new THREE.Vector3(0, 1, 0));
+    this.camera.position.copy(target).add(back.multiplyScalar(2.2)).addScaledVector(this.camera.up, 0.8 * radius);
+    this.camera.near = radius * 1e-3;
+    this.camera.far = radius * 1e3;
+    this.controls.target.copy(target);
+    this.controls.update();
+    this.fit();
+  }
+
+  // The render path: a line through its centres and a frustum every few cameras, coloured by render time.
+  setPath(cp) {
+    if (this.path) { this.scene.remove(this.path); this.path.traverse((o) => o.geometry?.dispose()); }
+    this.path = new THREE.Group();
+    const cams = cp.camera_path;
+    const ms = cams.map((c) => matrix(c.camera_to_world));
+    const colours = cams.map((c) => timeColour(c.render_time ?? 0));
+    const centres = ms.map((m) => new THREE.Vector3().setFromMatrixPosition(m));
+    const line = new THREE.BufferGeometry().setFromPoints(centres);
+    line.setAttribute('color', new THREE.Float32BufferAttribute(colours.flatMap((c) => [c.r, c.g, c.b]), 3));
+    this.path.add(new THREE.Line(line, new THREE.LineBasicMaterial({ vertexColors: true })));
+    const every = Math.max(1, Math.ceil(cams.length / 24));
+    const pts = [], cols = [];
+    cams.forEach((c, i) => {
+      if (i % every && i !== cams.length - 1) return;
+      const seg = frustum(ms[i], c.fov, c.aspect || cp.render_width / cp.render_height, 0.8 * (this.size || 0.1));
+      pts.push(...seg);
+      cols.push(...seg.map(() => colours[i]));
+    });
+    this.path.add(segments(pts, cols));
+    this.scene.add(this.path);
+    this.draw();
+  }
+
+  dispose() {
+    this.resize.disconnect();
+    this.controls.dispose();
+    this.scene.traverse((o) => { o.geometry?.dispose(); o.material?.dispose(); });
+    this.renderer.dispose();
+  }
+}
+
+// The captured cameras of a transforms.json: [{m: Matrix4 c2w, fov: vertical degrees, aspect, time}].
+function capturedCameras(t) {
+  return t.frames.map((f) => {
+    const fl = f.fl_y ?? t.fl_y, hh = f.h ?? t.h, ww = f.w ?? t.w;
+    return { m: matrix(f.transform_matrix), fov: THREE.MathUtils.radToDeg(2 * Math.atan(hh / (2 * fl))),
+      aspect: ww / hh, time: f.time };
+  });
+}
+
+async function loadPoints(url) {
+  const res = await fetch(url, { headers: { 'X-API-Key': key.get() || '' } });
+  if (!res.ok) return null; // a scene without points is drawn with its cameras alone
+  return new THREE.PLYLoader().parse(await res.arrayBuffer());
+}
+
+function slider(name, value, props = {}) {
+  const input = h('input', { type: 'range', name, min: 0, max: 1, step: 0.01, value, ...props });
+  const out = h('output', { for: name }, value);
+  input.addEventListener('input', () => { out.textContent = input.value; });
+  return [input, out];
+}
+
+export function shotDesigner(slot, scene, submit) {
+  const canvas = h('canvas', { class: 'view3d', tabindex: 0, role: 'img',
+    'aria-label': '3D view of the captured cameras, the scene points and the shot path: drag to orbit, scroll to zoom, arrow keys to pan' });
+  const caption = h('p', { class: 'caption', id: 'designer-caption', 'aria-live': 'polite' }, 'Loading the cameras…');
+  const legend = h('p', { class: 'caption' }, 'Grey: the captured cameras. The path is coloured by time: blue at the ' +
+    'start of the clip, green in the middle, red at the end.');
+  const alert = h('p', { class: 'alert', role: 'alert', id: 'designer-error', hidden: true });
+
+  const preset = h('select', { name: 'preset', id: 'path-preset' },
+    Object.keys(PRESET_HINTS).map((v) => h('option', { value: v }, v)));
+  const presetHint = h('small', { id: 'path-preset-hint' }, PRESET_HINTS.bullet);
+  preset.setAttribute('aria-describedby', 'path-preset-hint');
+  const [time, timeOut] = slider('time', 0.5, { id: 'path-time' });
+  const [timeEnd, timeEndOut] = slider('time_end', 0.75, { id: 'path-time-end' });
+  const [extend, extendOut] = slider('extend', 0.15, { id: 'path-extend' });
+  const frames = h('input', { type: 'number', name: 'frames', id: 'path-frames', min: 1, max: 2000, step: 1, value: 60 });
+  const fps = h('input', { type: 'number', name: 'fps', id: 'path-fps', min: 1, max: 240, step: 'any', value: 30 });
+  const width = h('input', { type: 'number', name: 'width', id: 'path-width', min: 16, max: 4096, step: 2,
+    placeholder: 'scene width' });
+  const height = h('input', { type: 'number', name: 'height', id: 'path-height', min: 16, max: 4096, step: 2,
+    placeholder: 'scene height' });
+  const timeEndField = field('Time at the end (ramp)', h('span', { class: 'slider' }, timeEnd, timeEndOut),
+    'slowmo: time runs from the moment above to this one');
+  const presetControls = h('fieldset', { class: 'grid' }, h('legend', {}, 'Preset path'),
+    h('div', { class: 'field' }, h('label', { for: 'path-preset' }, 'Preset'), preset, presetHint),
+    field('Frozen moment (0 = start of the clip, 1 = end)', h('span', { class: 'slider' }, time, timeOut)),
+    timeEndField,
+    field('Sweep past the captured arc', h('span', { class: 'slider' }, extend, extendOut),
+      'bullet, slowmo: a fraction of the arc added at each end'),
+    field('Frames', frames), field('Frames per second', fps), field('Width (px)', width), field('Height (px)', height));
+
+  const uploadInput = h('input', { type: 'file', accept: '.json,application/json', id: 'path-upload', class: 'visually-hidden' });
+  const custom = h('p', { class: 'notice', hidden: true });
+  const previewButton = h('button', { type: 'button', id: 'preview-render' }, 'Quick preview (low resolution)');
+  const renderButton = h('button', { type: 'button', id: 'full-render', class: 'primary' }, 'Render');
+  const controls = h('div', { class: 'designer-controls' }, presetControls, custom,
+    h('div', { class: 'actions' },
+      h('button', { type: 'button', id: 'path-download', onclick: download }, 'Download path JSON'),
+      h('label', { class: 'button', for: 'path-upload', tabindex: 0,
+        onkeydown: (e) => { if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); uploadInput.click(); } } },
+      'Upload path JSON'), uploadInput),
+    h('div', { class: 'actions' }, previewButton, renderButton));
+  slot.append(h('div', { class: 'designer' }, h('div', { class: 'view-wrap' }, canvas, caption, legend), controls), alert);
+
+  let view = null;
+  let current = null; // the camera path shown (and posted), nerfstudio JSON
+  let uploaded = null; // a path the user uploaded replaces the preset
+  let timer = null;
+  let counts = '';
+
+  try { view = new View3D(canvas); } catch (e) {
+    canvas.replaceWith(h('p', { class: 'notice' }, 'The 3D view needs WebGL, which this browser has turned off; ' +
+      'the path controls and renders still work.'));
+  }
+
+  function spec() {
+    const s = { name: preset.value, frames: Number(frames.value) || 60, fps: Number(fps.value) || 30,
+      time: Number(time.value), extend: Number(extend.value) };
+    if (preset.value === 'slowmo') s.time_end = Number(timeEnd.value);
+    if (width.value) s.width = Number(width.value);
+    if (height.value) s.height = Number(height.value);
+    return s;
+  }
+
+  function showError(err) {
+    alert.textContent = err.message;
+    alert.hidden = false;
+  }
+
+  function show(cp, what) {
+    current = cp;
+    view?.setPath(cp);
+    const t = cp.camera_path.map((c) => c.render_time);
+    caption.textContent = `${counts} · ${what}: ${cp.camera_path.length} cameras, ${cp.render_width}×${cp.render_height}, ` +
+      `time ${Math.min(...t).toFixed(2)}–${Math.max(...t).toFixed(2)}`;
+    caption.dataset.pathCameras = cp.camera_path.length;
+  }
+
+  async function refreshPath() {
+    timeEndField.hidden = preset.value !== 'slowmo';
+    presetHint.textContent = PRESET_HINTS[preset.value];
+    if (uploaded) return;
+    try {
+      const s = spec();
+      const cp = await get(`/v1/scenes/${scene.id}/paths/${s.name}`, { ...s, name: undefined });
+      alert.hidden = true;
+      show(cp, `${s.name} path`);
+    } catch (err) { showError(err); }
+  }
+
+  function schedule() { clearTimeout(timer); timer = setTimeout(refreshPath, 200); }
+  presetControls.addEventListener('input', schedule);
+  presetControls.addEventListener('change', schedule);
+
+  function download() {
+    if (!current) return;
+    const a = h('a', { href: URL.createObjectURL(new Blob([JSON.stringify(current, null, 2)], { type: 'application/json' })),
+      download: `${scene.name || scene.id}-camera-path.json` });
+    a.click();
+    setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+  }
+
+  uploadInput.addEventListener('change', async () => {
+    const f = uploadInput.files[0];
+    uploadInput.value = '';
+    if (!f) return;
+    try {
+      const cp = JSON.parse(await f.text());
+      if (!Array.isArray(cp?.camera_path) || !cp.camera_path.length || !cp.camera_path.every((c) =>
+        Array.isArray(c.camera_to_world) && c.camera_to_world.length === 16)) {
+        throw new Error(`${f.name} is not a nerfstudio camera path: it needs a camera_path list whose cameras each ` +
+          'have camera_to_world (16 numbers)');
+      }
+      uploaded = cp;
+      presetControls.disabled = true;
+      replace(custom, `Using ${f.name} (${cp.camera_path.length} cameras). `,
+        h('button', { type: 'button', onclick: () => { uploaded = null; custom.hidden = true; presetControls.disabled = false; refreshPath(); } },
+          'Back to presets'));
+      custom.hidden = false;
+      alert.hidden = true;
+      show(cp, f.name);
+    } catch (err) {
+      showError(new Error(err instanceof SyntaxError ? `${f.name} is not valid JSON (${err.message})` : err.message));
+    }
+  });
+
+  // A preview: the same shot at a quarter of the size and at most PREVIEW_FRAMES frames.
+  function previewRequest() {
+    if (!uploaded) {
+      const s = spec();
+      const w = s.width || scene_w, ht = s.height || scene_h;
+      const [pw, ph] = previewSize(w, ht);
+      return { preset: { ...s, frames: Math.min(s.frames, PREVIEW_FRAMES), width: pw, height: ph }, label: 'preview' };
+    }
+    const n = uploaded.camera_path.length, k = Math.min(n, PREVIEW_FRAMES);
+    const pick = Array.from({ length: k }, (_, i) => uploaded.camera_path[Math.round(i * (n - 1) / Math.max(1, k - 1))]);
+    const [pw, ph] = previewSize(uploaded.render_width, uploaded.render_height);
+    return { camera_path: { ...uploaded, camera_path: pick, render_width: pw, render_height: ph }, label: 'preview' };
+  }
+
+  previewButton.addEventListener('click', () => submit(previewRequest()));
+  renderButton.addEventListener('click', () => submit(uploaded ? { camera_path: uploaded } : { preset: spec() }));
+
+  let scene_w = 0, scene_h = 0;
+  (async () => {
+    try {
+      const t = await get(`/v1/scenes/${scene.id}/cameras`);
+      scene_w = t.w ?? t.frames[0].w;
+      scene_h = t.h ?? t.frames[0].h;
+      const cams = capturedCameras(t);
+      const points = scene.links.points ? await loadPoints(scene.links.points) : null;
+      view?.setCapture(cams, points);
+      const n = points?.getAttribute('position')?.count ?? 0;
+      counts = `${cams.length} captured cameras, ${n} points`;
+      caption.dataset.cameras = cams.length;
+      caption.dataset.points = n;
+      caption.textContent = counts;
+      await refreshPath();
+    } catch (err) { showError(err); }
+  })();
+
+  return {
+    setEnabled(on) { previewButton.disabled = renderButton.disabled = !on; },
+    dispose() { clearTimeout(timer); view?.dispose(); },
+  };
+}

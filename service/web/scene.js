@@ -1,0 +1,113 @@
+// #/scenes/<id>: live status (stage, progress, ETA, preview, prepare report, errors in plain words), the shot
+// designer once the cameras are known, and the scene's renders.
+import { get, poll, request } from './api.js';
+import { badge, errorBox, h, progressBlock, replace, when } from './dom.js';
+import { shotDesigner } from './designer.js';
+import { rendersPanel } from './renders.js';
+
+const ACTIVE = ['queued', 'preparing', 'training'];
+
+function prepareReport(p) {
+  if (!p) return h('p', {}, 'Known once the clip is prepared.');
+  const rows = [
+    ['Frames registered', `${p.registered} of ${p.frames}`],
+    ['Camera poses', p.pose_source === 'colmap' ? 'COLMAP (structure from motion)' : p.pose_source],
+    ['3D points', p.points ?? ''],
+    ['Optical flow', p.flow ?? ''],
+    ['Depth prior', p.depth_prior ?? ''],
+    ['Moving pixels (motion masks)', p.masked_fraction === undefined ? '' : `${(100 * p.masked_fraction).toFixed(1)}%`],
+  ];
+  return h('div', {},
+    h('dl', { class: 'report' }, rows.map(([k, v]) => [h('dt', {}, k), h('dd', {}, String(v))])),
+    p.warnings?.length ? h('ul', { class: 'warnings', 'aria-label': 'prepare warnings' },
+      p.warnings.map((w) => h('li', {}, w))) : null);
+}
+
+function trainReport(t) {
+  if (!t) return null;
+  const parts = [];
+  if (t.preset) parts.push(`preset ${t.preset}`);
+  if (t.steps !== undefined) parts.push(`${t.steps} steps`);
+  if (t.psnr !== undefined && t.psnr !== null) parts.push(`training PSNR ${Number(t.psnr).toFixed(2)} dB`);
+  return parts.length ? h('p', { class: 'train-report' }, `Training: ${parts.join(' · ')}`) : null;
+}
+
+export function sceneView(main, sceneId, authLost) {
+  const title = h('h1', {}, 'Scene');
+  const state = h('span');
+  const actions = h('div', { class: 'actions' });
+  const status = h('div', { id: 'scene-status' });
+  const preview = h('figure', { class: 'preview', hidden: true },
+    h('img', { alt: 'the latest training preview: a rendered training view', id: 'preview' }),
+    h('figcaption', {}, 'Latest training preview'));
+  const report = h('div', { id: 'prepare-report' });
+  const designerSlot = h('section', { class: 'card', 'aria-labelledby': 'designer-title' },
+    h('h2', { id: 'designer-title' }, 'Shot designer'),
+    h('p', { class: 'muted', id: 'designer-wait' }, 'The shot designer opens once the cameras are known (after prepare).'));
+  const renders = rendersPanel(sceneId, authLost);
+  const banner = h('p', { class: 'alert', role: 'alert', hidden: true });
+
+  replace(main,
+    h('p', {}, h('a', { href: '#/' }, '← All scenes')),
+    h('div', { class: 'title-row' }, title, state, actions), banner,
+    h('div', { class: 'two' },
+      h('section', { class: 'card', 'aria-labelledby': 'status-title' },
+        h('h2', { id: 'status-title' }, 'Status'), status, preview),
+      h('section', { class: 'card', 'aria-labelledby': 'report-title' },
+        h('h2', { id: 'report-title' }, 'Prepare report'), report)),
+    designerSlot, renders.element);
+
+  let designer = null;
+  let shown = '';
+  let previewAt = null;
+  const stop = poll(async () => {
+    const scene = await get(`/v1/scenes/${sceneId}`);
+    banner.hidden = true;
+    const now = JSON.stringify(scene);
+    if (now !== shown) {
+      shown = now;
+      title.textContent = scene.name || scene.id;
+      replace(state, badge(scene.state));
+      replace(actions,
+        ACTIVE.includes(scene.state) ? h('button', { type: 'button', onclick: () => act('cancel') }, 'Cancel') : null,
+        h('button', { type: 'button', class: 'danger', onclick: () => act('delete') }, 'Delete'));
+      replace(status,
+        h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
+        progressBlock(scene), errorBox(scene), trainReport(scene.train));
+      replace(report, prepareReport(scene.prepare));
+      if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
+        previewAt = scene.progress?.updated_at;
+        preview.querySelector('img').src = `${scene.links.preview}?t=${previewAt}`; // the media cookie authorises it
+        preview.hidden = false;
+      }
+    }
+    if (scene.links.cameras && !designer) {
+      designerSlot.querySelector('#designer-wait')?.remove();
+      designer = shotDesigner(designerSlot, scene, (req) => renders.submit(req));
+    }
+    const usable = !['failed', 'canceled'].includes(scene.state);
+    designer?.setEnabled(usable);
+    const wait = designerSlot.querySelector('#designer-wait');
+    if (wait && !usable) wait.textContent = `This scene is ${scene.state}: no shot can be rendered from it.`;
+    await renders.refresh();
+  }, 1500, (err) => {
+    if (err.status === 401) return authLost(err);
+    if (err.status === 404) { stop(); return replace(main, h('p', { class: 'alert', role: 'alert' }, err.message),
+      h('p', {}, h('a', { href: '#/' }, 'Back to your scenes'))); }
+    banner.textContent = err.message;
+    banner.hidden = false;
+  });
+
+  async function act(what) {
+    if (what === 'delete' && !confirm('Delete this scene, its renders and all their files? This cannot be undone.')) return;
+    try {
+      if (what === 'cancel') await request('POST', `/v1/scenes/${sceneId}/cancel`);
+      else { await request('DELETE', `/v1/scenes/${sceneId}`); location.hash = '#/'; }
+    } catch (err) {
+      banner.textContent = err.message;
+      banner.hidden = false;
+    }
+  }
+
+  return () => { stop(); designer?.dispose(); };
+}

@@ -1,0 +1,109 @@
+// #/ : upload a clip (with a real progress bar) and the tenant's scenes with their states.
+import { get, poll, upload } from './api.js';
+import { badge, bytes, field, h, replace, when } from './dom.js';
+
+const PRESETS = ['rfct-cpu', 'nsff-cpu', 'rfct-fast', 'nsff-fast', 'rfct-paper', 'nsff-paper'];
+
+function number(name, props = {}) {
+  return h('input', { type: 'number', name, inputmode: 'decimal', ...props });
+}
+
+function uploadCard() {
+  const file = h('input', { type: 'file', name: 'clip', required: true,
+    accept: 'video/*,.mp4,.mov,.mkv,.webm,.avi,.zip,application/zip' });
+  const name = h('input', { type: 'text', name: 'name', maxlength: 200, placeholder: 'take 1' });
+  const options = {
+    max_frames: number('max_frames', { min: 8, max: 2000, step: 1, placeholder: 'all' }),
+    height: number('height', { min: 0, max: 4320, step: 1, placeholder: '288' }),
+    fps: number('fps', { min: 0.1, max: 240, step: 'any', placeholder: 'the clip\'s' }),
+    start: number('start', { min: 0, step: 'any', placeholder: '0' }),
+    end: number('end', { min: 0, step: 'any', placeholder: 'the end' }),
+    train_minutes: number('train_minutes', { min: 0.1, max: 1440, step: 'any', placeholder: 'server default' }),
+    preset: h('select', { name: 'preset' }, h('option', { value: '' }, 'server default'),
+      PRESETS.map((p) => h('option', { value: p }, p))),
+  };
+  const bar = h('progress', { max: 100, value: 0, 'aria-label': 'upload progress', hidden: true });
+  const status = h('p', { class: 'progress-text', 'aria-live': 'polite' });
+  const alert = h('p', { class: 'alert', role: 'alert', id: 'upload-error', hidden: true });
+  const button = h('button', { type: 'submit' }, 'Upload');
+  const form = h('form', { class: 'card', 'aria-labelledby': 'upload-title' },
+    h('h2', { id: 'upload-title' }, 'New scene'),
+    h('p', {}, 'A clip filmed by one camera moving around a moving subject (mp4, mov, mkv, webm, avi), or a zip of ' +
+      'frames with transforms.json or poses_bounds.npy.'),
+    h('div', { class: 'row' }, field('Clip', file), field('Name', name)),
+    h('details', {}, h('summary', {}, 'Options'),
+      h('div', { class: 'grid' },
+        field('Max frames', options.max_frames), field('Working height (px)', options.height, '0 keeps the source size'),
+        field('Frame rate', options.fps), field('Start (s)', options.start), field('End (s)', options.end),
+        field('Training preset', options.preset), field('Training minutes', options.train_minutes))),
+    h('div', { class: 'actions' }, button), bar, status, alert);
+
+  form.addEventListener('submit', async (e) => {
+    e.preventDefault();
+    const f = file.files[0];
+    if (!f) return;
+    const query = { name: name.value.trim() };
+    for (const [k, input] of Object.entries(options)) query[k] = input.value.trim();
+    button.disabled = true;
+    alert.hidden = true;
+    bar.hidden = false;
+    bar.value = 0;
+    status.textContent = `Uploading ${f.name} (${bytes(f.size)})…`;
+    try {
+      const scene = await upload(f, query, (frac) => {
+        bar.value = Math.round(100 * frac);
+        status.textContent = `Uploading ${f.name}: ${Math.round(100 * frac)}% of ${bytes(f.size)}`;
+      });
+      status.textContent = 'Uploaded.';
+      location.hash = `#/scenes/${scene.id}`;
+    } catch (err) {
+      bar.hidden = true;
+      status.textContent = '';
+      alert.textContent = `The upload was refused: ${err.message}`;
+      alert.hidden = false;
+    } finally {
+      button.disabled = false;
+    }
+  });
+  return form;
+}
+
+function sceneRow(s) {
+  const p = s.progress || {};
+  const open = h('a', { href: `#/scenes/${s.id}` }, s.name || s.id);
+  return h('tr', { 'data-scene': s.id },
+    h('td', {}, open),
+    h('td', {}, badge(s.state)),
+    h('td', {}, s.state === 'failed' ? (s.error?.message || '') :
+      ['ready', 'canceled'].includes(s.state) ? '' : `${Math.round(100 * (p.fraction || 0))}% · ${p.message || ''}`),
+    h('td', {}, when(s.created_at)));
+}
+
+export function scenesView(main, authLost) {
+  const body = h('tbody');
+  const list = h('section', { class: 'card', 'aria-labelledby': 'scenes-title' },
+    h('h2', { id: 'scenes-title' }, 'Your scenes'),
+    h('table', { class: 'scenes' },
+      h('thead', {}, h('tr', {}, h('th', { scope: 'col' }, 'Scene'), h('th', { scope: 'col' }, 'State'),
+        h('th', { scope: 'col' }, 'Progress'), h('th', { scope: 'col' }, 'Created'))), body));
+  const banner = h('p', { class: 'alert', role: 'alert', hidden: true });
+  replace(main, h('h1', {}, 'Scenes'), banner, uploadCard(), list);
+
+  let shown = null;
+  return poll(async () => {
+    const page = await get('/v1/scenes', { limit: 50 });
+    banner.hidden = true;
+    const now = JSON.stringify(page.items);
+    if (now === shown) return; // rebuilding an unchanged table would steal the keyboard focus
+    shown = now;
+    if (!page.items.length) {
+      replace(body, h('tr', {}, h('td', { colspan: 4 }, 'No scenes yet: upload a clip above.')));
+    } else {
+      replace(body, page.items.map(sceneRow));
+    }
+  }, 3000, (err) => {
+    if (err.status === 401) return authLost(err);
+    banner.textContent = err.message;
+    banner.hidden = false;
+  });
+}

@@ -1,0 +1,181 @@
+"""The studio web page in a real browser: Playwright drives Debian's headless Chromium against a real stack
+(redis-server, `bullettime serve`, a worker): sign in, upload the sample clip, watch it prepare and train,
+design a bullet shot, render it and see the video play; and the messages for a bad key, a rejected upload and
+a failed job. Each step's screenshot is written under $BULLETTIME_SCREENSHOTS (default: the test's tmp dir)."""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tests.stack import Stack, write_static_clip
+
+pytestmark = [pytest.mark.service, pytest.mark.browser]
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is a test dependency (./bootstrap.sh test)")
+CHROMIUM = shutil.which("chromium")
+if CHROMIUM is None:
+    pytest.skip("Debian's chromium is not installed (./bootstrap.sh test installs it with apt-get when it runs as "
+                "root)", allow_module_level=True)
+expect = sync_api.expect
+# As root, with no GPU and a closed network: no sandbox, software WebGL, no background calls home.
+ARGS = ["--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("web"), BULLETTIME_TRAIN_MINUTES="0.3")
+    s.start_worker()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+class Shots:
+    def __init__(self, folder: Path):
+        self.folder, self.n = folder, 0
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, page, name: str) -> Path:
+        self.n += 1
+        p = self.folder / f"{self.n:02d}-{name}.png"
+        page.screenshot(path=str(p), full_page=True)
+        return p
+
+
+@pytest.fixture
+def shots(request, tmp_path):
+    root = Path(os.environ["BULLETTIME_SCREENSHOTS"]) if os.environ.get("BULLETTIME_SCREENSHOTS") else tmp_path
+    s = Shots(root / request.node.name)
+    yield s
+    print(f"screenshots: {s.folder}")
+
+
+@pytest.fixture
+def page(browser, stack):
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(stack.url + "/")
+    yield pg
+    context.close()
+    assert not errors, f"the page threw: {errors}"
+
+
+def sign_in(page, key: str) -> None:
+    page.get_by_label("API key").fill(key)
+    page.keyboard.press("Enter")  # the form submits from the keyboard
+
+
+def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
+    key, _ = stack.create_key("web-studio")
+    expect(page.get_by_role("heading", name="Sign in")).to_be_visible()
+    shots(page, "sign-in")
+    sign_in(page, key)
+    expect(page.get_by_role("heading", name="Scenes", exact=True)).to_be_visible()
+    expect(page.locator("#who")).to_have_text("web-studio (web-studio)")
+
+    page.locator("input[name=clip]").set_input_files(str(small_clip))
+    page.get_by_label("Name").fill("web take")
+    shots(page, "upload-chosen")
+    page.get_by_role("button", name="Upload").click()
+    expect(page).to_have_url(re.compile(r"#/scenes/scn_"), timeout=30_000)
+    expect(page.get_by_role("heading", name="web take")).to_be_visible()
+
+    title = page.locator(".title-row .badge")
+    expect(title).to_have_text("training", timeout=240_000)
+    expect(page.get_by_role("progressbar", name="Training progress")).to_be_visible()
+    report = page.locator("#prepare-report")
+    expect(report).to_contain_text("16 of 16")
+    expect(report).to_contain_text("Depth prior")
+    expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # a preview appears while it trains
+    shots(page, "training")
+    expect(title).to_have_text("ready", timeout=240_000)
+    assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
+
+    caption = page.locator("#designer-caption")
+    expect(caption).to_have_attribute("data-cameras", "16", timeout=30_000)
+    assert int(caption.get_attribute("data-points")) > 0
+    assert page.locator("canvas.view3d").count() == 1  # WebGL came up (else a notice replaces the canvas)
+    page.get_by_label("Preset", exact=True).select_option("bullet")
+    page.get_by_label("Frames", exact=True).fill("8")
+    page.get_by_label("Width (px)").fill("96")
+    page.get_by_label("Height (px)").fill("54")
+    expect(caption).to_have_attribute("data-path-cameras", "8", timeout=10_000)
+    expect(caption).to_contain_text("bullet path: 8 cameras, 96×54")
+    shots(page, "designer")
+
+    page.get_by_role("button", name="Quick preview (low resolution)").click()
+    preview = page.locator("article.render").first
+    expect(preview).to_contain_text("Quick preview")
+    expect(preview).to_have_attribute("data-state", "ready", timeout=240_000)
+    assert preview.locator("video").evaluate("v => new Promise(r => v.readyState >= 1 ? r([v.videoWidth, "
+                                             "v.videoHeight]) : v.onloadedmetadata = () => r([v.videoWidth, "
+                                             "v.videoHeight]))") == [28, 16]  # 96x54 scaled to 16 px high, even
+    render = page.get_by_role("button", name="Render", exact=True)
+    render.focus()
+    page.keyboard.press("Enter")  # keyboard reachable
+    card = page.locator("article.render").first
+    expect(card.locator("h3")).to_have_text("Render")
+    expect(card).to_have_attribute("data-state", "ready", timeout=240_000)
+    video = card.locator("video")
+    expect(video).to_be_visible()
+    video.evaluate("v => v.play()")
+    page.wait_for_function("v => v.currentTime > 0.1 && !v.paused", arg=video.element_handle(), timeout=20_000)
+    assert video.evaluate("v => v.error") is None
+    assert video.evaluate("v => [v.videoWidth, v.videoHeight]") == [96, 54]
+    video.evaluate("v => { v.pause(); v.currentTime = 0.05; }")  # seeking: served by Range requests
+    page.wait_for_function("v => !v.seeking && Math.abs(v.currentTime - 0.05) < 0.02", arg=video.element_handle())
+    assert card.locator(".strip img").count() == 8
+    assert card.get_by_role("link", name=re.compile("Download mp4")).get_attribute("href").endswith("/video.mp4")
+    shots(page, "render-playing")
+
+    page.set_viewport_size({"width": 820, "height": 1180})  # a tablet held upright
+    page.wait_for_timeout(300)
+    if page.evaluate("document.documentElement.scrollWidth > window.innerWidth"):
+        wide = page.evaluate("[...document.querySelectorAll('body *')].filter(e => e.getBoundingClientRect().right "
+                             "> window.innerWidth + 1).map(e => e.tagName + '.' + e.className).slice(0, 8)")
+        pytest.fail(f"the page scrolls sideways at tablet width; wider than the window: {wide}")
+    shots(page, "tablet-width")
+
+
+def test_bad_key_rejected_upload_and_failed_job_say_why(stack, page, tmp_path, shots):
+    sign_in(page, "bt_not-a-key")
+    alert = page.locator("#signin-error")
+    expect(alert).to_be_visible()
+    expect(alert).to_contain_text("That key was not accepted")
+    expect(alert).to_contain_text("not known")
+    shots(page, "bad-key")
+
+    key, _ = stack.create_key("web-errors")
+    sign_in(page, key)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a video at all\n" * 50)
+    page.locator("input[name=clip]").set_input_files(str(notes))
+    page.get_by_role("button", name="Upload").click()
+    refused = page.locator("#upload-error")
+    expect(refused).to_be_visible()
+    expect(refused).to_contain_text("The upload was refused")
+    expect(refused).to_contain_text("video")
+    shots(page, "rejected-upload")
+
+    page.locator("input[name=clip]").set_input_files(str(write_static_clip(tmp_path / "static.mp4")))
+    page.get_by_role("button", name="Upload").click()
+    expect(page).to_have_url(re.compile(r"#/scenes/scn_"), timeout=30_000)
+    expect(page.locator(".title-row .badge")).to_have_text("failed", timeout=120_000)
+    failure = page.locator("#scene-status [role=alert]")
+    expect(failure).to_contain_text("Preparing the clip failed")
+    expect(failure).to_contain_text("camera does not move")
+    expect(failure).to_contain_text("upload it again")
+    shots(page, "failed-job")
