@@ -4,6 +4,7 @@ design a bullet shot, render it and see the video play; and the messages for a b
 a failed job. Each step's screenshot is written under $BULLETTIME_SCREENSHOTS (default: the test's tmp dir)."""
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -99,8 +100,8 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     report = page.locator("#prepare-report")
     expect(report).to_contain_text("16 of 16")
     expect(report).to_contain_text("Depth prior")
-    expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # a preview appears while it trains
     shots(page, "training")
+    expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)
     assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
 
@@ -115,6 +116,22 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(caption).to_have_attribute("data-path-cameras", "8", timeout=10_000)
     expect(caption).to_contain_text("bullet path: 8 cameras, 96×54")
     shots(page, "designer")
+
+    # the path round-trips as nerfstudio JSON: download it, upload it back, the designer uses it
+    with page.expect_download() as dl:
+        page.get_by_role("button", name="Download path JSON").click()
+    saved = Path(dl.value.path())
+    path = json.loads(saved.read_text())
+    assert len(path["camera_path"]) == 8 and path["render_width"] == 96
+    page.locator("#path-upload").set_input_files(str(saved))
+    expect(caption).to_contain_text("8 cameras")
+    expect(page.get_by_role("button", name="Back to presets")).to_be_visible()
+    broken = saved.with_name("broken.json")
+    broken.write_text('{"camera_path": [')
+    page.locator("#path-upload").set_input_files(str(broken))
+    expect(page.locator("#designer-error")).to_contain_text("broken.json is not valid JSON")
+    page.get_by_role("button", name="Back to presets").click()
+    expect(caption).to_contain_text("bullet path: 8 cameras, 96×54")
 
     page.get_by_role("button", name="Quick preview (low resolution)").click()
     preview = page.locator("article.render").first
@@ -148,6 +165,11 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
                              "> window.innerWidth + 1).map(e => e.tagName + '.' + e.className).slice(0, 8)")
         pytest.fail(f"the page scrolls sideways at tablet width; wider than the window: {wide}")
     shots(page, "tablet-width")
+
+    page.get_by_role("link", name="← All scenes").click()
+    row = page.locator("tr", has_text="web take")
+    expect(row.locator(".badge")).to_have_text("ready")
+    shots(page, "scene-list")
 
 
 def test_bad_key_rejected_upload_and_failed_job_say_why(stack, page, tmp_path, shots):

@@ -151,7 +151,7 @@ async function loadPoints(url) {
 
 function slider(name, value, props = {}) {
   const input = h('input', { type: 'range', name, min: 0, max: 1, step: 0.01, value, ...props });
-  const out = h('output', { for: name }, value);
+  const out = h('output', { for: props.id }, value);
   input.addEventListener('input', () => { out.textContent = input.value; });
   return [input, out];
 }
@@ -187,16 +187,14 @@ export function shotDesigner(slot, scene, submit) {
       'bullet, slowmo: a fraction of the arc added at each end'),
     field('Frames', frames), field('Frames per second', fps), field('Width (px)', width), field('Height (px)', height));
 
-  const uploadInput = h('input', { type: 'file', accept: '.json,application/json', id: 'path-upload', class: 'visually-hidden' });
+  const uploadInput = h('input', { type: 'file', accept: '.json,application/json', id: 'path-upload', hidden: true });
   const custom = h('p', { class: 'notice', hidden: true });
   const previewButton = h('button', { type: 'button', id: 'preview-render' }, 'Quick preview (low resolution)');
   const renderButton = h('button', { type: 'button', id: 'full-render', class: 'primary' }, 'Render');
   const controls = h('div', { class: 'designer-controls' }, presetControls, custom,
     h('div', { class: 'actions' },
       h('button', { type: 'button', id: 'path-download', onclick: download }, 'Download path JSON'),
-      h('label', { class: 'button', for: 'path-upload', tabindex: 0,
-        onkeydown: (e) => { if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); uploadInput.click(); } } },
-      'Upload path JSON'), uploadInput),
+      h('button', { type: 'button', onclick: () => uploadInput.click() }, 'Upload path JSON'), uploadInput),
     h('div', { class: 'actions' }, previewButton, renderButton));
   slot.append(h('div', { class: 'designer' }, h('div', { class: 'view-wrap' }, canvas, caption, legend), controls), alert);
 
