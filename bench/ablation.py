@@ -1,6 +1,7 @@
 """Ablation of the NSFF-RFCT additions on the synthetic scene, in the form of the paper's Table I.
 
     .venv/bin/python bench/ablation.py [--steps 1500] [--sets sharp,blur] [--variants ...] [--jobs 2]
+                                       [--family cpu|fast]
 
 For each set (sharp frames, and the motion-blurred variant with the sharp frames' poses) it prepares the
 scene from its known poses, trains every variant with the same number of steps, and prints PSNR / SSIM /
@@ -27,13 +28,14 @@ from scenes import evaluate_sets, print_table, synthetic_scenes  # noqa: E402
 
 OUT = BENCH_OUT / "ablation"
 
-# variant name -> (preset, overrides); every addition on top of plain NSFF, then all of them together
+# variant name -> (preset, overrides); every addition on top of plain NSFF, then all of them together. The
+# presets are of a family: cpu (nsff-cpu, rfct-cpu: MLP fields) or fast (nsff-fast, rfct-fast: grid fields).
 VARIANTS = {
-    "NSFF": ("nsff-cpu", []),
-    "+DSK": ("nsff-cpu", ["model.kernel.enabled=true", "loss.cycle=0"]),
-    "+L_dy": ("nsff-cpu", ["loss.dy=0.01"]),
-    "+L_Ds": ("nsff-cpu", ["loss.ds=0.001"]),
-    "NSFF-RFCT": ("rfct-cpu", []),
+    "NSFF": ("nsff", []),
+    "+DSK": ("nsff", ["model.kernel.enabled=true", "loss.cycle=0"]),
+    "+L_dy": ("nsff", ["loss.dy=0.01"]),
+    "+L_Ds": ("nsff", ["loss.ds=0.001"]),
+    "NSFF-RFCT": ("rfct", []),
 }
 
 
@@ -48,6 +50,7 @@ def _worker(args) -> int:
     torch.set_num_threads(args.threads)
     name = args.variant
     pre, overrides = VARIANTS[name]
+    pre = f"{pre}-{args.family}"
     cfg = apply_overrides(preset(pre), overrides + args.set)
     cfg.train.preview_every = 10 ** 9
     run = Path(args.run)
@@ -77,6 +80,7 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=36)
     p.add_argument("--jobs", type=int, default=2, help="variants trained at once (one thread each)")
     p.add_argument("--set", action="append", default=[], help="extra override for every variant")
+    p.add_argument("--family", default="cpu", choices=["cpu", "fast"], help="the presets: *-cpu or *-fast")
     p.add_argument("--tag", default="", help="suffix for the runs folder (e.g. a sweep value)")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--variant", help=argparse.SUPPRESS)
@@ -93,7 +97,8 @@ def main() -> int:
     jobs = []
     for set_name in a.sets.split(","):
         for v in a.variants.split(","):
-            run = OUT / "runs" / f"{set_name}_{v}{a.tag}_{a.steps}"
+            family = "" if a.family == "cpu" else f"_{a.family}"  # cpu runs keep their earlier folder names
+            run = OUT / "runs" / f"{set_name}_{v}{family}{a.tag}_{a.steps}"
             jobs.append((set_name, v, run))
 
     def launch(job):
@@ -102,7 +107,7 @@ def main() -> int:
             return json.loads((run / "ablation.json").read_text())
         cmd = [sys.executable, __file__, "--worker", "--variant", v, "--run", str(run), "--scene",
                str(scenes[set_name]), "--capture", str(scenes["capture"]), "--set-name", set_name,
-               "--steps", str(a.steps), "--threads", "1"] + [f"--set={s}" for s in a.set]
+               "--steps", str(a.steps), "--threads", "1", "--family", a.family] + [f"--set={s}" for s in a.set]
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         r = subprocess.run(cmd, env=env, capture_output=True, text=True)
         if r.returncode != 0:
@@ -116,10 +121,11 @@ def main() -> int:
     with ThreadPoolExecutor(a.jobs) as ex:
         results = [r for r in ex.map(launch, jobs) if r]
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"results{a.tag}_{a.steps}.json").write_text(json.dumps(results, indent=1))
+    family = "" if a.family == "cpu" else f"_{a.family}"
+    (OUT / f"results{family}{a.tag}_{a.steps}.json").write_text(json.dumps(results, indent=1))
 
-    print(f"\nSynthetic scene {a.width}x{a.height}, {a.frames} frames; {a.steps} steps per variant; "
-          f"metrics PSNR (dB) / SSIM / LPIPS (AlexNet)")
+    print(f"\nSynthetic scene {a.width}x{a.height}, {a.frames} frames; {a.family} presets; {a.steps} steps per "
+          "variant; metrics PSNR (dB) / SSIM / LPIPS (AlexNet)")
     print_table(["set", "method"], "train s", [([r["set"], r["variant"]], r, f"{r['train_s']:.0f}") for r in results])
     return 0
 

@@ -37,7 +37,9 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
 
     scenes = synthetic_scenes()
     run = OUT / "speed" / f"{name}_{minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
-    cfg = apply_overrides(preset(name), [f"train.keep_checkpoints={marks + 2}", "train.log_every=1", *overrides])
+    # checkpoints only at the marks (and the end): periodic ones would push the early marks out of the kept few
+    cfg = apply_overrides(preset(name), [f"train.keep_checkpoints={marks + 2}", "train.checkpoint_every=1000000000",
+                                         "train.log_every=1", *overrides])
     times = [minutes * 60 * (k + 1) / marks for k in range(marks - 1)]
     t0 = time.perf_counter()
     holder: dict = {}

@@ -73,7 +73,7 @@ def cmd_train(a) -> int:
         return 2
     bar = None
     try:
-        cfg = None if a.resume else apply_overrides(preset(a.preset or "rfct-cpu"), a.set)
+        cfg = None if a.resume else apply_overrides(preset(a.preset or "rfct-fast"), a.set)
         bar = Bar("train")
         trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=bar)
         result = trainer.train(steps=a.steps, minutes=a.minutes)
@@ -265,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr = s.add_parser("train", help="train NSFF-RFCT on a prepared scene")
     tr.add_argument("scene", help="a scene folder made by `bullettime prepare`")
     tr.add_argument("--out", required=True, help="run folder (new, or an existing run with --resume)")
-    tr.add_argument("--preset", help="nsff-paper, rfct-paper, nsff-cpu, rfct-cpu (default rfct-cpu)")
+    tr.add_argument("--preset", help="rfct-fast (default), nsff-fast, rfct-cpu, nsff-cpu, rfct-paper, nsff-paper")
     tr.add_argument("--steps", type=int, help="total steps (default: the preset's)")
     tr.add_argument("--minutes", type=float, help="train for this much wall time instead")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

@@ -5,8 +5,8 @@ Presets:
     rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
-    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field)
-    rfct-fast    NSFF-RFCT with the grid encodings (issue 5, in progress: not yet the service default)
+    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples
+    rfct-fast    NSFF-RFCT with the grid encodings and 8 samples a ray: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
 """
@@ -202,6 +202,9 @@ def _nsff_fast() -> Config:
     cfg.model.dynamic = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
     # grids want a high lr: 16.73 dB after 3 minutes at 3e-2 -> 3e-3 against 16.11 at 1e-2 -> 1e-3 (bench/speed.py)
     cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3
+    # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
+    # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
+    cfg.model.samples = 8
     return cfg
 
 

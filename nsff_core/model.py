@@ -1,8 +1,8 @@
 """NSFF-RFCT: the static and dynamic fields, the optional blur kernel, and the ray passes they run.
 
 `training_pass` computes, for one batch, everything the losses of `objective.py` need; `render_rays` is the
-inference pass (blended, static-only, dynamic-only, depth); `sample_rays` returns the raw samples that
-fractional-time splatting moves.
+inference pass (blended, static-only, dynamic-only, depth); `render_mode` renders one of them with early ray
+termination (what novel views use); `sample_rays` returns the raw samples that fractional-time splatting moves.
 """
 from __future__ import annotations
 
@@ -98,6 +98,46 @@ class NSFFModel(nn.Module):
         rgb_dy, _ = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)
         return {"rgb": rgb, "rgb_static": rgb_st, "rgb_dynamic": rgb_dy,
                 "depth": vr.expected_value(w_st + w_dy, rs.s), "depth_static": vr.expected_value(w_so, rs.s)}
+
+    @torch.no_grad()
+    def render_mode(self, rays: NDCRays, t: float, mode: str = "full", t_min: float = 1e-4) -> dict[str, torch.Tensor]:
+        """Render R rays at field time t for one output: rgb [R, 3] and depth [R] (expected NDC ray parameter)
+        of the blended render (full) or of the static or dynamic field alone, querying only the fields it shows.
+
+        Early ray termination: samples are evaluated front to back in pieces of 4, 4, 8, 16, ... and a ray
+        leaves once its transmittance is below t_min, so what is left out weighs less than t_min: the result
+        is render_rays' to within t_min (most rays of a trained scene are opaque after a few samples).
+        """
+        if mode not in ("full", "static", "dynamic"):
+            raise ValueError(f"render_mode draws full, static or dynamic, not {mode!r}")
+        R, S, dev = rays.origins.shape[0], self.cfg.samples, rays.origins.device
+        s = stratified_depths(R, S, False, device=dev)
+        delta = vr.sample_deltas(s, rays.directions)
+        rgb, depth = torch.zeros(R, 3, device=dev), torch.zeros(R, device=dev)
+        T = torch.ones(R, device=dev)
+        alive = torch.arange(R, device=dev)
+        lo, size = 0, 4
+        while lo < S and alive.numel():
+            hi = min(lo + size, S)
+            o, d, vd = rays.origins[alive], rays.directions[alive], rays.viewdirs[alive]
+            sk = s[alive, lo:hi]
+            x = o[:, None] + sk[..., None] * d[:, None]
+            dk = delta[alive, lo:hi]
+            terms = {}
+            if mode != "dynamic":
+                st = self.query_static(x, vd, 0.0)
+                terms.update(alpha_static=vr.alpha_from_density(st.sigma, dk), rgb_static=st.rgb, blend=st.blend)
+            if mode != "static":
+                dy = self.query_dynamic(x, t, vd, 0.0)
+                terms.update(alpha_dynamic=vr.alpha_from_density(dy.sigma, dk), rgb_dynamic=dy.rgb)
+            c, z, T_out = vr.composite_piece(T[alive], *vr.sample_terms(mode, **terms), sk)
+            rgb[alive] += c
+            depth[alive] += z
+            T[alive] = T_out
+            alive = alive[T_out > t_min]
+            lo = hi
+            size = max(4, lo)  # pieces of 4, 4, 8, 16, ...: most rays end in the first
+        return {"rgb": rgb, "depth": depth}
 
     # -- training ------------------------------------------------------------------------------------------
 

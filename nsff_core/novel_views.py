@@ -48,18 +48,33 @@ def _pixel_grid(intr: Intrinsics, device) -> torch.Tensor:
     return torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
 
 
+def _by_chunks(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, chunk: int, render
+               ) -> dict[str, torch.Tensor]:
+    """Every pixel's ray through `render` (NDCRays -> {name: [R, ...]}), `chunk` rays at a time; returns
+    {name: [H, W, ...]}."""
+    uv = _pixel_grid(intr, c2w.device)
+    parts: dict[str, list] = {}
+    for k in range(0, uv.shape[0], chunk):
+        rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
+        for name, val in render(rays).items():
+            parts.setdefault(name, []).append(val)
+    return {k: torch.cat(v).reshape(intr.height, intr.width, -1).squeeze(-1) for k, v in parts.items()}
+
+
 @torch.no_grad()
 def render_image(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t: float, chunk: int = 4096
                  ) -> dict[str, torch.Tensor]:
     """Plain render at one field time. c2w: [4, 4] normalised camera. Returns rgb, rgb_static, rgb_dynamic
     [H, W, 3] and depth, depth_static [H, W] (NDC ray parameter: 0 at the near plane, 1 at infinity)."""
-    uv = _pixel_grid(intr, c2w.device)
-    parts: dict[str, list] = {}
-    for k in range(0, uv.shape[0], chunk):
-        rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
-        for name, val in model.render_rays(rays, field_t).items():
-            parts.setdefault(name, []).append(val)
-    return {k: torch.cat(v).reshape(intr.height, intr.width, -1).squeeze(-1) for k, v in parts.items()}
+    return _by_chunks(model, c2w, intr, chunk, lambda rays: model.render_rays(rays, field_t))
+
+
+@torch.no_grad()
+def render_frame(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t: float, mode: str = "full",
+                 chunk: int = 8192) -> dict[str, torch.Tensor]:
+    """One output of a plain render at one field time, with early ray termination (NSFFModel.render_mode):
+    rgb [H, W, 3] and depth [H, W] of the blended render (full) or of the static or dynamic field alone."""
+    return _by_chunks(model, c2w, intr, chunk, lambda rays: model.render_mode(rays, field_t, mode))
 
 
 @torch.no_grad()
@@ -124,9 +139,9 @@ def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time:
     c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=dev)
     n, r = frame_interval(model.meta.times, time)
     if mode == "static" or r == 0.0:
-        out = render_image(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]), chunk)
-        img = {"full": out["rgb"], "static": out["rgb_static"], "dynamic": out["rgb_dynamic"],
-               "depth": (1 - out["depth"])[..., None].expand(-1, -1, 3)}[mode]
+        out = render_frame(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]),
+                           "full" if mode == "depth" else mode, chunk)
+        img = (1 - out["depth"])[..., None].expand(-1, -1, 3) if mode == "depth" else out["rgb"]
     else:
         img = render_splatted(model, c2w, intr, n, r, mode, chunk)
     return img.clamp(0, 1).cpu().numpy()

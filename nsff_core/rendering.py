@@ -59,6 +59,41 @@ def blended_composite(alpha_static, rgb_static, alpha_dynamic, rgb_dynamic, blen
     return rgb, w_st, w_dy
 
 
+def sample_terms(mode: str, alpha_static=None, rgb_static=None, alpha_dynamic=None, rgb_dynamic=None, blend=None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What each sample adds to a render of `mode`, for compositing a ray piece by piece (early termination).
+
+    full:    opacity 1 - (1 - a_st)(1 - a_dy), emission a_st c_st + a_dy c_dy, depth weight a_st + a_dy, with
+             a_st = alpha_static (1 - v), a_dy = alpha_dynamic v (as blended_composite);
+    static:  alpha_static, alpha_static c_st, alpha_static (as composite of the static field alone);
+    dynamic: alpha_dynamic, alpha_dynamic c_dy, alpha_dynamic.
+    Inputs [R, S] (alphas, blend) and [R, S, 3] (rgbs); the ones a mode does not use may be None.
+    Returns (opacity [R, S], emission [R, S, 3], depth weight [R, S]); a sample's contribution is T_k times each.
+    """
+    if mode == "static":
+        return alpha_static, alpha_static[..., None] * rgb_static, alpha_static
+    if mode == "dynamic":
+        return alpha_dynamic, alpha_dynamic[..., None] * rgb_dynamic, alpha_dynamic
+    a_st, a_dy = alpha_static * (1.0 - blend), alpha_dynamic * blend
+    return (1.0 - (1.0 - a_st) * (1.0 - a_dy), a_st[..., None] * rgb_static + a_dy[..., None] * rgb_dynamic,
+            a_st + a_dy)
+
+
+def composite_piece(T_in: torch.Tensor, opacity: torch.Tensor, emission: torch.Tensor, depth_weight: torch.Tensor,
+                    s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Front-to-back compositing of consecutive samples of rays that reach them with transmittance T_in: [R].
+
+    opacity, depth_weight, s: [R, G]; emission: [R, G, 3]. With T_k = T_in prod_{j<k} (1 - opacity_j) returns
+    (sum_k T_k emission_k: [R, 3], sum_k T_k depth_weight_k s_k: [R], T after the piece: [R]). Summed over the
+    pieces of a ray (each starting from the last one's T) this is the one-pass composite, the same 1e-10 guard
+    against a zero transmittance included.
+    """
+    T = T_in[:, None] * transmittance(opacity)
+    rgb = (T[..., None] * emission).sum(-2)
+    depth = (T * depth_weight * s).sum(-1)
+    return rgb, depth, T[:, -1] * (1.0 - opacity[:, -1] + 1e-10)
+
+
 def expected_value(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     """sum_k w_k values_k: weights [R, S], values [R, S] or [R, S, C] -> [R] or [R, C] (depth, points, flow)."""
     if values.dim() == weights.dim():

@@ -42,6 +42,41 @@ def test_blended_two_sample_ray():
     assert torch.allclose(rgb, torch.tensor([[0.25 + 0.1875, 0.5 + 0.09375, 0.0]]), atol=1e-6)
 
 
+def test_blended_two_sample_ray_in_two_pieces():
+    # the ray of test_blended_two_sample_ray composited one sample at a time: the same colour by hand
+    a_st, a_dy, v = torch.tensor([[0.5, 1.0]]), torch.tensor([[1.0, 0.5]]), torch.tensor([[0.5, 0.5]])
+    terms = vr.sample_terms("full", a_st, RED.expand(1, 2, 3), a_dy, GREEN.expand(1, 2, 3), v)
+    s = torch.tensor([[0.2, 0.6]])
+    c1, z1, T1 = vr.composite_piece(torch.ones(1), *(x[:, :1] for x in terms), s[:, :1])
+    assert torch.allclose(T1, torch.tensor([0.375]), atol=1e-6)  # (1 - 0.25)(1 - 0.5)
+    c2, z2, T2 = vr.composite_piece(T1, *(x[:, 1:] for x in terms), s[:, 1:])
+    assert torch.allclose(c1 + c2, torch.tensor([[0.25 + 0.1875, 0.5 + 0.09375, 0.0]]), atol=1e-6)
+    # depth: weights (0.25 + 0.5) at s = 0.2 and 0.375 (0.5 + 0.25) at s = 0.6
+    assert torch.allclose(z1 + z2, torch.tensor([0.75 * 0.2 + 0.375 * 0.75 * 0.6]), atol=1e-6)
+    assert torch.allclose(T2, torch.tensor([0.375 * 0.5 * 0.75]), atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["full", "static", "dynamic"])
+def test_composite_in_pieces_equals_one_pass(mode):
+    g = torch.Generator().manual_seed(3)
+    R, S = 5, 12
+    a_st, a_dy, v = (torch.rand(R, S, generator=g) for _ in range(3))
+    c_st, c_dy = torch.rand(R, S, 3, generator=g), torch.rand(R, S, 3, generator=g)
+    s = torch.sort(torch.rand(R, S, generator=g), -1).values
+    if mode == "full":
+        want, w_st, w_dy = vr.blended_composite(a_st, c_st, a_dy, c_dy, v)
+        want_depth = vr.expected_value(w_st + w_dy, s)
+    else:
+        want, w = vr.composite(a_st, c_st) if mode == "static" else vr.composite(a_dy, c_dy)
+        want_depth = vr.expected_value(w, s)
+    terms = vr.sample_terms(mode, a_st, c_st, a_dy, c_dy, v)
+    rgb, depth, T = torch.zeros(R, 3), torch.zeros(R), torch.ones(R)
+    for lo, hi in [(0, 4), (4, 8), (8, 12)]:
+        c, z, T = vr.composite_piece(T, *(x[:, lo:hi] for x in terms), s[:, lo:hi])
+        rgb, depth = rgb + c, depth + z
+    assert torch.allclose(rgb, want, atol=1e-6) and torch.allclose(depth, want_depth, atol=1e-6)
+
+
 def test_blend_one_is_the_dynamic_render():
     a_st, a_dy = torch.rand(4, 6), torch.rand(4, 6)
     c_dy = torch.rand(4, 6, 3)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsff_core.config import Config, apply_overrides, preset
+from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
 from nsff_core.evaluation import evaluate, mean_colour_baseline
 from nsff_core.metrics import psnr
 from nsff_core.novel_views import load_trained_model, render_image, render_splatted
@@ -289,3 +289,50 @@ def test_warped_render_with_a_known_flow(tiny):
     with torch.no_grad():
         wrong = model.training_pass(batch, step=0)
     assert (wrong["warped"][1][hit] - wrong["rgb_dynamic"][hit]).abs().max() > 0.05
+
+
+@pytest.mark.parametrize("name", ["nsff-cpu", "rfct-fast"])
+def test_early_ray_termination_matches_the_full_render(tiny, name):
+    """render_mode (pieces, early termination) against render_rays (every sample): the same image to within
+    its threshold, both as initialised (faint fields) and with 60 added to every density (opaque fields), where
+    most samples are never evaluated."""
+    import dataclasses
+
+    from nsff_core.model import NSFFModel
+    from nsff_core.scene_data import SceneData
+
+    _, scene = tiny
+    data = SceneData(scene)
+    cfg = resolve_schedule(preset(name), len(data.meta.names)).model
+    torch.manual_seed(0)
+    model = NSFFModel(cfg, data.meta).eval()
+    H, W = data.images.shape[1:3]
+    intr = data.meta.intrinsics
+    uv = torch.stack(torch.meshgrid(torch.arange(W), torch.arange(H), indexing="xy"), -1).reshape(-1, 2) + 0.5
+    rays = model.ndc_rays(model.c2w[3], uv.float(), intr.fx, intr.fy, intr.cx, intr.cy)
+    t = float(model.field_times[3])
+    seen = {"points": 0, "extra": 0.0}
+
+    def counted(forward):
+        def run(x, *args):
+            seen["points"] += x.shape[0] * x.shape[1]
+            out = forward(x, *args)
+            return dataclasses.replace(out, sigma=out.sigma + seen["extra"])
+        return run
+
+    model.static.forward, model.dynamic.forward = counted(model.static.forward), counted(model.dynamic.forward)
+    every = rays.origins.shape[0] * cfg.samples
+    with torch.no_grad():
+        for extra in (0.0, 60.0):
+            seen["extra"] = extra
+            want = model.render_rays(rays, t)
+            for mode, key in [("full", "rgb"), ("static", "rgb_static"), ("dynamic", "rgb_dynamic")]:
+                seen["points"] = 0
+                got = model.render_mode(rays, t, mode)
+                assert (got["rgb"] - want[key]).abs().max() < 2e-4, (mode, extra)
+                assert seen["points"] <= (2 if mode == "full" else 1) * every  # only the fields it shows
+                if mode == "full":
+                    assert (got["depth"] - want["depth"]).abs().max() < 2e-4
+                    full_points = seen["points"]
+            if extra:  # opaque after about 6 samples: the pieces of 4 and 4 are evaluated, nothing after
+                assert full_points == 2 * min(8, cfg.samples) * rays.origins.shape[0], "samples past 8 were evaluated"

@@ -34,7 +34,7 @@ class Settings:
     monitor_interval_s: int = 10
     maintenance_interval_s: int = 15
     # training defaults for scenes that do not say
-    train_preset: str = "rfct-cpu"
+    train_preset: str = "rfct-fast"
     train_minutes: float = 4.0
     checkpoint_every: int = 100
     preview_every: int = 200
@@ -49,7 +49,7 @@ class Settings:
             render_timeout_s=_env("BULLETTIME_RENDER_TIMEOUT_S", 7200, int),
             retries=_env("BULLETTIME_RETRIES", 2, int),
             monitor_interval_s=_env("BULLETTIME_MONITOR_INTERVAL_S", 10, int),
-            train_preset=_env("BULLETTIME_TRAIN_PRESET", "rfct-cpu"),
+            train_preset=_env("BULLETTIME_TRAIN_PRESET", "rfct-fast"),
             train_minutes=_env("BULLETTIME_TRAIN_MINUTES", 4.0, float),
             checkpoint_every=_env("BULLETTIME_CHECKPOINT_EVERY", 100, int),
             preview_every=_env("BULLETTIME_PREVIEW_EVERY", 200, int),
