@@ -38,12 +38,17 @@ def get_context(request: Request) -> Context:
 SESSION_COOKIE = "bt_key"
 
 
+def presented_key(x_api_key: str | None, authorization: str | None) -> str | None:
+    """The key a request sends: X-API-Key, else `Authorization: Bearer <key>`."""
+    if x_api_key is None and authorization and authorization.lower().startswith("bearer "):
+        return authorization[7:].strip()
+    return x_api_key
+
+
 def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
                x_api_key: Annotated[str | None, Header(description="your API key (or `Authorization: Bearer`)")] = None,
                authorization: Annotated[str | None, Header(include_in_schema=False)] = None) -> Caller:
-    secret = x_api_key
-    if secret is None and authorization and authorization.lower().startswith("bearer "):
-        secret = authorization[7:].strip()
+    secret = presented_key(x_api_key, authorization)
     if not secret and request.method in ("GET", "HEAD"):
         secret = request.cookies.get(SESSION_COOKIE)
     if not secret:

@@ -50,6 +50,18 @@ export async function request(method, path, { body, query, apiKey } = {}) {
 }
 
 export const get = (path, query) => request('GET', path, { query });
+
+// A binary file (e.g. the scene's points.ply) as an ArrayBuffer.
+export async function getBytes(path) {
+  let res;
+  try {
+    res = await fetch(url(path), { headers: { 'X-API-Key': key.get() || '' } });
+  } catch (e) {
+    throw new ApiError(0, 'network', 'the server cannot be reached; check your connection and retry');
+  }
+  if (!res.ok) throw await failure(res.status, await res.text());
+  return res.arrayBuffer();
+}
 export const post = (path, body, query) => request('POST', path, { body, query });
 
 // Sign in: the server checks the key and sets the media cookie; the key is kept only if it is good.

@@ -2,7 +2,7 @@
 // path drawn over them, preset controls (bullet, slowmo, spiral, replay), path JSON download/upload, a
 // quick low-resolution preview render and the full render.
 import * as THREE from './vendor/three-0.187.0.min.js';
-import { get, key } from './api.js';
+import { get, getBytes } from './api.js';
 import { field, h, replace } from './dom.js';
 
 const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
@@ -144,9 +144,12 @@ function capturedCameras(t) {
 }
 
 async function loadPoints(url) {
-  const res = await fetch(url, { headers: { 'X-API-Key': key.get() || '' } });
-  if (!res.ok) return null; // a scene without points is drawn with its cameras alone
-  return new THREE.PLYLoader().parse(await res.arrayBuffer());
+  try {
+    return new THREE.PLYLoader().parse(await getBytes(url));
+  } catch (err) {
+    if (err.status === 404) return null; // a scene without points is drawn with its cameras alone
+    throw err;
+  }
 }
 
 function slider(name, value, props = {}) {
