@@ -5,7 +5,8 @@ Presets:
     rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
-    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples
+    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples,
+                 softplus density
     rfct-fast    NSFF-RFCT with the grid encodings and 8 samples a ray: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
@@ -205,6 +206,10 @@ def _nsff_fast() -> Config:
     # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
     # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
     cfg.model.samples = 8
+    # softplus, not ReLU, density: with the grids' high lr the ReLU static field of rfct-fast died (density 0
+    # everywhere, blend v = 1; static-only 4.6 dB). Softplus keeps it alive: static-only 11.0 dB, held-out
+    # 16.87 dB against 16.98 (bench/ablation.py --family fast --sets sharp --variants NSFF-RFCT, 1500 steps)
+    cfg.model.density_activation = "softplus"
     return cfg
 
 
