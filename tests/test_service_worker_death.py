@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -124,7 +125,11 @@ def test_killed_horse_is_retried_and_shutdown_checkpoints_without_spending_a_ret
             before = newest()
             wait(lambda: newest() > before, "training going on after the retry")
             w.send_signal(signal.SIGTERM)
-            w.wait(30)
+            try:
+                w.wait(30)
+            except subprocess.TimeoutExpired:  # seen once in a full run, not reproduced alone: keep the evidence
+                pytest.fail(f"the worker did not exit within 30 s of SIGTERM; horse: {children(w.pid)}; scene: "
+                            f"{c.get(f'/v1/scenes/{sid}').json()}\n{s.log('worker-0')}")
             scene = c.get(f"/v1/scenes/{sid}").json()
             assert scene["state"] == "training" and "interrupted" in scene["last_attempt_error"]
             logged = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
