@@ -35,6 +35,12 @@ def composite(alpha: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, 
     return (w[..., None] * values).sum(-2), w
 
 
+def blended_alphas(alpha_static: torch.Tensor, alpha_dynamic: torch.Tensor, blend: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """NSFF's blending of the two fields' opacities: (a_st = alpha_static (1 - v), a_dy = alpha_dynamic v)."""
+    return alpha_static * (1.0 - blend), alpha_dynamic * blend
+
+
 def blended_weights(alpha_static: torch.Tensor, alpha_dynamic: torch.Tensor, blend: torch.Tensor
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """NSFF's blended compositing weights (design note section 2).
@@ -42,8 +48,7 @@ def blended_weights(alpha_static: torch.Tensor, alpha_dynamic: torch.Tensor, ble
     a_dy = alpha_dynamic v, a_st = alpha_static (1 - v), T_k = prod_{j<k} (1 - a_dy,j)(1 - a_st,j);
     returns (W^s_k = T_k a_st,k, W^d_k = T_k a_dy,k), each [R, S]. All inputs [R, S].
     """
-    a_st = alpha_static * (1.0 - blend)
-    a_dy = alpha_dynamic * blend
+    a_st, a_dy = blended_alphas(alpha_static, alpha_dynamic, blend)
     T = transmittance(1.0 - (1.0 - a_st) * (1.0 - a_dy))
     return T * a_st, T * a_dy
 
@@ -74,7 +79,7 @@ def sample_terms(mode: str, alpha_static=None, rgb_static=None, alpha_dynamic=No
         return alpha_static, alpha_static[..., None] * rgb_static, alpha_static
     if mode == "dynamic":
         return alpha_dynamic, alpha_dynamic[..., None] * rgb_dynamic, alpha_dynamic
-    a_st, a_dy = alpha_static * (1.0 - blend), alpha_dynamic * blend
+    a_st, a_dy = blended_alphas(alpha_static, alpha_dynamic, blend)
     return (1.0 - (1.0 - a_st) * (1.0 - a_dy), a_st[..., None] * rgb_static + a_dy[..., None] * rgb_dynamic,
             a_st + a_dy)
 

@@ -34,7 +34,8 @@ async function failure(status, text) {
     err.message || `the server answered ${status}; try again in a moment`, err.field);
 }
 
-export async function request(method, path, { body, query, apiKey } = {}) {
+// fetch with the key; a network failure or an error answer becomes an ApiError.
+async function send(method, path, { body, query, apiKey } = {}) {
   const headers = { 'X-API-Key': apiKey || key.get() || '' };
   if (body !== undefined) headers['Content-Type'] = 'application/json';
   let res;
@@ -43,9 +44,13 @@ export async function request(method, path, { body, query, apiKey } = {}) {
   } catch (e) {
     throw new ApiError(0, 'network', 'the server cannot be reached; check your connection and retry');
   }
-  if (res.status === 204) return null;
-  const text = await res.text();
-  if (!res.ok) throw await failure(res.status, text);
+  if (!res.ok) throw await failure(res.status, await res.text());
+  return res;
+}
+
+export async function request(method, path, options = {}) {
+  const res = await send(method, path, options);
+  const text = res.status === 204 ? '' : await res.text();
   return text ? JSON.parse(text) : null;
 }
 
@@ -53,14 +58,7 @@ export const get = (path, query) => request('GET', path, { query });
 
 // A binary file (e.g. the scene's points.ply) as an ArrayBuffer.
 export async function getBytes(path) {
-  let res;
-  try {
-    res = await fetch(url(path), { headers: { 'X-API-Key': key.get() || '' } });
-  } catch (e) {
-    throw new ApiError(0, 'network', 'the server cannot be reached; check your connection and retry');
-  }
-  if (!res.ok) throw await failure(res.status, await res.text());
-  return res.arrayBuffer();
+  return (await send('GET', path)).arrayBuffer();
 }
 export const post = (path, body, query) => request('POST', path, { body, query });
 
