@@ -1,8 +1,10 @@
 """Fast-mode figures (issue 5), every preset in one run on the same machine and scene:
 
     .venv/bin/python bench/speed.py [--presets rfct-cpu,rfct-fast] [--minutes 6] [--marks 6] [--device auto]
+    .venv/bin/python bench/speed.py --minutes 60,6     # issue 5's target: rfct-cpu for 60 min, rfct-fast for 6
 
-For each preset, on the sharp synthetic scene (256x144, 36 frames, known poses): trains for `--minutes`,
+For each preset, on the sharp synthetic scene (256x144, 36 frames, known poses): trains for `--minutes`
+(one figure for every preset, or one per preset),
 checkpointing at `--marks` evenly spaced wall times, then prints the held-out PSNR at each mark (the PSNR
 against wall-time curve), training throughput (rays/s), peak memory (RSS of the process that trained it,
 or CUDA peak), and the time to render one 512x288 frame. Each preset trains in its own child process, so
@@ -92,22 +94,31 @@ def reach_time(curve: list[dict], psnr: float) -> float | None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", default="rfct-cpu,rfct-fast")
-    p.add_argument("--minutes", type=float, default=6.0)
+    p.add_argument("--minutes", default="6", help="minutes of training: one for all presets, or one per preset")
     p.add_argument("--marks", type=int, default=6)
     p.add_argument("--device", default="auto")
     p.add_argument("--set", action="append", default=[], help="config override for every preset")
     p.add_argument("--one", help=argparse.SUPPRESS)  # child process: train this preset, print JSON
     a = p.parse_args()
+    names = a.presets.split(",")
+    try:
+        minutes = [float(m) for m in a.minutes.split(",")]
+    except ValueError:
+        p.error(f"--minutes {a.minutes!r}: give a number, or one number per preset separated by commas")
     if a.one:
-        print("RESULT " + json.dumps(train_one(a.one, a.minutes, a.marks, a.device, a.set)))
+        print("RESULT " + json.dumps(train_one(a.one, minutes[0], a.marks, a.device, a.set)))
         return 0
+    if len(minutes) == 1:
+        minutes *= len(names)
+    if len(minutes) != len(names):
+        p.error(f"--minutes has {len(minutes)} figures for {len(names)} presets")
 
     import torch
 
     synthetic_scenes()  # prepare once, before the children
     rows = []
-    for name in a.presets.split(","):
-        cmd = [sys.executable, __file__, "--one", name, "--minutes", str(a.minutes), "--marks", str(a.marks),
+    for name, mins in zip(names, minutes):
+        cmd = [sys.executable, __file__, "--one", name, "--minutes", str(mins), "--marks", str(a.marks),
                "--device", a.device] + [x for s in a.set for x in ("--set", s)]
         out = subprocess.run(cmd, capture_output=True, text=True, check=False)
         line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
@@ -117,15 +128,16 @@ def main() -> int:
         rows.append(json.loads(line[0][7:]))
 
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() and a.device != "cpu" else "none"
-    print(f"synthetic 256x144, 36 frames (sharp, known poses); {a.minutes:g} min per preset; "
+    print(f"synthetic 256x144, 36 frames (sharp, known poses); minutes of training: "
+          + ", ".join(f"{n} {m:g}" for n, m in zip(names, minutes)) + "; "
           f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, GPU {gpu}")
     print("| preset | step | wall s | held-out PSNR |\n|---|---|---|---|")
     for r in rows:
         for c in r["curve"]:
             print(f"| {r['preset']} | {c['step']} | {c['wall_s']} | {c['psnr']:.2f} |")
-    print("\n| preset | steps | rays/s | peak MB | render 512x288 s | final PSNR |\n|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['preset']} | {r['steps']} | {r['rays_per_s']} | {r['peak_mb']} ({r['peak_kind']}) | "
+    print("\n| preset | minutes | steps | rays/s | peak MB | render 512x288 s | final PSNR |\n|---|---|---|---|---|---|---|")
+    for r, mins in zip(rows, minutes):
+        print(f"| {r['preset']} | {mins:g} | {r['steps']} | {r['rays_per_s']} | {r['peak_mb']} ({r['peak_kind']}) | "
               f"{r['render_512x288_s']} | {r['curve'][-1]['psnr']:.2f} |")
     if len(rows) >= 2:
         base, fast = rows[0], rows[-1]

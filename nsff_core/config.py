@@ -6,7 +6,7 @@ Presets:
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
     nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples,
-                 softplus density
+                 softplus density, the static render supervised outside the motion masks, plane TV
     rfct-fast    NSFF-RFCT with the grid encodings and 8 samples a ray: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
@@ -73,6 +73,7 @@ class LossConfig:
 
     pho_dynamic: float = 1.0  # MSE of the dynamic-only render (official NSFF, part of L_pho)
     pho_warped: float = 1.0  # L_pho, warped neighbours (eq. 1-2)
+    static_masked: float = 0.0  # static-only render vs observed colour outside the motion mask (not in eq. 17)
     pho_share_step: int = 0  # from this step on L_pho counts pixels by their dynamic share (0: the first decay)
     flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
     depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
@@ -89,6 +90,10 @@ class LossConfig:
     spatial_smooth: float = 0.1
     temporal_smooth: float = 0.1
     blend_entropy: float = 1e-3
+    # K-planes' regularisers of the plane encodings (fast presets; no effect on frequency-encoded fields)
+    plane_tv: float = 0.0  # eq. 6 on every space plane of both fields
+    plane_time_smooth: float = 0.0  # eq. 7 on the dynamic field's space-time planes
+    plane_l1_time: float = 0.0  # eq. 8 on the dynamic field's space-time planes
 
 
 @dataclass
@@ -210,6 +215,13 @@ def _nsff_fast() -> Config:
     # everywhere, blend v = 1; static-only 4.6 dB). Softplus keeps it alive: static-only 11.0 dB, held-out
     # 16.87 dB against 16.98 (bench/ablation.py --family fast --sets sharp --variants NSFF-RFCT, 1500 steps)
     cfg.model.density_activation = "softplus"
+    # the grid-encoded dynamic field learns the static background before the static field does, and the
+    # static-only render was then noise (12-13 dB on static pixels). Supervising the static render outside
+    # the motion masks, and K-planes' TV on the space planes: after 3 minutes held-out 17.38 dB against 16.96,
+    # static-only 18.0 dB on static pixels with the masked loss alone (bench/speed.py --presets rfct-fast
+    # --minutes 3 --set ..., 2026-12-15; runs vary by ~0.3 dB)
+    cfg.loss.static_masked = 1.0
+    cfg.loss.plane_tv = 1e-3
     return cfg
 
 

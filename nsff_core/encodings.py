@@ -109,6 +109,14 @@ class PlaneEncoding(nn.Module):
                 planes.append(nn.Parameter(torch.ones(len(timed), features, time_res, r)))
         self.planes = nn.ParameterList(planes)
 
+    def space_planes(self) -> list[torch.Tensor]:
+        """The xy, xz, yz planes of every scale: [3, F, r, r] each."""
+        return list(self.planes[::len(self.groups)])
+
+    def time_planes(self) -> list[torch.Tensor]:
+        """The xt, yt, zt planes of every scale (4D only): [3, F, time_res, r] each, rows are time."""
+        return list(self.planes[1::2]) if len(self.groups) == 2 else []
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
         p = x.reshape(-1, self.dims).float().clamp(-1, 1)

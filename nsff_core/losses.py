@@ -29,6 +29,15 @@ def dynamic_color_loss(pred: torch.Tensor, target: torch.Tensor, share: torch.Te
     return err.mean() if share is None else weighted_mean(err, share)
 
 
+def static_color_loss(pred: torch.Tensor, target: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:
+    """Not in eq. 17: MSE of the static-only render against the observed colour on the pixels outside the
+    motion mask (as Gao et al. 2021 train their static field), so static content is learnt by the static
+    field rather than by the faster-learning dynamic one.
+
+    pred, target: [R, 3]; moving: [R] bool, the motion mask (those pixels are left out)."""
+    return weighted_mean(((pred - target) ** 2).mean(-1), (~moving).to(pred.dtype))
+
+
 def photometric_consistency_loss(warped: torch.Tensor, target: torch.Tensor, disocc_weight: torch.Tensor,
                                  valid: torch.Tensor) -> torch.Tensor:
     """L_pho (eq. 1-2): sum over neighbours j of W_{j->i} |C_{j->i} - C_i|^2, averaged over rays.
@@ -153,3 +162,27 @@ def dynamic_static_cross_entropy(w_dynamic: torch.Tensor, w_static: torch.Tensor
     """
     WD = window_sum(w_dynamic.detach(), eps)
     return (-(WD * torch.log(1.0 - w_static + 1e-6)).sum(-1)).mean()
+
+
+# -- K-planes' grid regularisers (Fridovich-Keil et al. 2023, eq. 6-8), for the fast presets' plane encodings.
+# They act on the planes' parameters, not on rays. planes: [G, F, rows, columns].
+
+def plane_tv(planes: torch.Tensor) -> torch.Tensor:
+    """K-planes eq. 6, total variation: the mean squared difference of neighbouring cells along the rows and
+    along the columns, summed (x2, as K-planes). Keeps cells that few rays reach close to their neighbours."""
+    rows = (planes[..., 1:, :] - planes[..., :-1, :]).square().mean()
+    cols = (planes[..., :, 1:] - planes[..., :, :-1]).square().mean()
+    return 2 * (rows + cols)
+
+
+def plane_time_smoothness(planes: torch.Tensor) -> torch.Tensor:
+    """K-planes eq. 7: the mean squared second difference along time (the rows of a space-time plane), so
+    motion is smooth between frames."""
+    d1 = planes[..., 1:, :] - planes[..., :-1, :]
+    return (d1[..., 1:, :] - d1[..., :-1, :]).square().mean()
+
+
+def plane_l1_time(planes: torch.Tensor) -> torch.Tensor:
+    """K-planes eq. 8: mean |1 - p| of the space-time planes; 1 is 'no change in time' for the Hadamard
+    product, so the dynamic field varies in time only where the data asks for it."""
+    return (1 - planes).abs().mean()

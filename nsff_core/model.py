@@ -15,6 +15,7 @@ from torch import nn
 from nsff_core import rendering as vr
 from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
 from nsff_core.config import ModelConfig
+from nsff_core.encodings import PlaneEncoding
 from nsff_core.fields import DynamicField, DynamicOutput, StaticField, StaticOutput
 from nsff_core.rays import NDCRays, camera_rays, ndc_to_world, project, stratified_depths, to_ndc
 from nsff_core.scene_data import Batch, SceneMeta
@@ -154,7 +155,7 @@ class NSFFModel(nn.Module):
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, dy.rgb,
                                                rs.static.blend)
         rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, dy.rgb)
-        out = {"rgb": rgb, "w_static": w_st, "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic,
+        out = {"rgb": rgb, "rgb_static": vr.composite(rs.alpha_static, rs.static.rgb)[0], "w_static": w_st, "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic,
                "rgb_dynamic": rgb_dy, "depth_dynamic": vr.expected_value(w_dyo, rs.s),
                "flow_fwd": dy.flow_fwd, "flow_bwd": dy.flow_bwd, "blend": rs.static.blend}
 
@@ -176,9 +177,20 @@ class NSFFModel(nn.Module):
         out.update(warped=torch.stack(warped), disocc_weight=torch.stack(disocc_w), pred_pixels=torch.stack(pred_px),
                    flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc))
 
+        out.update(self._grid_planes())
         if self.kernel is not None and step >= self.cfg.kernel.start_step:
             out.update(self._kernel_pass(i, uv, noise))
         return out
+
+    def _grid_planes(self) -> dict[str, list[torch.Tensor]]:
+        """The plane encodings' parameters, for K-planes' regularisers: space planes of both fields, the
+        dynamic field's space-time planes (empty lists for frequency-encoded fields)."""
+        space, time = [], []
+        for enc in (getattr(self.static, "encoder", None), getattr(self.dynamic, "encoder", None)):
+            if isinstance(enc, PlaneEncoding):  # any field may be swapped for another with the same interface
+                space += enc.space_planes()
+                time += enc.time_planes()
+        return {"space_planes": space, "time_planes": time}
 
     def _kernel_pass(self, i: int, uv: torch.Tensor, noise: float) -> dict[str, torch.Tensor]:
         """The blurred colour of each pixel from N kernel rays (design note section 4)."""

@@ -30,6 +30,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     share = out["w_dynamic"].detach().sum(-1) if step >= cfg.pho_share_step else None
     if cfg.pho_dynamic:
         terms["pho_dynamic"] = cfg.pho_dynamic * L.dynamic_color_loss(out["rgb_dynamic"], target, share)
+    if cfg.static_masked:
+        terms["static"] = cfg.static_masked * L.static_color_loss(out["rgb_static"], target, batch.moving.to(dev))
     if cfg.pho_warped:
         w = out["disocc_weight"] if share is None else out["disocc_weight"] * share[None]
         terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(out["warped"], target, w, nb)
@@ -54,6 +56,14 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
         terms["smooth_t"] = cfg.temporal_smooth * L.temporal_smooth_reg(out["flow_fwd"], out["flow_bwd"])
     if cfg.blend_entropy:
         terms["entropy"] = cfg.blend_entropy * L.blend_entropy_reg(out["blend"])
+
+    if cfg.plane_tv and out["space_planes"]:
+        terms["tv"] = cfg.plane_tv * sum(L.plane_tv(p) for p in out["space_planes"])
+    if cfg.plane_time_smooth and out["time_planes"]:
+        terms["smooth_time_planes"] = cfg.plane_time_smooth * sum(L.plane_time_smoothness(p)
+                                                                  for p in out["time_planes"])
+    if cfg.plane_l1_time and out["time_planes"]:
+        terms["l1_time"] = cfg.plane_l1_time * sum(L.plane_l1_time(p) for p in out["time_planes"])
 
     if "kernel_point0" in out and cfg.kernel_align:
         terms["ali"] = cfg.kernel_align * L.kernel_alignment_loss(out["kernel_point0"], out["kernel_origin0"],

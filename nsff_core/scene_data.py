@@ -67,6 +67,7 @@ class Batch:
     neighbour_valid: torch.Tensor  # [2] 1 where frame i-1 / i+1 exists
     disparity: torch.Tensor  # [R] depth prior as 1 / depth
     disparity_valid: torch.Tensor  # [R] bool
+    moving: torch.Tensor  # [R] bool, in the frame's motion mask
 
 
 class SceneData:
@@ -146,4 +147,4 @@ class SceneData:
         flow = torch.stack([self.flow_bwd[i, rows, cols], self.flow_fwd[i, rows, cols]])
         valid = torch.stack([self.bwd_valid[i, rows, cols], self.fwd_valid[i, rows, cols]]).float() * has[:, None]
         disp = self.disparity[i, rows, cols]
-        return Batch(i, uv, self.images[i, rows, cols], flow, valid, has, disp, disp > 0)
+        return Batch(i, uv, self.images[i, rows, cols], flow, valid, has, disp, disp > 0, self.masks[i, rows, cols])

@@ -116,3 +116,32 @@ def test_dynamic_color_loss_share_weighting():
     assert L.dynamic_color_loss(pred, target, torch.tensor([1.0, 0.0])).item() == pytest.approx(0.09)
     assert L.dynamic_color_loss(pred, target, torch.tensor([0.25, 0.75])).item() == \
         pytest.approx(0.25 * 0.09 + 0.75 * 0.03)
+
+
+def test_static_color_loss_leaves_moving_pixels_out():
+    pred = torch.tensor([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    target = torch.tensor([[0.2, 0.2, 0.2], [0.0, 0.0, 0.3], [0.0, 0.0, 0.0]])  # errors 0.09, 0.03, 1
+    moving = torch.tensor([False, False, True])
+    assert L.static_color_loss(pred, target, moving).item() == pytest.approx((0.09 + 0.03) / 2)
+    # a frame all in motion gives no static supervision (not a division by zero)
+    assert L.static_color_loss(pred, target, torch.ones(3, dtype=torch.bool)).item() == 0.0
+
+
+def test_plane_tv_by_hand():
+    # one 1-channel 2x3 plane [[0, 1, 3], [2, 2, 2]]: row differences 2, 1, -1 (mean of squares 2);
+    # column differences 1, 2, 0, 0 (mean of squares 5/4); TV = 2 (2 + 5/4)
+    p = torch.tensor([[[[0.0, 1.0, 3.0], [2.0, 2.0, 2.0]]]])
+    assert L.plane_tv(p).item() == pytest.approx(2 * (2 + 1.25))
+    assert L.plane_tv(torch.full((3, 4, 5, 5), 0.7)).item() == 0.0
+
+
+def test_plane_time_smoothness_by_hand():
+    # time along rows: values 0, 1, 4, 9 (t^2) have second differences 2, 2; linear motion costs nothing
+    t = torch.tensor([0.0, 1.0, 4.0, 9.0])[:, None].expand(4, 2)[None, None]
+    assert L.plane_time_smoothness(t).item() == pytest.approx(4.0)
+    lin = (torch.arange(5.0)[:, None] * torch.tensor([0.3, -1.0]))[None, None]
+    assert L.plane_time_smoothness(lin).item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_plane_l1_time_by_hand():
+    assert L.plane_l1_time(torch.tensor([[[[1.0, 0.5], [1.5, 1.0]]]])).item() == pytest.approx(0.25)

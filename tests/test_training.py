@@ -74,6 +74,24 @@ def test_rfct_runs_every_term(tiny, tmp_path, name):
     assert "cyc" in row and not {"ali", "dy", "ds"} & set(row)
 
 
+def test_grid_regularisers_and_the_masked_static_loss_run(tiny, tmp_path):
+    _, scene = tiny
+    extra = ["loss.plane_tv=1e-3", "loss.plane_time_smooth=1e-3", "loss.plane_l1_time=1e-4", "loss.static_masked=1"]
+    cfg = tiny_config("rfct-fast", "train.steps=4", "train.log_every=1", *extra)
+    Trainer(scene, tmp_path / "fast", cfg).train()
+    log = read_log(tmp_path / "fast")
+    for term in ("tv", "smooth_time_planes", "l1_time", "static"):
+        assert all(np.isfinite(r[term]) for r in log), term
+    # the space-time planes start at 1 (a static field): their terms are 0 until the first update moves them
+    assert log[0]["l1_time"] == 0.0 and log[0]["smooth_time_planes"] == 0.0 and log[0]["tv"] > 0
+    assert log[-1]["l1_time"] > 0 and log[0]["static"] > 0
+    # frequency-encoded fields have no planes: only the masked static loss applies
+    cpu = tiny_config("rfct-cpu", "train.steps=2", "train.log_every=1", *extra)
+    Trainer(scene, tmp_path / "cpu", cpu).train()
+    row = read_log(tmp_path / "cpu")[-1]
+    assert "static" in row and not {"tv", "smooth_time_planes", "l1_time"} & set(row)
+
+
 def test_resume_continues_exactly(tiny, tmp_path):
     _, scene = tiny
     cfg = tiny_config("rfct-cpu", "model.kernel.start_step=4", "train.steps=10", "train.log_every=1")
