@@ -128,14 +128,15 @@ def main() -> int:
         rows.append(json.loads(line[0][7:]))
 
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() and a.device != "cpu" else "none"
-    print(f"synthetic 256x144, 36 frames (sharp, known poses); minutes of training: "
+    print("synthetic 256x144, 36 frames (sharp, known poses); minutes of training: "
           + ", ".join(f"{n} {m:g}" for n, m in zip(names, minutes)) + "; "
           f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, GPU {gpu}")
     print("| preset | step | wall s | held-out PSNR |\n|---|---|---|---|")
     for r in rows:
         for c in r["curve"]:
             print(f"| {r['preset']} | {c['step']} | {c['wall_s']} | {c['psnr']:.2f} |")
-    print("\n| preset | minutes | steps | rays/s | peak MB | render 512x288 s | final PSNR |\n|---|---|---|---|---|---|---|")
+    print("\n| preset | minutes | steps | rays/s | peak MB | render 512x288 s | final PSNR |")
+    print("|---|---|---|---|---|---|---|")
     for r, mins in zip(rows, minutes):
         print(f"| {r['preset']} | {mins:g} | {r['steps']} | {r['rays_per_s']} | {r['peak_mb']} ({r['peak_kind']}) | "
               f"{r['render_512x288_s']} | {r['curve'][-1]['psnr']:.2f} |")
