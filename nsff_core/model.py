@@ -156,7 +156,8 @@ class NSFFModel(nn.Module):
                                                rs.static.blend)
         rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, dy.rgb)
         out = {"rgb": rgb, "rgb_static": vr.composite(rs.alpha_static, rs.static.rgb)[0], "w_static": w_st,
-               "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic, "rgb_dynamic": rgb_dy, "depth_dynamic": vr.expected_value(w_dyo, rs.s),
+               "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic, "rgb_dynamic": rgb_dy,
+               "depth_dynamic": vr.expected_value(w_dyo, rs.s),
                "flow_fwd": dy.flow_fwd, "flow_bwd": dy.flow_bwd, "blend": rs.static.blend}
 
         # Neighbours j = i-1, i+1 (clamped at the clip's ends; the batch's validity masks those terms out).
