@@ -1,6 +1,7 @@
 """The loss terms of NSFF-RFCT, eq. 17 of the paper, and NSFF's regularisers (design note section 3).
 
     L = L_cb + L_pho + b1 L_data + b2 L_ali + b3 L_dy + b4 L_Ds   [+ NSFF regularisers]
+                                                                  [+ the fast presets' static and grid terms]
 
 Each term is one pure function; `objective.py` weighs and sums them. Shapes: R rays, S samples per ray.
 """

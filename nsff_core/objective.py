@@ -1,6 +1,7 @@
 """Eq. 17 of the paper: the weighted sum of the loss terms for one training batch.
 
     L = L_cb + L_pho + b1 L_data + b2 L_ali + b3 L_dy + b4 L_Ds   [+ NSFF regularisers]
+                                                                  [+ the fast presets' static and grid terms]
 """
 from __future__ import annotations
 

@@ -189,6 +189,7 @@ class Trainer:
         t0 = time.perf_counter()
         deadline = t0 + minutes * 60 if minutes else None
         start_step = self.step
+        fitted = (start_step, t0)  # the step and time the next schedule fit measures the step rate from
         handlers = self._install_signals()
         stopped = "done"
         try:
@@ -196,8 +197,8 @@ class Trainer:
                 while self.step < tc.steps:
                     row = self.train_step()
                     elapsed = time.perf_counter() - t0
-                    if deadline and self.step - start_step == 10:
-                        self._fit_schedule_to_deadline(elapsed, deadline - t0, start_step)
+                    if deadline and (self.step - start_step == 10 or elapsed - (fitted[1] - t0) >= 0.05 * minutes * 60):
+                        fitted = self._fit_schedule_to_deadline(fitted, deadline)
                     if self.step % tc.log_every == 0 or self.step == tc.steps:
                         row["time_s"] = round(elapsed, 3)
                         log.write(json.dumps(row) + "\n")
@@ -224,11 +225,16 @@ class Trainer:
             self.preview()
         return TrainResult(self.run_dir, self.step, stopped, path)
 
-    def _fit_schedule_to_deadline(self, elapsed: float, budget: float, start_step: int) -> None:
-        """With a time budget, set the run's length (and so its lr schedule) from the measured step rate."""
-        rate = (self.step - start_step) / max(elapsed, 1e-9)
-        self.cfg.train.steps = self.step + max(int(rate * (budget - elapsed)), 1)
+    def _fit_schedule_to_deadline(self, since: tuple[int, float], deadline: float) -> tuple[int, float]:
+        """With a time budget, set the run's length (and so its lr schedule) from the step rate measured since
+        `since` (step, perf_counter time); returns (step, time) of this fit. The loop refits every 5% of the
+        budget: the rate changes within a run (rfct-cpu's steps slow down 2x when the blur kernel switches
+        on), and a fit from the first steps alone left the lr far above its final value at the deadline."""
+        now = time.perf_counter()
+        rate = (self.step - since[0]) / max(now - since[1], 1e-9)
+        self.cfg.train.steps = self.step + max(int(rate * (deadline - now)), 1)
         self.cfg.save(self.run_dir / "config.json")
+        return self.step, now
 
     def request_stop(self, reason: str = "request") -> None:
         """Stop after the current step with a checkpoint (signals, a cancelled job, a test)."""

@@ -92,6 +92,20 @@ def test_grid_regularisers_and_the_masked_static_loss_run(tiny, tmp_path):
     assert "static" in row and not {"tv", "smooth_time_planes", "l1_time"} & set(row)
 
 
+def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
+    """The lr schedule is fitted to the budget from the measured step rate, and refitted as the rate changes:
+    here the kernel switches on after 30 steps and makes every later step slower."""
+    _, scene = tiny
+    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=30", "train.log_every=1", "train.steps=1000000")
+    result = Trainer(scene, tmp_path / "run", cfg).train(minutes=0.25)
+    log = read_log(tmp_path / "run")
+    assert result.stopped == "time" and result.step > 60
+    # lr decays from 5e-3 to 5e-4 over the run: within a factor 1.5 of the final value at the deadline (a fit
+    # from the first, kernel-free steps alone ends near 1.5e-3 here)
+    assert log[-1]["lr"] < 1.5 * cfg.train.lr_final, log[-1]
+    assert Config.load(tmp_path / "run" / "config.json").train.steps == pytest.approx(result.step, rel=0.1)
+
+
 def test_resume_continues_exactly(tiny, tmp_path):
     _, scene = tiny
     cfg = tiny_config("rfct-cpu", "model.kernel.start_step=4", "train.steps=10", "train.log_every=1")
