@@ -99,7 +99,8 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     cfg = tiny_config("rfct-cpu", "model.kernel.start_step=30", "train.log_every=1", "train.steps=1000000")
     result = Trainer(scene, tmp_path / "run", cfg).train(minutes=0.25)
     log = read_log(tmp_path / "run")
-    assert result.stopped == "time" and result.step > 60
+    # "done" when the last steps ran faster than measured and the fitted length came a little before the deadline
+    assert result.stopped in ("time", "done") and result.step > 60
     # lr decays from 5e-3 to 5e-4 over the run: within a factor 1.5 of the final value at the deadline (a fit
     # from the first, kernel-free steps alone ends near 1.5e-3 here)
     assert log[-1]["lr"] < 1.5 * cfg.train.lr_final, log[-1]
