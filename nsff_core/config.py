@@ -216,7 +216,7 @@ def _nsff_fast() -> Config:
     # 16.87 dB against 16.98 (bench/ablation.py --family fast --sets sharp --variants NSFF-RFCT, 1500 steps)
     cfg.model.density_activation = "softplus"
     # the grid-encoded dynamic field learns the static background before the static field does, and the
-    # static-only render was then noise (12-13 dB on static pixels). Supervising the static render outside
+    # static-only render was then noise (11-13 dB on static pixels). Supervising the static render outside
     # the motion masks, and K-planes' TV on the space planes: after 3 minutes held-out 17.38 dB against 16.96,
     # static-only 18.0 dB on static pixels with the masked loss alone (bench/speed.py --presets rfct-fast
     # --minutes 3 --set ..., 2026-12-15; runs vary by ~0.3 dB)
