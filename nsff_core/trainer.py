@@ -197,7 +197,8 @@ class Trainer:
                 while self.step < tc.steps:
                     row = self.train_step()
                     elapsed = time.perf_counter() - t0
-                    if deadline and (self.step - start_step == 10 or elapsed - (fitted[1] - t0) >= 0.05 * minutes * 60):
+                    since_fit = t0 + elapsed - fitted[1]
+                    if deadline and (self.step - start_step == 10 or since_fit >= 0.05 * (deadline - t0)):
                         fitted = self._fit_schedule_to_deadline(fitted, deadline)
                     if self.step % tc.log_every == 0 or self.step == tc.steps:
                         row["time_s"] = round(elapsed, 3)
