@@ -63,6 +63,9 @@ class ModelConfig:
     dynamic: FieldConfig = field(default_factory=FieldConfig)
     kernel: KernelConfig = field(default_factory=KernelConfig)
     samples: int = 128  # stratified samples per ray in NDC depth (official NSFF: 128, no fine pass)
+    # samples per ray at inference, at the bins' midpoints (0: `samples`). The fields are trained with stratified
+    # samples, so they are continuous in depth and a render may take more samples than a training step
+    render_samples: int = 0
     sigma_noise: float = 1.0  # std of the noise added to raw density during training
     density_activation: str = "relu"  # "relu" (official) or "softplus"
 
@@ -211,6 +214,10 @@ def _nsff_fast() -> Config:
     # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
     # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
     cfg.model.samples = 8
+    # ... but 16 at inference: a 6-minute run's held-out PSNR is 17.47 dB rendered with 8 samples, 18.16 with 12,
+    # 18.45 with 16, 18.72 with 24 and 18.80 with 32, while a 512x288 frame takes 1.6, 3.5 and 6.6 s with 8, 16
+    # and 32 (bench/render_samples.py, 2026-12-15; docs/speed.md)
+    cfg.model.render_samples = 16
     # softplus, not ReLU, density: with the grids' high lr the ReLU static field of rfct-fast died (density 0
     # everywhere, blend v = 1; static-only 4.6 dB). Softplus keeps it alive: static-only 11.0 dB, held-out
     # 16.87 dB against 16.98 (bench/ablation.py --family fast --sets sharp --variants NSFF-RFCT, 1500 steps)

@@ -69,10 +69,17 @@ class NSFFModel(nn.Module):
             out = self.static(x, d[:, None].expand_as(x), noise)
         return StaticOutput(*(v.float() for v in vars(out).values()))
 
-    def sample_rays(self, rays: NDCRays, t: torch.Tensor | float, perturb: bool, noise: float = 0.0) -> RaySamples:
-        """Both fields along R NDC rays at field time t ([R] or scalar)."""
+    @property
+    def render_samples(self) -> int:
+        """Samples per ray at inference: `render_samples`, or the training count where that is 0."""
+        return self.cfg.render_samples or self.cfg.samples
+
+    def sample_rays(self, rays: NDCRays, t: torch.Tensor | float, perturb: bool, noise: float = 0.0,
+                    samples: int = 0) -> RaySamples:
+        """Both fields along R NDC rays at field time t ([R] or scalar), at `samples` per ray (0: the training
+        count)."""
         o, d = rays.origins, rays.directions
-        s = stratified_depths(o.shape[0], self.cfg.samples, perturb, device=o.device)
+        s = stratified_depths(o.shape[0], samples or self.cfg.samples, perturb, device=o.device)
         x = o[:, None] + s[..., None] * d[:, None]
         delta = vr.sample_deltas(s, d)
         st = self.query_static(x, rays.viewdirs, noise)
@@ -92,7 +99,7 @@ class NSFFModel(nn.Module):
     def render_rays(self, rays: NDCRays, t: float) -> dict[str, torch.Tensor]:
         """Render R rays at field time t: rgb (blended), rgb_static, rgb_dynamic [R, 3]; depth (expected NDC
         ray parameter of the blended render), depth_static [R]."""
-        rs = self.sample_rays(rays, t, perturb=False)
+        rs = self.sample_rays(rays, t, perturb=False, samples=self.render_samples)
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
                                                rs.static.blend)
         rgb_st, w_so = vr.composite(rs.alpha_static, rs.static.rgb)
@@ -111,7 +118,7 @@ class NSFFModel(nn.Module):
         """
         if mode not in ("full", "static", "dynamic"):
             raise ValueError(f"render_mode draws full, static or dynamic, not {mode!r}")
-        R, S, dev = rays.origins.shape[0], self.cfg.samples, rays.origins.device
+        R, S, dev = rays.origins.shape[0], self.render_samples, rays.origins.device
         s = stratified_depths(R, S, False, device=dev)
         delta = vr.sample_deltas(s, rays.directions)
         rgb, depth = torch.zeros(R, 3, device=dev), torch.zeros(R, device=dev)

@@ -86,7 +86,7 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
     meta = model.meta
     t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
     uv = _pixel_grid(intr, c2w.device)
-    S, HW = model.cfg.samples, intr.width * intr.height
+    S, HW = model.render_samples, intr.width * intr.height
     layers = [torch.zeros(S, HW, 5, device=c2w.device) for _ in range(2)]  # the images at frames n and n + 1
 
     def to_pixels(x_ndc):
@@ -94,7 +94,7 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
 
     for k in range(0, uv.shape[0], chunk):
         rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
-        rs = model.sample_rays(rays, t0, perturb=False)
+        rs = model.sample_rays(rays, t0, perturb=False, samples=S)
         v = rs.static.blend
         dy1 = model.query_dynamic(rs.points, t1, rays.viewdirs, 0.0)
         index = torch.arange(S, device=c2w.device).expand_as(rs.s)

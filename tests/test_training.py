@@ -194,15 +194,17 @@ def test_splatting_meets_the_frame_renders_at_its_ends(trained):
     meta, intr = model.meta, model.meta.intrinsics
     n = 5
     c2w = model.c2w[n]
-    with torch.no_grad():
-        plain0 = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n]))["rgb"]
-        plain1 = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n + 1]))["rgb"]
-        s0 = render_splatted(model, c2w, intr, n, 1e-4, "full")
-        s1 = render_splatted(model, c2w, intr, n, 1 - 1e-4, "full")
-        mid = render_splatted(model, c2w, intr, n, 0.5, "full")
-    assert psnr(s0.clamp(0, 1), plain0.clamp(0, 1)) > 30
-    assert psnr(s1.clamp(0, 1), plain1.clamp(0, 1)) > 30
-    assert psnr(mid.clamp(0, 1), plain0.clamp(0, 1)) > 20 and not torch.allclose(mid, s0, atol=1e-4)
+    for samples in (0, 48):  # the training count (32), and more samples at inference than in training
+        model.cfg.render_samples = samples
+        with torch.no_grad():
+            plain0 = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n]))["rgb"]
+            plain1 = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n + 1]))["rgb"]
+            s0 = render_splatted(model, c2w, intr, n, 1e-4, "full")
+            s1 = render_splatted(model, c2w, intr, n, 1 - 1e-4, "full")
+            mid = render_splatted(model, c2w, intr, n, 0.5, "full")
+        assert psnr(s0.clamp(0, 1), plain0.clamp(0, 1)) > 30, samples
+        assert psnr(s1.clamp(0, 1), plain1.clamp(0, 1)) > 30, samples
+        assert psnr(mid.clamp(0, 1), plain0.clamp(0, 1)) > 20 and not torch.allclose(mid, s0, atol=1e-4)
 
 
 def test_render_modes(trained):
@@ -354,11 +356,12 @@ def test_early_ray_termination_matches_the_full_render(tiny, name):
         return run
 
     model.static.forward, model.dynamic.forward = counted(model.static.forward), counted(model.dynamic.forward)
-    every = rays.origins.shape[0] * cfg.samples
+    every = rays.origins.shape[0] * model.render_samples
     with torch.no_grad():
         for extra in (0.0, 60.0):
-            seen["extra"] = extra
+            seen["extra"], seen["points"] = extra, 0
             want = model.render_rays(rays, t)
+            assert seen["points"] == 2 * every  # at the inference sample count, not the training one
             for mode, key in [("full", "rgb"), ("static", "rgb_static"), ("dynamic", "rgb_dynamic")]:
                 seen["points"] = 0
                 got = model.render_mode(rays, t, mode)
@@ -368,4 +371,5 @@ def test_early_ray_termination_matches_the_full_render(tiny, name):
                     assert (got["depth"] - want["depth"]).abs().max() < 2e-4
                     full_points = seen["points"]
             if extra:  # opaque after about 6 samples: the pieces of 4 and 4 are evaluated, nothing after
-                assert full_points == 2 * min(8, cfg.samples) * rays.origins.shape[0], "samples past 8 were evaluated"
+                assert full_points == 2 * min(8, model.render_samples) * rays.origins.shape[0], \
+                    "samples past 8 were evaluated"
