@@ -214,8 +214,8 @@ def _nsff_fast() -> Config:
     # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
     # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
     cfg.model.samples = 8
-    # ... but 16 at inference: a 6-minute run's held-out PSNR is 17.47 dB rendered with 8 samples, 18.16 with 12,
-    # 18.45 with 16, 18.72 with 24 and 18.80 with 32, while a 512x288 frame takes 1.6, 3.5 and 6.6 s with 8, 16
+    # ... but 16 at inference: a 6-minute run's held-out PSNR is 17.48 dB rendered with 8 samples, 18.17 with 12,
+    # 18.45 with 16, 18.71 with 24 and 18.79 with 32, while a 512x288 frame takes 2.2, 2.9 and 5.6 s with 8, 16
     # and 32 (bench/render_samples.py, 2026-12-15; docs/speed.md)
     cfg.model.render_samples = 16
     # softplus, not ReLU, density: with the grids' high lr the ReLU static field of rfct-fast died (density 0
