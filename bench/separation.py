@@ -34,12 +34,12 @@ def weight_quarters(model, view: dict):
     import torch
 
     from nsff_core import rendering as vr
+    from nsff_core.cameras import pixel_grid
     from nsff_core.scene_data import SceneMeta
 
     intr = view["intrinsics"]
     c2w = torch.tensor(model.meta.normalize(view["c2w"]), dtype=torch.float32)
-    v, u = torch.meshgrid(torch.arange(intr.height), torch.arange(intr.width), indexing="ij")
-    uv = torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
+    uv = torch.from_numpy(pixel_grid(intr.width, intr.height).reshape(-1, 2)).float()
     with torch.no_grad():
         rays = model.ndc_rays(c2w, uv, intr.fx, intr.fy, intr.cx, intr.cy)
         rs = model.sample_rays(rays, SceneMeta.field_time(view["time"]), perturb=False, samples=model.render_samples)
