@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import synthetic_scenes  # noqa: E402
+from scenes import render_times_512x288, synthetic_scenes  # noqa: E402
 
 
 def main() -> int:
@@ -25,27 +24,18 @@ def main() -> int:
     p.add_argument("--samples", default="8,16,32", help="comma-separated sample counts")
     a = p.parse_args()
 
-    import torch
-
     from nsff_core.evaluation import evaluate
-    from nsff_core.novel_views import load_trained_model, render_view
+    from nsff_core.novel_views import load_trained_model
 
     capture = synthetic_scenes()["capture"]
     print("| run | step | training samples | render samples | held-out PSNR | SSIM | render 512x288 s |")
     print("|---|---|---|---|---|---|---|")
     for run in a.runs:
         model = load_trained_model(run)
-        meta = model.meta
-        intr = meta.intrinsics.scaled(512, 288)
         for n in (int(v) for v in a.samples.split(",")):
             model.cfg.render_samples = n
             m = evaluate(model, capture / "held_out" / "transforms.json")["mean"]
-            times = []
-            with torch.no_grad():
-                for _ in range(3):
-                    t = time.perf_counter()
-                    render_view(model, meta.world_cameras()[0], intr, float(meta.times[0]))
-                    times.append(time.perf_counter() - t)
+            times = render_times_512x288(model, 3)
             print(f"| {run.name} | {model.step} | {model.cfg.samples} | {n} | {m['psnr']:.2f} | {m['ssim']:.3f} | "
                   f"{min(times):.2f} |", flush=True)
     return 0

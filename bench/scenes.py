@@ -26,6 +26,25 @@ def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36) -> d
     return scenes
 
 
+def render_times_512x288(model, repeats: int) -> list[float]:
+    """Seconds to render the first training camera at 512x288, `repeats` times (the first includes warm-up)."""
+    import time
+
+    import torch
+
+    from nsff_core.novel_views import render_view
+
+    meta = model.meta
+    intr = meta.intrinsics.scaled(512, 288)
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats):
+            t = time.perf_counter()
+            render_view(model, meta.world_cameras()[0], intr, float(meta.times[0]))
+            times.append(time.perf_counter() - t)
+    return times
+
+
 def evaluate_sets(model, capture: Path, orbit_every: int = 1) -> dict:
     """Mean metrics on the capture's held-out views, its frozen-time orbit and (static-only) its static set."""
     from nsff_core.evaluation import evaluate

@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import OUT, synthetic_scenes  # noqa: E402
+from scenes import OUT, render_times_512x288, synthetic_scenes  # noqa: E402
 
 
 def train_one(name: str, minutes: float, marks: int, device: str, overrides: list[str]) -> dict:
@@ -34,7 +34,7 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
 
     from nsff_core.config import apply_overrides, preset
     from nsff_core.evaluation import evaluate
-    from nsff_core.novel_views import load_trained_model, render_view
+    from nsff_core.novel_views import load_trained_model
     from nsff_core.trainer import Trainer, pick_device
 
     scenes = synthetic_scenes()
@@ -62,14 +62,7 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
         model = load_trained_model(run, dev, ckpt)
         m = evaluate(model, scenes["capture"] / "held_out" / "transforms.json")["mean"]
         curve.append({"step": model.step, "wall_s": step_time.get(model.step), "psnr": round(m["psnr"], 3)})
-    meta = model.meta
-    intr = meta.intrinsics.scaled(512, 288)
-    render_s = []
-    with torch.no_grad():
-        for _ in range(2):  # the first includes warm-up
-            t = time.perf_counter()
-            render_view(model, meta.world_cameras()[0], intr, float(meta.times[0]))
-            render_s.append(time.perf_counter() - t)
+    render_s = render_times_512x288(model, 2)  # the last: the first includes warm-up
     peak = (torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda"
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     return {"preset": name, "steps": result.step, "train_s": round(train_s, 1),
