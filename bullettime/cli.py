@@ -101,6 +101,12 @@ def _load_path(a, model):
                        time=a.time, time_end=a.time_end)
 
 
+def _samples_option(p) -> None:
+    p.add_argument("--samples", type=int, default=0,
+                   help="samples a ray, 4 to 256 (default: the run's own, 8 for rfct-fast): fewer renders a "
+                        "quicker preview, more a cleaner final shot")
+
+
 def cmd_path(a) -> int:
     from nsff_core.camera_paths import preset_path, scene_cameras, write_camera_path
 
@@ -124,7 +130,7 @@ def cmd_render(a) -> int:
         print("error: give --path PATH.json (a nerfstudio camera path) or --preset NAME", file=sys.stderr)
         return 2
     try:
-        model = load_trained_model(a.run, pick_device(a.device))
+        model = load_trained_model(a.run, pick_device(a.device), render_samples=a.samples)
         cp = _load_path(a, model)
     except (FileNotFoundError, CameraPathError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -144,7 +150,7 @@ def cmd_eval(a) -> int:
     from nsff_core.trainer import pick_device
 
     try:
-        model = load_trained_model(a.run, pick_device(a.device))
+        model = load_trained_model(a.run, pick_device(a.device), render_samples=a.samples)
         bar = Bar("eval")
         metrics = evaluate(model, a.views, a.mode, a.render_dir, bar)
     except (FileNotFoundError, ValueError) as e:
@@ -286,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--out", required=True, help="folder for frames/ and video.mp4")
     _path_options(re_, required=False)
     re_.add_argument("--mode", default="full", choices=["full", "static", "dynamic", "depth"])
+    _samples_option(re_)
     re_.add_argument("--device", default="auto")
     re_.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
     re_.set_defaults(func=cmd_render)
@@ -296,6 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True, help="metrics JSON to write")
     ev.add_argument("--mode", default="full", choices=["full", "static", "dynamic"])
     ev.add_argument("--render-dir", help="also write the rendered views here")
+    _samples_option(ev)
     ev.add_argument("--device", default="auto")
     ev.set_defaults(func=cmd_eval)
 

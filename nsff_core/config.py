@@ -5,8 +5,9 @@ Presets:
     rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
-    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples,
-                 softplus density, the static render supervised outside the motion masks, plane TV
+    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples
+                 from a proposal sampler, softplus density, the static render supervised outside the motion
+                 masks, plane TV
     rfct-fast    NSFF-RFCT with the grid encodings and 8 samples a ray: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
@@ -58,10 +59,29 @@ class KernelConfig:
 
 
 @dataclass
+class ProposalConfig:
+    """mip-NeRF 360's proposal sampler (Barron et al. 2022) for the fast presets: a small density-only grid
+    field of (x, t) is queried at one point in each of `bins` even bins a ray, and the model's samples are
+    drawn from its compositing weights, so they gather where the scene is. 0 bins: stratified samples (NSFF).
+    L_Ds's window (`loss.ds_window`) stays a count of samples, so it is narrower in depth where they gather."""
+
+    bins: int = 0
+    plane_features: int = 4
+    plane_min_res: int = 32
+    plane_scales: int = 2
+    plane_time_res: int = 0  # rows of the time planes (0: the number of frames)
+    width: int = 16  # the one hidden layer of its density head
+    padding: float = 0.01  # the share of probability spread evenly, so empty space is still sampled a little
+    importance: float = 1.0  # the share of a ray's samples drawn from the histogram; the rest stay stratified
+    start_step: int = 0  # training steps with stratified samples only, while the proposal learns the scene
+
+
+@dataclass
 class ModelConfig:
     static: FieldConfig = field(default_factory=FieldConfig)
     dynamic: FieldConfig = field(default_factory=FieldConfig)
     kernel: KernelConfig = field(default_factory=KernelConfig)
+    proposal: ProposalConfig = field(default_factory=ProposalConfig)
     samples: int = 128  # stratified samples per ray in NDC depth (official NSFF: 128, no fine pass)
     # samples per ray at inference, at the bins' midpoints (0: `samples`). The fields are trained with stratified
     # samples, so they are continuous in depth and a render may take more samples than a training step
@@ -97,6 +117,7 @@ class LossConfig:
     plane_tv: float = 0.0  # eq. 6 on every space plane of both fields
     plane_time_smooth: float = 0.0  # eq. 7 on the dynamic field's space-time planes
     plane_l1_time: float = 0.0  # eq. 8 on the dynamic field's space-time planes
+    proposal: float = 1.0  # mip-NeRF 360's L_prop (eq. 13), trains the proposal field (when model.proposal.bins)
 
 
 @dataclass
@@ -165,6 +186,8 @@ def resolve_schedule(cfg: Config, n_frames: int) -> Config:
         cfg.loss.pho_share_step = cfg.loss.data_decay_steps
     if cfg.model.dynamic.plane_time_res <= 0:  # one row per frame: each frame gets its own time features
         cfg.model.dynamic.plane_time_res = max(n_frames, 2)
+    if cfg.model.proposal.plane_time_res <= 0:
+        cfg.model.proposal.plane_time_res = max(n_frames, 2)
     return cfg
 
 
@@ -214,10 +237,12 @@ def _nsff_fast() -> Config:
     # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
     # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
     cfg.model.samples = 8
-    # ... but 16 at inference: a 6-minute run's held-out PSNR is 17.48 dB rendered with 8 samples, 18.17 with 12,
-    # 18.45 with 16, 18.71 with 24 and 18.79 with 32, while a 512x288 frame takes 2.2, 2.9 and 5.6 s with 8, 16
-    # and 32 (bench/render_samples.py, 2026-12-15; docs/speed.md)
-    cfg.model.render_samples = 16
+    # ... drawn from a proposal field's 16-bin histogram after 400 steps of stratified samples: after 6 minutes
+    # held-out 19.29 dB against 18.31 with stratified samples, and 3 minutes with warm-ups of 0 / 400 / 800 steps
+    # gave 17.19 / 18.26 / 18.17 dB against 17.98 (bench/speed.py --presets rfct-fast --set model.proposal...,
+    # 2026-12-15, stop 13; docs/speed.md). With the proposal, 8 render samples give 19.17 dB and a 512x288
+    # frame in 2.25 s, 16 give 19.29 dB in 4.42 s (bench/render_samples.py): renders take the training count
+    cfg.model.proposal = ProposalConfig(bins=16, start_step=400)
     # softplus, not ReLU, density: with the grids' high lr the ReLU static field of rfct-fast died (density 0
     # everywhere, blend v = 1; static-only 4.6 dB). Softplus keeps it alive: static-only 11.0 dB, held-out
     # 16.87 dB against 16.98 (bench/ablation.py --family fast --sets sharp --variants NSFF-RFCT, 1500 steps)

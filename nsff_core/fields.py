@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from nsff_core.config import FieldConfig
+from nsff_core.config import FieldConfig, ProposalConfig
 from nsff_core.encodings import (
     FrequencyEncoding,
     HashEncoding,
@@ -134,3 +134,20 @@ class DynamicField(_Field):
         disocc = torch.sigmoid(extra[..., 6:8])
         return DynamicOutput(rgb, activate_density(raw_sigma, self.activation, noise_std),
                              flow[..., 3:6], flow[..., 0:3], disocc[..., 1], disocc[..., 0])
+
+
+class ProposalField(nn.Module):
+    """(x, t) -> sigma only: the proposal sampler's field (mip-NeRF 360), K-planes and one small hidden layer.
+
+    It never renders colour; `losses.proposal_loss` trains its weights to bound the model's along every ray.
+    """
+
+    def __init__(self, cfg: ProposalConfig):
+        super().__init__()
+        self.encoder = PlaneEncoding(4, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales, cfg.plane_time_res)
+        self.head = nn.Sequential(nn.Linear(self.encoder.out_dim, cfg.width), nn.ReLU(), nn.Linear(cfg.width, 1))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """x: [..., 3] NDC points; t: [...] field time in [-1, 1] -> sigma [...] (softplus)."""
+        raw = self.head(self.encoder(torch.cat([x, t[..., None].to(x.dtype)], -1)))[..., 0]
+        return nn.functional.softplus(raw)

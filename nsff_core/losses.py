@@ -165,6 +165,17 @@ def dynamic_static_cross_entropy(w_dynamic: torch.Tensor, w_static: torch.Tensor
     return (-(WD * torch.log(1.0 - w_static + 1e-6)).sum(-1)).mean()
 
 
+def proposal_loss(weights: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's L_prop (eq. 13), for the proposal sampler (not in eq. 17 of the paper): where the model's
+    weight w_k exceeds the proposal's bound on its interval, sum_k max(0, w_k - bound_k)^2 / w_k, averaged over
+    rays. Trains only the proposal: w is a stop-gradient target.
+
+    weights: [R, S] the model's compositing weights; bound: [R, S] `sampling.outer_bound` of the proposal's
+    histogram over the samples' intervals."""
+    w = weights.detach()
+    return ((w - bound).clamp_min(0).square() / (w + 1e-7)).sum(-1).mean()
+
+
 # -- K-planes' grid regularisers (Fridovich-Keil et al. 2023, eq. 6-8), for the fast presets' plane encodings.
 # They act on the planes' parameters, not on rays. planes: [G, F, rows, columns].
 

@@ -16,8 +16,9 @@ from nsff_core import rendering as vr
 from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
 from nsff_core.config import ModelConfig
 from nsff_core.encodings import PlaneEncoding
-from nsff_core.fields import DynamicField, DynamicOutput, StaticField, StaticOutput
+from nsff_core.fields import DynamicField, DynamicOutput, ProposalField, StaticField, StaticOutput
 from nsff_core.rays import NDCRays, camera_rays, ndc_to_world, project, stratified_depths, to_ndc
+from nsff_core.sampling import bin_points, bin_weights, outer_bound, sample_histogram, sample_intervals
 from nsff_core.scene_data import Batch, SceneMeta
 
 
@@ -32,6 +33,7 @@ class RaySamples:
     dynamic: DynamicOutput
     alpha_static: torch.Tensor  # [R, S] the static field's own opacity
     alpha_dynamic: torch.Tensor  # [R, S] the dynamic field's own opacity
+    histogram: tuple[torch.Tensor, torch.Tensor] | None = None  # the proposal's edges [R, B + 1], weights [R, B]
 
 
 class NSFFModel(nn.Module):
@@ -39,11 +41,15 @@ class NSFFModel(nn.Module):
         super().__init__()
         if cfg.density_activation not in ("relu", "softplus"):
             raise ValueError(f"model.density_activation must be 'relu' or 'softplus', not {cfg.density_activation!r}")
+        if cfg.proposal.bins == 1 or cfg.proposal.bins < 0 or not 0 < cfg.proposal.importance <= 1:
+            raise ValueError(f"model.proposal needs bins 0 (off) or at least 2, and importance in (0, 1]; got bins "
+                             f"{cfg.proposal.bins}, importance {cfg.proposal.importance}")
         self.cfg = cfg
         self.meta = meta
         self.static = StaticField(cfg.static, cfg.density_activation)
         self.dynamic = DynamicField(cfg.dynamic, cfg.density_activation)
         self.kernel = DeformableSparseKernel(len(meta.names), cfg.kernel) if cfg.kernel.enabled else None
+        self.proposal = ProposalField(cfg.proposal) if cfg.proposal.bins > 0 else None
         self.register_buffer("c2w", torch.tensor(meta.c2w, dtype=torch.float32), persistent=False)
         self.register_buffer("field_times", torch.tensor(SceneMeta.field_time(meta.times), dtype=torch.float32),
                              persistent=False)
@@ -74,18 +80,44 @@ class NSFFModel(nn.Module):
         """Samples per ray at inference: `render_samples`, or the training count where that is 0."""
         return self.cfg.render_samples or self.cfg.samples
 
-    def sample_rays(self, rays: NDCRays, t: torch.Tensor | float, perturb: bool, noise: float = 0.0,
-                    samples: int = 0) -> RaySamples:
-        """Both fields along R NDC rays at field time t ([R] or scalar), at `samples` per ray (0: the training
-        count)."""
+    def ray_depths(self, rays: NDCRays, t: torch.Tensor | float, n: int, perturb: bool, step: int | None = None
+                   ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+        """Where R rays are sampled: n sorted NDC depths s [R, n], and the proposal's histogram (edges
+        [R, B + 1], weights [R, B]) they were drawn from; stratified depths and None without a proposal.
+        At a training step before `proposal.start_step` the depths are stratified, and the histogram is
+        still returned for L_prop."""
         o, d = rays.origins, rays.directions
-        s = stratified_depths(o.shape[0], samples or self.cfg.samples, perturb, device=o.device)
+        if self.proposal is None:
+            return stratified_depths(o.shape[0], n, perturb, device=o.device), None
+        pc = self.cfg.proposal
+        edges, p = bin_points(o.shape[0], pc.bins, perturb, device=o.device)
+        t = torch.as_tensor(t, dtype=o.dtype, device=o.device).expand(o.shape[0])
+        with self._autocast(o.device):
+            sigma = self.proposal(o[:, None] + p[..., None] * d[:, None], t[:, None].expand_as(p)).float()
+        weights = bin_weights(sigma, edges, d.norm(dim=-1, keepdim=True))
+        if step is not None and step < pc.start_step:
+            return stratified_depths(o.shape[0], n, perturb, device=o.device), (edges, weights)
+        k = min(max(round(pc.importance * n), 1), n)
+        s = sample_histogram(edges, weights, k, perturb, pc.padding)
+        if k < n:  # the rest stratified, so the fields stay trained everywhere
+            s = torch.sort(torch.cat([s, stratified_depths(o.shape[0], n - k, perturb, device=o.device)], -1), -1)[0]
+        return s, (edges, weights)
+
+    def sample_rays(self, rays: NDCRays, t: torch.Tensor | float, perturb: bool, noise: float = 0.0,
+                    samples: int = 0, depths: torch.Tensor | None = None, step: int | None = None) -> RaySamples:
+        """Both fields along R NDC rays at field time t ([R] or scalar), at `samples` per ray (0: the training
+        count), or at given depths [R, S]; `step`: the training step (see `ray_depths`)."""
+        o, d = rays.origins, rays.directions
+        histogram = None
+        if depths is None:
+            depths, histogram = self.ray_depths(rays, t, samples or self.cfg.samples, perturb, step)
+        s = depths
         x = o[:, None] + s[..., None] * d[:, None]
         delta = vr.sample_deltas(s, d)
         st = self.query_static(x, rays.viewdirs, noise)
         dy = self.query_dynamic(x, t, rays.viewdirs, noise)
         return RaySamples(s, x, delta, st, dy, vr.alpha_from_density(st.sigma, delta),
-                          vr.alpha_from_density(dy.sigma, delta))
+                          vr.alpha_from_density(dy.sigma, delta), histogram)
 
     def ndc_rays(self, c2w: torch.Tensor, uv: torch.Tensor, fx, fy, cx, cy, origin_offset=None) -> NDCRays:
         """Rays of a normalised camera c2w: [4, 4] (or [R, 4, 4]) through uv: [R, 2], in NDC."""
@@ -119,7 +151,7 @@ class NSFFModel(nn.Module):
         if mode not in ("full", "static", "dynamic"):
             raise ValueError(f"render_mode draws full, static or dynamic, not {mode!r}")
         R, S, dev = rays.origins.shape[0], self.render_samples, rays.origins.device
-        s = stratified_depths(R, S, False, device=dev)
+        s, _ = self.ray_depths(rays, t, S, perturb=False)
         delta = vr.sample_deltas(s, rays.directions)
         rgb, depth = torch.zeros(R, 3, device=dev), torch.zeros(R, device=dev)
         T = torch.ones(R, device=dev)
@@ -157,15 +189,21 @@ class NSFFModel(nn.Module):
         uv = batch.uv.to(dev)
         noise = self.cfg.sigma_noise
         rays = self.ndc_rays(self.c2w[i], uv, fx, fy, cx, cy)
-        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise)
+        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise, step=step)
         dy = rs.dynamic
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, dy.rgb,
                                                rs.static.blend)
         rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, dy.rgb)
-        out = {"rgb": rgb, "rgb_static": vr.composite(rs.alpha_static, rs.static.rgb)[0], "w_static": w_st,
+        rgb_so, w_so = vr.composite(rs.alpha_static, rs.static.rgb)
+        out = {"rgb": rgb, "rgb_static": rgb_so, "w_static": w_st,
                "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic, "rgb_dynamic": rgb_dy,
                "depth_dynamic": vr.expected_value(w_dyo, rs.s),
                "flow_fwd": dy.flow_fwd, "flow_bwd": dy.flow_bwd, "blend": rs.static.blend}
+        if rs.histogram is not None:
+            # the proposal must bound both renders it samples for: the blended one and the static field's
+            # own (the background behind a mover, which the static-only render shows)
+            out.update(proposal_target=torch.maximum(w_st + w_dy, w_so),
+                       proposal_bound=outer_bound(*rs.histogram, sample_intervals(rs.s)))
 
         # Neighbours j = i-1, i+1 (clamped at the clip's ends; the batch's validity masks those terms out).
         warped, disocc_w, pred_px, back, flows, disocc = [], [], [], [], [], []
@@ -187,7 +225,7 @@ class NSFFModel(nn.Module):
 
         out.update(self._grid_planes())
         if self.kernel is not None and step >= self.cfg.kernel.start_step:
-            out.update(self._kernel_pass(i, uv, noise))
+            out.update(self._kernel_pass(i, uv, noise, rs.s if self.proposal is not None else None))
         return out
 
     def _grid_planes(self) -> dict[str, list[torch.Tensor]]:
@@ -200,14 +238,19 @@ class NSFFModel(nn.Module):
                 time += enc.time_planes()
         return {"space_planes": space, "time_planes": time}
 
-    def _kernel_pass(self, i: int, uv: torch.Tensor, noise: float) -> dict[str, torch.Tensor]:
-        """The blurred colour of each pixel from N kernel rays (design note section 4)."""
+    def _kernel_pass(self, i: int, uv: torch.Tensor, noise: float, depths: torch.Tensor | None
+                     ) -> dict[str, torch.Tensor]:
+        """The blurred colour of each pixel from N kernel rays (design note section 4). depths: [R, S] the
+        pixel's own sample depths, which its kernel rays (a few pixels apart) then share, or None: each kernel
+        ray is sampled on its own."""
         intr = self.meta.intrinsics
         kr = self.kernel(torch.full((uv.shape[0],), i, device=uv.device), uv, intr.width, intr.height)
         R, K = kr.weights.shape
         rays = self.ndc_rays(self.c2w[i], (uv[:, None] + kr.pixel_offsets).reshape(-1, 2),
                              intr.fx, intr.fy, intr.cx, intr.cy, kr.origin_offsets.reshape(-1, 2))
-        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise)
+        if depths is not None:
+            depths = depths.repeat_interleave(K, 0)
+        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise, depths=depths)
         rgb, _, _ = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
                                          rs.static.blend)
         return {"rgb_blur": blur_composite(rgb.reshape(R, K, 3), kr.weights),

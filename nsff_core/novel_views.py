@@ -27,14 +27,24 @@ MODES = ("full", "static", "dynamic", "depth")
 _ALPHA_MIN = 1e-4  # samples more transparent than this are not splatted (they add nothing visible)
 
 
+RENDER_SAMPLES = (4, 256)  # the samples a ray a render may ask for
+
+
 def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
-                       checkpoint: str | Path | None = None) -> NSFFModel:
-    """The model of a run's newest checkpoint (or of `checkpoint`), in eval mode."""
+                       checkpoint: str | Path | None = None, render_samples: int = 0) -> NSFFModel:
+    """The model of a run's newest checkpoint (or of `checkpoint`), in eval mode. render_samples: samples a
+    ray for its renders (0: the run's own `model.render_samples`); fewer for a quick preview, more for a
+    cleaner final render."""
+    lo, hi = RENDER_SAMPLES
+    if render_samples and not lo <= render_samples <= hi:
+        raise ValueError(f"render samples must be {lo} to {hi} a ray (or 0: the run's own), not {render_samples}")
     path = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir)
     if path is None or not path.exists():
         raise FileNotFoundError(f"{run_dir} has no checkpoint yet: train it first (`bullettime train`)")
     state = load_checkpoint(path)
     cfg = Config.from_json(state["config"])
+    if render_samples:
+        cfg.model.render_samples = render_samples
     model = NSFFModel(cfg.model, SceneMeta.from_json(state["scene_meta"])).to(device)
     model.load_state_dict(state["model"])
     model.amp = cfg.train.amp
@@ -81,8 +91,8 @@ def render_frame(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
 def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: int, r: float, mode: str,
                     chunk: int = 4096) -> torch.Tensor:
     """The view at time n + r (0 < r < 1) by scene-flow splatting; returns [H, W, 3] (mode full / dynamic /
-    depth). Samples are splatted into one layer per sample index and composited with the blended rule, so at
-    r -> 0 (or 1) this is the plain render of frame n (or n + 1)."""
+    depth). Samples are splatted into S depth layers (one per sample index for even samples) and composited
+    with the blended rule, so at r -> 0 (or 1) this is the plain render of frame n (or n + 1)."""
     meta = model.meta
     t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
     uv = _pixel_grid(intr, c2w.device)
@@ -97,7 +107,9 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
         rs = model.sample_rays(rays, t0, perturb=False, samples=S)
         v = rs.static.blend
         dy1 = model.query_dynamic(rs.points, t1, rays.viewdirs, 0.0)
-        index = torch.arange(S, device=c2w.device).expand_as(rs.s)
+        # one layer per 1/S of NDC depth: sample k's own layer for even samples, and a proposal's samples,
+        # which crowd near surfaces, stay depth-ordered across rays
+        index = (rs.s * S).long().clamp(0, S - 1)
         depth_value = (1.0 - rs.s)[..., None].expand(*rs.s.shape, 3)  # disparity-like, for mode "depth"
         share = v if mode != "dynamic" else torch.ones_like(v)  # the dynamic-only render ignores the blend
         moved = ((rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic * share, rs.dynamic.rgb),

@@ -2,6 +2,7 @@
 
     L = L_cb + L_pho + b1 L_data + b2 L_ali + b3 L_dy + b4 L_Ds   [+ NSFF regularisers]
                                                                   [+ the fast presets' static and grid terms]
+                                                                  [+ the proposal sampler's L_prop]
 """
 from __future__ import annotations
 
@@ -75,6 +76,9 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     if cfg.ds:
         eps = max(1, round(cfg.ds_window * out["w_dynamic"].shape[-1]))
         terms["ds"] = cfg.ds * L.dynamic_static_cross_entropy(out["w_dynamic"], out["w_static"], eps)
+
+    if cfg.proposal and "proposal_bound" in out:
+        terms["proposal"] = cfg.proposal * L.proposal_loss(out["proposal_target"], out["proposal_bound"])
 
     total = sum(terms.values())
     return total, {k: float(v.detach()) for k, v in terms.items()}

@@ -131,11 +131,11 @@ def ray_points_to_pixels(weights: torch.Tensor, points: torch.Tensor, project_fn
 
 def splat_to_layers(buffer: torch.Tensor, pixels: torch.Tensor, layer: torch.Tensor, alpha: torch.Tensor,
                     values: torch.Tensor, width: int, static: bool) -> None:
-    """Splat M samples into per-sample-index image layers (fractional-time rendering, design note §6).
+    """Splat M samples into depth-ordered image layers (fractional-time rendering, design note §6).
 
     buffer: [L, H*W, C + 2] accumulated in place: premultiplied colour (C), static opacity, dynamic opacity;
-    pixels: [M, 2] continuous coords (centres at col + 0.5) in the target view; layer: [M] sample index k
-    along the ray (in NDC, index k is one depth for every ray, so layers are depth-ordered); alpha: [M];
+    pixels: [M, 2] continuous coords (centres at col + 0.5) in the target view; layer: [M] the sample's
+    depth layer (for even samples in NDC its index k along the ray: one depth for every ray); alpha: [M];
     values: [M, C]; static: whether these are static-field samples. Each sample spreads over its 4 nearest
     pixel centres with bilinear weights b, adding b alpha values and b alpha there.
     """

@@ -68,7 +68,7 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
         ctx.records.create("render", {
             "id": rid, "tenant": caller.tenant, "scene_id": sid, "state": "queued",
             "stage": "waiting_for_training" if waiting else "render", "mode": req.mode, "label": req.label,
-            "preset": spec,
+            "samples": req.samples, "preset": spec,
             "frames": len(cp) if cp is not None else (None if spec["name"] == "replay" else spec["frames"]),
             "webhook_url": str(req.webhook_url) if req.webhook_url else None,
             "progress": {"fraction": 0.0, "eta_s": None, "message": "waiting for the scene's training" if waiting

@@ -66,6 +66,8 @@ class RenderRequest(BaseModel):
     preset: PresetSpec | None = None
     mode: RENDER_MODES = Field("full", description="full, or the static / dynamic field alone, or depth")
     label: str | None = Field(None, max_length=100, description="a label for your own use, e.g. preview")
+    samples: int | None = Field(None, ge=4, le=256, description="samples a ray (default: the trained run's own, "
+                                "8 for rfct-fast): fewer renders a quicker preview, more a cleaner final shot")
     webhook_url: AnyHttpUrl | None = None
 
     @model_validator(mode="after")
@@ -115,6 +117,7 @@ class RenderView(_ResourceView):
     state: Literal["queued", "rendering", "ready", "failed", "canceled"]
     mode: str
     label: str | None = None
+    samples: int | None = Field(None, description="samples a ray, when the request chose them")
     preset: dict[str, Any] | None = None
     frames: int | None = None
     result: dict[str, Any] | None = None

@@ -145,3 +145,15 @@ def test_plane_time_smoothness_by_hand():
 
 def test_plane_l1_time_by_hand():
     assert L.plane_l1_time(torch.tensor([[[[1.0, 0.5], [1.5, 1.0]]]])).item() == pytest.approx(0.25)
+
+
+def test_proposal_loss_by_hand():
+    # weights 0.5, 0.3 under bounds 0.2, 0.4: only the first is unbounded, by 0.3: 0.09 / 0.5
+    w = torch.tensor([[0.5, 0.3]], requires_grad=True)
+    bound = torch.tensor([[0.2, 0.4]], requires_grad=True)
+    loss = L.proposal_loss(w, bound)
+    assert loss.item() == pytest.approx(0.09 / 0.5)
+    loss.backward()
+    assert w.grad is None  # the model's weights are the target, not trained by it
+    assert torch.allclose(bound.grad, torch.tensor([[-2 * 0.3 / 0.5, 0.0]]))
+    assert L.proposal_loss(torch.tensor([[0.2, 0.1]]), torch.tensor([[0.2, 0.5]])).item() == 0.0

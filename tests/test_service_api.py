@@ -211,6 +211,8 @@ def test_bad_render_requests(stack, keys, scene):
         assert body["field"] == "preset.frames"
         body = error(c.post(url, json={"preset": {"name": "bullet", "width": 97}}), 422, "invalid_request")
         assert body["field"] == "preset.width" and "multiple of 2" in body["message"]
+        body = error(c.post(url, json={"preset": {"name": "bullet"}, "samples": 2}), 422, "invalid_request")
+        assert body["field"] == "samples" and "4" in body["message"]
         assert c.get(url).json()["items"] == []
 
 

@@ -86,7 +86,7 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         assert len(path["camera_path"]) == 8 and path["render_width"] == 96
         r1 = c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": path}, headers={"Idempotency-Key": "r1"})
         r2 = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "slowmo", "frames": 5, "width": 64,
-                                                                   "height": 36}})
+                                                                   "height": 36}, "samples": 6})
         assert r1.status_code == r2.status_code == 202
         rid = r1.json()["id"]
         render = wait_for(c, f"/v1/renders/{rid}", {"ready", "failed"}, 180, stack)
@@ -94,6 +94,7 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         assert render["result"]["frames"] == 8
         other = wait_for(c, f"/v1/renders/{r2.json()['id']}", {"ready", "failed"}, 180, stack)
         assert other["state"] == "ready" and other["result"]["frames"] == 5
+        assert other["samples"] == 6 and render["samples"] is None  # a quick preview; the run's own count
         assert [x["id"] for x in c.get(f"/v1/scenes/{sid}/renders").json()["items"]] == [r2.json()["id"], rid]
 
         video = c.get(render["links"]["video"])

@@ -68,6 +68,7 @@ def test_rfct_runs_every_term(tiny, tmp_path, name):
         assert term in last and np.isfinite(last[term]), term
     assert "ali" not in first and "ali" in last  # the kernel switches on after its warm-up
     assert "cyc" not in last  # NSFF-RFCT drops the cycle loss with the kernel
+    assert ("proposal" in last) == (name == "rfct-fast")  # only the fast presets sample from a proposal
     nsff = tiny_config("nsff-cpu", "train.steps=2", "train.log_every=1")
     Trainer(scene, tmp_path / "nsff", nsff).train()
     row = read_log(tmp_path / "nsff")[-1]
@@ -260,6 +261,15 @@ def test_cli_render_and_eval(tiny, tmp_path):
     m = json.loads(metrics.read_text())
     assert len(m["views"]) == 6 and np.isfinite(m["mean"]["psnr"]) and 0 < m["mean"]["ssim"] <= 1
     assert m["mean"]["lpips"] == "unavailable" or 0 <= m["mean"]["lpips"] <= 1
+    # a render-time sample count: the same run scored with 4 samples a ray instead of its 32 gives other figures
+    quick = tmp_path / "quick.json"
+    r = subprocess.run(_cli("eval", str(run), "--views", str(capture / "held_out" / "transforms.json"),
+                            "--out", str(quick), "--samples", "4"), capture_output=True, timeout=300)
+    assert r.returncode == 0, r.stderr.decode()
+    assert json.loads(quick.read_text())["mean"]["psnr"] != pytest.approx(m["mean"]["psnr"], abs=1e-3)
+    r = subprocess.run(_cli("render", str(run), "--preset", "bullet", "--out", str(tmp_path / "bad"), "--samples",
+                            "2"), capture_output=True, timeout=300)
+    assert r.returncode == 2 and b"4 to 256" in r.stderr
 
 
 def test_scene_cameras_round_trip_to_the_world_frame(tiny):
@@ -326,8 +336,9 @@ def test_warped_render_with_a_known_flow(tiny):
     assert (wrong["warped"][1][hit] - wrong["rgb_dynamic"][hit]).abs().max() > 0.05
 
 
-@pytest.mark.parametrize("name", ["nsff-cpu", "rfct-fast"])
-def test_early_ray_termination_matches_the_full_render(tiny, name):
+@pytest.mark.parametrize("name, overrides", [("nsff-cpu", []), ("rfct-fast", []),  # rfct-fast: a proposal
+                                             ("rfct-fast", ["model.proposal.bins=0"])])
+def test_early_ray_termination_matches_the_full_render(tiny, name, overrides):
     """render_mode (pieces, early termination) against render_rays (every sample): the same image to within
     its threshold, both as initialised (faint fields) and with 60 added to every density (opaque fields), where
     most samples are never evaluated."""
@@ -338,7 +349,7 @@ def test_early_ray_termination_matches_the_full_render(tiny, name):
 
     _, scene = tiny
     data = SceneData(scene)
-    cfg = resolve_schedule(preset(name), len(data.meta.names)).model
+    cfg = resolve_schedule(apply_overrides(preset(name), overrides), len(data.meta.names)).model
     torch.manual_seed(0)
     model = NSFFModel(cfg, data.meta).eval()
     H, W = data.images.shape[1:3]
@@ -373,3 +384,26 @@ def test_early_ray_termination_matches_the_full_render(tiny, name):
             if extra:  # opaque after about 6 samples: the pieces of 4 and 4 are evaluated, nothing after
                 assert full_points == 2 * min(8, model.render_samples) * rays.origins.shape[0], \
                     "samples past 8 were evaluated"
+
+
+def test_training_with_the_proposal_sampler(tiny, tmp_path):
+    """model.proposal: after a warm-up the samples are drawn from the proposal field's histogram, so they
+    gather (no longer even), the kernel's rays share their pixel's samples, and the splatting path still
+    meets the plain render at a frame's time (depth layers, not sample indices)."""
+    _, scene = tiny
+    cfg = tiny_config("rfct-fast", "model.proposal.start_step=50", "model.kernel.start_step=20",
+                      "train.steps=200", "train.log_every=1")
+    Trainer(scene, tmp_path / "run", cfg).train()
+    log = read_log(tmp_path / "run")
+    assert all(np.isfinite(r["proposal"]) and np.isfinite(r["loss"]) for r in log) and "ali" in log[-1]
+    model = load_trained_model(tmp_path / "run")
+    meta, intr = model.meta, model.meta.intrinsics
+    n, c2w = 5, model.c2w[5]
+    uv = torch.stack(torch.meshgrid(torch.arange(0, 96, 3), torch.arange(0, 54, 3), indexing="xy"), -1)
+    rays = model.ndc_rays(c2w, uv.reshape(-1, 2).float() + 0.5, intr.fx, intr.fy, intr.cx, intr.cy)
+    with torch.no_grad():
+        s, _ = model.ray_depths(rays, float(model.field_times[n]), 8, perturb=False)
+        plain = render_image(model, c2w, intr, SceneMeta.field_time(meta.times[n]))["rgb"]
+        splat = render_splatted(model, c2w, intr, n, 1e-4, "full")
+    assert (s[:, 1:] >= s[:, :-1]).all() and (s.diff(dim=-1).std(-1) > 1e-3).float().mean() > 0.9
+    assert psnr(splat.clamp(0, 1), plain.clamp(0, 1)) > 30

@@ -136,6 +136,7 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     page.get_by_role("button", name="Quick preview (low resolution)").click()
     preview = page.locator("article.render").first
     expect(preview).to_contain_text("Quick preview")
+    expect(preview).to_contain_text("4 samples a ray")  # a preview asks for fewer samples than the run's own
     expect(preview).to_have_attribute("data-state", "ready", timeout=240_000)
     assert preview.locator("video").evaluate("v => new Promise(r => v.readyState >= 1 ? r([v.videoWidth, "
                                              "v.videoHeight]) : v.onloadedmetadata = () => r([v.videoWidth, "

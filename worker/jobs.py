@@ -271,7 +271,8 @@ def render_job(render_id: str) -> str:
     work = out / f"work-{int(time.time() * 1000)}"
     report = Reporter(ctx, "render", render_id, "rendering", "render")
     try:
-        model = load_trained_model(ctx.storage.run_dir(r["scene_id"]), pick_device(ctx.settings.device))
+        model = load_trained_model(ctx.storage.run_dir(r["scene_id"]), pick_device(ctx.settings.device),
+                                   render_samples=r.get("samples") or 0)
         path_file = out / "camera_path.json"
         if path_file.exists():
             cp = read_camera_path(path_file)

@@ -6,6 +6,7 @@ import { get, getBytes } from './api.js';
 import { field, h, replace } from './dom.js';
 
 const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
+const PREVIEW_SAMPLES = 4; // ... and with this many samples a ray (rfct-fast's own: 8)
 const PRESET_HINTS = {
   bullet: 'time frozen at one moment while the camera sweeps the captured arc',
   slowmo: 'the same sweep while time runs slowly from one moment to another',
@@ -283,18 +284,20 @@ export function shotDesigner(slot, scene, submit) {
     }
   });
 
-  // A preview: the same shot at a quarter of the size and at most PREVIEW_FRAMES frames.
+  // A preview: the same shot at a quarter of the size, at most PREVIEW_FRAMES frames, PREVIEW_SAMPLES a ray.
   function previewRequest() {
     if (!uploaded) {
       const s = spec();
       const w = s.width || scene_w, ht = s.height || scene_h;
       const [pw, ph] = previewSize(w, ht);
-      return { preset: { ...s, frames: Math.min(s.frames, PREVIEW_FRAMES), width: pw, height: ph }, label: 'preview' };
+      return { preset: { ...s, frames: Math.min(s.frames, PREVIEW_FRAMES), width: pw, height: ph }, label: 'preview',
+        samples: PREVIEW_SAMPLES };
     }
     const n = uploaded.camera_path.length, k = Math.min(n, PREVIEW_FRAMES);
     const pick = Array.from({ length: k }, (_, i) => uploaded.camera_path[Math.round(i * (n - 1) / Math.max(1, k - 1))]);
     const [pw, ph] = previewSize(uploaded.render_width, uploaded.render_height);
-    return { camera_path: { ...uploaded, camera_path: pick, render_width: pw, render_height: ph }, label: 'preview' };
+    return { camera_path: { ...uploaded, camera_path: pick, render_width: pw, render_height: ph }, label: 'preview',
+      samples: PREVIEW_SAMPLES };
   }
 
   previewButton.addEventListener('click', () => submit(previewRequest()));

@@ -6,6 +6,11 @@ import { badge, bytes, errorBox, h, progressBlock, replace, when } from './dom.j
 const STRIP = 10; // thumbnails in a frame strip
 
 function describe(r) {
+  const samples = r.samples ? ` · ${r.samples} samples a ray` : '';
+  return shot(r) + samples;
+}
+
+function shot(r) {
   const p = r.preset;
   if (!p) return `custom camera path · ${r.frames} frames`;
   const t = p.name === 'slowmo' ? `time ${p.time} → ${p.time_end ?? Math.min(1, p.time + 0.25)}` :
