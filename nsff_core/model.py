@@ -54,6 +54,7 @@ class NSFFModel(nn.Module):
         self.register_buffer("field_times", torch.tensor(SceneMeta.field_time(meta.times), dtype=torch.float32),
                              persistent=False)
         self.amp = False
+        self.step = 0  # the training step the weights are at (the trainer and load_trained_model set it)
 
     # -- field queries -------------------------------------------------------------------------------------
 
@@ -84,8 +85,8 @@ class NSFFModel(nn.Module):
                    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """Where R rays are sampled: n sorted NDC depths s [R, n], and the proposal's histogram (edges
         [R, B + 1], weights [R, B]) they were drawn from; stratified depths and None without a proposal.
-        At a training step before `proposal.start_step` the depths are stratified, and the histogram is
-        still returned for L_prop."""
+        Before `proposal.start_step` (the training `step`, or else the step the weights are at) the depths are
+        stratified, as the fields were trained, and the histogram is still returned for L_prop."""
         o, d = rays.origins, rays.directions
         if self.proposal is None:
             return stratified_depths(o.shape[0], n, perturb, device=o.device), None
@@ -95,7 +96,7 @@ class NSFFModel(nn.Module):
         with self._autocast(o.device):
             sigma = self.proposal(o[:, None] + p[..., None] * d[:, None], t[:, None].expand_as(p)).float()
         weights = bin_weights(sigma, edges, d.norm(dim=-1, keepdim=True))
-        if step is not None and step < pc.start_step:
+        if (self.step if step is None else step) < pc.start_step:
             return stratified_depths(o.shape[0], n, perturb, device=o.device), (edges, weights)
         k = min(max(round(pc.importance * n), 1), n)
         s = sample_histogram(edges, weights, k, perturb, pc.padding)

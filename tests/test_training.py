@@ -336,8 +336,8 @@ def test_warped_render_with_a_known_flow(tiny):
     assert (wrong["warped"][1][hit] - wrong["rgb_dynamic"][hit]).abs().max() > 0.05
 
 
-@pytest.mark.parametrize("name, overrides", [("nsff-cpu", []), ("rfct-fast", []),  # rfct-fast: a proposal
-                                             ("rfct-fast", ["model.proposal.bins=0"])])
+@pytest.mark.parametrize("name, overrides", [("nsff-cpu", []), ("rfct-fast", ["model.proposal.start_step=0"]),
+                                             ("rfct-fast", ["model.proposal.bins=0"])])  # a proposal, or not
 def test_early_ray_termination_matches_the_full_render(tiny, name, overrides):
     """render_mode (pieces, early termination) against render_rays (every sample): the same image to within
     its threshold, both as initialised (faint fields) and with 60 added to every density (opaque fields), where
@@ -407,3 +407,6 @@ def test_training_with_the_proposal_sampler(tiny, tmp_path):
         splat = render_splatted(model, c2w, intr, n, 1e-4, "full")
     assert (s[:, 1:] >= s[:, :-1]).all() and (s.diff(dim=-1).std(-1) > 1e-3).float().mean() > 0.9
     assert psnr(splat.clamp(0, 1), plain.clamp(0, 1)) > 30
+    model.step = 49  # weights from before the warm-up ended render as they were trained: on even samples
+    s, _ = model.ray_depths(rays, float(model.field_times[n]), 8, perturb=False)
+    assert torch.allclose(s, (torch.arange(8) + 0.5).expand_as(s) / 8)

@@ -17,6 +17,7 @@ from nsff_core.prepare.errors import PrepareError
 
 STAGE = "poses"
 CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")
+MAPPING_TRIES = 3  # incremental mapping runs, while it splits the clip into several models
 
 
 @dataclass
@@ -67,12 +68,15 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     progress(0.5, "incremental mapping")
     sparse = workdir / "sparse"
     sparse.mkdir(exist_ok=True)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.min_model_size = 3
-    options.random_seed = 0  # reproducible reconstructions
-    options.mapper.random_seed = 0
-    options.triangulation.random_seed = 0
-    models = pycolmap.incremental_mapping(db, image_dir, sparse, options=options)
+    models: dict = {}
+    for seed in range(MAPPING_TRIES):
+        # the mapper is not fully deterministic across threads: a clip it once split into several small
+        # models (a test clip did, 4 of 16 frames in the largest) is mapped again from another start
+        attempt = _map(db, image_dir, sparse / f"try{seed}", seed)
+        if _registered(attempt) > _registered(models):
+            models = attempt
+        if len(attempt) <= 1:
+            break
     if not models:
         raise PrepareError(STAGE, "sfm_failed", "COLMAP could not build any model: no two frames matched "
                            "with enough parallax", "film with the camera moving around the subject (not only "
@@ -83,6 +87,20 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     rec.write(best)
     progress(1.0, f"{rec.num_reg_images()} of {len(names)} frames registered")
     return _result(rec, len(models))
+
+
+def _map(db: Path, image_dir: Path, out: Path, seed: int) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    options = pycolmap.IncrementalPipelineOptions()
+    options.min_model_size = 3
+    options.random_seed = seed  # reproducible reconstructions, as far as the threads allow
+    options.mapper.random_seed = seed
+    options.triangulation.random_seed = seed
+    return pycolmap.incremental_mapping(db, image_dir, out, options=options)
+
+
+def _registered(models: dict) -> int:
+    return max((r.num_reg_images() for r in models.values()), default=0)
 
 
 def _log_to(path: Path) -> None:
