@@ -98,7 +98,8 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     here the kernel switches on after 30 steps and makes every later step slower."""
     _, scene = tiny
     cfg = tiny_config("rfct-cpu", "model.kernel.start_step=30", "train.log_every=1", "train.steps=1000000")
-    result = Trainer(scene, tmp_path / "run", cfg).train(minutes=0.25)
+    # 24 s: on a slow, busy day this 2-core machine made only 51 steps in 15 s (the kernel from step 30)
+    result = Trainer(scene, tmp_path / "run", cfg).train(minutes=0.4)
     log = read_log(tmp_path / "run")
     # "done" when the last steps ran faster than measured and the fitted length came a little before the deadline
     assert result.stopped in ("time", "done") and result.step > 60
