@@ -109,10 +109,8 @@ class NSFFModel(nn.Module):
         """Both fields along R NDC rays at field time t ([R] or scalar), at `samples` per ray (0: the training
         count), or at given depths [R, S]; `step`: the training step (see `ray_depths`)."""
         o, d = rays.origins, rays.directions
-        histogram = None
-        if depths is None:
-            depths, histogram = self.ray_depths(rays, t, samples or self.cfg.samples, perturb, step)
-        s = depths
+        s, histogram = (depths, None) if depths is not None else \
+            self.ray_depths(rays, t, samples or self.cfg.samples, perturb, step)
         x = o[:, None] + s[..., None] * d[:, None]
         delta = vr.sample_deltas(s, d)
         st = self.query_static(x, rays.viewdirs, noise)
