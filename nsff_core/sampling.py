@@ -10,14 +10,14 @@ from __future__ import annotations
 import torch
 
 from nsff_core import rendering as vr
+from nsff_core.rays import stratified_depths
 
 
 def bin_points(n_rays: int, n_bins: int, perturb: bool, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """B even bins over [0, 1]: (edges [R, B + 1], one point per bin [R, B], jittered within it when
     `perturb`, else the bin's centre)."""
     edges = torch.linspace(0.0, 1.0, n_bins + 1, device=device).expand(n_rays, n_bins + 1)
-    u = torch.rand(n_rays, n_bins, device=device) if perturb else torch.full((n_rays, n_bins), 0.5, device=device)
-    return edges, edges[:, :-1] + (edges[:, 1:] - edges[:, :-1]) * u
+    return edges, stratified_depths(n_rays, n_bins, perturb, device=device)
 
 
 def bin_weights(sigma: torch.Tensor, edges: torch.Tensor, ray_length: torch.Tensor) -> torch.Tensor:
