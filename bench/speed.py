@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/speed.py [--presets rfct-cpu,rfct-fast] [--minutes 6] [--marks 6] [--device auto]
     .venv/bin/python bench/speed.py --minutes 60,6     # issue 5's target: rfct-cpu for 60 min, rfct-fast for 6
+    .venv/bin/python bench/speed.py --presets rfct-fast,rfct-cpu --minutes 6,60   # the same, rfct-fast first
 
 For each preset, on the sharp synthetic scene (256x144, 36 frames, known poses): trains for `--minutes`
 (one figure for every preset, or one per preset),
@@ -134,7 +135,9 @@ def main() -> int:
         print(f"| {r['preset']} | {mins:g} | {r['steps']} | {r['rays_per_s']} | {r['peak_mb']} ({r['peak_kind']}) | "
               f"{r['render_512x288_s']} | {r['curve'][-1]['psnr']:.2f} |")
     if len(rows) >= 2:
-        base, fast = rows[0], rows[-1]
+        # the reference is the longest run (the first if tied), whichever order the presets trained in
+        b = max(range(len(rows)), key=lambda k: (minutes[k], -k))
+        base, fast = rows[b], rows[next(k for k in reversed(range(len(rows))) if k != b)]
         target = base["curve"][-1]["psnr"]
         t = reach_time(fast["curve"], target)
         print(f"\n{fast['preset']} reaches {base['preset']}'s final {target:.2f} dB "

@@ -120,12 +120,13 @@ class PlaneEncoding(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-1]
         p = x.reshape(-1, self.dims).float().clamp(-1, 1)
+        # each group's lookup coordinates [G, P, 1, 2], shared by every scale
+        grids = [torch.stack([p[:, [a, b]] for a, b in pairs])[:, :, None] for pairs in self.groups]
         out = []
         for k in range(self.scales):
             f = 1.0
-            for g, pairs in enumerate(self.groups):
+            for g, grid in enumerate(grids):
                 plane = self.planes[len(self.groups) * k + g]  # [G, F, rows, columns]
-                grid = torch.stack([torch.stack([p[:, a], p[:, b]], -1) for a, b in pairs])[:, :, None]  # [G, P, 1, 2]
                 v = nn.functional.grid_sample(plane, grid, mode="bilinear", align_corners=True)  # [G, F, P, 1]
                 f = f * v[..., 0].prod(0).t()  # [P, F]
             out.append(f)

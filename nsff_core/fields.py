@@ -37,7 +37,7 @@ class Trunk(nn.Module):
         for i, layer in enumerate(self.layers):
             if i == self.skip + 1:
                 h = torch.cat([h, x], -1)
-            h = torch.relu(layer(h))
+            h = layer(h).relu_()  # in place: no second activation-sized buffer
         return h
 
 
@@ -145,7 +145,8 @@ class ProposalField(nn.Module):
     def __init__(self, cfg: ProposalConfig):
         super().__init__()
         self.encoder = PlaneEncoding(4, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales, cfg.plane_time_res)
-        self.head = nn.Sequential(nn.Linear(self.encoder.out_dim, cfg.width), nn.ReLU(), nn.Linear(cfg.width, 1))
+        self.head = nn.Sequential(nn.Linear(self.encoder.out_dim, cfg.width), nn.ReLU(inplace=True),
+                                  nn.Linear(cfg.width, 1))
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """x: [..., 3] NDC points; t: [...] field time in [-1, 1] -> sigma [...] (softplus)."""
