@@ -54,7 +54,7 @@ class NSFFModel(nn.Module):
         self.register_buffer("field_times", torch.tensor(SceneMeta.field_time(meta.times), dtype=torch.float32),
                              persistent=False)
         self.amp = False
-        self.step = 0  # the training step the weights are at (the trainer and load_trained_model set it)
+        self.step = 0  # the training step the weights are at (training_pass and load_trained_model set it)
 
     # -- field queries -------------------------------------------------------------------------------------
 
@@ -81,12 +81,12 @@ class NSFFModel(nn.Module):
         """Samples per ray at inference: `render_samples`, or the training count where that is 0."""
         return self.cfg.render_samples or self.cfg.samples
 
-    def ray_depths(self, rays: NDCRays, t: torch.Tensor | float, n: int, perturb: bool, step: int | None = None
+    def ray_depths(self, rays: NDCRays, t: torch.Tensor | float, n: int, perturb: bool
                    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """Where R rays are sampled: n sorted NDC depths s [R, n], and the proposal's histogram (edges
         [R, B + 1], weights [R, B]) they were drawn from; stratified depths and None without a proposal.
-        Before `proposal.start_step` (the training `step`, or else the step the weights are at) the depths are
-        stratified, as the fields were trained, and the histogram is still returned for L_prop."""
+        Before `proposal.start_step` (`self.step`: the step being trained, or the one the weights are at) the
+        depths are stratified, as the fields were trained, and the histogram is still returned for L_prop."""
         o, d = rays.origins, rays.directions
         if self.proposal is None:
             return stratified_depths(o.shape[0], n, perturb, device=o.device), None
@@ -96,7 +96,7 @@ class NSFFModel(nn.Module):
         with self._autocast(o.device):
             sigma = self.proposal(o[:, None] + p[..., None] * d[:, None], t[:, None].expand_as(p)).float()
         weights = bin_weights(sigma, edges, d.norm(dim=-1, keepdim=True))
-        if (self.step if step is None else step) < pc.start_step:
+        if self.step < pc.start_step:
             return stratified_depths(o.shape[0], n, perturb, device=o.device), (edges, weights)
         k = min(max(round(pc.importance * n), 1), n)
         s = sample_histogram(edges, weights, k, perturb, pc.padding)
@@ -105,12 +105,12 @@ class NSFFModel(nn.Module):
         return s, (edges, weights)
 
     def sample_rays(self, rays: NDCRays, t: torch.Tensor | float, perturb: bool, noise: float = 0.0,
-                    samples: int = 0, depths: torch.Tensor | None = None, step: int | None = None) -> RaySamples:
+                    samples: int = 0, depths: torch.Tensor | None = None) -> RaySamples:
         """Both fields along R NDC rays at field time t ([R] or scalar), at `samples` per ray (0: the training
-        count), or at given depths [R, S]; `step`: the training step (see `ray_depths`)."""
+        count), or at given depths [R, S]."""
         o, d = rays.origins, rays.directions
         s, histogram = (depths, None) if depths is not None else \
-            self.ray_depths(rays, t, samples or self.cfg.samples, perturb, step)
+            self.ray_depths(rays, t, samples or self.cfg.samples, perturb)
         x = o[:, None] + s[..., None] * d[:, None]
         delta = vr.sample_deltas(s, d)
         st = self.query_static(x, rays.viewdirs, noise)
@@ -182,13 +182,14 @@ class NSFFModel(nn.Module):
 
     def training_pass(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         """Everything eq. 17's terms need for one batch of rays from frame i (see `objective.total_loss`)."""
+        self.step = step
         intr, dev = self.meta.intrinsics, self.c2w.device
         fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
         i, N = batch.frame, len(self.meta.names)
         uv = batch.uv.to(dev)
         noise = self.cfg.sigma_noise
         rays = self.ndc_rays(self.c2w[i], uv, fx, fy, cx, cy)
-        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise, step=step)
+        rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise)
         dy = rs.dynamic
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, dy.rgb,
                                                rs.static.blend)

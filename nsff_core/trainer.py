@@ -165,7 +165,6 @@ class Trainer:
             g["lr"] = lr
         mining = tc.mining_fraction if self.step < tc.mining_steps else 0.0
         batch = self.data.sample(self.generator, tc.rays, mining)
-        self.model.step = self.step
         out = self.model.training_pass(batch, self.step)
         loss, terms = total_loss(out, batch, self.cfg.loss, self.step)
         self.optimizer.zero_grad(set_to_none=True)
