@@ -5,9 +5,9 @@ Presets:
     rfct-paper   NSFF-RFCT at the paper's sizes: + deformable sparse kernel (N = 5), L_dy, L_Ds, no L_cyc
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
-    nsff-fast    the CPU sizes with grid encodings (tri-plane static field, K-planes dynamic field), 8 samples
-                 from a proposal sampler, softplus density, the static render supervised outside the motion
-                 masks, plane TV
+    nsff-fast    the CPU sizes with a tri-plane static field and the CPU presets' MLP dynamic field, 8 samples
+                 from a proposal sampler, 512 rays a step, softplus density, the static render supervised
+                 outside the motion masks, plane TV
     rfct-fast    NSFF-RFCT with the grid encodings and 8 samples a ray: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
@@ -43,6 +43,7 @@ class FieldConfig:
     plane_min_res: int = 32
     plane_scales: int = 3
     plane_time_res: int = 0  # rows of the time planes (0: the number of frames)
+    lr_scale: float = 1.0  # this field's learning rate: train.lr's schedule times this (its own optimiser group)
 
 
 @dataclass
@@ -221,9 +222,9 @@ def _nsff_cpu() -> Config:
 
 
 def _nsff_fast() -> Config:
-    """The CPU sizes, with grid encodings: tri-planes for the static field, K-planes (+ space-time planes)
-    for the dynamic field and its scene flow; small heads, grid-sized learning rates. Every loss and the
-    kernel are the same as the CPU presets'."""
+    """The CPU sizes, with a grid encoding for the static field (tri-planes, a small head, grid-sized learning
+    rates) and the CPU presets' MLP for the dynamic field and its scene flow, both sampled by a proposal
+    field. Every loss and the kernel are the same as the CPU presets'."""
     cfg = _nsff_cpu()
     cfg.preset = "nsff-fast"
     head = {"depth": 2, "width": 64, "skip": 2, "use_viewdirs": False}  # skip >= depth - 1: no re-concat
@@ -231,9 +232,18 @@ def _nsff_fast() -> Config:
     # a tri-plane one (bench notes in issue 5); the hash grid stays selectable (`encoding=hash`)
     # 8 features a plane: 908 steps and 16.11 dB in 3 minutes against 545 and 15.94 with 16 (bench/speed.py)
     cfg.model.static = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
-    cfg.model.dynamic = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
+    # the dynamic field: the CPU presets' frequency-encoded MLP (4x96) at their lr (5e-3 -> 5e-4), not K-planes
+    # (`encoding=planes` stays selectable). K-planes see each time from one camera only and rendered the movers
+    # worse from new angles; the MLP is also cheaper here (87 against 99 ms a step). After 1500 steps held-out
+    # 19.03 / 19.18 dB against 18.53 / 18.49 (seeds 0 / 1); fewer time rows (6, 12, 18) or a coarser K-planes
+    # field changed nothing beyond the seeds' 0.3 dB (2026-12-15, stop 15; docs/speed.md)
+    cfg.model.dynamic = dataclasses.replace(cfg.model.dynamic, lr_scale=1 / 6)
     # grids want a high lr: 16.73 dB after 3 minutes at 3e-2 -> 3e-3 against 16.11 at 1e-2 -> 1e-3 (bench/speed.py)
     cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3
+    # 512 rays a step, not 256: a step costs 1.4x (a step is mostly per-operation overhead on this CPU), so a
+    # budget sees 1.4x the rays. At the cost of 4000 steps of 256, 2800 steps of 512 gave 19.75 dB held-out
+    # against 19.25 (the K-planes dynamic field; 1024 rays were worse after the equivalent of 1500 steps)
+    cfg.train.rays = 512
     # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
     # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
     cfg.model.samples = 8

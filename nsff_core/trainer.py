@@ -51,6 +51,19 @@ def pick_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def parameter_groups(model: NSFFModel) -> list[dict]:
+    """The optimiser's parameter groups: one per field whose `lr_scale` is not 1, the rest in one group (so a
+    config without scales keeps the single group its checkpoints hold)."""
+    groups, rest = [], {id(p): p for p in model.parameters()}
+    for field in (model.static, model.dynamic):
+        if field.cfg.lr_scale != 1.0:
+            params = list(field.parameters())
+            groups.append({"params": params, "lr_scale": field.cfg.lr_scale})
+            for p in params:
+                rest.pop(id(p))
+    return [{"params": list(rest.values())}, *groups]
+
+
 def learning_rate(step: int, cfg: Config) -> float:
     """Exponential decay from lr to lr_final over the run's steps (the paper: 5e-4 -> 8e-5)."""
     frac = min(step / max(cfg.train.steps, 1), 1.0)
@@ -109,7 +122,7 @@ class Trainer:
             random.seed(self.cfg.train.seed)
         self.model = NSFFModel(self.cfg.model, self.data.meta).to(self.device)
         self.model.amp = self.cfg.train.amp
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.train.lr)
+        self.optimizer = torch.optim.Adam(parameter_groups(self.model), lr=self.cfg.train.lr)
         self.generator = torch.Generator().manual_seed(self.cfg.train.seed)
         self.step = 0
         if ckpt is not None:
@@ -162,7 +175,7 @@ class Trainer:
         tc = self.cfg.train
         lr = learning_rate(self.step, self.cfg)
         for g in self.optimizer.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_scale", 1.0)
         mining = tc.mining_fraction if self.step < tc.mining_steps else 0.0
         batch = self.data.sample(self.generator, tc.rays, mining)
         out = self.model.training_pass(batch, self.step)

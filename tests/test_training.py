@@ -78,7 +78,8 @@ def test_rfct_runs_every_term(tiny, tmp_path, name):
 def test_grid_regularisers_and_the_masked_static_loss_run(tiny, tmp_path):
     _, scene = tiny
     extra = ["loss.plane_tv=1e-3", "loss.plane_time_smooth=1e-3", "loss.plane_l1_time=1e-4", "loss.static_masked=1"]
-    cfg = tiny_config("rfct-fast", "train.steps=4", "train.log_every=1", *extra)
+    # a K-planes dynamic field (rfct-fast's own is an MLP), so both fields have planes
+    cfg = tiny_config("rfct-fast", "model.dynamic.encoding=planes", "train.steps=4", "train.log_every=1", *extra)
     Trainer(scene, tmp_path / "fast", cfg).train()
     log = read_log(tmp_path / "fast")
     for term in ("tv", "smooth_time_planes", "l1_time", "static"):
@@ -109,9 +110,26 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     assert Config.load(tmp_path / "run" / "config.json").train.steps == pytest.approx(result.step, rel=0.1)
 
 
-def test_resume_continues_exactly(tiny, tmp_path):
+def test_a_field_trains_at_its_own_learning_rate(tiny, tmp_path):
+    """rfct-fast's dynamic field (`lr_scale` 1/6) has its own optimiser group. Adam's first step moves each
+    parameter by its lr times g / (|g| + eps), so the largest move in each field is that field's lr."""
     _, scene = tiny
-    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=4", "train.steps=10", "train.log_every=1")
+    cfg = tiny_config("rfct-fast", "train.steps=1")
+    trainer = Trainer(scene, tmp_path / "fast", cfg)
+    before = {n: p.detach().clone() for n, p in trainer.model.named_parameters()}
+    trainer.train_step()
+    moved = {n: float((p.detach() - before[n]).abs().max()) for n, p in trainer.model.named_parameters()}
+    for prefix, lr in (("dynamic.", cfg.train.lr / 6), ("static.", cfg.train.lr), ("proposal.", cfg.train.lr)):
+        assert max(v for n, v in moved.items() if n.startswith(prefix)) == pytest.approx(lr, rel=1e-3), prefix
+    # a config without scales keeps one group, as its checkpoints hold
+    assert len(Trainer(scene, tmp_path / "cpu", tiny_config("rfct-cpu")).optimizer.param_groups) == 1
+
+
+@pytest.mark.parametrize("name", ["rfct-cpu", "rfct-fast"])
+def test_resume_continues_exactly(tiny, tmp_path, name):
+    _, scene = tiny
+    cfg = tiny_config(name, "model.kernel.start_step=4", "model.proposal.start_step=3", "train.steps=10",
+                      "train.log_every=1")
     Trainer(scene, tmp_path / "straight", cfg).train()
     first = Trainer(scene, tmp_path / "split", cfg)
     first.progress = lambda stage, frac, msg: first.request_stop() if first.step == 5 else None
