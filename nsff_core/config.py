@@ -8,7 +8,7 @@ Presets:
     nsff-fast    the CPU sizes with a tri-plane static field and the CPU presets' MLP dynamic field, 8 samples
                  from a proposal sampler, 512 rays a step, softplus density, the static render supervised
                  outside the motion masks, plane TV
-    rfct-fast    NSFF-RFCT with the grid encodings and 8 samples a ray: the service's and the demo's default
+    rfct-fast    NSFF-RFCT at the fast sizes: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
 ablation is one `--set key=value` away.
 """
@@ -236,7 +236,7 @@ def _nsff_fast() -> Config:
     # (`encoding=planes` stays selectable). K-planes see each time from one camera only and rendered the movers
     # worse from new angles; the MLP is also cheaper here (87 against 99 ms a step). After 1500 steps held-out
     # 19.03 / 19.18 dB against 18.53 / 18.49 (seeds 0 / 1); fewer time rows (6, 12, 18) or a coarser K-planes
-    # field changed nothing beyond the seeds' 0.3 dB (2026-12-15, stop 15; docs/speed.md)
+    # field changed nothing beyond the seeds' 0.4 dB (2026-12-15, stop 15; docs/speed.md)
     cfg.model.dynamic = dataclasses.replace(cfg.model.dynamic, lr_scale=1 / 6)
     # grids want a high lr: 16.73 dB after 3 minutes at 3e-2 -> 3e-3 against 16.11 at 1e-2 -> 1e-3 (bench/speed.py)
     cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3
