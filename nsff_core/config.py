@@ -6,7 +6,7 @@ Presets:
     nsff-cpu     plain NSFF small enough to train a 256x144 scene on 2 CPU cores in minutes
     rfct-cpu     NSFF-RFCT at the CPU sizes
     nsff-fast    the CPU sizes with a tri-plane static field and the CPU presets' MLP dynamic field, 8 samples
-                 from a proposal sampler, 512 rays a step, softplus density, the static render supervised
+                 from a proposal sampler, 512 rays a step, ReLU density with noise 0.5, the static render supervised
                  outside the motion masks, plane TV
     rfct-fast    NSFF-RFCT at the fast sizes: the service's and the demo's default
 Every RFCT addition is its own switch (`kernel.enabled`, `loss.dy`, `loss.ds`, `loss.cycle`), so any
@@ -253,10 +253,13 @@ def _nsff_fast() -> Config:
     # 2026-12-15, stop 13; docs/speed.md). With the proposal, 8 render samples give 19.17 dB and a 512x288
     # frame in 2.25 s, 16 give 19.29 dB in 4.42 s (bench/render_samples.py): renders take the training count
     cfg.model.proposal = ProposalConfig(bins=16, start_step=400)
-    # softplus, not ReLU, density: with the grids' high lr the ReLU static field of rfct-fast died (density 0
-    # everywhere, blend v = 1; static-only 4.6 dB). Softplus keeps it alive: static-only 11.0 dB, held-out
-    # 16.87 dB against 16.98 (bench/ablation.py --family fast --sets sharp --variants NSFF-RFCT, 1500 steps)
-    cfg.model.density_activation = "softplus"
+    # ReLU density (official) with training noise of std 0.5 on its raw value, not 0.1: after 2930 steps held-out
+    # 20.64 / 20.38 / 20.30 dB (seeds 0 / 1 / 2) against 20.28 / 20.18 with noise 0.1 and 20.06 / 20.02 with
+    # softplus (the stop 15 preset); blur set 20.40 against 20.13. Without noise the ReLU static field dies
+    # (density 0 everywhere, static-only 4.5 dB), as it did in stop 12 before the static render was supervised;
+    # noise 1.0 gave 20.28 (2026-12-15, stop 16; docs/speed.md)
+    cfg.model.density_activation = "relu"
+    cfg.model.sigma_noise = 0.5
     # the grid-encoded dynamic field learns the static background before the static field does, and the
     # static-only render was then noise (11-13 dB on static pixels). Supervising the static render outside
     # the motion masks, and K-planes' TV on the space planes: after 3 minutes held-out 17.38 dB against 16.96,
