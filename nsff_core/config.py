@@ -255,8 +255,8 @@ def _nsff_fast() -> Config:
     cfg.model.proposal = ProposalConfig(bins=16, start_step=400)
     # ReLU density (official) with training noise of std 0.5 on its raw value, not 0.1: after 2930 steps held-out
     # 20.64 / 20.38 / 20.30 dB (seeds 0 / 1 / 2) against 20.28 / 20.18 with noise 0.1 and 20.06 / 20.02 with
-    # softplus (the stop 15 preset); blur set 20.40 against 20.13. Without noise the ReLU static field dies
-    # (density 0 everywhere, static-only 4.5 dB), as it did in stop 12 before the static render was supervised;
+    # softplus (the stop 15 preset); blur set 20.40 against 20.13 (ReLU, 0.1). Without noise the ReLU static
+    # field dies (density 0 everywhere, static-only 4.5 dB), as it did before the static render was supervised;
     # noise 1.0 gave 20.28 (2026-12-15, stop 16; docs/speed.md)
     cfg.model.density_activation = "relu"
     cfg.model.sigma_noise = 0.5
