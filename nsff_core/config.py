@@ -131,6 +131,9 @@ class TrainConfig:
     mining_steps: int = 30000  # ... during the first this many steps
     chunk: int = 4096  # rays per forward pass when rendering images
     amp: bool = False  # bf16 autocast of the field MLPs (CPU and CUDA)
+    # torch.compile the fields for training (inductor: Triton kernels on CUDA, C++ on CPU); off by default: on
+    # the project's CPU it did not pay (docs/speed.md, stop 16), on a GPU it has not been measured
+    compile: bool = False
     seed: int = 0
     log_every: int = 20
     checkpoint_every: int = 1000

@@ -56,6 +56,13 @@ class NSFFModel(nn.Module):
         self.amp = False
         self.step = 0  # the training step the weights are at (training_pass and load_trained_model set it)
 
+    def compile_fields(self) -> None:
+        """Compile the three fields in place (`torch.compile`). The eager fields stay the reference the
+        compiled ones are tested against; parameter names do not change, so checkpoints load either way."""
+        for field in (self.static, self.dynamic, self.proposal):
+            if field is not None:
+                field.compile()
+
     # -- field queries -------------------------------------------------------------------------------------
 
     def _autocast(self, device: torch.device):

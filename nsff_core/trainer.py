@@ -122,6 +122,8 @@ class Trainer:
             random.seed(self.cfg.train.seed)
         self.model = NSFFModel(self.cfg.model, self.data.meta).to(self.device)
         self.model.amp = self.cfg.train.amp
+        if self.cfg.train.compile:
+            self.model.compile_fields()
         self.optimizer = torch.optim.Adam(parameter_groups(self.model), lr=self.cfg.train.lr)
         self.generator = torch.Generator().manual_seed(self.cfg.train.seed)
         self.step = 0

@@ -311,6 +311,24 @@ def test_mixed_precision_step(tiny, tmp_path):
     assert all(p.dtype == torch.float32 for p in tr.model.parameters())
 
 
+def test_compiled_fields_train_as_the_eager_ones(tiny, tmp_path):
+    """`train.compile` (torch.compile of the fields) gives the eager run's losses, and its checkpoint loads
+    into an eager model. Float32 and no density noise: the compiled kernels' own RNG and bf16 rounding differ."""
+    _, scene = tiny
+    cfg = tiny_config("rfct-fast", "train.amp=false", "model.sigma_noise=0", "model.kernel.start_step=0",
+                      "model.proposal.start_step=2", "train.steps=4", "train.log_every=1")
+    Trainer(scene, tmp_path / "eager", cfg).train()
+    compiled = Trainer(scene, tmp_path / "compiled", apply_overrides(cfg, ["train.compile=true"]))
+    assert all(f._compiled_call_impl is not None
+               for f in (compiled.model.static, compiled.model.dynamic, compiled.model.proposal))
+    compiled.train()
+    a, b = read_log(tmp_path / "eager"), read_log(tmp_path / "compiled")
+    assert [r["step"] for r in b] == [1, 2, 3, 4]
+    assert np.allclose([r["loss"] for r in a], [r["loss"] for r in b], rtol=1e-4, atol=1e-6)
+    model = load_trained_model(tmp_path / "compiled", torch.device("cpu"))
+    assert model.step == 4 and model.static._compiled_call_impl is None
+
+
 class MovingBox(torch.nn.Module):
     """An analytic dynamic field with a known scene flow: a textured box sliding along NDC x at speed v
     (per unit of field time). The warped render from either neighbour must reproduce the reference ray."""
