@@ -3,10 +3,10 @@
     .venv/bin/python bench/speed.py [--presets rfct-cpu,rfct-fast] [--minutes 6] [--marks 6] [--device auto]
     .venv/bin/python bench/speed.py --minutes 60,6     # issue 5's target: rfct-cpu for 60 min, rfct-fast for 6
     .venv/bin/python bench/speed.py --presets rfct-fast,rfct-cpu --minutes 6,60   # the same, rfct-fast first
+    .venv/bin/python bench/speed.py --presets rfct-fast --device cuda --scene 512x288x48   # must-show 3 on a GPU
 
-For each preset, on the sharp synthetic scene (256x144, 36 frames, known poses): trains for `--minutes`
-(one figure for every preset, or one per preset),
-checkpointing at `--marks` evenly spaced wall times, then prints the held-out PSNR at each mark (the PSNR
+For each preset, on the sharp synthetic scene (`--scene`, default 256x144, 36 frames; known poses): trains
+for `--minutes` (one figure for every preset, or one per preset), checkpointing at `--marks` evenly spaced wall times, then prints the held-out PSNR at each mark (the PSNR
 against wall-time curve), training throughput (rays/s), peak memory (RSS of the process that trained it,
 or CUDA peak), and the time to render one 512x288 frame. Each preset trains in its own child process, so
 its memory figure is its own. Runs are kept under bench/out/speed/.
@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from scenes import OUT, render_times_512x288, synthetic_scenes  # noqa: E402
 
 
-def train_one(name: str, minutes: float, marks: int, device: str, overrides: list[str]) -> dict:
+def train_one(name: str, minutes: float, marks: int, device: str, overrides: list[str],
+              size: tuple[int, int, int]) -> dict:
     """Train one preset with checkpoints at the marks; returns its figures (run in a child process)."""
     import numpy as np
     import torch
@@ -38,7 +39,7 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
     from nsff_core.novel_views import load_trained_model
     from nsff_core.trainer import Trainer, pick_device
 
-    scenes = synthetic_scenes()
+    scenes = synthetic_scenes(*size)
     run = OUT / "speed" / f"{name}_{minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
     # checkpoints only at the marks (and the end): periodic ones would push the early marks out of the kept few
     cfg = apply_overrides(preset(name), [f"train.keep_checkpoints={marks + 2}", "train.checkpoint_every=1000000000",
@@ -92,6 +93,7 @@ def main() -> int:
     p.add_argument("--marks", type=int, default=6)
     p.add_argument("--device", default="auto")
     p.add_argument("--set", action="append", default=[], help="config override for every preset")
+    p.add_argument("--scene", default="256x144x36", help="the synthetic scene: WIDTHxHEIGHTxFRAMES")
     p.add_argument("--one", help=argparse.SUPPRESS)  # child process: train this preset, print JSON
     a = p.parse_args()
     names = a.presets.split(",")
@@ -99,8 +101,13 @@ def main() -> int:
         minutes = [float(m) for m in a.minutes.split(",")]
     except ValueError:
         p.error(f"--minutes {a.minutes!r}: give a number, or one number per preset separated by commas")
+    try:
+        size = tuple(int(v) for v in a.scene.lower().split("x"))
+        assert len(size) == 3 and min(size) >= 2
+    except (ValueError, AssertionError):
+        p.error(f"--scene {a.scene!r}: give WIDTHxHEIGHTxFRAMES, e.g. 512x288x48")
     if a.one:
-        print("RESULT " + json.dumps(train_one(a.one, minutes[0], a.marks, a.device, a.set)))
+        print("RESULT " + json.dumps(train_one(a.one, minutes[0], a.marks, a.device, a.set, size)))
         return 0
     if len(minutes) == 1:
         minutes *= len(names)
@@ -109,11 +116,11 @@ def main() -> int:
 
     import torch
 
-    synthetic_scenes()  # prepare once, before the children
+    synthetic_scenes(*size)  # prepare once, before the children
     rows = []
     for name, mins in zip(names, minutes):
         cmd = [sys.executable, __file__, "--one", name, "--minutes", str(mins), "--marks", str(a.marks),
-               "--device", a.device] + [x for s in a.set for x in ("--set", s)]
+               "--device", a.device, "--scene", a.scene] + [x for s in a.set for x in ("--set", s)]
         out = subprocess.run(cmd, capture_output=True, text=True, check=False)
         line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
         if out.returncode != 0 or not line:
@@ -122,7 +129,7 @@ def main() -> int:
         rows.append(json.loads(line[0][7:]))
 
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() and a.device != "cpu" else "none"
-    print("synthetic 256x144, 36 frames (sharp, known poses); minutes of training: "
+    print(f"synthetic {size[0]}x{size[1]}, {size[2]} frames (sharp, known poses); minutes of training: "
           + ", ".join(f"{n} {m:g}" for n, m in zip(names, minutes)) + "; "
           f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, GPU {gpu}")
     print("| preset | step | wall s | held-out PSNR |\n|---|---|---|---|")
