@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -311,6 +312,8 @@ def test_mixed_precision_step(tiny, tmp_path):
     assert all(p.dtype == torch.float32 for p in tr.model.parameters())
 
 
+@pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is None,
+                    reason="torch.compile on the CPU needs a C++ compiler (g++, or $CXX); install build-essential")
 def test_compiled_fields_train_as_the_eager_ones(tiny, tmp_path):
     """`train.compile` (torch.compile of the fields) gives the eager run's losses, and its checkpoint loads
     into an eager model. Float32 and no density noise: the compiled kernels' own RNG and bf16 rounding differ."""
