@@ -6,7 +6,8 @@
     .venv/bin/python bench/speed.py --presets rfct-fast --device cuda --scene 512x288x48   # must-show 3 on a GPU
 
 For each preset, on the sharp synthetic scene (`--scene`, default 256x144, 36 frames; known poses): trains
-for `--minutes` (one figure for every preset, or one per preset), checkpointing at `--marks` evenly spaced wall times, then prints the held-out PSNR at each mark (the PSNR
+for `--minutes` (one figure for every preset, or one per preset), checkpointing at `--marks` evenly spaced
+wall times, then prints the held-out PSNR at each mark (the PSNR
 against wall-time curve), training throughput (rays/s), peak memory (RSS of the process that trained it,
 or CUDA peak), and the time to render one 512x288 frame. Each preset trains in its own child process, so
 its memory figure is its own. Runs are kept under bench/out/speed/.
