@@ -7,10 +7,10 @@
 
 For each preset, on the sharp synthetic scene (`--scene`, default 256x144, 36 frames; known poses): trains
 for `--minutes` (one figure for every preset, or one per preset), checkpointing at `--marks` evenly spaced
-wall times, then prints the held-out PSNR at each mark (the PSNR
-against wall-time curve), training throughput (rays/s), peak memory (RSS of the process that trained it,
-or CUDA peak), and the time to render one 512x288 frame. Each preset trains in its own child process, so
-its memory figure is its own. Runs are kept under bench/out/speed/.
+wall times, then prints the held-out PSNR at each mark (the PSNR against wall-time curve), training
+throughput (rays/s), peak memory (RSS of the process that trained it, or CUDA peak), and the time to render
+one 512x288 frame. Each preset trains in its own child process, so its memory figure is its own. Runs are
+kept under bench/out/speed/.
 """
 from __future__ import annotations
 
@@ -104,8 +104,9 @@ def main() -> int:
         p.error(f"--minutes {a.minutes!r}: give a number, or one number per preset separated by commas")
     try:
         size = tuple(int(v) for v in a.scene.lower().split("x"))
-        assert len(size) == 3 and min(size) >= 2
-    except (ValueError, AssertionError):
+    except ValueError:
+        size = ()
+    if len(size) != 3 or min(size) < 2:
         p.error(f"--scene {a.scene!r}: give WIDTHxHEIGHTxFRAMES, e.g. 512x288x48")
     if a.one:
         print("RESULT " + json.dumps(train_one(a.one, minutes[0], a.marks, a.device, a.set, size)))
