@@ -84,10 +84,19 @@ def cmd_train(a) -> int:
         return 2
     bar.close()
     print(f"run: {result.run_dir} stopped ({result.stopped}) at step {result.step}; checkpoint {result.checkpoint}")
+    if result.quality:
+        print(f"held-out frames {', '.join(result.quality['names'])}: {quality_line(result.quality)}")
     if result.stopped == "signal":
         print(f"  continue with: bullettime train {a.scene} --out {a.out} --resume", file=sys.stderr)
         return 143
     return 0
+
+
+def quality_line(q: dict) -> str:
+    """`score_held_out`'s figures in one line."""
+    lp = q["lpips"] if isinstance(q["lpips"], str) else f"{q['lpips']:.3f}"
+    moving = "no moving pixels" if q["psnr_moving"] is None else f"{q['psnr_moving']:.2f} dB on moving pixels"
+    return f"PSNR {q['psnr']:.2f} dB ({moving}), SSIM {q['ssim']:.3f}, LPIPS {lp}"
 
 
 def _load_path(a, model):

@@ -22,6 +22,18 @@ from typing import Any
 
 
 @dataclass
+class DeformConfig:
+    """The motion MLP of a deformed dynamic field (`encoding="deform"`): PE(x) and PE(t) -> the offset to the
+    canonical space, NSFF's scene flows and disocclusion weights."""
+
+    depth: int = 3
+    width: int = 64
+    pos_freqs: int = 4  # low: the deformation is smooth in space
+    time_freqs: int = 6
+    lr_scale: float = 1.0  # the motion MLP's learning rate: train.lr's schedule times this
+
+
+@dataclass
 class FieldConfig:
     """One radiance field MLP (design note section 1)."""
 
@@ -32,7 +44,8 @@ class FieldConfig:
     dir_freqs: int = 4
     use_viewdirs: bool = True
     # how points are encoded: "frequency" (NeRF's, the paper's), "hash" (multi-resolution hash grid, 3D
-    # only: the static field) or "planes" (K-planes: tri-planes in 3D, + space-time planes in 4D)
+    # only: the static field), "planes" (K-planes: tri-planes in 3D, + space-time planes in 4D) or "deform"
+    # (the dynamic field only: tri-planes of a canonical space, reached through the `deform` motion MLP)
     encoding: str = "frequency"
     hash_levels: int = 16
     hash_features: int = 2
@@ -44,6 +57,7 @@ class FieldConfig:
     plane_scales: int = 3
     plane_time_res: int = 0  # rows of the time planes (0: the number of frames)
     lr_scale: float = 1.0  # this field's learning rate: train.lr's schedule times this (its own optimiser group)
+    deform: DeformConfig = field(default_factory=DeformConfig)
 
 
 @dataclass
@@ -57,14 +71,16 @@ class KernelConfig:
     depth: int = 4
     max_offset_px: float = 10.0  # canonical points are tanh(.) * this
     start_step: int = 1200  # warm-up with plain pinhole rays before the kernel switches on
+    # the kernel's own learning rate (Deblur-NeRF's 5e-4), decayed on the run's schedule: its optimiser group
+    # runs at lr_schedule(step) * lr / train.lr, whatever rate the fields' grids take
+    lr: float = 5e-4
 
 
 @dataclass
 class ProposalConfig:
     """mip-NeRF 360's proposal sampler (Barron et al. 2022) for the fast presets: a small density-only grid
     field of (x, t) is queried at one point in each of `bins` even bins a ray, and the model's samples are
-    drawn from its compositing weights, so they gather where the scene is. 0 bins: stratified samples (NSFF).
-    L_Ds's window (`loss.ds_window`) stays a count of samples, so it is narrower in depth where they gather."""
+    drawn from its compositing weights, so they gather where the scene is. 0 bins: stratified samples (NSFF)."""
 
     bins: int = 0
     plane_features: int = 4
@@ -101,14 +117,18 @@ class LossConfig:
     pho_share_step: int = 0  # from this step on L_pho counts pixels by their dynamic share (0: the first decay)
     flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
     depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
+    # whose depth L_z compares with the prior: "dynamic" (official NSFF: the dynamic-only render) or "blended"
+    # (the full render, what is seen: the static field's surfaces where the dynamic field is empty)
+    depth_of: str = "dynamic"
     data_decay_steps: int = 0  # L_data / 10 every this many steps (0: official 1000 min(max(30, N), 250))
     cycle: float = 1.0  # L_cyc (eq. 3); the paper drops it when the kernel is on
+    canonical: float = 1.0  # deformed dynamic fields: the scene flow's ends meet in the canonical space (NDC L1)
     kernel_align: float = 0.1  # b2 on L_ali (eq. 13)
     kernel_align_origin: float = 10.0  # lambda_o in eq. 13
     dy: float = 0.0  # b3 on L_dy (eq. 14)
     dy_flow_threshold: float = 0.01  # F_thr: max(|f_prev|, |f_post|) in NDC units
     ds: float = 0.0  # b4 on L_Ds (eq. 15-16)
-    ds_window: float = 12 / 128  # eps as a fraction of the samples per ray (paper: 12 of 128)
+    ds_window: float = 12 / 128  # eps in NDC depth, a share of the ray's range [0, 1] (paper: 12 of 128 samples)
     disocclusion: float = 0.1
     min_flow: float = 0.1
     spatial_smooth: float = 0.1
@@ -135,6 +155,10 @@ class TrainConfig:
     # the project's CPU it did not pay (docs/speed.md, stop 16), on a GPU it has not been measured
     compile: bool = False
     seed: int = 0
+    # the paper's 9:1 split: every holdout_every-th frame (inner frames only) is left out of training, on scenes
+    # of at least holdout_min_frames, and scored when training ends (run.json "quality"); 0: train on all
+    holdout_every: int = 10
+    holdout_min_frames: int = 20
     log_every: int = 20
     checkpoint_every: int = 1000
     keep_checkpoints: int = 2
@@ -255,7 +279,10 @@ def _nsff_fast() -> Config:
     # gave 17.19 / 18.26 / 18.17 dB against 17.98 (bench/speed.py --presets rfct-fast --set model.proposal...,
     # 2026-12-15, stop 13; docs/speed.md). With the proposal, 8 render samples give 19.17 dB and a 512x288
     # frame in 2.25 s, 16 give 19.29 dB in 4.42 s (bench/render_samples.py): renders take the training count
-    cfg.model.proposal = ProposalConfig(bins=16, start_step=400)
+    # a quarter of them stay stratified (`importance` 0.75): with every sample drawn from the histogram, the space in
+    # front of the nearest static surface was never sampled again once the proposal had learnt the static scene,
+    # and a subject passing there was rendered behind it, at the nearest place samples reached (docs/subject.md)
+    cfg.model.proposal = ProposalConfig(bins=16, start_step=400, importance=0.75)
     # ReLU density (official) with training noise of std 0.5 on its raw value, not 0.1: after 2930 steps held-out
     # 20.64 / 20.38 / 20.30 dB (seeds 0 / 1 / 2) against 20.28 / 20.18 with noise 0.1 and 20.06 / 20.02 with
     # softplus (the stop 15 preset); blur set 20.40 against 20.13 (ReLU, 0.1). Without noise the ReLU static
@@ -270,6 +297,10 @@ def _nsff_fast() -> Config:
     # --minutes 3 --set ..., 2026-12-15; runs vary by ~0.3 dB)
     cfg.loss.static_masked = 1.0
     cfg.loss.plane_tv = 1e-3
+    # L_z on the full render's depth, not the dynamic-only one: the dynamic field is made empty on the static
+    # scene here (the masked static loss, L_dy), so its depth there is no surface's and the loss fought both
+    # (docs/subject.md: with importance 0.75, orbit movers +1.2 dB over NSFF's choice, 2 seeds)
+    cfg.loss.depth_of = "blended"
     return cfg
 
 

@@ -11,8 +11,9 @@ from nsff_core.files import read_json
 from nsff_core.images import read_rgb, write_rgb
 from nsff_core.metrics import image_metrics, load_lpips
 from nsff_core.model import NSFFModel
-from nsff_core.novel_views import render_view
+from nsff_core.novel_views import render_frame, render_view
 from nsff_core.progress import Progress, silent
+from nsff_core.scene_data import SceneData, SceneMeta
 
 
 def read_views(transforms: str | Path) -> list[dict]:
@@ -53,6 +54,28 @@ def evaluate(model: NSFFModel, transforms: str | Path, mode: str = "full", rende
             for key in ("psnr", "ssim", "lpips")}
     return {"views": rows, "mean": mean, "mode": mode, "step": getattr(model, "step", None),
             "lpips_net": "alexnet-v0.1" if lpips is not None else "unavailable", "transforms": str(transforms)}
+
+
+def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progress: Progress = silent) -> dict:
+    """A scene's quality on its own held-out frames (`SceneData.hold_out`): each rendered at its camera and time
+    and scored against the frame. Returns the means of PSNR, SSIM, LPIPS ("unavailable" without local AlexNet
+    weights) and of the PSNR inside the frames' motion masks (`psnr_moving`: the subject's pixels; None where
+    no frame has moving pixels), with the frames' indices and names."""
+    lpips = load_lpips(model.c2w.device)
+    intr = model.meta.intrinsics
+    rows, moving = [], []
+    for n, k in enumerate(frames):
+        img = render_frame(model, model.c2w[k], intr, SceneMeta.field_time(model.meta.times[k]))["rgb"].clamp(0, 1)
+        gt = data.images[k].to(img.device)
+        rows.append(image_metrics(img, gt, lpips))
+        mask = data.masks[k].to(img.device)
+        if mask.any():
+            moving.append(float(-10 * torch.log10(((img - gt) ** 2)[mask].mean().clamp_min(1e-10))))
+        progress("eval", (n + 1) / len(frames), f"held-out frame {n + 1}/{len(frames)}")
+    mean = {key: (round(float(np.mean([r[key] for r in rows])), 4) if lpips is not None or key != "lpips"
+                  else "unavailable") for key in ("psnr", "ssim", "lpips")}
+    return {**mean, "psnr_moving": round(float(np.mean(moving)), 4) if moving else None,
+            "frames": list(frames), "names": [model.meta.names[k] for k in frames]}
 
 
 def mean_colour_baseline(train_transforms: str | Path, views_transforms: str | Path) -> float:

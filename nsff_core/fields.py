@@ -117,6 +117,7 @@ class DynamicOutput:
     flow_bwd: torch.Tensor  # [..., 3] scene flow to the previous frame
     disocc_fwd: torch.Tensor  # [...] p_{i->i+1} in (0, 1)
     disocc_bwd: torch.Tensor  # [...] p_{i->i-1}
+    canonical: torch.Tensor | None = None  # [..., 3] where the point lies in the canonical space (deform fields)
 
 
 class DynamicField(_Field):
@@ -134,6 +135,56 @@ class DynamicField(_Field):
         disocc = torch.sigmoid(extra[..., 6:8])
         return DynamicOutput(rgb, activate_density(raw_sigma, self.activation, noise_std),
                              flow[..., 3:6], flow[..., 0:3], disocc[..., 1], disocc[..., 0])
+
+
+class DeformedDynamicField(nn.Module):
+    """The dynamic field as a deformation of one canonical space (D-NeRF / Nerfies style, `encoding="deform"`):
+    (x, t, d) -> the same outputs as `DynamicField`, plus the canonical point.
+
+    A small motion MLP on PE(x) and PE(t) gives the offset to the canonical space, Delta(x, t), NSFF's scene
+    flows (tanh) and disocclusion weights (sigmoid); tri-planes at x_c = x + Delta(x, t) and a small head give
+    density and colour. What moves keeps its texture in one place of the canonical space, seen by every frame,
+    instead of a 4D field having to learn each frame's copy of it. The flows stay NSFF's own outputs (L_geo,
+    L_pho, splatting use them); `losses.canonical_consistency_loss` ties them to Delta.
+    """
+
+    def __init__(self, cfg: FieldConfig, activation: str = "relu"):
+        super().__init__()
+        self.cfg, self.activation = cfg, activation
+        m = cfg.deform
+        self.motion_in = encoded_size(3, m.pos_freqs) + encoded_size(1, m.time_freqs)
+        self.motion = Trunk(self.motion_in, m.depth, m.width, skip=m.depth)  # skip past the end: no re-concat
+        self.motion_out = nn.Linear(m.width, 3 + 6 + 2)
+        with torch.no_grad():  # Delta starts near 0: the canonical space is the scene at first. The flows keep
+            self.motion_out.weight[:3].mul_(0.01)  # their random start: zero flows would make L_dy call every
+            self.motion_out.bias[:3].zero_()  # point static and remove the dynamic field before it learns
+
+        self.encoder = PlaneEncoding(3, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales)
+        self.trunk = Trunk(self.encoder.out_dim, cfg.depth, cfg.width, cfg.skip)
+        self.sigma_rgb = nn.Linear(cfg.width, 4)
+
+    def motion_parameters(self) -> list[nn.Parameter]:
+        """The motion MLP's parameters (their own learning rate, `deform.lr_scale`)."""
+        return [*self.motion.parameters(), *self.motion_out.parameters()]
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor | None = None,
+                noise_std: float = 0.0) -> DynamicOutput:
+        """x: [..., 3] NDC points; t: [...] field time in [-1, 1]; d: unused (colour is view independent)."""
+        m = self.cfg.deform
+        code = torch.cat([positional_encoding(x, m.pos_freqs),
+                          positional_encoding(t[..., None].to(x.dtype), m.time_freqs)], -1)
+        out = self.motion_out(self.motion(code))
+        canonical = x + out[..., 0:3]
+        flow = torch.tanh(out[..., 3:9])
+        disocc = torch.sigmoid(out[..., 9:11])
+        h = self.sigma_rgb(self.trunk(self.encoder(canonical)))
+        return DynamicOutput(torch.sigmoid(h[..., 1:4]), activate_density(h[..., 0], self.activation, noise_std),
+                             flow[..., 3:6], flow[..., 0:3], disocc[..., 1], disocc[..., 0], canonical)
+
+
+def dynamic_field(cfg: FieldConfig, activation: str = "relu") -> nn.Module:
+    """The dynamic field a config names: a deformed canonical space (`encoding="deform"`) or a 4D field."""
+    return DeformedDynamicField(cfg, activation) if cfg.encoding == "deform" else DynamicField(cfg, activation)
 
 
 class ProposalField(nn.Module):

@@ -41,14 +41,15 @@ def static_color_loss(pred: torch.Tensor, target: torch.Tensor, moving: torch.Te
 
 def photometric_consistency_loss(warped: torch.Tensor, target: torch.Tensor, disocc_weight: torch.Tensor,
                                  valid: torch.Tensor) -> torch.Tensor:
-    """L_pho (eq. 1-2): sum over neighbours j of W_{j->i} |C_{j->i} - C_i|^2, averaged over rays.
+    """L_pho (eq. 1-2): sum over neighbours j of W_{j->i} |C_{j->i} - C_i|^2, as official NSFF sums its two
+    terms: each neighbour's weighted mean over the rays, then the sum over neighbours.
 
     warped: [J, R, 3] colours rendered from neighbour j's warped samples; target: [R, 3];
     disocc_weight: [J, R] W_{j->i}; valid: [J, R] 1 where neighbour j exists (0 at the clip's ends).
-    The weighted sum is normalised by the total weight, so occluded rays don't shrink the loss.
+    Each mean is normalised by its total weight, so occluded rays don't shrink the loss.
     """
     err = ((warped - target[None]) ** 2).mean(-1)  # [J, R]
-    return weighted_mean(err, disocc_weight * valid)
+    return sum(weighted_mean(e, w) for e, w in zip(err, disocc_weight * valid))
 
 
 def flow_loss(pred_pixels: torch.Tensor, pixels: torch.Tensor, measured_flow: torch.Tensor,
@@ -86,6 +87,19 @@ def cycle_loss(flow_ij: torch.Tensor, flow_ji_warped: torch.Tensor, disocc_ij: t
     """
     err = (flow_ij + flow_ji_warped).abs().sum(-1)
     return weighted_mean(err, (1.0 - disocc_ij) * valid[..., None])
+
+
+def canonical_consistency_loss(canonical: torch.Tensor, canonical_warped: torch.Tensor, weights: torch.Tensor,
+                               disocc: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Not in eq. 17, for deformed dynamic fields: a point and where its scene flow takes it in frame j must be
+    the same point of the canonical space, |x_c(x + f_{i->j}(x), t_j) - x_c(x, t_i)|_1, so the deformation
+    follows the flows (which L_geo ties to the measured optical flow) and every frame's view of a moving
+    surface lands on one canonical surface. Weighted by the dynamic-only compositing weights (gradient stopped:
+    the surface, not empty space) times (1 - p_{i->j}) (what is occluded in j has no partner there).
+
+    canonical: [R, S, 3]; canonical_warped: [J, R, S, 3]; weights: [R, S]; disocc: [J, R, S]; valid: [J, R]."""
+    err = (canonical_warped - canonical[None]).abs().sum(-1)  # [J, R, S]
+    return weighted_mean(err, weights.detach()[None] * (1.0 - disocc) * valid[..., None])
 
 
 def disocclusion_reg(disocc: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -144,24 +158,30 @@ def dynamic_suppression_loss(alpha_dynamic: torch.Tensor, flow_fwd: torch.Tensor
     return (static * alpha_dynamic).mean()
 
 
-def window_sum(weights: torch.Tensor, eps: int) -> torch.Tensor:
-    """W^D_i = sum_{|j - i| <= eps} W^d_j, a sliding window along the ray.  [R, S] -> [R, S]."""
-    S = weights.shape[-1]
+def window_sum(weights: torch.Tensor, s: torch.Tensor, eps: float) -> torch.Tensor:
+    """W^D_i = sum_{|s_j - s_i| <= eps} W^d_j, a sliding window along the ray in NDC depth (not in samples, so
+    it spans the same depth whatever the number or placement of the samples).
+
+    weights: [R, S]; s: [R, S] the samples' NDC depths, increasing along each ray -> [R, S]."""
     c = torch.nn.functional.pad(torch.cumsum(weights, -1), (1, 0))  # c[k] = sum_{j < k}
-    idx = torch.arange(S, device=weights.device)
-    return c[..., (idx + eps + 1).clamp(max=S)] - c[..., (idx - eps).clamp(min=0)]
+    s = s.contiguous()
+    lo = torch.searchsorted(s, s - eps, right=False)  # first j with s_j >= s_i - eps
+    hi = torch.searchsorted(s, s + eps, right=True)  # first j with s_j > s_i + eps
+    return c.gather(-1, hi) - c.gather(-1, lo)
 
 
-def dynamic_static_cross_entropy(w_dynamic: torch.Tensor, w_static: torch.Tensor, eps: int) -> torch.Tensor:
+def dynamic_static_cross_entropy(w_dynamic: torch.Tensor, w_static: torch.Tensor, s: torch.Tensor, eps: float
+                                 ) -> torch.Tensor:
     """L_Ds (eq. 15-16), dynamic-static cross entropy: static weight near a dynamic peak is pushed to zero.
 
     The printed form sum_i W^D_i log W^s_i has no lower bound; this is the bounded form with the same
-    minimum (no static mass within eps samples of dynamic mass):
-        L_Ds = mean over rays of  -sum_i W^D_i log(1 - W^s_i + 1e-6),   W^D_i = sum_{|j-i|<=eps} W^d_j.
-    w_dynamic, w_static: [R, S] blended compositing weights W^d, W^s. W^D is a stop-gradient target: the
-    loss moves static mass away from dynamic peaks, never the dynamic mass away from static surfaces.
+    minimum (no static mass within eps of dynamic mass):
+        L_Ds = mean over rays of  -sum_i W^D_i log(1 - W^s_i + 1e-6),   W^D_i = sum_{|s_j-s_i|<=eps} W^d_j.
+    w_dynamic, w_static: [R, S] blended compositing weights W^d, W^s; s: [R, S] sample depths (NDC); eps: the
+    window's half-width in NDC depth (the paper's 12 of 128 samples over the ray: 12/128). W^D is a stop-gradient
+    target: the loss moves static mass away from dynamic peaks, never the dynamic mass away from static surfaces.
     """
-    WD = window_sum(w_dynamic.detach(), eps)
+    WD = window_sum(w_dynamic.detach(), s.detach(), eps)
     return (-(WD * torch.log(1.0 - w_static + 1e-6)).sum(-1)).mean()
 
 

@@ -16,7 +16,7 @@ from nsff_core import rendering as vr
 from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
 from nsff_core.config import ModelConfig
 from nsff_core.encodings import PlaneEncoding
-from nsff_core.fields import DynamicField, DynamicOutput, ProposalField, StaticField, StaticOutput
+from nsff_core.fields import DynamicOutput, ProposalField, StaticField, StaticOutput, dynamic_field
 from nsff_core.rays import NDCRays, camera_rays, ndc_to_world, project, stratified_depths, to_ndc
 from nsff_core.sampling import bin_points, bin_weights, outer_bound, sample_histogram, sample_intervals
 from nsff_core.scene_data import Batch, SceneMeta
@@ -47,7 +47,7 @@ class NSFFModel(nn.Module):
         self.cfg = cfg
         self.meta = meta
         self.static = StaticField(cfg.static, cfg.density_activation)
-        self.dynamic = DynamicField(cfg.dynamic, cfg.density_activation)
+        self.dynamic = dynamic_field(cfg.dynamic, cfg.density_activation)
         self.kernel = DeformableSparseKernel(len(meta.names), cfg.kernel) if cfg.kernel.enabled else None
         self.proposal = ProposalField(cfg.proposal) if cfg.proposal.bins > 0 else None
         self.register_buffer("c2w", torch.tensor(meta.c2w, dtype=torch.float32), persistent=False)
@@ -76,7 +76,7 @@ class NSFFModel(nn.Module):
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(x.shape[0])
         with self._autocast(x.device):
             out = self.dynamic(x, t[:, None].expand(x.shape[:2]), d[:, None].expand_as(x), noise)
-        return DynamicOutput(*(v.float() for v in vars(out).values()))
+        return DynamicOutput(**{k: None if v is None else v.float() for k, v in vars(out).items()})
 
     def query_static(self, x: torch.Tensor, d: torch.Tensor, noise: float) -> StaticOutput:
         with self._autocast(x.device):
@@ -203,8 +203,8 @@ class NSFFModel(nn.Module):
         rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, dy.rgb)
         rgb_so, w_so = vr.composite(rs.alpha_static, rs.static.rgb)
         out = {"rgb": rgb, "rgb_static": rgb_so, "w_static": w_st,
-               "w_dynamic": w_dy, "alpha_dynamic": rs.alpha_dynamic, "rgb_dynamic": rgb_dy,
-               "depth_dynamic": vr.expected_value(w_dyo, rs.s),
+               "w_dynamic": w_dy, "s": rs.s, "alpha_dynamic": rs.alpha_dynamic, "rgb_dynamic": rgb_dy,
+               "depth_dynamic": vr.expected_value(w_dyo, rs.s), "depth_blended": vr.expected_value(w_st + w_dy, rs.s),
                "flow_fwd": dy.flow_fwd, "flow_bwd": dy.flow_bwd, "blend": rs.static.blend}
         if rs.histogram is not None:
             # the proposal must bound both renders it samples for: the blended one and the static field's
@@ -213,15 +213,17 @@ class NSFFModel(nn.Module):
                        proposal_bound=outer_bound(*rs.histogram, sample_intervals(rs.s)))
 
         # Neighbours j = i-1, i+1 (clamped at the clip's ends; the batch's validity masks those terms out).
-        warped, disocc_w, pred_px, back, flows, disocc = [], [], [], [], [], []
+        warped, disocc_w, pred_px, back, flows, disocc, canon = [], [], [], [], [], [], []
         neighbours = ((max(i - 1, 0), dy.flow_bwd, dy.disocc_bwd, "flow_fwd"),
                       (min(i + 1, N - 1), dy.flow_fwd, dy.disocc_fwd, "flow_bwd"))
         for j, f_ij, p_ij, back_flow in neighbours:
             xj = rs.points + f_ij
             wj = self.query_dynamic(xj, self.field_times[j], rays.viewdirs, noise)
-            warped.append(vr.warped_composite(vr.alpha_from_density(wj.sigma, rs.delta), wj.rgb))
-            disocc_w.append(vr.disocclusion_weight(w_dyo, p_ij))
+            rgb_j, w_j = vr.warped_composite(vr.alpha_from_density(wj.sigma, rs.delta), wj.rgb)
+            warped.append(rgb_j)
+            disocc_w.append(vr.disocclusion_weight(w_j, p_ij))
             back.append(getattr(wj, back_flow))  # f_{j->i} at the warped points
+            canon.append(wj.canonical)
             flows.append(f_ij)
             disocc.append(p_ij)
             cj = self.c2w[j]
@@ -229,6 +231,8 @@ class NSFFModel(nn.Module):
                 w_dyo, xj, lambda X, cj=cj: project(ndc_to_world(X, self.meta.ndc), cj, fx, fy, cx, cy)[0]))
         out.update(warped=torch.stack(warped), disocc_weight=torch.stack(disocc_w), pred_pixels=torch.stack(pred_px),
                    flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc))
+        if dy.canonical is not None:
+            out.update(canonical=dy.canonical, canonical_warped=torch.stack(canon), w_dynamic_only=w_dyo)
 
         out.update(self._grid_planes())
         if self.kernel is not None and step >= self.cfg.kernel.start_step:
@@ -260,5 +264,8 @@ class NSFFModel(nn.Module):
         rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise, depths=depths)
         rgb, _, _ = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
                                          rs.static.blend)
-        return {"rgb_blur": blur_composite(rgb.reshape(R, K, 3), kr.weights),
+        blur = lambda c: blur_composite(c.reshape(R, K, 3), kr.weights)  # noqa: E731
+        # every term that compares a render with the (blurred) input sees the blurred colour (design note §4)
+        return {"rgb_blur": blur(rgb), "rgb_dynamic_blur": blur(vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)[0]),
+                "rgb_static_blur": blur(vr.composite(rs.alpha_static, rs.static.rgb)[0]),
                 "kernel_point0": kr.point_offset_0, "kernel_origin0": kr.origin_offset_0}

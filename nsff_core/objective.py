@@ -27,13 +27,16 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     nb = batch.neighbour_valid.to(dev)[:, None].expand_as(flow_valid)
     terms: dict[str, torch.Tensor] = {}
 
+    # with the blur kernel on, each render is compared through it (`rgb_*_blur`): the input is blurred
     terms["cb"] = L.color_loss(out.get("rgb_blur", out["rgb"]), target)
     # after `pho_share_step`, L_pho counts each pixel by its dynamic share sum_k W^d_k (official NSFF)
     share = out["w_dynamic"].detach().sum(-1) if step >= cfg.pho_share_step else None
     if cfg.pho_dynamic:
-        terms["pho_dynamic"] = cfg.pho_dynamic * L.dynamic_color_loss(out["rgb_dynamic"], target, share)
+        terms["pho_dynamic"] = cfg.pho_dynamic * L.dynamic_color_loss(out.get("rgb_dynamic_blur", out["rgb_dynamic"]),
+                                                                         target, share)
     if cfg.static_masked:
-        terms["static"] = cfg.static_masked * L.static_color_loss(out["rgb_static"], target, batch.moving.to(dev))
+        terms["static"] = cfg.static_masked * L.static_color_loss(out.get("rgb_static_blur", out["rgb_static"]), target,
+                                                                        batch.moving.to(dev))
     if cfg.pho_warped:
         w = out["disocc_weight"] if share is None else out["disocc_weight"] * share[None]
         terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(out["warped"], target, w, nb)
@@ -44,10 +47,15 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
                                                       flow_valid)
     dv = batch.disparity_valid.to(dev)
     if cfg.depth and int(dv.sum()) > 8:
-        terms["z"] = cfg.depth * decay * L.depth_loss(out["depth_dynamic"][dv], batch.disparity.to(dev)[dv])
+        if cfg.depth_of not in ("dynamic", "blended"):
+            raise ValueError(f"loss.depth_of must be 'dynamic' or 'blended', not {cfg.depth_of!r}")
+        terms["z"] = cfg.depth * decay * L.depth_loss(out[f"depth_{cfg.depth_of}"][dv], batch.disparity.to(dev)[dv])
     if cfg.cycle:
         terms["cyc"] = cfg.cycle * L.cycle_loss(out["flow_ij"], out["flow_ji"], out["disocc"], nb)
 
+    if cfg.canonical and "canonical" in out:
+        terms["canonical"] = cfg.canonical * L.canonical_consistency_loss(
+            out["canonical"], out["canonical_warped"], out["w_dynamic_only"], out["disocc"], nb)
     if cfg.disocclusion:
         terms["disocc"] = cfg.disocclusion * L.disocclusion_reg(out["disocc"], nb)
     if cfg.min_flow:
@@ -74,8 +82,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
         terms["dy"] = cfg.dy * L.dynamic_suppression_loss(out["alpha_dynamic"], out["flow_fwd"], out["flow_bwd"],
                                                           cfg.dy_flow_threshold)
     if cfg.ds:
-        eps = max(1, round(cfg.ds_window * out["w_dynamic"].shape[-1]))
-        terms["ds"] = cfg.ds * L.dynamic_static_cross_entropy(out["w_dynamic"], out["w_static"], eps)
+        terms["ds"] = cfg.ds * L.dynamic_static_cross_entropy(out["w_dynamic"], out["w_static"], out["s"],
+                                                              cfg.ds_window)
 
     if cfg.proposal and "proposal_bound" in out:
         terms["proposal"] = cfg.proposal * L.proposal_loss(out["proposal_target"], out["proposal_bound"])

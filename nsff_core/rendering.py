@@ -106,18 +106,20 @@ def expected_value(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     return (weights[..., None] * values).sum(-2)
 
 
-def disocclusion_weight(weights_ref: torch.Tensor, disocc: torch.Tensor) -> torch.Tensor:
-    """W_{j->i} = sum_k sg(w~_k) (1 - p_{i->j}(x_k)): how much of the ray the warp from frame j can explain.
+def disocclusion_weight(weights_warped: torch.Tensor, disocc: torch.Tensor) -> torch.Tensor:
+    """W_{j->i} = sum_k sg(w~_k) (1 - p_{i->j}(x_k)): how much of the ray the warp from frame j can explain,
+    with w~ the compositing weights of the warped render C_{j->i} (official NSFF's `compute_2d_prob`).
 
-    weights_ref: [R, S] the reference ray's dynamic-only weights (gradient stopped); disocc: [R, S] -> [R].
+    weights_warped: [R, S] (gradient stopped); disocc: [R, S] p_{i->j} -> [R].
     """
-    return (weights_ref.detach() * (1.0 - disocc)).sum(-1)
+    return (weights_warped.detach() * (1.0 - disocc)).sum(-1)
 
 
-def warped_composite(alpha_warped: torch.Tensor, rgb_warped: torch.Tensor) -> torch.Tensor:
+def warped_composite(alpha_warped: torch.Tensor, rgb_warped: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """C_{j->i}: the dynamic field queried at (x_k + f_{i->j}(x_k), t_j), composited with the original ray's
-    intervals (alpha computed from them by the caller).  alpha: [R, S]; rgb: [R, S, 3] -> [R, 3]."""
-    return composite(alpha_warped, rgb_warped)[0]
+    intervals (alpha computed from them by the caller).  alpha: [R, S]; rgb: [R, S, 3] -> (C_{j->i} [R, 3],
+    its compositing weights w~ [R, S], which `disocclusion_weight` takes)."""
+    return composite(alpha_warped, rgb_warped)
 
 
 def ray_points_to_pixels(weights: torch.Tensor, points: torch.Tensor, project_fn) -> torch.Tensor:

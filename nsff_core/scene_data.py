@@ -123,14 +123,25 @@ class SceneData:
         self.disparity = t(disp)
         self._mask_pixels = [torch.nonzero(m.reshape(-1)).squeeze(1) for m in self.masks]
 
+        self.train_frames = list(range(self.n_frames))
+
     @property
     def n_frames(self) -> int:
         return self.images.shape[0]
 
+    def hold_out(self, every: int, min_frames: int) -> list[int]:
+        """Leave every `every`-th frame out of `sample` (the paper's 9:1 split for every = 10) when the scene has
+        at least `min_frames` frames: inner frames k with k % every == every // 2, so each keeps both neighbours
+        in training. Returns the held-out frames (none for every = 0 or a shorter scene)."""
+        N = self.n_frames
+        held = [k for k in range(1, N - 1) if k % every == every // 2] if every > 0 and N >= min_frames else []
+        self.train_frames = [k for k in range(N) if k not in held]
+        return held
+
     def sample(self, generator: torch.Generator, rays: int, mining_fraction: float = 0.0) -> Batch:
-        """R random rays from one random frame, `mining_fraction` of them from its motion-mask pixels."""
+        """R random rays from one random training frame, `mining_fraction` of them from its motion-mask pixels."""
         N, H, W = self.images.shape[:3]
-        i = int(torch.randint(N, (1,), generator=generator))
+        i = self.train_frames[int(torch.randint(len(self.train_frames), (1,), generator=generator))]
         n_mine = int(rays * mining_fraction) if len(self._mask_pixels[i]) else 0
         flat = torch.randint(H * W, (rays - n_mine,), generator=generator)
         if n_mine:

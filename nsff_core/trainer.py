@@ -2,7 +2,8 @@
 
 Run folder:
     config.json              the full Config (preset + overrides)
-    run.json                 the scene it trains on, the device, when it started
+    run.json                 the scene it trains on, the device, when it started, the frames held out of training
+                             and, once training ends, their scores ("quality", `evaluation.score_held_out`)
     log.jsonl                one line per `log_every` steps: step, loss, each weighted term, PSNR, lr, time
     previews/step_NNNNNNN.png, previews/latest.png   small renders of a training view
     checkpoints/step_NNNNNNN.pt                       the newest `keep_checkpoints` checkpoints
@@ -43,6 +44,7 @@ class TrainResult:
     step: int
     stopped: str  # "done", "time", "signal" (SIGTERM / SIGINT), "stopped" (request_stop)
     checkpoint: Path
+    quality: dict | None = None  # the held-out frames' scores (None: none held out, or stopped by a signal)
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -51,14 +53,19 @@ def pick_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
-def parameter_groups(model: NSFFModel) -> list[dict]:
-    """The optimiser's parameter groups: one per field whose `lr_scale` is not 1, the rest in one group (so a
-    config without scales keeps the single group its checkpoints hold)."""
+def parameter_groups(model: NSFFModel, base_lr: float) -> list[dict]:
+    """The optimiser's parameter groups, each with its `lr_scale` on the run's schedule: a deformed dynamic
+    field's motion MLP (`deform.lr_scale`: an MLP's rate beside its grid's), each field whose `lr_scale` is not
+    1, the blur kernel (its own rate `kernel.lr`: Deblur-NeRF's, not the grids'); the rest in the first group."""
+    parts = [(m.motion_parameters(), m.cfg.deform.lr_scale) for m in (model.dynamic,) if hasattr(m, "motion_parameters")]
+    parts += [(list(f.parameters()), f.cfg.lr_scale) for f in (model.static, model.dynamic)]
+    if model.kernel is not None:
+        parts.append((list(model.kernel.parameters()), model.kernel.cfg.lr / base_lr))
     groups, rest = [], {id(p): p for p in model.parameters()}
-    for field in (model.static, model.dynamic):
-        if field.cfg.lr_scale != 1.0:
-            params = list(field.parameters())
-            groups.append({"params": params, "lr_scale": field.cfg.lr_scale})
+    for params, scale in parts:
+        params = [p for p in params if id(p) in rest]  # a parameter belongs to the first part that names it
+        if scale != 1.0 and params:
+            groups.append({"params": params, "lr_scale": scale})
             for p in params:
                 rest.pop(id(p))
     return [{"params": list(rest.values())}, *groups]
@@ -114,6 +121,7 @@ class Trainer:
             self.cfg = cfg
         self.scene_dir = Path(scene_dir)
         self.data = SceneData(self.scene_dir)
+        self.held_out = self.data.hold_out(self.cfg.train.holdout_every, self.cfg.train.holdout_min_frames)
         if not resume:
             self.cfg = resolve_schedule(self.cfg, self.data.n_frames)
         if ckpt is None:  # seed before building the model: a run's initial weights depend only on its config
@@ -124,7 +132,7 @@ class Trainer:
         self.model.amp = self.cfg.train.amp
         if self.cfg.train.compile:
             self.model.compile_fields()
-        self.optimizer = torch.optim.Adam(parameter_groups(self.model), lr=self.cfg.train.lr)
+        self.optimizer = torch.optim.Adam(parameter_groups(self.model, self.cfg.train.lr), lr=self.cfg.train.lr)
         self.generator = torch.Generator().manual_seed(self.cfg.train.seed)
         self.step = 0
         if ckpt is not None:
@@ -140,7 +148,8 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg.save(self.run_dir / "config.json")
         write_json(self.run_dir / "run.json", {"scene": str(self.scene_dir.resolve()), "preset": self.cfg.preset,
-                                               "device": str(self.device), "started": time.time()})
+                                               "device": str(self.device), "started": time.time(),
+                                               "held_out_frames": [self.data.meta.names[k] for k in self.held_out]})
 
     def _restore(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])
@@ -237,9 +246,24 @@ class Trainer:
         finally:
             self._restore_signals(handlers)
         path = self.checkpoint()
+        quality = None
         if stopped != "signal":  # a signalled process should exit promptly
             self.preview()
-        return TrainResult(self.run_dir, self.step, stopped, path)
+            quality = self.score()
+        return TrainResult(self.run_dir, self.step, stopped, path, quality)
+
+    def score(self) -> dict | None:
+        """Score the held-out frames at the current step into run.json ("quality"); None when none are held out."""
+        if not self.held_out:
+            return None
+        from nsff_core.evaluation import score_held_out
+
+        self.model.eval()
+        with torch.no_grad():
+            quality = {"step": self.step, **score_held_out(self.model, self.data, self.held_out, self.progress)}
+        self.model.train()
+        write_json(self.run_dir / "run.json", {**read_json(self.run_dir / "run.json"), "quality": quality})
+        return quality
 
     def _fit_schedule_to_deadline(self, since: tuple[int, float], deadline: float) -> tuple[int, float]:
         """With a time budget, set the run's length (and so its lr schedule) from the step rate measured since

@@ -103,6 +103,19 @@ class _ResourceView(BaseModel):
     links: dict[str, str]
 
 
+class Quality(BaseModel):
+    """How well the trained scene renders frames of the clip it never trained on (every 10th frame is held out
+    of training on clips of 20 frames or more, the paper's 9:1 split)."""
+
+    step: int
+    psnr: float
+    ssim: float
+    lpips: float | str = Field(description='"unavailable" where the server has no LPIPS weights')
+    psnr_moving: float | None = Field(description="PSNR inside the motion masks: the subject's pixels")
+    frames: list[int] = Field(description="the held-out frames, as indices into the prepared scene's frames")
+    names: list[str]
+
+
 class SceneView(_ResourceView):
     name: str | None = None
     state: Literal["queued", "preparing", "training", "ready", "failed", "canceled"]
@@ -110,6 +123,7 @@ class SceneView(_ResourceView):
     input: dict[str, Any]
     prepare: dict[str, Any] | None = None
     train: dict[str, Any] | None = None
+    quality: Quality | None = Field(None, description="scores of the held-out frames, once trained")
 
 
 class RenderView(_ResourceView):

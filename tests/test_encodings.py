@@ -106,3 +106,24 @@ def test_fields_run_on_grid_encodings():
     assert out.flow_fwd.shape == (5, 7, 3) and out.disocc_bwd.shape == (5, 7)
     with pytest.raises(ValueError, match="static field only"):
         DynamicField(FieldConfig(encoding="hash"))
+
+
+def test_deformed_dynamic_field_reads_its_canonical_space_at_the_offset():
+    from nsff_core.fields import DeformedDynamicField, dynamic_field
+
+    cfg = FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="deform", plane_features=4,
+                      plane_min_res=8, plane_scales=2)
+    field = dynamic_field(cfg)
+    assert isinstance(field, DeformedDynamicField)
+    x, t = torch.rand(5, 7, 3) * 2 - 1, torch.full((5, 7), 0.3)
+    out = field(x, t)
+    # it starts as (nearly) the identity map, with flows that are not all zero (L_dy sees a moving field)
+    assert (out.canonical - x).abs().max() < 0.05 and out.flow_fwd.abs().max() > 0.01
+    with torch.no_grad():  # a pure translation: Delta = (0.2, -0.1, 0) everywhere
+        field.motion_out.weight[:3] = 0
+        field.motion_out.bias[:3] = torch.tensor([0.2, -0.1, 0.0])
+    moved = field(x, t)
+    assert torch.allclose(moved.canonical, x + torch.tensor([0.2, -0.1, 0.0]))
+    h = field.sigma_rgb(field.trunk(field.encoder(x + torch.tensor([0.2, -0.1, 0.0]))))
+    assert torch.allclose(moved.rgb, torch.sigmoid(h[..., 1:4]), atol=1e-6)
+    assert torch.allclose(moved.sigma, torch.relu(h[..., 0]), atol=1e-6)

@@ -25,6 +25,12 @@ def test_transforms_json_round_trip(synthetic, tmp_path):
     assert q["rotation_deg_max"] < 1e-6 and q["centre_rel_max"] < 1e-9
     assert q["depth_disparity_corr"] > 0.5 and q["mask_iou"] > 0.4
     assert report["depth_prior"]["source"] == "triangulated-flow"
+    # made from static points, the classical prior has no depth for what moves: none inside the motion masks
+    from nsff_core.images import read_mask
+    for f in out["frames"][::5]:
+        depth, moving = np.load(tmp_path / "scene" / f["depth_file_path"]), read_mask(tmp_path / "scene" / f["mask_path"])
+        assert moving.any() and np.isnan(depth[moving]).all() and np.isfinite(depth[~moving]).all()
+    assert report["depth_prior"]["inside_motion_masks"] == "none (static points only)"
 
 
 def test_transforms_json_resized_scales_intrinsics(synthetic, tmp_path):

@@ -20,7 +20,11 @@ def test_photometric_consistency_weights_and_validity():
     warped = torch.tensor([[[0.3, 0.3, 0.3]], [[0.6, 0.6, 0.6]]])  # errors 0.09 and 0.36
     w = torch.tensor([[1.0], [0.5]])
     both = L.photometric_consistency_loss(warped, target, w, torch.ones(2, 1))
-    assert both.item() == pytest.approx((1.0 * 0.09 + 0.5 * 0.36) / 1.5)
+    assert both.item() == pytest.approx(0.09 + 0.36)  # each neighbour's weighted mean, summed
+    # within a neighbour, rays count by their weight W_{j->i}
+    two = L.photometric_consistency_loss(torch.cat([warped, torch.zeros_like(warped)], 1), torch.zeros(2, 3),
+                                         torch.tensor([[1.0, 3.0], [0.5, 0.5]]), torch.ones(2, 2))
+    assert two.item() == pytest.approx(0.09 / 4 + 0.36 / 2)
     # the previous frame does not exist: only the next one counts
     assert L.photometric_consistency_loss(warped, target, w, torch.tensor([[0.0], [1.0]])).item() == \
         pytest.approx(0.36)
@@ -52,6 +56,19 @@ def test_cycle_loss():
     p = torch.tensor([[[1.0, 0.0]], [[1.0, 0.0]]])
     err = torch.stack([torch.tensor([[[5.0, 0, 0], [0.1, 0, 0]]])] * 2)
     assert L.cycle_loss(err, torch.zeros_like(err), p, torch.ones(2, 1)).item() == pytest.approx(0.1)
+
+
+def test_canonical_consistency_loss():
+    c = torch.tensor([[[0.1, 0.2, 0.3], [0.5, 0.5, 0.5]]])  # [R=1, S=2, 3]
+    warped = torch.stack([c, c + torch.tensor([0.1, 0.0, -0.2])])  # j=0 meets exactly, j=1 is 0.3 off (L1)
+    w = torch.tensor([[0.25, 0.75]])
+    ok = torch.ones(2, 1)
+    assert L.canonical_consistency_loss(c, warped, w, torch.zeros(2, 1, 2), ok).item() == pytest.approx(0.3 / 2)
+    # a sample occluded in j (p = 1) has no partner there; weights normalise
+    p = torch.tensor([[[0.0, 0.0]], [[1.0, 0.0]]])
+    assert L.canonical_consistency_loss(c, warped, w, p, ok).item() == pytest.approx(0.75 * 0.3 / 1.75)
+    # the frame j does not exist at the clip's end
+    assert L.canonical_consistency_loss(c, warped, w, torch.zeros(2, 1, 2), torch.tensor([[1.0], [0.0]])).item() == 0
 
 
 def test_nsff_regularisers():
@@ -86,20 +103,25 @@ def test_dynamic_suppression_thresholds_on_flow():
     assert L.dynamic_suppression_loss(alpha, fwd, bwd2, 0.01).item() == pytest.approx(0.0)
 
 
-def test_window_sum():
+def test_window_sum_spans_a_depth_not_a_count_of_samples():
     w = torch.tensor([[1.0, 2, 3, 4, 5]])
-    assert torch.equal(L.window_sum(w, 1), torch.tensor([[3.0, 6, 9, 12, 9]]))
-    assert torch.equal(L.window_sum(w, 0), w)
-    assert torch.equal(L.window_sum(w, 10), torch.full((1, 5), 15.0))
+    even = torch.tensor([[0.1, 0.2, 0.3, 0.4, 0.5]])
+    assert torch.allclose(L.window_sum(w, even, 0.1001), torch.tensor([[3.0, 6, 9, 12, 9]]))
+    assert torch.allclose(L.window_sum(w, even, 0.0), w)
+    assert torch.allclose(L.window_sum(w, even, 1.0), torch.full((1, 5), 15.0))
+    # samples crowded near 0.5: the same window takes in more of them there
+    crowded = torch.tensor([[0.1, 0.45, 0.5, 0.52, 0.9]])
+    assert torch.allclose(L.window_sum(w, crowded, 0.06), torch.tensor([[1.0, 5, 9, 7, 5]]))
 
 
 def test_dynamic_static_cross_entropy():
     w_dy = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
-    far = torch.tensor([[0.0, 0.0, 0.0, 0.5]])  # static peak 2 samples from the dynamic one: outside eps = 1
-    assert L.dynamic_static_cross_entropy(w_dy, far, 1).item() == pytest.approx(0.0, abs=1e-5)
+    s = torch.tensor([[0.1, 0.2, 0.3, 0.4]])
+    far = torch.tensor([[0.0, 0.0, 0.0, 0.5]])  # static peak 0.2 behind the dynamic one: outside eps = 0.15
+    assert L.dynamic_static_cross_entropy(w_dy, far, s, 0.15).item() == pytest.approx(0.0, abs=1e-5)
     near = torch.tensor([[0.0, 0.0, 0.5, 0.0]])  # inside the window: -1 * log(1 - 0.5)
-    assert L.dynamic_static_cross_entropy(w_dy, near, 1).item() == pytest.approx(math.log(2), abs=1e-5)
-    assert L.dynamic_static_cross_entropy(w_dy, near, 1).item() >= 0
+    assert L.dynamic_static_cross_entropy(w_dy, near, s, 0.15).item() == pytest.approx(math.log(2), abs=1e-5)
+    assert L.dynamic_static_cross_entropy(w_dy, near, s, 0.15).item() >= 0
 
 
 def test_data_decay():

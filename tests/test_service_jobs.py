@@ -64,7 +64,7 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
     hooks = Receiver()
     with stack.client(key) as c:
         r = upload(c, small_clip, name="e2e", train_steps=60, webhook_url=hooks.url,
-                   config=["train.preview_every=20", "train.checkpoint_every=20"])
+                   config=["train.preview_every=20", "train.checkpoint_every=20", "train.holdout_min_frames=10"])
         assert r.status_code == 202, r.text
         sid = r.json()["id"]
         seen = set()
@@ -77,6 +77,9 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         assert ("training", "train") in seen
         assert scene["prepare"]["registered"] == scene["prepare"]["frames"] == 16
         assert scene["train"]["steps"] == 60 and scene["progress"]["fraction"] == 1.0
+        # frame 5 of 16 held out of training (every 10th inner frame), scored once trained
+        q = scene["quality"]
+        assert q["frames"] == [5] and q["step"] == 60 and 5 < q["psnr"] < 60 and 0 < q["ssim"] <= 1, q
         assert png_size(c.get(scene["links"]["preview"]).content)[0] > 0
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         assert len(cams["frames"]) == 16 and "transform_matrix" in cams["frames"][0]

@@ -112,18 +112,39 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
 
 
 def test_a_field_trains_at_its_own_learning_rate(tiny, tmp_path):
-    """rfct-fast's dynamic field (`lr_scale` 1/6) has its own optimiser group. Adam's first step moves each
-    parameter by its lr times g / (|g| + eps), so the largest move in each field is that field's lr."""
+    """rfct-fast's dynamic field (`lr_scale` 1/6) and the blur kernel (`kernel.lr`) have their own optimiser
+    groups. Adam's first step moves each parameter by its lr times g / (|g| + eps), so the largest move in each
+    module is that module's lr."""
     _, scene = tiny
-    cfg = tiny_config("rfct-fast", "train.steps=1")
+    cfg = tiny_config("rfct-fast", "train.steps=1", "model.kernel.start_step=0")
     trainer = Trainer(scene, tmp_path / "fast", cfg)
     before = {n: p.detach().clone() for n, p in trainer.model.named_parameters()}
     trainer.train_step()
     moved = {n: float((p.detach() - before[n]).abs().max()) for n, p in trainer.model.named_parameters()}
-    for prefix, lr in (("dynamic.", cfg.train.lr / 6), ("static.", cfg.train.lr), ("proposal.", cfg.train.lr)):
+    for prefix, lr in (("dynamic.", cfg.train.lr / 6), ("static.", cfg.train.lr), ("proposal.", cfg.train.lr),
+                       ("kernel.", cfg.model.kernel.lr)):
         assert max(v for n, v in moved.items() if n.startswith(prefix)) == pytest.approx(lr, rel=1e-3), prefix
-    # a config without scales keeps one group, as its checkpoints hold
-    assert len(Trainer(scene, tmp_path / "cpu", tiny_config("rfct-cpu")).optimizer.param_groups) == 1
+    # without field scales or a kernel, one group
+    assert len(Trainer(scene, tmp_path / "cpu", tiny_config("nsff-cpu")).optimizer.param_groups) == 1
+
+
+def test_held_out_frames_are_never_trained_on_and_are_scored(tiny, tmp_path):
+    capture, scene = tiny
+    cfg = tiny_config("rfct-fast", "train.steps=40", "train.holdout_min_frames=10")
+    trainer = Trainer(scene, tmp_path / "run", cfg)
+    assert trainer.held_out == [5]  # every 10th inner frame of 12
+    gen = torch.Generator().manual_seed(0)
+    assert 5 not in {trainer.data.sample(gen, 4).frame for _ in range(300)}
+    result = trainer.train()
+    q = json.loads((tmp_path / "run" / "run.json").read_text())["quality"]
+    assert result.quality == q and q["frames"] == [5] and q["names"] == ["00005"] and q["step"] == 40
+    # the score is the held-out frame's own: recompute its PSNR from a render at its camera and time
+    model = load_trained_model(tmp_path / "run")
+    img = render_image(model, model.c2w[5], model.meta.intrinsics, SceneMeta.field_time(model.meta.times[5]))["rgb"]
+    assert q["psnr"] == pytest.approx(psnr(img.clamp(0, 1), trainer.data.images[5]), abs=0.05)
+    assert q["psnr_moving"] is not None and q["psnr_moving"] != pytest.approx(q["psnr"], abs=1e-3)
+    # below holdout_min_frames (20 by default) every frame trains
+    assert Trainer(scene, tmp_path / "all", tiny_config("rfct-fast")).held_out == []
 
 
 @pytest.mark.parametrize("name", ["rfct-cpu", "rfct-fast"])

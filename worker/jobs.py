@@ -233,6 +233,7 @@ def train_job(scene_id: str) -> str:
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                               train={"steps": result.step, "checkpoint": result.checkpoint.name,
                                      "preset": opt.get("preset") or s.train_preset},
+                              quality=result.quality,
                               progress=progress_info(1.0, f"trained {result.step} steps", 0.0)):
         release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
     return f"trained {result.step} steps"

@@ -8,7 +8,8 @@ Scene folder written:
     flow/NNNNN.npz         flow_fwd (to the next frame), flow_bwd (to the previous), float16 [H, W, 2], with
                            fwd_valid / bwd_valid consistency masks (False where there is no neighbour)
     masks/NNNNN.png        motion masks (255 = moving)
-    depth/NNNNN.npy        depth prior, float32 [H, W], view-axis depth in world units
+    depth/NNNNN.npy        depth prior, float32 [H, W], view-axis depth in world units; NaN where there is none
+                           (the classical prior, made from static points, has none inside the motion masks)
     sparse/points3D.ply    the static 3D points (COLMAP's, or triangulated with known poses)
     colmap/                the SfM workspace (database, masked input frames, model) when poses were estimated
     report.json            what was done, timings, quality figures; on failure the error, and what exists
@@ -368,9 +369,12 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
                                             opt.residual_rel)
             m = clean_mask(evidence, opt.mask_dilate_px)
             write_mask(out / "masks" / f"{names[k]}.png", m)
+            if mono is None:  # interpolated from static points, the prior gives a mover the depth behind it
+                np.save(out / "depth" / f"{names[k]}.npy", np.where(m, np.nan, depths[k]).astype(np.float32))
             masked.append(m.mean())
             say("motion_masks", 0.8 + 0.1 * (k + 1) / n, f"motion mask {k + 1}/{n}")
         run.report["motion_masks"] = {"method": "epipolar+rigid-flow", "masked_fraction": round(float(np.mean(masked)), 4)}
+        run.report["depth_prior"]["inside_motion_masks"] = "learned prior" if mono else "none (static points only)"
 
     with run.stage("bounds"):
         if cap.bounds is not None:

@@ -23,7 +23,8 @@ def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
     """Poses, flow, depth prior and motion masks of `scene` (prepared from the synthetic clip) vs ground truth.
 
     Frames are matched by source frame index. Flow EPE is over pixels the scene marks consistent; depth
-    correlation is Pearson after scale-shift alignment of the prior's disparity to the true disparity.
+    correlation is Pearson after scale-shift alignment of the prior's disparity to the true disparity, where the
+    prior has a depth.
     """
     scene, synthetic = Path(scene), Path(synthetic)
     est, frames = scene_poses(scene)
@@ -38,7 +39,8 @@ def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
         if k + 1 < len(frames) and idx[k + 1] == i + 1:
             epe.append(end_point_error(fl["flow_fwd"].astype(np.float32), g["flow_fwd"], fl["fwd_valid"]))
         d = np.load(scene / f["depth_file_path"])
-        corr.append(aligned_correlation(1.0 / d, 1.0 / g["depth"]))
+        known = np.isfinite(d)  # the classical prior leaves the movers out
+        corr.append(aligned_correlation(1.0 / d, 1.0 / g["depth"], known))
         ious.append(iou(read_mask(scene / f["mask_path"]), g["dynamic"]))
     out.update(flow_epe_px=float(np.mean(epe)), depth_disparity_corr=float(np.mean(corr)),
                mask_iou=float(np.mean(ious)), mask_iou_min=float(np.min(ious)))

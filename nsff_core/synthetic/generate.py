@@ -7,9 +7,11 @@ Layout of the output folder:
                                      zeros at the ends), dynamic [H,W] bool
     train_blur/                      motion-blurred frames (camera shake + object motion over the exposure),
                                      with the sharp frames' poses
-    held_out/                        same times as some training frames, other camera angles (+ gt depth)
+    held_out/                        same times as some training frames, other camera angles; gt/NAME.npz:
+                                     depth [H,W] and dynamic [H,W] bool (the movers' pixels)
     static/                          the held-out cameras with the moving objects removed
-    orbit/                           the frozen-time bullet-time shot: time fixed, camera sweeping past the arc
+    orbit/                           the frozen-time bullet-time shot: time fixed, camera sweeping past the arc;
+                                     gt/NAME.npz as held_out's
     meta.json                        the configuration and a summary
 Times are normalised to [0, 1] over the clip (frame i of N: i / (N - 1)).
 """
@@ -99,6 +101,12 @@ def _render_blurred(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, i: 
     return linear_to_srgb(acc / cfg.blur_subframes)
 
 
+def _view_truth(scene: SceneSet, c2w: np.ndarray, intr: Intrinsics, time: float) -> dict:
+    """An evaluation view's ground truth: depth [H, W] (view axis) and dynamic [H, W] (the movers' pixels)."""
+    hits, depth = geometry(scene, c2w, intr, time)
+    return {"depth": depth, "dynamic": scene.is_dynamic(hits.obj).reshape(intr.height, intr.width)}
+
+
 def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress: Progress = silent) -> dict:
     """Render the whole capture into `out` (created; must not hold a previous capture). Returns meta."""
     out = Path(out)
@@ -146,8 +154,7 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
             c2w = arc_pose(cfg, frame_theta(cfg, k) + dth, lift)
             name = f"{k:05d}_{j}"
             write_rgb(out / "held_out" / "images" / f"{name}.png", render(scene, c2w, intr, times[k]))
-            _, depth = geometry(scene, c2w, intr, times[k])
-            write_npz(out / "held_out" / "gt" / f"{name}.npz", depth=depth)
+            write_npz(out / "held_out" / "gt" / f"{name}.npz", **_view_truth(scene, c2w, intr, times[k]))
             held.append({"file_path": f"images/{name}.png", "transform_matrix": c2w.tolist(), "time": times[k],
                          "frame_index": k})
     write_json(out / "held_out" / "transforms.json", _transforms(intr, held))
@@ -167,6 +174,7 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
         c2w = arc_pose(cfg, th)
         name = f"{j:05d}"
         write_rgb(out / "orbit" / "images" / f"{name}.png", render(scene, c2w, intr, times[mid]))
+        write_npz(out / "orbit" / "gt" / f"{name}.npz", **_view_truth(scene, c2w, intr, times[mid]))
         orbit.append({"file_path": f"images/{name}.png", "transform_matrix": c2w.tolist(), "time": times[mid],
                       "frame_index": mid})
     write_json(out / "orbit" / "transforms.json", _transforms(intr, orbit))

@@ -32,6 +32,17 @@ function trainReport(t) {
   return parts.length ? h('p', { class: 'train-report' }, `Training: ${parts.join(' · ')}`) : null;
 }
 
+function qualityReport(q) {
+  if (!q) return null;
+  const parts = [`PSNR ${q.psnr.toFixed(2)} dB`];
+  if (q.psnr_moving !== null && q.psnr_moving !== undefined) parts.push(`the subject (moving pixels) ${q.psnr_moving.toFixed(2)} dB`);
+  parts.push(`SSIM ${q.ssim.toFixed(3)}`);
+  if (typeof q.lpips === 'number') parts.push(`LPIPS ${q.lpips.toFixed(3)}`);
+  const frames = q.names.length === 1 ? 'frame' : 'frames';
+  return h('p', { class: 'quality', id: 'quality' },
+    `Quality on ${q.names.length} ${frames} of your clip left out of training: ${parts.join(' · ')}`);
+}
+
 export function sceneView(main, sceneId, authLost) {
   const title = h('h1', {}, 'Scene');
   const state = h('span');
@@ -73,7 +84,7 @@ export function sceneView(main, sceneId, authLost) {
         h('button', { type: 'button', class: 'danger', onclick: () => act('delete') }, 'Delete'));
       replace(status,
         h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
-        progressBlock(scene), errorBox(scene), trainReport(scene.train));
+        progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
       replace(report, prepareReport(scene.prepare));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;

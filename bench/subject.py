@@ -1,0 +1,328 @@
+"""Does the moving subject survive? Figures on the movers' own pixels of the synthetic scene (issue 19):
+
+    .venv/bin/python bench/subject.py train --minutes 6 [--preset rfct-fast] [--set KEY=VALUE ...] [--tag T]
+    .venv/bin/python bench/subject.py eval RUN [RUN ...] [--sheet]
+    .venv/bin/python bench/subject.py probe RUN          # what each part of the model does at the movers' pixels
+    .venv/bin/python bench/subject.py sheet RUN --out sheet.png [--time 0.5]   # a real clip's frozen moment
+
+`train` trains a preset on the sharp (or `--blur`) synthetic scene of bench/scenes.py (known poses) for
+`--minutes` of wall time or `--steps`, then evaluates it as `eval` does. `eval` prints, per run, PSNR on the
+whole frame, on the static pixels and on the movers' pixels (the generator's exact masks, `gt/NAME.npz`) for
+the held-out views (same times, other angles) and the frozen-time orbit, the dynamic-only render on the
+movers' pixels, and the static-only render on the static pixels; `--sheet` writes a contact sheet per run
+(ground truth | full | dynamic-only | static-only at four orbit views, the movers outlined) beside it.
+`probe` looks at the rays of the movers' pixels in four training views: where the dynamic field puts its
+weight against the true depth, the blend weight v there, the share of the movers' samples that L_dy's flow
+threshold calls static, and how much of the proposal's histogram lies on the true surface.
+`sheet` is for any run (a real clip has no ground truth): four views of the `bullet` path frozen at `--time`,
+inside the captured span, rows of the captured frame nearest that time | full | dynamic-only | static-only.
+Runs are kept under bench/out/subject/.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from scenes import OUT as BENCH_OUT  # noqa: E402
+from scenes import synthetic_scenes  # noqa: E402
+
+OUT = BENCH_OUT / "subject"
+
+
+def masked_psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR over the pixels of mask [H, W] (images [H, W, 3] in [0, 1]); nan for an empty mask."""
+    if not mask.any():
+        return float("nan")
+    return float(-10 * np.log10(max(float(((img - ref) ** 2)[mask].mean()), 1e-10)))
+
+
+def view_set(capture: Path, name: str) -> list[dict]:
+    """The views of capture/name with their movers' masks ("dynamic" [H, W] bool)."""
+    from nsff_core.evaluation import read_views
+
+    views = read_views(capture / name / "transforms.json")
+    for v in views:
+        v["dynamic"] = np.load(capture / name / "gt" / f"{v['name']}.npz")["dynamic"]
+    return views
+
+
+def subject_figures(model, capture: Path) -> dict:
+    """PSNR of the whole frame / static pixels / movers' pixels on the held-out views and the orbit, of the
+    dynamic-only render on the movers, and of the static-only render on the static pixels (means over views)."""
+    from nsff_core.novel_views import render_view
+
+    out = {}
+    for name in ("held_out", "orbit"):
+        rows = []
+        for v in view_set(capture, name):
+            mov = v["dynamic"]
+            full = render_view(model, v["c2w"], v["intrinsics"], v["time"], "full")
+            dyn = render_view(model, v["c2w"], v["intrinsics"], v["time"], "dynamic")
+            row = [masked_psnr(full, v["image"], np.ones_like(mov)), masked_psnr(full, v["image"], ~mov),
+                   masked_psnr(full, v["image"], mov), masked_psnr(dyn, v["image"], mov)]
+            if name == "held_out":
+                static_ref = np.asarray(v["image"])
+                st = render_view(model, v["c2w"], v["intrinsics"], v["time"], "static")
+                row.append(masked_psnr(st, static_ref, ~mov))
+            rows.append(row)
+        m = np.nanmean(np.array(rows), 0)
+        out[name] = {"psnr": m[0], "static_px": m[1], "movers_px": m[2], "dynamic_only_movers_px": m[3]}
+        if name == "held_out":
+            out[name]["static_only_static_px"] = m[4]
+    return out
+
+
+def contact_sheet(model, capture: Path, path: Path, views: int = 4) -> Path:
+    """A PNG grid: rows are `views` orbit views, columns ground truth | full | dynamic-only | static-only; the
+    movers' true outline is drawn in magenta on every cell."""
+    import cv2
+
+    from nsff_core.images import write_rgb
+    from nsff_core.novel_views import render_view
+
+    orbit = view_set(capture, "orbit")
+    picks = np.linspace(0, len(orbit) - 1, views).round().astype(int)
+    rows = []
+    for k in picks:
+        v = orbit[k]
+        cells = [v["image"]] + [render_view(model, v["c2w"], v["intrinsics"], v["time"], m)
+                                for m in ("full", "dynamic", "static")]
+        edge = cv2.morphologyEx(v["dynamic"].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        for c in cells:
+            c[edge] = (1.0, 0.0, 1.0)
+        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
+    return write_rgb(path, np.concatenate(rows, 0))
+
+
+def frozen_sheet(run: Path, path: Path, time: float, views: int = 4) -> Path:
+    """A run's frozen moment at `time`: `views` cameras of the bullet path over the captured span (extend 0),
+    each a row of the captured frame nearest `time` | full | dynamic-only | static-only."""
+    from nsff_core.camera_paths import preset_path
+    from nsff_core.files import read_json
+    from nsff_core.images import read_rgb, write_rgb
+    from nsff_core.novel_views import load_trained_model, render_view
+
+    model = load_trained_model(run)
+    meta = model.meta
+    cp = preset_path("bullet", meta.world_cameras(), meta.times, meta.intrinsics, frames=views, time=time, extend=0.0)
+    k = int(np.argmin(np.abs(meta.times - time)))
+    scene = Path(read_json(run / "run.json")["scene"])
+    captured = read_rgb(scene / "images" / f"{meta.names[k]}.png").astype(np.float32) / 255
+    rows = []
+    for i in range(len(cp)):
+        cells = [captured] + [render_view(model, cp.c2w[i], cp.intrinsics(i), float(cp.times[i]), m)
+                              for m in ("full", "dynamic", "static")]
+        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
+    return write_rgb(path, np.concatenate(rows, 0))
+
+
+def _true_ndc_depth(model, c2w: "torch.Tensor", intr, uv: "torch.Tensor", depth: "torch.Tensor"):
+    """NDC ray parameter s [R] of the true surface at view-axis depth [R] (world units of transforms.json)."""
+    import torch
+
+    from nsff_core.rays import camera_rays, to_ndc, world_to_ndc
+
+    o, d = camera_rays(c2w, intr.fx, intr.fy, intr.cx, intr.cy, uv)
+    x = o + (depth * model.meta.normalization["scale"])[:, None] * d  # d has camera-z -1: t is view-axis depth
+    o_ndc, d_ndc = to_ndc(o, d, model.meta.ndc)
+    return (world_to_ndc(x, model.meta.ndc)[:, 2] - o_ndc[:, 2]) / d_ndc[:, 2].clamp_min(1e-9)
+
+
+def _true_flow_ndc(model, capture: Path, c2w, intr, uv, depth: np.ndarray, times: np.ndarray, i: int
+                   ) -> np.ndarray:
+    """max(|f_prev|, |f_post|) [R] of the true surface points of frame i's pixels uv, in the model's NDC: each
+    point moves with the nearest mover of the generator's set between the frame times."""
+    import torch
+
+    from nsff_core.files import read_json
+    from nsff_core.rays import camera_rays, world_to_ndc
+    from nsff_core.synthetic.scene import default_set
+
+    cfg = read_json(capture / "meta.json")["config"]
+    movers = [sp for sp in default_set(cfg["texture_detail"]).spheres if sp.dynamic]
+    o, d = camera_rays(c2w, intr.fx, intr.fy, intr.cx, intr.cy, uv)
+    x = (o + torch.from_numpy(depth * model.meta.normalization["scale"]).float()[:, None] * d).numpy()
+    norm = model.meta.normalization
+    A, scale = np.asarray(norm["average_pose"]), norm["scale"]
+    xw = (A[:3, :3] @ (x / scale).T).T + A[:3, 3]  # the normalised frame -> the capture's world
+    centres = np.stack([sp.center_at(times[i]) for sp in movers])
+    k = np.argmin(np.linalg.norm(xw[:, None] - centres[None], axis=-1), 1)
+    to_ndc = lambda p: world_to_ndc(torch.from_numpy(((np.linalg.inv(A) @ np.c_[p, np.ones(len(p))].T).T[:, :3]  # noqa: E731
+                                                      * scale)).float(), model.meta.ndc)
+    ref = to_ndc(xw)
+    mags = []
+    for j in (max(i - 1, 0), min(i + 1, len(times) - 1)):
+        moved = xw + np.stack([sp.center_at(times[j]) for sp in movers])[k] - centres[k]
+        mags.append((to_ndc(moved) - ref).norm(dim=-1).numpy())
+    return np.maximum(*mags)
+
+
+def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, band: float = 0.02) -> dict:
+    """At the movers' pixels of `frames` training views (their own times): mean |s_dyn - s_true| of the
+    dynamic-only render's depth (NDC), the dynamic-only render's and the full render's PSNR there, the
+    weighted mean blend v, the share of the dynamic weight within `band` of the true surface, the share of the
+    samples within `band` of the true surface that L_dy's threshold calls static, and the proposal's mass
+    within `band` of the surface."""
+    import torch
+
+    from nsff_core import rendering as vr
+    from nsff_core.files import read_json
+    from nsff_core.scene_data import SceneMeta
+
+    tf = read_json(scene / "transforms.json")
+    thr = threshold
+    N = len(tf["frames"])
+    rows = []
+    intr = model.meta.intrinsics
+    for i in np.linspace(0, N - 1, frames + 2).round().astype(int)[1:-1]:
+        src = tf["frames"][i]["frame_index"] if "frame_index" in tf["frames"][i] else i
+        gt = np.load(capture / "train" / "gt" / f"{src:05d}.npz")
+        mov = gt["dynamic"]
+        rr, cc = np.nonzero(mov)
+        uv = torch.from_numpy(np.stack([cc, rr], -1)).float() + 0.5
+        c2w = model.c2w[i]
+        with torch.no_grad():
+            rays = model.ndc_rays(c2w, uv, intr.fx, intr.fy, intr.cx, intr.cy)
+            t = SceneMeta.field_time(model.meta.times[i])
+            rs = model.sample_rays(rays, t, perturb=False, samples=model.render_samples)
+            rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, rs.dynamic.rgb,
+                                                   rs.static.blend)
+            rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)
+            s_true = _true_ndc_depth(model, c2w, intr, uv, torch.from_numpy(gt["depth"][rr, cc]).float())
+            near = (rs.s - s_true[:, None]).abs() <= band
+            target = torch.from_numpy(read_rgb_float(scene / tf["frames"][i]["file_path"])[rr, cc])
+            mag = torch.maximum(rs.dynamic.flow_fwd.norm(dim=-1), rs.dynamic.flow_bwd.norm(dim=-1))
+            s_dyn = vr.expected_value(w_dyo, rs.s)
+            hist = rs.histogram if rs.histogram is not None else \
+                model.ray_depths(rays, t, model.render_samples, perturb=False)[1]
+            prop_near = float("nan")
+            if hist is not None:
+                edges, wts = hist
+                mid = (edges[:, 1:] + edges[:, :-1]) / 2
+                prop_near = float((wts * ((mid - s_true[:, None]).abs() <= band)).sum(-1).mean()
+                                  / wts.sum(-1).mean().clamp_min(1e-9))
+            # the field's flow at the true surface points, and the true scene flow there (NDC, per frame)
+            x_true = rays.origins + s_true[:, None] * rays.directions
+            at = model.query_dynamic(x_true[:, None], t, rays.viewdirs, 0.0)
+            pred_mag = torch.maximum(at.flow_fwd[:, 0].norm(dim=-1), at.flow_bwd[:, 0].norm(dim=-1))
+            true_mag = _true_flow_ndc(model, capture, c2w, intr, uv, gt["depth"][rr, cc], model.meta.times, i)
+            rows.append({
+                "frame": int(i), "pixels": int(len(rr)),
+                "true_flow_ndc": float(true_mag.mean()), "true_flow_below_thr": float((true_mag <= thr).mean()),
+                "pred_flow_ndc": float(pred_mag.mean()), "pred_flow_below_thr": float((pred_mag <= thr).float().mean()),
+                "dyn_sigma_at_surface": float(at.sigma.mean()), "blend_v_at_surface": float(
+                    model.query_static(x_true[:, None], rays.viewdirs, 0.0).blend.mean()),
+                "depth_err_ndc": float((s_dyn - s_true).abs().mean()),
+                "psnr_full": float(-10 * torch.log10(((rgb - target) ** 2).mean())),
+                "psnr_dynamic_only": float(-10 * torch.log10(((rgb_dy - target) ** 2).mean())),
+                "blend_v": float((w_dyo * rs.static.blend).sum() / w_dyo.sum().clamp_min(1e-9)),
+                "dyn_weight_on_surface": float((w_dyo * near).sum() / w_dyo.sum().clamp_min(1e-9)),
+                "dy_suppressed_share": float(((mag <= thr) & near).sum() / near.sum().clamp_min(1)),
+                "samples_on_surface": float(near.float().sum(-1).mean()),
+                "proposal_mass_on_surface": prop_near,
+                "static_weight_share": float(w_st.sum() / (w_st.sum() + w_dy.sum()).clamp_min(1e-9)),
+            })
+    return {"step": model.step, "threshold": thr, "frames": rows}
+
+
+def read_rgb_float(path: Path) -> np.ndarray:
+    from nsff_core.images import read_rgb
+    return read_rgb(path).astype(np.float32) / 255.0
+
+
+def train(args) -> Path:
+    import torch
+
+    from nsff_core.config import apply_overrides, preset
+    from nsff_core.trainer import Trainer
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    scenes = synthetic_scenes()
+    cfg = apply_overrides(preset(args.preset), ["train.preview_every=1000000000", *args.set])
+    run = OUT / f"{args.preset}_{args.tag or 'base'}_{time.strftime('%Y%m%d-%H%M%S')}"
+    t0 = time.perf_counter()
+    trainer = Trainer(args.scene or scenes["blur" if args.blur else "sharp"], run, cfg)
+    result = trainer.train(steps=args.steps or None, minutes=args.minutes or None)
+    print(f"{run.name}: {result.step} steps in {time.perf_counter() - t0:.0f} s", flush=True)
+    return run
+
+
+def report(run: Path, sheet: bool) -> dict:
+    from nsff_core.novel_views import load_trained_model
+
+    capture = synthetic_scenes()["capture"]
+    model = load_trained_model(run)
+    fig = {"run": run.name, "step": model.step, **subject_figures(model, capture)}
+    (run / "subject.json").write_text(json.dumps(fig, indent=1))
+    if sheet:
+        contact_sheet(model, capture, run / "subject_sheet.png")
+    h, o = fig["held_out"], fig["orbit"]
+    print(f"| {run.name} | {model.step} | {h['psnr']:.2f} | {h['static_px']:.2f} | {h['movers_px']:.2f} | "
+          f"{h['dynamic_only_movers_px']:.2f} | {o['psnr']:.2f} | {o['movers_px']:.2f} | "
+          f"{o['dynamic_only_movers_px']:.2f} | {h['static_only_static_px']:.2f} |", flush=True)
+    return fig
+
+
+HEAD = ("| run | step | held-out PSNR | static px | movers px | dynamic-only movers | orbit PSNR | orbit movers "
+        "| orbit dynamic-only movers | static-only, static px |\n|---|---|---|---|---|---|---|---|---|---|")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--preset", default="rfct-fast")
+    t.add_argument("--minutes", type=float, default=0)
+    t.add_argument("--steps", type=int, default=0)
+    t.add_argument("--set", action="append", default=[])
+    t.add_argument("--tag", default="")
+    t.add_argument("--blur", action="store_true")
+    t.add_argument("--scene", type=Path, help="another preparation of the synthetic capture (default: bench/scenes.py's)")
+    t.add_argument("--threads", type=int, default=0)
+    t.add_argument("--sheet", action="store_true")
+    e = sub.add_parser("eval")
+    e.add_argument("runs", nargs="+", type=Path)
+    e.add_argument("--sheet", action="store_true")
+    pr = sub.add_parser("probe")
+    pr.add_argument("runs", nargs="+", type=Path)
+    pr.add_argument("--scene", type=Path, help="the scene the runs trained on (default: bench/scenes.py's sharp one)")
+    sh = sub.add_parser("sheet")
+    sh.add_argument("run", type=Path)
+    sh.add_argument("--out", type=Path, required=True)
+    sh.add_argument("--time", type=float, default=0.5)
+    a = p.parse_args()
+    if a.cmd == "train":
+        if not (a.minutes or a.steps):
+            p.error("train needs --minutes or --steps")
+        run = train(a)
+        print(HEAD)
+        report(run, a.sheet)
+    elif a.cmd == "eval":
+        print(HEAD)
+        for run in a.runs:
+            report(run, a.sheet)
+    elif a.cmd == "sheet":
+        print(frozen_sheet(a.run, a.out, a.time))
+    else:
+        from nsff_core.config import Config
+        from nsff_core.novel_views import load_trained_model
+        scenes = synthetic_scenes()
+        for run in a.runs:
+            thr = Config.load(run / "config.json").loss.dy_flow_threshold
+            for ckpt in sorted((run / "checkpoints").glob("step_*.pt")):
+                r = probe(load_trained_model(run, checkpoint=ckpt), scenes["capture"], a.scene or scenes["sharp"], thr)
+                print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
