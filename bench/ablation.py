@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scenes import OUT as BENCH_OUT  # noqa: E402
-from scenes import evaluate_sets, print_table, synthetic_scenes  # noqa: E402
+from scenes import SYNTHETIC_RUN, evaluate_sets, print_table, synthetic_scenes  # noqa: E402
 
 OUT = BENCH_OUT / "ablation"
 
@@ -51,7 +51,7 @@ def _worker(args) -> int:
     name = args.variant
     pre, overrides = VARIANTS[name]
     pre = f"{pre}-{args.family}"
-    cfg = apply_overrides(preset(pre), overrides + args.set)
+    cfg = apply_overrides(preset(pre), SYNTHETIC_RUN + overrides + args.set)
     cfg.train.preview_every = 10 ** 9
     run = Path(args.run)
     t0 = time.perf_counter()

@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import OUT, evaluate_sets, print_table, synthetic_scenes  # noqa: E402
+from scenes import OUT, SYNTHETIC_RUN, evaluate_sets, print_table, synthetic_scenes  # noqa: E402
 
 
 def main() -> int:
@@ -41,7 +41,7 @@ def main() -> int:
     rows = []
     for name in a.presets.split(","):
         run = OUT / "quality" / f"{name}_{a.minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
-        cfg = apply_overrides(preset(name), a.set)
+        cfg = apply_overrides(preset(name), SYNTHETIC_RUN + a.set)
         t0 = time.perf_counter()
         result = Trainer(scenes["sharp"], run, cfg, device=a.device).train(minutes=a.minutes)
         train_s = time.perf_counter() - t0

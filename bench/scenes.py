@@ -6,6 +6,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "out"
+# config overrides of every bench run on the synthetic capture: it has its own held-out views, so every frame
+# trains (no 9:1 split), as in the figures of the stops before the split existed
+SYNTHETIC_RUN = ["train.holdout_every=0"]
 
 
 def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36) -> dict[str, Path]:

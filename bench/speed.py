@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import OUT, render_times_512x288, synthetic_scenes  # noqa: E402
+from scenes import OUT, SYNTHETIC_RUN, render_times_512x288, synthetic_scenes  # noqa: E402
 
 
 def train_one(name: str, minutes: float, marks: int, device: str, overrides: list[str],
@@ -43,7 +43,7 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
     scenes = synthetic_scenes(*size)
     run = OUT / "speed" / f"{name}_{minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
     # checkpoints only at the marks (and the end): periodic ones would push the early marks out of the kept few
-    cfg = apply_overrides(preset(name), [f"train.keep_checkpoints={marks + 2}", "train.checkpoint_every=1000000000",
+    cfg = apply_overrides(preset(name), [*SYNTHETIC_RUN, f"train.keep_checkpoints={marks + 2}", "train.checkpoint_every=1000000000",
                                          "train.log_every=1", *overrides])
     times = [minutes * 60 * (k + 1) / marks for k in range(marks - 1)]
     t0 = time.perf_counter()

@@ -14,8 +14,9 @@ movers' pixels, and the static-only render on the static pixels; `--sheet` write
 `probe` looks at the rays of the movers' pixels in four training views: where the dynamic field puts its
 weight against the true depth, the blend weight v there, the share of the movers' samples that L_dy's flow
 threshold calls static, and how much of the proposal's histogram lies on the true surface.
-`sheet` is for any run (a real clip has no ground truth): four views of the `bullet` path frozen at `--time`,
-inside the captured span, rows of the captured frame nearest that time | full | dynamic-only | static-only.
+`sheet` is for any run (a real clip has no ground truth): the moment `--time` frozen, seen from four captured
+cameras around it (within 8 frames), rows of the captured frame nearest that time | full | dynamic-only |
+static-only.
 Runs are kept under bench/out/subject/.
 """
 from __future__ import annotations
@@ -32,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scenes import OUT as BENCH_OUT  # noqa: E402
-from scenes import synthetic_scenes  # noqa: E402
+from scenes import SYNTHETIC_RUN, synthetic_scenes  # noqa: E402
 
 OUT = BENCH_OUT / "subject"
 
@@ -99,29 +100,32 @@ def contact_sheet(model, capture: Path, path: Path, views: int = 4) -> Path:
         for c in cells:
             c[edge] = (1.0, 0.0, 1.0)
         rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
-    return write_rgb(path, np.concatenate(rows, 0))
+    write_rgb(path, np.concatenate(rows, 0))
+    return path
 
 
-def frozen_sheet(run: Path, path: Path, time: float, views: int = 4) -> Path:
-    """A run's frozen moment at `time`: `views` cameras of the bullet path over the captured span (extend 0),
-    each a row of the captured frame nearest `time` | full | dynamic-only | static-only."""
-    from nsff_core.camera_paths import preset_path
+def frozen_sheet(run: Path, path: Path, time: float, views: int = 4, spread: int = 8) -> Path:
+    """A run's frozen moment at `time`, seen from `views` captured cameras within `spread` frames of it (inside
+    what was seen: the bullet preset's sweep can leave the capture, issue 20); each a row of the captured frame
+    nearest `time` | full | dynamic-only | static-only."""
     from nsff_core.files import read_json
     from nsff_core.images import read_rgb, write_rgb
     from nsff_core.novel_views import load_trained_model, render_view
 
     model = load_trained_model(run)
     meta = model.meta
-    cp = preset_path("bullet", meta.world_cameras(), meta.times, meta.intrinsics, frames=views, time=time, extend=0.0)
     k = int(np.argmin(np.abs(meta.times - time)))
+    picks = np.clip(np.linspace(k - spread, k + spread, views).round().astype(int), 0, len(meta.times) - 1)
     scene = Path(read_json(run / "run.json")["scene"])
     captured = read_rgb(scene / "images" / f"{meta.names[k]}.png").astype(np.float32) / 255
+    cams = meta.world_cameras()
     rows = []
-    for i in range(len(cp)):
-        cells = [captured] + [render_view(model, cp.c2w[i], cp.intrinsics(i), float(cp.times[i]), m)
+    for i in picks:
+        cells = [captured] + [render_view(model, cams[i], meta.intrinsics, float(meta.times[k]), m)
                               for m in ("full", "dynamic", "static")]
         rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
-    return write_rgb(path, np.concatenate(rows, 0))
+    write_rgb(path, np.concatenate(rows, 0))
+    return path
 
 
 def _true_ndc_depth(model, c2w: "torch.Tensor", intr, uv: "torch.Tensor", depth: "torch.Tensor"):
@@ -247,7 +251,7 @@ def train(args) -> Path:
     if args.threads:
         torch.set_num_threads(args.threads)
     scenes = synthetic_scenes()
-    cfg = apply_overrides(preset(args.preset), ["train.preview_every=1000000000", *args.set])
+    cfg = apply_overrides(preset(args.preset), [*SYNTHETIC_RUN, "train.preview_every=1000000000", *args.set])
     run = OUT / f"{args.preset}_{args.tag or 'base'}_{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.perf_counter()
     trainer = Trainer(args.scene or scenes["blur" if args.blur else "sharp"], run, cfg)

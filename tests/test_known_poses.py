@@ -31,6 +31,7 @@ def test_transforms_json_round_trip(synthetic, tmp_path):
         depth, moving = np.load(tmp_path / "scene" / f["depth_file_path"]), read_mask(tmp_path / "scene" / f["mask_path"])
         assert moving.any() and np.isnan(depth[moving]).all() and np.isfinite(depth[~moving]).all()
     assert report["depth_prior"]["inside_motion_masks"] == "none (static points only)"
+    assert any("how far away the moving subject is" in w for w in report["warnings"]), report["warnings"]
 
 
 def test_transforms_json_resized_scales_intrinsics(synthetic, tmp_path):

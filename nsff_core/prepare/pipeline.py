@@ -375,6 +375,11 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             say("motion_masks", 0.8 + 0.1 * (k + 1) / n, f"motion mask {k + 1}/{n}")
         run.report["motion_masks"] = {"method": "epipolar+rigid-flow", "masked_fraction": round(float(np.mean(masked)), 4)}
         run.report["depth_prior"]["inside_motion_masks"] = "learned prior" if mono else "none (static points only)"
+        if mono is None and np.mean(masked) > 0.005:
+            run.report["warnings"].append(
+                "no depth model was given, so nothing tells how far away the moving subject is: it will look right "
+                "from the cameras that filmed it, but may drift or fade in views far from them; a monocular depth "
+                "model (`bullettime prepare --depth-weights`) tells it (docs/subject.md)")
 
     with run.stage("bounds"):
         if cap.bounds is not None:
