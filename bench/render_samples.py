@@ -15,7 +15,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import render_times_512x288, synthetic_scenes  # noqa: E402
+from scenes import render_times, synthetic_scenes  # noqa: E402
 
 
 def main() -> int:
@@ -35,7 +35,7 @@ def main() -> int:
         for n in (int(v) for v in a.samples.split(",")):
             model.cfg.render_samples = n
             m = evaluate(model, capture / "held_out" / "transforms.json")["mean"]
-            times = render_times_512x288(model, 3)
+            times = render_times(model, 3)
             print(f"| {run.name} | {model.step} | {model.cfg.samples} | {n} | {m['psnr']:.2f} | {m['ssim']:.3f} | "
                   f"{min(times):.2f} |", flush=True)
     return 0

@@ -21,12 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import synthetic_scenes  # noqa: E402
-
-
-def masked_psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float:
-    """PSNR over the pixels of mask [H, W] (images [H, W, 3] in [0, 1])."""
-    return float(-10 * np.log10(max(float(((img - ref) ** 2)[mask].mean()), 1e-10)))
+from scenes import masked_psnr, synthetic_scenes  # noqa: E402
 
 
 def weight_quarters(model, view: dict):

@@ -26,36 +26,43 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import OUT, SYNTHETIC_RUN, render_times_512x288, synthetic_scenes  # noqa: E402
+from scenes import OUT, SYNTHETIC_RUN, held_out_psnr, render_times, synthetic_scenes  # noqa: E402
 
 
 def train_one(name: str, minutes: float, marks: int, device: str, overrides: list[str],
-              size: tuple[int, int, int]) -> dict:
-    """Train one preset with checkpoints at the marks; returns its figures (run in a child process)."""
+              size: tuple[int, int, int], log_every: int = 1, render_size: tuple[int, int] = (512, 288)) -> dict:
+    """Train one preset with checkpoints at the marks; returns its figures (run in a child process). On a GPU
+    give `log_every` > 1: a logged step waits for the device (the marks fall on logged steps). The render
+    time is of a `render_size` frame (the key keeps the name 512x288 whatever the size)."""
     import numpy as np
     import torch
 
     from nsff_core.config import apply_overrides, preset
-    from nsff_core.evaluation import evaluate
     from nsff_core.novel_views import load_trained_model
     from nsff_core.trainer import Trainer, pick_device
 
-    scenes = synthetic_scenes(*size)
+    scenes = synthetic_scenes(*size, footage=False)
     run = OUT / "speed" / f"{name}_{minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused
     # checkpoints only at the marks (and the end): periodic ones would push the early marks out of the kept few
-    cfg = apply_overrides(preset(name), [*SYNTHETIC_RUN, f"train.keep_checkpoints={marks + 2}", "train.checkpoint_every=1000000000",
-                                         "train.log_every=1", *overrides])
+    cfg = apply_overrides(preset(name), [*SYNTHETIC_RUN, f"train.keep_checkpoints={marks + 2}",
+                                         "train.checkpoint_every=1000000000", f"train.log_every={log_every}",
+                                         *overrides])
     times = [minutes * 60 * (k + 1) / marks for k in range(marks - 1)]
     t0 = time.perf_counter()
     holder: dict = {}
 
-    def progress(stage: str, fraction: float, message: str) -> None:  # called every step (log_every=1)
-        if times and time.perf_counter() - t0 >= times[0]:
+    def progress(stage: str, fraction: float, message: str) -> None:  # called on every logged step
+        if stage == "train" and times and time.perf_counter() - t0 >= times[0]:
             times.pop(0)
             holder["trainer"].checkpoint()
 
     holder["trainer"] = trainer = Trainer(scenes["sharp"], run, cfg, device=device, progress=progress)
-    result = trainer.train(minutes=minutes)
+    error = None
+    try:
+        result = trainer.train(minutes=minutes)
+        steps = result.step
+    except RuntimeError as e:  # a CUDA error: keep the figures up to it, and say at which step
+        error, steps = {"step": trainer.step, "message": str(e)[:2000]}, trainer.step
     train_s = time.perf_counter() - t0
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
     step_time = {r["step"]: r["time_s"] for r in log}
@@ -63,15 +70,35 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
     curve = []
     for ckpt in sorted((run / "checkpoints").glob("step_*.pt")):
         model = load_trained_model(run, dev, ckpt)
-        m = evaluate(model, scenes["capture"] / "held_out" / "transforms.json")["mean"]
-        curve.append({"step": model.step, "wall_s": step_time.get(model.step), "psnr": round(m["psnr"], 3)})
-    render_s = render_times_512x288(model, 2)  # the last: the first includes warm-up
+        whole, moving = held_out_psnr(model, scenes["capture"])
+        curve.append({"step": model.step, "wall_s": step_time.get(model.step), "psnr": round(whole, 3),
+                      "psnr_moving": round(moving, 3)})
+    render_s = render_times(model, 2, render_size)  # the last: the first includes warm-up
+    render_4 = render_times(load_trained_model(run, dev, render_samples=4), 2, render_size)
     peak = (torch.cuda.max_memory_allocated() / 2**20 if dev.type == "cuda"
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    return {"preset": name, "steps": result.step, "train_s": round(train_s, 1),
-            "rays_per_s": round(result.step * cfg.train.rays / float(np.max([r["time_s"] for r in log])), 1),
+    last_s = float(np.max([r["time_s"] for r in log])) if log else train_s
+    return {"preset": name, "overrides": overrides, "steps": steps, "train_s": round(train_s, 1),
+            "steps_per_s": round(steps / last_s, 2), "rays_per_s": round(steps * cfg.train.rays / last_s, 1),
+            "first_logged_step_s": log[0]["time_s"] if log else None,  # with train.compile: mostly compiling
             "peak_mb": round(peak), "peak_kind": "cuda allocated" if dev.type == "cuda" else "process RSS",
-            "render_512x288_s": round(render_s[-1], 2), "curve": curve, "run": str(run)}
+            "render_512x288_s": round(render_s[-1], 3), "render_512x288_s_4_samples": round(render_4[-1], 3),
+            "curve": curve, "error": error, "device": torch.cuda.get_device_name() if dev.type == "cuda" else "cpu",
+            "run": str(run)}
+
+
+def run_child(name: str, minutes: float, marks: int, device: str, scene: str, overrides: list[str],
+              log_every: int = 1, render_size: str = "512x288") -> dict | None:
+    """`train_one` in a child process of its own (so its memory figure is its own); None if it failed."""
+    cmd = [sys.executable, __file__, "--one", name, "--minutes", str(minutes), "--marks", str(marks),
+           "--device", device, "--scene", scene, "--log-every", str(log_every), "--render-size", render_size,
+           *[x for s in overrides for x in ("--set", s)]]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
+    if out.returncode != 0 or not line:
+        print(f"{name} {' '.join(overrides)} failed:\n{out.stderr[-3000:]}", file=sys.stderr)
+        return None
+    return json.loads(line[0][7:])
 
 
 def reach_time(curve: list[dict], psnr: float) -> float | None:
@@ -95,6 +122,8 @@ def main() -> int:
     p.add_argument("--device", default="auto")
     p.add_argument("--set", action="append", default=[], help="config override for every preset")
     p.add_argument("--scene", default="256x144x36", help="the synthetic scene: WIDTHxHEIGHTxFRAMES")
+    p.add_argument("--log-every", type=int, default=1, help="log (and so wait for the device) every n-th step")
+    p.add_argument("--render-size", default="512x288", help="the frame size of the render time, WIDTHxHEIGHT")
     p.add_argument("--one", help=argparse.SUPPRESS)  # child process: train this preset, print JSON
     a = p.parse_args()
     names = a.presets.split(",")
@@ -109,7 +138,9 @@ def main() -> int:
     if len(size) != 3 or min(size) < 2:
         p.error(f"--scene {a.scene!r}: give WIDTHxHEIGHTxFRAMES, e.g. 512x288x48")
     if a.one:
-        print("RESULT " + json.dumps(train_one(a.one, minutes[0], a.marks, a.device, a.set, size)))
+        render_size = tuple(int(v) for v in a.render_size.lower().split("x"))
+        print("RESULT " + json.dumps(train_one(a.one, minutes[0], a.marks, a.device, a.set, size, a.log_every,
+                                               render_size)))
         return 0
     if len(minutes) == 1:
         minutes *= len(names)
@@ -121,14 +152,10 @@ def main() -> int:
     synthetic_scenes(*size)  # prepare once, before the children
     rows = []
     for name, mins in zip(names, minutes):
-        cmd = [sys.executable, __file__, "--one", name, "--minutes", str(mins), "--marks", str(a.marks),
-               "--device", a.device, "--scene", a.scene] + [x for s in a.set for x in ("--set", s)]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=False)
-        line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
-        if out.returncode != 0 or not line:
-            print(f"{name} failed:\n{out.stderr[-3000:]}", file=sys.stderr)
+        r = run_child(name, mins, a.marks, a.device, a.scene, a.set, a.log_every)
+        if r is None:
             return 1
-        rows.append(json.loads(line[0][7:]))
+        rows.append(r)
 
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() and a.device != "cpu" else "none"
     print(f"synthetic {size[0]}x{size[1]}, {size[2]} frames (sharp, known poses); minutes of training: "

@@ -33,26 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scenes import OUT as BENCH_OUT  # noqa: E402
-from scenes import SYNTHETIC_RUN, synthetic_scenes  # noqa: E402
+from scenes import SYNTHETIC_RUN, masked_psnr, synthetic_scenes, view_set  # noqa: E402
 
 OUT = BENCH_OUT / "subject"
-
-
-def masked_psnr(img: np.ndarray, ref: np.ndarray, mask: np.ndarray) -> float:
-    """PSNR over the pixels of mask [H, W] (images [H, W, 3] in [0, 1]); nan for an empty mask."""
-    if not mask.any():
-        return float("nan")
-    return float(-10 * np.log10(max(float(((img - ref) ** 2)[mask].mean()), 1e-10)))
-
-
-def view_set(capture: Path, name: str) -> list[dict]:
-    """The views of capture/name with their movers' masks ("dynamic" [H, W] bool)."""
-    from nsff_core.evaluation import read_views
-
-    views = read_views(capture / name / "transforms.json")
-    for v in views:
-        v["dynamic"] = np.load(capture / name / "gt" / f"{v['name']}.npz")["dynamic"]
-    return views
 
 
 def subject_figures(model, capture: Path) -> dict:

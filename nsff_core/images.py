@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Iterable
 
 import cv2
-import imageio_ffmpeg
 import numpy as np
 
 
@@ -51,6 +50,7 @@ def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float, crf: i
 
     Written to a temporary name and renamed, so a reader never sees a half-written file.
     """
+    import imageio_ffmpeg  # here, not at the top: the frames' code runs where no ffmpeg is installed
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.partial{path.suffix}")

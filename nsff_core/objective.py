@@ -19,8 +19,9 @@ def data_decay(step: int, decay_steps: int) -> float:
 
 
 def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step: int
-               ) -> tuple[torch.Tensor, dict[str, float]]:
-    """out: `NSFFModel.training_pass`; returns (the loss, each weighted term as a float for the log)."""
+               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """out: `NSFFModel.training_pass`; returns (the loss, each weighted term for the log, detached 0-d tensors:
+    no wait for the device here)."""
     dev = out["rgb"].device
     target = batch.rgb.to(dev)
     flow_valid = batch.flow_valid.to(dev)
@@ -89,4 +90,4 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
         terms["proposal"] = cfg.proposal * L.proposal_loss(out["proposal_target"], out["proposal_bound"])
 
     total = sum(terms.values())
-    return total, {k: float(v.detach()) for k, v in terms.items()}
+    return total, {k: v.detach() for k, v in terms.items()}

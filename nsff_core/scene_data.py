@@ -129,6 +129,13 @@ class SceneData:
     def n_frames(self) -> int:
         return self.images.shape[0]
 
+    def to(self, device) -> "SceneData":
+        """Move the frames and priors to `device` (a GPU trainer keeps them there); batches come out on it."""
+        for name in ("images", "flow_fwd", "flow_bwd", "fwd_valid", "bwd_valid", "masks", "disparity"):
+            setattr(self, name, getattr(self, name).to(device))
+        self._mask_pixels = [p.to(device) for p in self._mask_pixels]
+        return self
+
     def hold_out(self, every: int, min_frames: int) -> list[int]:
         """Leave every `every`-th frame out of `sample` (the paper's 9:1 split for every = 10) when the scene has
         at least `min_frames` frames: inner frames k with k % every == every // 2, so each keeps both neighbours
@@ -143,9 +150,10 @@ class SceneData:
         N, H, W = self.images.shape[:3]
         i = self.train_frames[int(torch.randint(len(self.train_frames), (1,), generator=generator))]
         n_mine = int(rays * mining_fraction) if len(self._mask_pixels[i]) else 0
-        flat = torch.randint(H * W, (rays - n_mine,), generator=generator)
+        dev = self.images.device  # the draws stay on the CPU generator, so a run's batches are the same anywhere
+        flat = torch.randint(H * W, (rays - n_mine,), generator=generator).to(dev)
         if n_mine:
-            pick = torch.randint(len(self._mask_pixels[i]), (n_mine,), generator=generator)
+            pick = torch.randint(len(self._mask_pixels[i]), (n_mine,), generator=generator).to(dev)
             flat = torch.cat([flat, self._mask_pixels[i][pick]])
         return self.batch_at(i, flat)
 
@@ -154,7 +162,7 @@ class SceneData:
         N, H, W = self.images.shape[:3]
         rows, cols = flat // W, flat % W
         uv = torch.stack([cols, rows], -1).float() + 0.5
-        has = torch.tensor([float(i > 0), float(i < N - 1)])
+        has = torch.tensor([float(i > 0), float(i < N - 1)], device=flat.device)
         flow = torch.stack([self.flow_bwd[i, rows, cols], self.flow_fwd[i, rows, cols]])
         valid = torch.stack([self.bwd_valid[i, rows, cols], self.fwd_valid[i, rows, cols]]).float() * has[:, None]
         disp = self.disparity[i, rows, cols]

@@ -121,6 +121,8 @@ class Trainer:
             self.cfg = cfg
         self.scene_dir = Path(scene_dir)
         self.data = SceneData(self.scene_dir)
+        if self.device.type == "cuda":  # the frames and priors live on the GPU: no host copy a step
+            self.data.to(self.device)
         self.held_out = self.data.hold_out(self.cfg.train.holdout_every, self.cfg.train.holdout_min_frames)
         if not resume:
             self.cfg = resolve_schedule(self.cfg, self.data.n_frames)
@@ -183,6 +185,8 @@ class Trainer:
     # -- loop ----------------------------------------------------------------------------------------------
 
     def train_step(self) -> dict:
+        """One optimisation step. Its figures come back as 0-d tensors on the training device: reading one waits
+        for the device, so the loop reads them (`log_row`) only on the steps it logs."""
         tc = self.cfg.train
         lr = learning_rate(self.step, self.cfg)
         for g in self.optimizer.param_groups:
@@ -192,17 +196,24 @@ class Trainer:
         out = self.model.training_pass(batch, self.step)
         loss, terms = total_loss(out, batch, self.cfg.loss, self.step)
         self.optimizer.zero_grad(set_to_none=True)
-        finite = bool(torch.isfinite(loss))
-        if finite:  # a non-finite batch is skipped: one bad step must not poison every weight
+        finite = bool(torch.isfinite(loss))  # the step's one wait: a non-finite batch must not reach the weights
+        if finite:
             loss.backward()
             self.optimizer.step()
         self.step += 1
-        mse = float(((out["rgb"].detach() - batch.rgb.to(self.device)) ** 2).mean())
-        row = {"step": self.step, "loss": float(loss.detach()), **terms,
-               "psnr": -10 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan"), "lr": lr}
+        row = {"step": self.step, "loss": loss.detach(), **terms,
+               "mse": ((out["rgb"].detach() - batch.rgb.to(self.device)) ** 2).mean(), "lr": lr}
         if not finite:
             row["skipped"] = True
         return row
+
+    @staticmethod
+    def log_row(row: dict) -> dict:
+        """A `train_step` row as the log holds it: floats, and the batch's PSNR in place of its MSE."""
+        r = {k: float(v) if isinstance(v, torch.Tensor) else v for k, v in row.items()}
+        mse = r.pop("mse")
+        r["psnr"] = -10 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan")
+        return r
 
     def train(self, steps: int | None = None, minutes: float | None = None) -> TrainResult:
         """Train up to `steps` total steps (default: the config's) or for `minutes` of wall time."""
@@ -225,6 +236,7 @@ class Trainer:
                     if deadline and (self.step - start_step == 10 or since_fit >= 0.05 * (deadline - t0)):
                         fitted = self._fit_schedule_to_deadline(fitted, deadline)
                     if self.step % tc.log_every == 0 or self.step == tc.steps:
+                        row = self.log_row(row)
                         row["time_s"] = round(elapsed, 3)
                         log.write(json.dumps(row) + "\n")
                         log.flush()

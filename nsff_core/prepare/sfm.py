@@ -7,13 +7,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import pycolmap
 
 from nsff_core.cameras import Intrinsics, opencv_to_opengl
 from nsff_core.prepare.errors import PrepareError
+
+if TYPE_CHECKING:
+    import pycolmap
 
 STAGE = "poses"
 CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")
@@ -37,6 +40,8 @@ class SfmResult:
 
 def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[str], sequential: bool,
             camera_model: str = "SIMPLE_RADIAL", progress=lambda frac, msg="": None) -> SfmResult:
+    import pycolmap  # here, not at the top: scenes with known poses are prepared where COLMAP is not installed
+
     if camera_model not in CAMERA_MODELS:
         raise PrepareError(STAGE, "bad_option", f"camera model {camera_model} is not supported",
                            f"use one of {', '.join(CAMERA_MODELS)}")
@@ -90,6 +95,8 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
 
 
 def _map(db: Path, image_dir: Path, out: Path, seed: int) -> dict:
+    import pycolmap
+
     out.mkdir(parents=True, exist_ok=True)
     options = pycolmap.IncrementalPipelineOptions()
     options.min_model_size = 3
@@ -105,6 +112,8 @@ def _registered(models: dict) -> int:
 
 def _log_to(path: Path) -> None:
     """COLMAP's (glog) chatter goes to a file in the workspace; only errors reach the terminal."""
+    import pycolmap
+
     lg = pycolmap.logging
     lg.logtostderr = False
     lg.alsologtostderr = False

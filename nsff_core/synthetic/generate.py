@@ -1,12 +1,12 @@
 """Write a synthetic bullet-time capture with full ground truth.
 
 Layout of the output folder:
-    clip.mp4, clip_blur.mp4          the footage a studio would upload (sharp, and motion-blurred)
+    clip.mp4, clip_blur.mp4          the footage a studio would upload (sharp, and motion-blurred; not with clip=False)
     train/transforms.json, images/   the same frames with ground-truth poses, intrinsics and times
     train/gt/NNNNN.npz               depth [H,W] (view-axis), flow_fwd / flow_bwd [H,W,2] (to frame i+1 / i-1;
                                      zeros at the ends), dynamic [H,W] bool
     train_blur/                      motion-blurred frames (camera shake + object motion over the exposure),
-                                     with the sharp frames' poses
+                                     with the sharp frames' poses (not with blur_subframes=0)
     held_out/                        same times as some training frames, other camera angles; gt/NAME.npz:
                                      depth [H,W] and dynamic [H,W] bool (the movers' pixels)
     static/                          the held-out cameras with the moving objects removed
@@ -17,7 +17,10 @@ Times are normalised to [0, 1] over the clip (frame i of N: i / (N - 1)).
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +46,8 @@ class SyntheticConfig:
     orbit_extra_degrees: float = 10.0  # the frozen-time orbit sweeps this much past each end
     orbit_frames: int = 24
     held_out_every: int = 6
-    blur_subframes: int = 7
+    blur_subframes: int = 7  # 0: no motion-blurred variant (no train_blur/, no clip_blur.mp4)
+    clip: bool = True  # write clip.mp4 (and clip_blur.mp4), the footage a studio uploads; False needs no ffmpeg
     exposure: float = 0.8  # fraction of the frame interval the shutter is open
     shake_degrees: float = 0.6  # camera rotation over one exposure in the blurred variant
     texture_detail: float = 1.0  # texture frequency scale (below 1: smoother, for quick tests)
@@ -85,9 +89,9 @@ def _rotation(axis: np.ndarray, deg: float) -> np.ndarray:
     return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
 
 
-def _render_blurred(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, i: int, rng) -> np.ndarray:
-    """Average sub-exposures in linear light: the camera moves along the arc and shakes, objects move."""
-    axis = rng.normal(size=3)
+def _render_blurred(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, i: int, axis: np.ndarray) -> np.ndarray:
+    """Average sub-exposures in linear light: the camera moves along the arc and shakes about `axis` [3],
+    objects move."""
     acc = np.zeros((intr.height, intr.width, 3), dtype=np.float32)
     for s in np.linspace(-0.5, 0.5, cfg.blur_subframes):
         u = i + s * cfg.exposure
@@ -107,77 +111,112 @@ def _view_truth(scene: SceneSet, c2w: np.ndarray, intr: Intrinsics, time: float)
     return {"depth": depth, "dynamic": scene.is_dynamic(hits.obj).reshape(intr.height, intr.width)}
 
 
-def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress: Progress = silent) -> dict:
-    """Render the whole capture into `out` (created; must not hold a previous capture). Returns meta."""
+def _train_frame(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, poses: list, times: list, i: int,
+                 shake_axis: np.ndarray) -> dict:
+    """Training frame i: the sharp image [H, W, 3], its ground truth and (with sub-frames) the blurred one."""
+    N = len(poses)
+    hits, depth = geometry(scene, poses[i], intr, times[i])
+    zero = np.zeros((intr.height, intr.width, 2), np.float32)
+    return {
+        "image": render(scene, poses[i], intr, times[i]), "depth": depth,
+        "flow_fwd": flow_between(scene, hits, times[i], poses[i + 1], times[i + 1], intr) if i + 1 < N else zero,
+        "flow_bwd": flow_between(scene, hits, times[i], poses[i - 1], times[i - 1], intr) if i > 0 else zero,
+        "dynamic": scene.is_dynamic(hits.obj).reshape(intr.height, intr.width),
+        "blur": _render_blurred(scene, cfg, intr, i, shake_axis) if cfg.blur_subframes else None,
+    }
+
+
+def _view(scene: SceneSet, intr: Intrinsics, c2w: np.ndarray, time: float, truth: bool) -> dict:
+    """An evaluation view: the image [H, W, 3] and, with `truth`, its depth and movers' mask."""
+    return {"image": render(scene, c2w, intr, time), **(_view_truth(scene, c2w, intr, time) if truth else {})}
+
+
+def _map(fn, jobs: list[tuple], workers: int, done=lambda k: None) -> list:
+    """[fn(*job) for job in jobs], calling done(k) as the k-th comes back; in `workers` processes when more
+    than one (the renders are numpy code that holds the GIL; spawned, not forked, so a parent's threads,
+    torch's, cannot deadlock them)."""
+    def collect(results) -> list:
+        out = []
+        for k, r in enumerate(results):
+            out.append(r)
+            done(k)
+        return out
+
+    if workers <= 1 or len(jobs) <= 1:
+        return collect(fn(*j) for j in jobs)
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+        return collect(pool.map(fn, *zip(*jobs)))
+
+
+def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress: Progress = silent,
+             workers: int | None = None) -> dict:
+    """Render the whole capture into `out` (created; must not hold a previous capture). Returns meta.
+    `workers`: processes rendering views side by side (default: one a CPU core); the output is the same."""
     out = Path(out)
     if (out / "meta.json").exists():
         raise FileExistsError(f"{out} already holds a synthetic capture; choose another folder")
     say = progress
+    workers = (os.cpu_count() or 1) if workers is None else workers
     scene = default_set(cfg.texture_detail)
     intr = intrinsics(cfg)
     rng = np.random.default_rng(cfg.seed)
     N = cfg.frames
     poses = [arc_pose(cfg, frame_theta(cfg, i)) for i in range(N)]
     times = [frame_time(cfg, i) for i in range(N)]
+    shake = [rng.normal(size=3) for _ in range(N)]  # each blurred frame's shake axis, drawn in frame order
 
+    say("synthetic", 0.0, f"{N} frames")
+    rendered = _map(_train_frame, [(scene, cfg, intr, poses, times, i, shake[i]) for i in range(N)], workers,
+                    lambda k: say("synthetic", 0.9 * (k + 1) / N, f"frame {k + 1}/{N}"))
     sharp, blurred, frames = [], [], []
-    for i in range(N):
-        say("synthetic", i / N, f"frame {i + 1}/{N}")
-        img = render(scene, poses[i], intr, times[i])
-        hits, depth = geometry(scene, poses[i], intr, times[i])
-        zero = np.zeros((intr.height, intr.width, 2), np.float32)
-        fwd = flow_between(scene, hits, times[i], poses[i + 1], times[i + 1], intr) if i + 1 < N else zero
-        bwd = flow_between(scene, hits, times[i], poses[i - 1], times[i - 1], intr) if i > 0 else zero
-        dyn = scene.is_dynamic(hits.obj).reshape(intr.height, intr.width)
+    for i, r in enumerate(rendered):
         name = f"{i:05d}"
-        write_rgb(out / "train" / "images" / f"{name}.png", img)
-        write_npz(out / "train" / "gt" / f"{name}.npz", depth=depth, flow_fwd=fwd, flow_bwd=bwd, dynamic=dyn)
-        write_mask(out / "train" / "gt" / f"{name}_dynamic.png", dyn)
-        blur = _render_blurred(scene, cfg, intr, i, rng)
-        write_rgb(out / "train_blur" / "images" / f"{name}.png", blur)
-        sharp.append(img)
-        blurred.append(blur)
+        write_rgb(out / "train" / "images" / f"{name}.png", r["image"])
+        write_npz(out / "train" / "gt" / f"{name}.npz", depth=r["depth"], flow_fwd=r["flow_fwd"],
+                  flow_bwd=r["flow_bwd"], dynamic=r["dynamic"])
+        write_mask(out / "train" / "gt" / f"{name}_dynamic.png", r["dynamic"])
+        if r["blur"] is not None:
+            write_rgb(out / "train_blur" / "images" / f"{name}.png", r["blur"])
+            blurred.append(r["blur"])
+        sharp.append(r["image"])
         frames.append({
             "file_path": f"images/{name}.png", "transform_matrix": poses[i].tolist(), "time": times[i],
             "frame_index": i, "timestamp": i / cfg.fps,
         })
     write_json(out / "train" / "transforms.json", _transforms(intr, frames))
-    write_json(out / "train_blur" / "transforms.json", _transforms(intr, frames))
-    write_mp4(out / "clip.mp4", sharp, cfg.fps)
-    write_mp4(out / "clip_blur.mp4", blurred, cfg.fps)
+    if cfg.clip:
+        write_mp4(out / "clip.mp4", sharp, cfg.fps)
+    if cfg.blur_subframes:
+        write_json(out / "train_blur" / "transforms.json", _transforms(intr, frames))
+        if cfg.clip:
+            write_mp4(out / "clip_blur.mp4", blurred, cfg.fps)
 
-    say("synthetic", 0.9, "held-out views")
+    say("synthetic", 0.9, "held-out views, static set, frozen-time orbit")
     step = cfg.arc_degrees / (N - 1)
     held = []
     for k in range(cfg.held_out_every // 2, N, cfg.held_out_every):
         for j, (dth, lift) in enumerate(((0.5 * step, 0.35), (-0.5 * step, -0.35))):
-            c2w = arc_pose(cfg, frame_theta(cfg, k) + dth, lift)
-            name = f"{k:05d}_{j}"
-            write_rgb(out / "held_out" / "images" / f"{name}.png", render(scene, c2w, intr, times[k]))
-            write_npz(out / "held_out" / "gt" / f"{name}.npz", **_view_truth(scene, c2w, intr, times[k]))
-            held.append({"file_path": f"images/{name}.png", "transform_matrix": c2w.tolist(), "time": times[k],
-                         "frame_index": k})
-    write_json(out / "held_out" / "transforms.json", _transforms(intr, held))
-
-    say("synthetic", 0.93, "static set")
-    # the held-out cameras again with the movers taken out: the reference for static-only renders (Fig. 6)
-    empty = replace(scene, spheres=tuple(s for s in scene.spheres if not s.dynamic))
-    for v in held:
-        write_rgb(out / "static" / v["file_path"], render(empty, np.asarray(v["transform_matrix"]), intr, v["time"]))
-    write_json(out / "static" / "transforms.json", _transforms(intr, held))
-
-    say("synthetic", 0.95, "frozen-time orbit")
+            held.append({"file_path": f"images/{k:05d}_{j}.png",
+                         "transform_matrix": arc_pose(cfg, frame_theta(cfg, k) + dth, lift).tolist(),
+                         "time": times[k], "frame_index": k})
     mid = N // 2
     half = cfg.arc_degrees / 2 + cfg.orbit_extra_degrees
-    orbit = []
-    for j, th in enumerate(np.linspace(-half, half, cfg.orbit_frames)):
-        c2w = arc_pose(cfg, th)
-        name = f"{j:05d}"
-        write_rgb(out / "orbit" / "images" / f"{name}.png", render(scene, c2w, intr, times[mid]))
-        write_npz(out / "orbit" / "gt" / f"{name}.npz", **_view_truth(scene, c2w, intr, times[mid]))
-        orbit.append({"file_path": f"images/{name}.png", "transform_matrix": c2w.tolist(), "time": times[mid],
-                      "frame_index": mid})
-    write_json(out / "orbit" / "transforms.json", _transforms(intr, orbit))
+    orbit = [{"file_path": f"images/{j:05d}.png", "transform_matrix": arc_pose(cfg, th).tolist(), "time": times[mid],
+              "frame_index": mid} for j, th in enumerate(np.linspace(-half, half, cfg.orbit_frames))]
+    # the held-out cameras again with the movers taken out: the reference for static-only renders (Fig. 6)
+    empty = replace(scene, spheres=tuple(s for s in scene.spheres if not s.dynamic))
+    sets = [("held_out", scene, held, True), ("static", empty, held, False), ("orbit", scene, orbit, True)]
+    jobs = [(sc, intr, np.asarray(v["transform_matrix"]), v["time"], truth) for _, sc, views, truth in sets
+            for v in views]
+    views = iter(_map(_view, jobs, workers))
+    for folder, _, vs, truth in sets:
+        for v in vs:
+            r = next(views)
+            name = Path(v["file_path"]).stem
+            write_rgb(out / folder / v["file_path"], r["image"])
+            if truth:
+                write_npz(out / folder / "gt" / f"{name}.npz", depth=r["depth"], dynamic=r["dynamic"])
+        write_json(out / folder / "transforms.json", _transforms(intr, vs))
 
     meta = {"config": asdict(cfg), "frames": N, "held_out_views": len(held), "orbit_frames": len(orbit),
             "frozen_time": times[mid], "dynamic_fraction": float(np.mean([np.load(out / "train" / "gt" / f"{i:05d}.npz")["dynamic"].mean() for i in range(N)]))}
