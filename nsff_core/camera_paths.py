@@ -26,6 +26,9 @@ from nsff_core.cameras import Intrinsics
 from nsff_core.files import read_json, write_json
 
 PRESETS = ("bullet", "slowmo", "spiral", "replay")
+# how far a bullet or slowmo sweep goes past the seen azimuths at each end, as a share of their range, unless a
+# user widens it: beyond them the scene was never seen, and a render there is streaks
+SWEEP_EXTEND = 0.0
 
 MAX_RENDER_SIZE = 4096
 ORTHONORMAL_TOL = 1e-3
@@ -339,74 +342,160 @@ def _mean_up(c2w: np.ndarray) -> np.ndarray:
     return up / n if n > 1e-6 else np.array([0.0, 1.0, 0.0])
 
 
-def _fit(s: np.ndarray, y: np.ndarray, deg: int):
-    """Least-squares polynomial y(s) on s in [0, 1], y [N, K] -> a function of q [M] giving [M, K].
+def _fit_along(u: np.ndarray, y: np.ndarray, lo: float, hi: float):
+    """Least-squares polynomials y(u), u [N] -> y [N, K], as a function of q [M] giving [M, K]; outside
+    [lo, hi] (the seen range of u) each holds its end value, so an extended sweep keeps the distance and
+    height it had at the end instead of following a polynomial's growth."""
+    n_distinct = len(np.unique(np.round(u, 12)))
+    deg = min(2, max(0, n_distinct // 4), n_distinct - 1)  # ~4 cameras a coefficient: jitter averages out
+    if hi - lo <= 1e-12 or deg == 0:
+        mean = y.mean(0)
+        return lambda q: np.repeat(mean[None], len(np.atleast_1d(q)), axis=0)
+    polys = [np.polynomial.Polynomial.fit(u, y[:, k], deg, domain=[lo, hi]) for k in range(y.shape[1])]
+    return lambda q: np.stack([p(np.clip(q, lo, hi)) for p in polys], axis=-1)
 
-    Beyond [0, 1] it continues along the end tangents: a polynomial's own extrapolation grows like q^deg and
-    would swing the camera off for a large `extend`; the tangent keeps the motion it had (C1 at the joins).
+
+def looks_at_focus(c2w: np.ndarray, focus: np.ndarray, up: np.ndarray, intr: Intrinsics) -> bool:
+    """Whether a capture c2w [N, 4, 4] circled its focus point: it lies ahead of 90% of the cameras within a
+    quarter of the narrower field of view of their optical axes, and no camera sits near the up axis through
+    it. A camera that tracked a subject, or dollied past one, has a focus it never looked at (the
+    least-squares meeting point of nearly parallel axes), and a sweep turned towards it leaves the seen views.
     """
-    polys = [np.polynomial.Polynomial.fit(s, y[:, k], deg, domain=[0.0, 1.0]) for k in range(y.shape[1])]
-    ends = [(p(0.0), p.deriv()(0.0), p(1.0), p.deriv()(1.0)) for p in polys]
-
-    def f(q: np.ndarray) -> np.ndarray:
-        q = np.asarray(q, dtype=np.float64)
-        inside = np.clip(q, 0.0, 1.0)
-        cols = [np.where(q < 0, y0 + d0 * q, np.where(q > 1, y1 + d1 * (q - 1), p(inside)))
-                for p, (y0, d0, y1, d1) in zip(polys, ends)]
-        return np.stack(cols, axis=-1)
-
-    return f
+    o = c2w[:, :3, 3] - focus
+    h = o @ up
+    rho = np.linalg.norm(o - h[:, None] * up, axis=1)
+    if rho.min() < 0.1 * np.linalg.norm(o, axis=1).max():  # azimuth about the focus is ill-defined there
+        return False
+    to_focus = _unit(-o)
+    off_axis = np.degrees(np.arccos(np.clip((to_focus * _unit(-c2w[:, :3, 2])).sum(-1), -1.0, 1.0)))
+    fov = 2 * math.degrees(math.atan(min(intr.width / (2 * intr.fx), intr.height / (2 * intr.fy))))
+    return float(np.percentile(off_axis, 90)) <= fov / 4
 
 
-def _sweep_curve(centres: np.ndarray, focus: np.ndarray, up: np.ndarray):
-    """A smooth curve through centres [N, 3] (N >= 2), parameterised by s in [0, 1] = normalised arc length.
+def capture_kind(c2w: np.ndarray, intr: Intrinsics) -> str:
+    """"orbit" when the cameras c2w [N, 4, 4] circled their focus point (`looks_at_focus`), else "track": how a
+    bullet or slowmo preset sweeps them."""
+    return "orbit" if looks_at_focus(c2w, focus_point(c2w), _mean_up(c2w), intr) else "track"
 
-    Fitted in cylindrical coordinates about the focus and up axis (azimuth, radius, height), each a low-order
-    polynomial in s: an orbit is then exactly linear, so extrapolating past the ends keeps orbiting at the same
-    distance instead of flying off along a tangent. Falls back to x, y, z polynomials when a camera is nearly
-    above or below the focus, where the azimuth is ill-defined.
+
+def _sweep_curve(centres: np.ndarray, focus: np.ndarray, up: np.ndarray, extend: float, orbit: bool):
+    """The sweep through the region the capture saw, centres [N, 3] in capture order (N >= 2): (curve, u, uq),
+    curve(q) the centres [M, 3] for q [M] in [0, 1], from one end of the seen range to the other in the
+    capture's net direction, u [N] the captured cameras' sweep parameter and uq(q) that of curve(q).
+
+    With `orbit` the parameter is the azimuth about the focus and up axis, and the distance from the axis and
+    the height are fitted as functions of it; otherwise it is the position along the centres' main axis, with
+    the other two coordinates fitted. Either way a capture that went back and forth, or sped up, gives one
+    monotonic sweep over what it saw (not a path along the distance it travelled), and an orbit stays an
+    orbit. `extend` widens the seen range by that share at each end.
     """
-    n = len(centres)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
-    if s[-1] <= 1e-12 * (1.0 + np.abs(centres).max()):
-        s = np.linspace(0.0, 1.0, n)  # cameras did not move: any parameter will do
-    else:
-        s = s / s[-1]
-    deg = min(3, max(1, n // 4), n - 1)  # ~4 cameras per coefficient, so jitter averages out instead of wiggling
-
     o = centres - focus
     h = o @ up
     perp = o - h[:, None] * up
-    rho = np.linalg.norm(perp, axis=1)
-    if rho.min() < 0.1 * np.linalg.norm(o, axis=1).max():
-        return _fit(s, centres, deg)
-    e1 = perp[0] / rho[0]
-    e2 = np.cross(up, e1)
-    phi = np.unwrap(np.arctan2(perp @ e2, perp @ e1))
-    cyl = _fit(s, np.stack([phi, rho, h], axis=1), deg)
+    if orbit:
+        e1 = _unit(perp[0])
+        e2 = np.cross(up, e1)
+        u = np.unwrap(np.arctan2(perp @ e2, perp @ e1))  # in capture order: no jump between neighbours
+        rest = np.stack([np.linalg.norm(perp, axis=1), h], axis=1)
 
-    def curve(q: np.ndarray) -> np.ndarray:
-        phi_q, rho_q, h_q = cyl(q).T
-        rho_q = np.maximum(rho_q, 0.0)
-        return (focus + rho_q[:, None] * (np.cos(phi_q)[:, None] * e1 + np.sin(phi_q)[:, None] * e2)
-                + h_q[:, None] * up)
+        def point(uq: np.ndarray, r: np.ndarray) -> np.ndarray:
+            return (focus + np.maximum(r[:, 0], 0.0)[:, None] * (np.cos(uq)[:, None] * e1 + np.sin(uq)[:, None] * e2)
+                    + r[:, 1:2] * up)
+    else:
+        mean = centres.mean(0)
+        axes = np.linalg.svd(centres - mean)[2]  # rows: the centres' main axis first
+        u = (centres - mean) @ axes[0]
+        rest = (centres - mean) @ axes[1:].T
 
-    return curve
+        def point(uq: np.ndarray, r: np.ndarray) -> np.ndarray:
+            return mean + uq[:, None] * axes[0] + r @ axes[1:]
+    lo, hi = float(u.min()), float(u.max())
+    # an orbit's distance and height are smooth in the azimuth: polynomials; a track bends where it bends:
+    # the cameras' own positions, averaged near each place on the axis
+    fit = _fit_along(u, rest, lo, hi) if orbit else (lambda uq: _kernel_mean(rest, u, uq))
+    way = 1.0 if np.polyfit(np.arange(len(u)), u, 1)[0] >= 0 else -1.0  # the way the capture went, net
+    start, end = (lo, hi)[::int(way)]
+    start, end = start - way * extend * (hi - lo), end + way * extend * (hi - lo)
+
+    def uq(q: np.ndarray) -> np.ndarray:
+        return start + (end - start) * np.asarray(q, dtype=np.float64)
+
+    return (lambda q: point(uq(q), fit(uq(q)))), u, uq
 
 
-def _sweep(centres: np.ndarray, focus: np.ndarray, up: np.ndarray, frames: int, extend: float) -> np.ndarray:
-    """frames centres [F, 3] at constant speed along the smoothed capture arc, extended by `extend` at each end."""
+def _longest_pass(centres: np.ndarray, turn: float = 0.05) -> np.ndarray:
+    """Indices of the pass with the most cameras among centres [N, 3] (capture order): a pass runs one way
+    along the main axis, and ends where the camera has come back by `turn` x the span from its farthest point.
+    A track that hooks away at the end is not one line: sweeping it all would cross unseen space."""
+    u = (centres - centres.mean(0)) @ np.linalg.svd(centres - centres.mean(0))[2][0]
+    tol = turn * max(float(np.ptp(u)), 1e-12)
+    cuts, start, way, far = [0], 0, 0.0, u[0]
+    for i in range(1, len(u)):
+        step = u[i] - far
+        if way == 0.0:
+            if abs(step) > tol:
+                way, far = np.sign(step), u[i]
+        elif step * way > 0:
+            far = u[i]
+        elif -step * way > tol:  # turned back: the pass ended at its farthest point
+            end = start + int(np.argmax(way * u[start:i + 1]))
+            cuts.append(end)
+            start, way, far = end, -way, u[i]
+    cuts.append(len(u) - 1)
+    runs = [np.arange(a, b + 1) for a, b in zip(cuts[:-1], cuts[1:])]
+    return max(runs, key=len)
+
+
+def _kernel_weights(u: np.ndarray, uq: np.ndarray) -> np.ndarray:
+    """[M, N] Gaussian weights of the captured parameters u [N] at uq [M] (held at the ends beyond the seen
+    range), an eighth of that range wide, each row summing to 1."""
+    lo, hi = float(u.min()), float(u.max())
+    w = np.exp(-0.5 * ((np.clip(uq, lo, hi)[:, None] - u[None]) / max((hi - lo) / 8, 1e-9)) ** 2)
+    return w / w.sum(1, keepdims=True)
+
+
+def _kernel_mean(y: np.ndarray, u: np.ndarray, uq: np.ndarray) -> np.ndarray:
+    """y [N, K] at u [N], averaged at uq [M] (`_kernel_weights`) -> [M, K]."""
+    return _kernel_weights(u, uq) @ y
+
+
+def _mean_rotations(rot: np.ndarray, u: np.ndarray, uq: np.ndarray) -> np.ndarray:
+    """Rotations [M, 3, 3] at parameters uq [M]: the captured rotations rot [N, 3, 3] at u [N] averaged
+    (`_kernel_weights`) and projected back onto rotations (the chordal mean). Each is a blend of captured
+    orientations, so it looks where the capture did."""
+    m = np.einsum("mn,nij->mij", _kernel_weights(u, uq), rot)
+    U, _, Vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, -1] *= d[:, None]
+    return U @ Vt
+
+
+def _sweep(c2w: np.ndarray, focus: np.ndarray, up: np.ndarray, frames: int, extend: float,
+           orbit: bool) -> np.ndarray:
+    """frames cameras [F, 4, 4] at constant speed along the sweep through the seen region (`_sweep_curve`):
+    looking at the focus with `up` when the capture circled it (`orbit`), else looking the way the captured
+    cameras at that place on the sweep did."""
+    if not orbit and len(c2w) > 2:
+        c2w = c2w[_longest_pass(c2w[:, :3, 3])]
+    centres = c2w[:, :3, 3]
     if len(centres) == 1:
-        return np.repeat(centres, frames, axis=0)
-    curve = _sweep_curve(centres, focus, up)
-    q = np.linspace(-extend, 1.0 + extend, 4097)
+        return np.repeat(_look_at(centres[0], focus, up)[None] if orbit else c2w, frames, axis=0)
+    curve, u, param = _sweep_curve(centres, focus, up, extend, orbit)
+    q = np.linspace(0.0, 1.0, 4097)
     pts = curve(q)
     length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    # resample by the curve's own arc length: constant camera speed even where the capture sped up
     if length[-1] <= 1e-12:
-        return np.repeat(pts[:1], frames, axis=0)
-    # resample by the smooth curve's own arc length: constant camera speed even where the capture sped up
-    target = np.linspace(0.0, length[-1], frames) if frames > 1 else np.array([length[-1] / 2])
-    return curve(np.interp(target, length, q))
+        qf = np.zeros(frames)
+    else:
+        qf = np.interp(np.linspace(0.0, length[-1], frames) if frames > 1 else [length[-1] / 2], length, q)
+    eyes = curve(qf)
+    if orbit:
+        return np.stack([_look_at(e, focus, up) for e in eyes])
+    out = np.repeat(np.eye(4)[None], frames, axis=0)
+    out[:, :3, :3] = _mean_rotations(c2w[:, :3, :3], u, param(qf))
+    out[:, :3, 3] = eyes
+    return out
 
 
 def _spiral(c2w: np.ndarray, focus: np.ndarray, up: np.ndarray, frames: int) -> np.ndarray:
@@ -430,12 +519,15 @@ def _spiral(c2w: np.ndarray, focus: np.ndarray, up: np.ndarray, frames: int) -> 
 
 
 def preset_path(name: str, c2w: np.ndarray, times: np.ndarray, intr: Intrinsics, *, frames: int = 60,
-                fps: float = 30.0, time: float = 0.5, time_end: float | None = None, extend: float = 0.15,
+                fps: float = 30.0, time: float = 0.5, time_end: float | None = None, extend: float = SWEEP_EXTEND,
                 width: int | None = None, height: int | None = None) -> CameraPath:
     """A render path from captured cameras c2w [N, 4, 4] (time order) with times [N] and intrinsics intr.
 
-    bullet  frozen at `time`; sweeps the captured arc plus `extend` x its length at each end, every camera
-            looking at the focus point (see focus_point) with the mean captured up direction.
+    bullet  frozen at `time`; sweeps once across the azimuths the captured cameras saw about the focus point
+            (see focus_point), at their distance and height, widened by `extend` x that range at each end (0:
+            only where the scene was seen); every camera looks at the focus with the mean captured up. A
+            capture that did not circle its focus (`looks_at_focus`: it tracked or dollied past the subject)
+            is swept along its cameras' main axis instead, each camera looking as the captured ones there.
     slowmo  the bullet sweep while time ramps linearly from `time` to `time_end` (default time + 0.25).
     spiral  a loop around the average camera looking at the focus point, frozen at `time`.
     replay  the captured cameras at their own times (`frames` is ignored).
@@ -465,9 +557,8 @@ def preset_path(name: str, c2w: np.ndarray, times: np.ndarray, intr: Intrinsics,
     t1 = float(np.clip(t0 + 0.25 if time_end is None else time_end, 0.0, 1.0))
     focus, up = focus_point(c2w), _mean_up(c2w)
     if name == "spiral":
-        eyes = _spiral(c2w, focus, up, frames)
+        out = np.stack([_look_at(e, focus, up) for e in _spiral(c2w, focus, up, frames)])
     else:
-        eyes = _sweep(c2w[:, :3, 3], focus, up, frames, float(extend))
-    out = np.stack([_look_at(e, focus, up) for e in eyes])
+        out = _sweep(c2w, focus, up, frames, float(extend), looks_at_focus(c2w, focus, up, intr))
     t = np.linspace(t0, t1, frames) if name == "slowmo" else np.full(frames, t0)
     return CameraPath(width, height, fps, out, np.full(frames, fov), t)

@@ -5,6 +5,8 @@ from typing import Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, model_validator
 
+from nsff_core.camera_paths import SWEEP_EXTEND
+
 PRESET_NAMES = Literal["bullet", "slowmo", "spiral", "replay"]
 TRAIN_PRESETS = Literal["rfct-cpu", "nsff-cpu", "rfct-fast", "nsff-fast", "rfct-paper", "nsff-paper"]
 RENDER_MODES = Literal["full", "static", "dynamic", "depth"]
@@ -51,8 +53,8 @@ class PresetSpec(BaseModel):
     fps: float = Field(30.0, gt=0, le=240)
     time: float = Field(0.5, ge=0, le=1, description="the frozen moment (bullet, spiral) or the start (slowmo)")
     time_end: float | None = Field(None, ge=0, le=1, description="slowmo: the moment reached at the end")
-    extend: float = Field(0.15, ge=0, le=1, description="bullet, slowmo: how far the sweep goes past each end of "
-                          "the captured arc, as a fraction of its length")
+    extend: float = Field(SWEEP_EXTEND, ge=0, le=1, description="bullet, slowmo: how far the sweep goes past the "
+                          "azimuths the clip saw, at each end, as a share of their range (0: only where it was seen)")
     width: int | None = Field(None, ge=16, le=4096, multiple_of=2,
                               description="default: the scene's working size (even: H.264 needs it)")
     height: int | None = Field(None, ge=16, le=4096, multiple_of=2)

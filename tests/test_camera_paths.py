@@ -11,6 +11,7 @@ from nsff_core.camera_paths import (
     CameraPath,
     CameraPathError,
     focus_point,
+    looks_at_focus,
     parse_camera_path,
     preset_path,
     read_camera_path,
@@ -239,7 +240,15 @@ def test_focus_point_of_parallel_axes_is_ahead_of_the_cameras():
     np.testing.assert_allclose(focus_point(c2w), [0.0, 0.0, -1.0], atol=1e-12)
 
 
-def test_bullet_sweeps_past_the_capture_at_frozen_time_looking_at_the_focus():
+def view_angles_deg(c2w, focus):
+    """Angle of each camera's direction to the focus, c2w [N, 4, 4], from the mean such direction."""
+    d = focus - c2w[:, :3, 3]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    mean = d.mean(0) / np.linalg.norm(d.mean(0))
+    return np.degrees(np.arccos(np.clip(d @ mean, -1, 1)))
+
+
+def test_bullet_sweeps_the_seen_arc_at_frozen_time_looking_at_the_focus():
     c2w, times = arc_capture()
     cp = preset_path("bullet", c2w, times, INTR, frames=60, time=0.3)
     assert len(cp) == 60 and (cp.width, cp.height) == (120, 100)
@@ -255,21 +264,24 @@ def test_bullet_sweeps_past_the_capture_at_frozen_time_looking_at_the_focus():
         # up stays up: the image y axis is the world's y axis tilted by at most the elevation of the focus
         assert cp.c2w[i][1, 1] > 0.99
 
-    # extend 0.15 of a 40-degree arc is ~6 degrees past each end (azimuth runs -20 -> +20 with time)
+    # by default it sweeps exactly the azimuths the capture saw (-20 -> +20, give or take the jitter's 0.4
+    # degrees), one way, in capture order, on the captured orbit of radius 4
     az = azimuth_deg(cp.c2w[:, :3, 3])
     az_in = azimuth_deg(c2w[:, :3, 3])
-    assert 3.0 < az_in[0] - az[0] < 9.0
-    assert 3.0 < az[-1] - az_in[-1] < 9.0
-    assert np.all(np.diff(az) > 0)  # it sweeps one way, in capture order
-    # and it stays on the captured orbit of radius 4: the 0.03 jitter is 0.75% of that, which the fitted end
-    # slope turns into a few percent at the ends of the extension (at most ~4% over 40 seeds)
-    np.testing.assert_allclose(np.linalg.norm(cp.c2w[:, :3, 3], axis=1), R, rtol=0.05)
+    assert abs(az[0] - az_in.min()) < 0.5 and abs(az[-1] - az_in.max()) < 0.5
+    assert np.all(np.diff(az) > 0)
+    np.testing.assert_allclose(np.linalg.norm(cp.c2w[:, :3, 3], axis=1), R, rtol=0.02)
+
+    # extend 0.15 of the 40 seen degrees is 6 degrees past each end, at the same distance
+    wide = azimuth_deg(preset_path("bullet", c2w, times, INTR, frames=60, extend=0.15).c2w[:, :3, 3])
+    assert 5.0 < az_in.min() - wide[0] < 7.0 and 5.0 < wide[-1] - az_in.max() < 7.0
+    assert np.all(np.diff(wide) > 0)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_bullet_is_smooth_on_jittered_cameras(seed):
     c2w, times = arc_capture(noise=0.03, seed=seed)
-    c = preset_path("bullet", c2w, times, INTR, frames=60).c2w[:, :3, 3]
+    c = preset_path("bullet", c2w, times, INTR, frames=60, extend=0.15).c2w[:, :3, 3]
     # a circle sampled 60 times over 40 * 1.3 = 52 degrees turns 52 / 59 = 0.88 degrees per step; constant speed
     # means equal steps. The jittered input turns by tens of degrees per step (checked below, so this can fail).
     assert turn_angles_deg(c).max() < 3 * 52 / 59
@@ -283,9 +295,82 @@ def test_bullet_is_smooth_on_jittered_cameras(seed):
 def test_bullet_without_extension_ends_at_the_capture_ends():
     c2w, times = arc_capture(noise=0.0)
     cp = preset_path("bullet", c2w, times, INTR, frames=30, extend=0.0)
-    # noise-free arc: the fitted curve passes (nearly) through the first and last captured centres
-    np.testing.assert_allclose(cp.c2w[0][:3, 3], c2w[0][:3, 3], atol=1e-3)
-    np.testing.assert_allclose(cp.c2w[-1][:3, 3], c2w[-1][:3, 3], atol=1e-3)
+    # noise-free arc: the sweep starts and ends at the first and last captured centres
+    np.testing.assert_allclose(cp.c2w[0][:3, 3], c2w[0][:3, 3], atol=1e-6)
+    np.testing.assert_allclose(cp.c2w[-1][:3, 3], c2w[-1][:3, 3], atol=1e-6)
+
+
+def test_bullet_stays_inside_a_back_and_forth_capture():
+    """A handheld clip that goes back and forth (issue 20: 10 units of span, 34 travelled): the sweep covers
+    the seen azimuths once, monotonic, and never leaves them or turns further from the subject than the
+    capture did. Measured along the distance travelled, it went three times past the ends."""
+    rng = np.random.default_rng(3)
+    # azimuth over time: -15 -> +15 -> -5 -> +10 degrees, 60 frames, radius 4 with 0.03 jitter
+    th = np.radians(np.interp(np.linspace(0, 3, 60), [0, 1, 2, 3], [-15.0, 15.0, -5.0, 10.0]))
+    eyes = R * np.stack([np.sin(th), np.zeros_like(th), np.cos(th)], 1) + rng.normal(0, 0.03, (60, 3))
+    c2w = np.stack([look_at(e, a) for e, a in zip(eyes, rng.normal(0, 0.03, (60, 3)))])
+    travelled = np.linalg.norm(np.diff(eyes, axis=0), axis=1).sum()
+    assert travelled > 2.5 * R * np.radians(30)  # the capture did go back and forth
+    cp = preset_path("bullet", c2w, np.linspace(0, 1, 60), INTR, frames=48)
+    az, az_in = azimuth_deg(cp.c2w[:, :3, 3]), azimuth_deg(c2w[:, :3, 3])
+    assert np.all(np.diff(az) > 0)  # the net direction of the capture (-15 -> +10) and no backing up
+    assert az_in.min() - 0.1 <= az.min() and az.max() <= az_in.max() + 0.1
+    assert az[0] - az_in.min() < 0.5 and az_in.max() - az[-1] < 0.5  # ... and all of the seen span
+    focus = focus_point(c2w)
+    assert view_angles_deg(cp.c2w, focus).max() <= view_angles_deg(c2w, focus).max() + 0.5
+    np.testing.assert_allclose(np.linalg.norm(cp.c2w[:, :3, 3] - focus, axis=1), R, rtol=0.02)
+
+
+def test_bullet_of_a_sideways_dolly_stays_on_its_track():
+    """A straight sideways dolly looking ahead: the least-squares focus of its parallel axes is 1 unit ahead of
+    the middle, 45 degrees off the end cameras' axes, so the capture did not circle it: the sweep runs the
+    track end to end in capture order, looking ahead as the captured cameras did (turned to that focus it
+    would look 45 degrees away from anything the clip saw)."""
+    x = np.linspace(-1.0, 1.0, 12)
+    c2w = np.stack([np.eye(4)] * 12)
+    c2w[:, 0, 3] = x
+    assert not looks_at_focus(c2w, focus_point(c2w), np.array([0.0, 1.0, 0.0]), INTR)
+    cp = preset_path("bullet", c2w, np.linspace(0, 1, 12), INTR, frames=20)
+    np.testing.assert_allclose(cp.c2w[:, :3, 3], np.stack([np.linspace(-1, 1, 20), np.zeros(20), np.zeros(20)], 1),
+                               atol=1e-9)
+    np.testing.assert_allclose(cp.c2w[:, :3, :3], np.repeat(np.eye(3)[None], 20, axis=0), atol=1e-9)
+    # an arc aimed at its centre did circle it
+    arc, _ = arc_capture()
+    assert looks_at_focus(arc, focus_point(arc), np.array([0.0, 1.0, 0.0]), INTR)
+
+
+def test_bullet_of_a_tracking_shot_looks_where_the_capture_looked():
+    """A camera walking along x and back a little while it pans away from its path (its heading turning 30
+    degrees, the axes diverging: they meet behind the cameras): each path camera's orientation is a blend of
+    the captured ones near it, so it never looks further off than the capture did."""
+    n = 40
+    walk = np.interp(np.linspace(0, 2, n), [0, 1, 2], [0.0, 3.0, 2.0])
+    yaw = np.radians(np.interp(walk, [0.0, 3.0], [15.0, -15.0]))
+    c2w = np.stack([np.eye(4)] * n)
+    c2w[:, 0, 3] = walk
+    c2w[:, 0, 0], c2w[:, 0, 2], c2w[:, 2, 0], c2w[:, 2, 2] = np.cos(yaw), np.sin(yaw), -np.sin(yaw), np.cos(yaw)
+    cp = preset_path("bullet", c2w, np.linspace(0, 1, n), INTR, frames=30)
+    c = cp.c2w[:, :3, 3]
+    assert np.all(np.diff(c[:, 0]) > 0) and abs(c[0, 0]) < 1e-6 and abs(c[-1, 0] - walk.max()) < 1e-6
+    yaw_out = np.degrees(np.arctan2(cp.c2w[:, 0, 2], cp.c2w[:, 0, 0]))
+    assert np.all(np.diff(yaw_out) < 0) and -15.0 - 1e-6 <= yaw_out.min() and yaw_out.max() <= 15.0 + 1e-6
+    assert yaw_out[0] > 10 and yaw_out[-1] < -10  # most of the pan, smoothed a little at the ends
+    np.testing.assert_allclose(np.einsum("fij,fkj->fik", cp.c2w[:, :3, :3], cp.c2w[:, :3, :3]),
+                               np.repeat(np.eye(3)[None], 30, axis=0), atol=1e-9)
+
+
+def test_bullet_of_a_track_that_hooks_back_keeps_to_its_longest_pass():
+    """A camera that walks 60 frames along x looking ahead (-z), then swings back along a line 3 units behind
+    in 15 fast frames (as the shared skate clip's last frames do): sweeping the main axis of all of them would
+    cross the unseen space between the two lines. The sweep keeps to the long pass."""
+    first = np.stack([np.linspace(0.0, 6.0, 60), np.zeros(60), np.zeros(60)], 1)
+    hook = np.stack([np.linspace(6.0, -4.0, 15), np.zeros(15), np.linspace(0.5, 3.0, 15)], 1)
+    c2w = np.stack([np.eye(4)] * 75)
+    c2w[:, :3, 3] = np.concatenate([first, hook])
+    c = preset_path("bullet", c2w, np.linspace(0, 1, 75), INTR, frames=40).c2w[:, :3, 3]
+    nearest = np.linalg.norm(c[:, None] - first[None], axis=-1).min(1)
+    assert nearest.max() < 0.05
+    assert np.all(np.diff(c[:, 0]) > 0) and c[0, 0] < 0.1 and c[-1, 0] > 5.9
 
 
 def test_slowmo_ramps_time_slowly_along_the_bullet_sweep():

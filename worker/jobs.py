@@ -258,6 +258,7 @@ def render_job(render_id: str) -> str:
     if r is None:
         return "skipped: not queued"
     from nsff_core.camera_paths import (
+        SWEEP_EXTEND,
         CameraPathError,
         preset_path,
         read_camera_path,
@@ -280,7 +281,7 @@ def render_job(render_id: str) -> str:
         else:
             p, meta = r["preset"], model.meta
             cp = preset_path(p["name"], meta.world_cameras(), meta.times, meta.intrinsics, frames=p["frames"],
-                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"), extend=p.get("extend", 0.15),
+                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"), extend=p.get("extend", SWEEP_EXTEND),
                              width=p.get("width"), height=p.get("height"))
             write_camera_path(path_file, cp)
         result = render_path(model, cp, work, r.get("mode", "full"), progress=report)

@@ -8,7 +8,7 @@ import { field, h, replace } from './dom.js';
 const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
 const PREVIEW_SAMPLES = 4; // ... and with this many samples a ray (rfct-fast's own: 8)
 const PRESET_HINTS = {
-  bullet: 'time frozen at one moment while the camera sweeps the captured arc',
+  bullet: 'time frozen at one moment while the camera sweeps across the views the clip saw',
   slowmo: 'the same sweep while time runs slowly from one moment to another',
   spiral: 'a loop around the average camera, time frozen',
   replay: 'the captured cameras at their own times',
@@ -174,7 +174,7 @@ export function shotDesigner(slot, scene, submit) {
   preset.setAttribute('aria-describedby', 'path-preset-hint');
   const [time, timeOut] = slider('time', 0.5, { id: 'path-time' });
   const [timeEnd, timeEndOut] = slider('time_end', 0.75, { id: 'path-time-end' });
-  const [extend, extendOut] = slider('extend', 0.15, { id: 'path-extend' });
+  const [extend, extendOut] = slider('extend', 0, { id: 'path-extend' }); // the API's default: only the seen views
   const frames = h('input', { type: 'number', name: 'frames', id: 'path-frames', min: 1, max: 2000, step: 1, value: 60 });
   const fps = h('input', { type: 'number', name: 'fps', id: 'path-fps', min: 1, max: 240, step: 'any', value: 30 });
   const width = h('input', { type: 'number', name: 'width', id: 'path-width', min: 16, max: 4096, step: 2,
@@ -187,8 +187,9 @@ export function shotDesigner(slot, scene, submit) {
     h('div', { class: 'field' }, h('label', { for: 'path-preset' }, 'Preset'), preset, presetHint),
     field('Frozen moment (0 = start of the clip, 1 = end)', h('span', { class: 'slider' }, time, timeOut)),
     timeEndField,
-    field('Sweep past the captured arc', h('span', { class: 'slider' }, extend, extendOut),
-      'bullet, slowmo: a fraction of the arc added at each end'),
+    field('Sweep past the seen views', h('span', { class: 'slider' }, extend, extendOut),
+      'bullet, slowmo: 0 keeps to the angles the clip saw (grey cameras); more adds that share of them at each ' +
+      'end, where the scene was never seen and renders streak'),
     field('Frames', frames), field('Frames per second', fps), field('Width (px)', width), field('Height (px)', height));
 
   const uploadInput = h('input', { type: 'file', accept: '.json,application/json', id: 'path-upload', hidden: true });
