@@ -52,12 +52,13 @@ def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
     if not secret and request.method in ("GET", "HEAD"):
         secret = request.cookies.get(SESSION_COOKIE)
     if not secret:
-        raise ApiError(401, "missing_api_key", "no API key: send it in the X-API-Key header (create one with "
-                       "`bullettime keys create NAME`)", headers={"WWW-Authenticate": "Bearer"})
+        raise ApiError(401, "missing_api_key", "no API key: send your studio's key in the X-API-Key header; the "
+                       "server's administrator creates keys (bullettime keys create NAME)",
+                       headers={"WWW-Authenticate": "Bearer"})
     key = ctx.records.key(secret)
     if key is None:
-        raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked); check for a typo or "
-                       "create a new one with `bullettime keys create NAME`", headers={"WWW-Authenticate": "Bearer"})
+        raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked): check it for a typo, or "
+                       "ask the server's administrator for a new one", headers={"WWW-Authenticate": "Bearer"})
     n, reset_s = ctx.records.hit_rate(key["hash"])
     limit = ctx.settings.rate_limit_per_minute
     if n > limit:

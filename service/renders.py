@@ -72,7 +72,7 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
             "frames": len(cp) if cp is not None else (None if spec["name"] == "replay" else spec["frames"]),
             "webhook_url": str(req.webhook_url) if req.webhook_url else None,
             "progress": {"fraction": 0.0, "eta_s": None, "message": "waiting for the scene's training" if waiting
-                         else "waiting for a gpu worker"}})
+                         else "queued: waiting for a free render worker"}})
         # park it on the scene first, then look: whoever takes it off (we or the train job) enqueues it
         ctx.records.add_waiting(sid, rid)
         now = ctx.records.get("scene", sid)

@@ -48,8 +48,10 @@ def test_health_needs_no_key(stack):
 
 def test_auth(stack, keys):
     with stack.client(None) as c:
-        error(c.get("/v1/scenes"), 401, "missing_api_key")
-        error(c.get("/v1/scenes", headers={"X-API-Key": "bt_wrong"}), 401, "invalid_api_key")
+        missing = error(c.get("/v1/scenes"), 401, "missing_api_key")["message"]
+        wrong = error(c.get("/v1/scenes", headers={"X-API-Key": "bt_wrong"}), 401, "invalid_api_key")["message"]
+        # words for a studio's user, who has no shell on the server: no markdown, and who to ask
+        assert "`" not in missing + wrong and "administrator" in missing and "administrator" in wrong
         assert c.get("/v1/scenes", headers={"Authorization": f"Bearer {keys['a']}"}).status_code == 200
     # keys are stored hashed: the secret itself is nowhere in Redis
     dump = b"".join(stack.conn.dump(k) or b"" for k in stack.conn.keys("bt:key*"))
@@ -88,6 +90,9 @@ def test_the_page_and_its_files_are_served(stack):
         assert "script-src 'self'" in page.headers["content-security-policy"]
         for src in ("/web/app.js", "/web/style.css"):
             assert src in page.text and c.get(src).status_code == 200
+        icon = c.get("/favicon.ico")  # browsers ask for it unprompted: not a 404 in every log
+        assert icon.status_code == 200 and icon.headers["content-type"].startswith("image/svg+xml")
+        assert icon.text.startswith("<svg") and 'rel="icon"' in page.text
         js = c.get("/web/designer.js").text
         vendored = js.split("from './vendor/", 1)[1].split("'", 1)[0]
         three = c.get(f"/web/vendor/{vendored}")
@@ -260,8 +265,9 @@ def test_cancel_and_delete_a_queued_scene(stack, small_clip):
     with stack.client(key) as c:
         sid = c.post("/v1/scenes", content=small_clip.read_bytes()).json()["id"]
         rid = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "spiral", "frames": 3}}).json()["id"]
+        assert c.get(f"/v1/scenes/{sid}").json()["progress"]["message"].startswith("queued: waiting for a free worker")
         rec = c.post(f"/v1/scenes/{sid}/cancel").json()
-        assert rec["state"] == "canceled"
+        assert rec["state"] == "canceled" and rec["error"]["message"].startswith("canceled at your request")
         assert Job.fetch(f"prepare-{sid}", connection=stack.conn).get_status() == JobStatus.CANCELED
         assert c.get(f"/v1/renders/{rid}").json()["state"] == "canceled"  # its waiting render goes with it
         error(c.post(f"/v1/scenes/{sid}/cancel"), 409, "not_cancelable")

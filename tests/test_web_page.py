@@ -85,7 +85,7 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     shots(page, "sign-in")
     sign_in(page, key)
     expect(page.get_by_role("heading", name="Scenes", exact=True)).to_be_visible()
-    expect(page.locator("#who")).to_have_text("web-studio (web-studio)")
+    expect(page.locator("#who")).to_have_text("web-studio")  # the key is named after its tenant: once
 
     page.locator("input[name=clip]").set_input_files(str(small_clip))
     page.get_by_label("Name").fill("web take")
@@ -201,4 +201,7 @@ def test_bad_key_rejected_upload_and_failed_job_say_why(stack, page, tmp_path, s
     expect(failure).to_contain_text("Preparing the clip failed")
     expect(failure).to_contain_text("camera does not move")
     expect(failure).to_contain_text("upload it again")
+    # nothing below offers what a failed scene cannot give
+    expect(page.locator("#prepare-report")).to_have_text("None: the clip could not be prepared (the reason is above).")
+    expect(page.locator(".renders")).to_have_text("No renders.")
     shots(page, "failed-job")

@@ -182,7 +182,7 @@ def prepare_job(scene_id: str) -> str:
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"]}
     budget = _train_budget_s(ctx.settings, scene["options"])
     if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
-                              prepare=summary, progress=progress_info(0.0, "waiting for a gpu worker")):
+                              prepare=summary, progress=progress_info(0.0, "queued: waiting for a free training worker")):
         queue.enqueue_train(ctx.conn, ctx.settings, scene_id, budget)
     return "prepared"
 

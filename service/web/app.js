@@ -6,6 +6,8 @@ import { scenesView } from './scenes.js';
 import { sceneView } from './scene.js';
 
 const main = document.getElementById('main');
+// the tenant, and the key's name when it says more (a tenant's first key is usually named after it)
+const signedInAs = (me) => (me.key_name && me.key_name !== me.tenant ? `${me.tenant} (${me.key_name})` : me.tenant);
 const who = document.getElementById('who');
 const signOutButton = document.getElementById('signout');
 let leave = null;
@@ -30,7 +32,7 @@ function showSignIn(message) {
     alert.hidden = true;
     try {
       const me = await signIn(input.value.trim());
-      who.textContent = `${me.tenant} (${me.key_name})`;
+      who.textContent = signedInAs(me);
       route();
     } catch (err) {
       alert.textContent = err.status === 401 ? `That key was not accepted: ${err.message}` : err.message;
@@ -71,7 +73,7 @@ async function start() {
   if (!stored) return showSignIn();
   try {
     const me = await signIn(stored); // renews the media cookie; fails if the key was revoked
-    who.textContent = `${me.tenant} (${me.key_name})`;
+    who.textContent = signedInAs(me);
     route();
   } catch (err) {
     if (err.status === 401) authLost(err);

@@ -41,6 +41,7 @@ export function rendersPanel(sceneId, authLost) {
   const element = h('section', { class: 'card', 'aria-labelledby': 'renders-title' },
     h('h2', { id: 'renders-title' }, 'Renders'), alert, list);
   const cards = new Map(); // id -> {el, shown}
+  let usable = true; // false once the scene failed or was canceled: no shot can be designed
 
   function card(r) {
     const active = ['queued', 'rendering'].includes(r.state);
@@ -89,7 +90,7 @@ export function rendersPanel(sceneId, authLost) {
       }
       prev = c.el;
     }
-    if (!page.items.length) replace(list, h('p', { class: 'muted' }, 'No renders yet: design a shot above.'));
+    if (!page.items.length) replace(list, h('p', { class: 'muted' }, usable ? 'No renders yet: design a shot above.' : 'No renders.'));
     else list.querySelector(':scope > p.muted')?.remove();
   }
 
@@ -102,5 +103,7 @@ export function rendersPanel(sceneId, authLost) {
     } catch (err) { show(err); return null; }
   }
 
-  return { element, refresh, submit };
+  function setUsable(v) { usable = v; }
+
+  return { element, refresh, submit, setUsable };
 }

@@ -7,7 +7,9 @@ import { rendersPanel } from './renders.js';
 
 const ACTIVE = ['queued', 'preparing', 'training'];
 
-function prepareReport(p) {
+function prepareReport(p, state) {
+  if (!p && state === 'failed') return h('p', {}, 'None: the clip could not be prepared (the reason is above).');
+  if (!p && state === 'canceled') return h('p', {}, 'None: the scene was canceled before its clip was prepared.');
   if (!p) return h('p', {}, 'Known once the clip is prepared.');
   const rows = [
     ['Frames registered', `${p.registered} of ${p.frames}`],
@@ -85,7 +87,7 @@ export function sceneView(main, sceneId, authLost) {
       replace(status,
         h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
         progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
-      replace(report, prepareReport(scene.prepare));
+      replace(report, prepareReport(scene.prepare, scene.state));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;
         preview.querySelector('img').src = `${scene.links.preview}?t=${previewAt}`; // the media cookie authorises it
@@ -98,6 +100,7 @@ export function sceneView(main, sceneId, authLost) {
     }
     const usable = !['failed', 'canceled'].includes(scene.state);
     designer?.setEnabled(usable);
+    renders.setUsable(usable);
     const wait = designerSlot.querySelector('#designer-wait');
     if (wait && !usable) wait.textContent = `This scene is ${scene.state}: no shot can be rendered from it.`;
     await renders.refresh();
