@@ -30,7 +30,9 @@ def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36, foot
     for name, src in (("sharp", "train"), ("blur", "train_blur"))[:2 if (cap / "train_blur").exists() else 1]:
         scene = OUT / f"{cap.name}_scene_{name}"
         if not (scene / "transforms.json").exists():
-            prepare(cap / src, scene, PrepareOptions(selection=FrameSelection(height=None), force=True))
+            # every frame, at full size: the figures of every stop are on the same frames
+            prepare(cap / src, scene, PrepareOptions(selection=FrameSelection(height=None, target_frames=None),
+                                                     force=True))
         scenes[name] = scene
     return scenes
 

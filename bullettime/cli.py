@@ -11,11 +11,11 @@ from bullettime.bars import Bar
 
 
 def _prepare_options(a):
-    from nsff_core.prepare.frames import FrameSelection
+    from nsff_core.prepare.frames import TARGET_FRAMES, FrameSelection
     from nsff_core.prepare.pipeline import PrepareOptions
 
     sel = FrameSelection(fps=a.fps, start=a.start, end=a.end, max_frames=a.max_frames,
-                         height=None if a.height == 0 else a.height)
+                         height=None if a.height == 0 else a.height, target_frames=None if a.all_frames else TARGET_FRAMES)
     return PrepareOptions(selection=sel, camera_model=a.camera_model, matching=a.matching,
                           flow_weights=a.flow_weights, depth_weights=a.depth_weights, force=a.force)
 
@@ -258,7 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("input", help="video file, folder of frames, or folder with transforms.json / poses_bounds.npy")
     pr.add_argument("--out", required=True, help="scene folder to create")
     pr.add_argument("--fps", type=float, help="subsample the clip to this frame rate")
-    pr.add_argument("--max-frames", type=int, help="keep at most this many frames")
+    pr.add_argument("--max-frames", type=int, help="keep at most this many frames, spread over the clip (default: "
+                    "without --fps, every k-th frame, about 30)")
+    pr.add_argument("--all-frames", action="store_true", help="keep every frame (without --fps or --max-frames)")
     pr.add_argument("--start", type=float, help="first second to use")
     pr.add_argument("--end", type=float, help="last second to use")
     pr.add_argument("--height", type=int, default=288, help="working height in pixels (0: source size)")

@@ -21,7 +21,8 @@ class SceneOptions(BaseModel):
     fps: float | None = Field(None, gt=0, le=240, description="subsample the clip to this frame rate")
     start: float | None = Field(None, ge=0, description="first second of the clip to use")
     end: float | None = Field(None, gt=0, description="last second of the clip to use")
-    max_frames: int | None = Field(None, ge=8, le=2000, description="keep at most this many frames")
+    max_frames: int | None = Field(None, ge=8, le=2000, description="keep at most this many frames, spread over "
+                                   "the clip (default: without fps, every k-th frame, about 30)")
     height: int = Field(288, ge=0, le=4320, description="working height in pixels; 0 keeps the source size")
     camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"] = "SIMPLE_RADIAL"
     preset: TRAIN_PRESETS | None = Field(None, description="training preset (default: the server's)")

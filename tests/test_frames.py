@@ -4,7 +4,7 @@ import pytest
 
 from nsff_core.images import write_mp4, write_rgb
 from nsff_core.prepare.errors import PrepareError
-from nsff_core.prepare.frames import FrameSelection, read_image_folder, read_video, working_size
+from nsff_core.prepare.frames import TARGET_FRAMES, FrameSelection, read_image_folder, read_video, working_size
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +39,25 @@ def test_max_frames_spreads_over_the_clip(counter_clip):
     assert [f.source_index for f in frames] == [0, 1, 2, 3, 4]  # with --fps: consecutive at that rate
 
 
+def test_a_long_clip_is_thinned_to_about_the_target_by_an_even_stride(counter_clip, tmp_path):
+    """Without --fps or --max-frames every k-th frame is kept, k = round(frames / target_frames): the time step
+    stays even and the count near the target (NSFF's ~30)."""
+    frames, info = read_video(counter_clip, FrameSelection(target_frames=12, height=None))
+    # 40 / 12 = 3.3 -> every 3rd: 14 frames
+    assert [f.source_index for f in frames] == list(range(0, 40, 3)) == _ids(frames)
+    assert (info["stride"], info["in_range"]) == (3, 40)
+    frames, _ = read_video(counter_clip, FrameSelection(target_frames=None, height=None))
+    assert len(frames) == 40  # None: every frame
+    frames, _ = read_video(counter_clip, FrameSelection(fps=10, target_frames=12, height=None))
+    assert len(frames) == 40  # an explicit rate wins
+    # a 7 s phone clip's 141 frames (issue 20): every 5th, 29 frames
+    for i in range(141):
+        write_rgb(tmp_path / f"{i:05d}.png", np.full((8, 8, 3), i, np.uint8))
+    frames, info = read_image_folder(tmp_path, FrameSelection(height=None))
+    assert TARGET_FRAMES == 30 and info["stride"] == 5 and len(frames) == 29
+    assert [f.source_index for f in frames] == list(range(0, 141, 5))
+
+
 def test_resize_to_height(counter_clip):
     frames, info = read_video(counter_clip, FrameSelection(height=32, max_frames=2))
     assert frames[0].image.shape == (32, 48, 3) and info["working_size"] == [48, 32]
@@ -60,3 +79,5 @@ def test_bad_options_are_named():
         FrameSelection(start=3, end=2).validate()
     with pytest.raises(PrepareError, match="--max-frames"):
         FrameSelection(max_frames=0).validate()
+    with pytest.raises(PrepareError, match="--target-frames"):
+        FrameSelection(target_frames=0).validate()

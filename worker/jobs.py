@@ -177,6 +177,7 @@ def prepare_job(scene_id: str) -> str:
         return "canceled"
     p = result["poses"]
     summary = {"frames": p["total"], "registered": p["registered"], "pose_source": p["source"],
+               "clip_frames": result["frames"]["in_range"], "stride": result["frames"]["stride"],
                "points": p.get("points", p.get("triangulated_points")),  # COLMAP's, or from known poses
                "flow": result["flow"]["method"], "depth_prior": result["depth_prior"]["source"],
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"]}

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -26,6 +26,9 @@ class Frame:
     source_name: str = ""
 
 
+TARGET_FRAMES = 30
+
+
 @dataclass(frozen=True)
 class FrameSelection:
     """Which frames to keep: seconds for start/end, a target rate, a cap, and the working height."""
@@ -35,9 +38,14 @@ class FrameSelection:
     end: float | None = None
     max_frames: int | None = None
     height: int | None = 288  # None keeps the source size
+    # without fps or max_frames, every k-th frame with k = round(frames in range / target_frames): NSFF's
+    # authors train 20-50 frames (about 30); a 7 s phone clip's 141 frames spread a training budget over a
+    # tenth of an epoch. An even stride keeps the time step between neighbours, which the scene flow assumes.
+    # None keeps every frame.
+    target_frames: int | None = TARGET_FRAMES
 
     def validate(self) -> None:
-        for name in ("fps", "max_frames", "height"):
+        for name in ("fps", "max_frames", "height", "target_frames"):
             v = getattr(self, name)
             if v is not None and v <= 0:
                 raise PrepareError(STAGE, "bad_option", f"--{name.replace('_', '-')} must be positive, got {v}",
@@ -78,13 +86,16 @@ def _keep(ts: float, sel: FrameSelection, last_kept: float | None) -> bool:
 
 
 def _stride(sel: FrameSelection, declared: int, fps: float) -> int:
-    """--max-frames without --fps spreads the frames over the whole range at a uniform rate (every k-th
-    frame): the baseline, hence the parallax COLMAP needs, then spans the clip rather than its first second."""
-    if sel.fps is not None or sel.max_frames is None or declared <= 0:
+    """--max-frames (or, without it, the target frame count) without --fps spreads the frames over the whole
+    range at a uniform rate (every k-th frame): the baseline, hence the parallax COLMAP needs, then spans the
+    clip rather than its first second."""
+    if sel.fps is not None or (sel.max_frames is None and sel.target_frames is None) or declared <= 0:
         return 1
     first = int(sel.start * fps) if sel.start and fps else 0
     last = min(declared, int(sel.end * fps) + 1) if sel.end is not None and fps else declared
-    return max(1, math.ceil((last - first) / sel.max_frames))
+    if sel.max_frames is not None:
+        return max(1, math.ceil((last - first) / sel.max_frames))
+    return max(1, round((last - first) / sel.target_frames))
 
 
 def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tuple[list[Frame], dict]:
@@ -132,7 +143,7 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
         raise PrepareError(STAGE, "truncated_video", f"{path.name} declares {declared} frames but only {decoded} "
                            "could be decoded: the file is truncated", "upload the complete file")
     info = {"kind": "video", "path": str(path), "fps": fps, "declared_frames": declared, "decoded_frames": decoded,
-            "stride": stride,
+            "in_range": in_range, "stride": stride,
             "source_size": [src_w, src_h], "working_size": list(size)}
     return frames, info
 
@@ -156,7 +167,7 @@ def read_image_folder(folder: str | Path, sel: FrameSelection = FrameSelection()
         raise PrepareError(STAGE, "no_images", f"{folder} holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})",
                            "point at a folder of frames, a video file, or a folder with transforms.json")
     rate = sel.fps or 30.0
-    stride = _stride(FrameSelection(start=sel.start, end=sel.end, max_frames=sel.max_frames), len(files), rate)
+    stride = _stride(replace(sel, fps=None), len(files), rate)  # here fps only times the frames
     frames, size, in_range = [], None, 0
     for i, f in enumerate(files):
         ts = i / rate
@@ -181,5 +192,5 @@ def read_image_folder(folder: str | Path, sel: FrameSelection = FrameSelection()
     if not frames:
         raise PrepareError(STAGE, "too_few_frames", "no image falls inside --start/--end", "widen the time range")
     info = {"kind": "images", "path": str(folder), "fps": rate, "timestamps_assumed": sel.fps is None,
-            "source_size": [src_w, src_h], "working_size": list(size)}
+            "source_size": [src_w, src_h], "working_size": list(size), "in_range": in_range, "stride": stride}
     return frames, info

@@ -161,14 +161,21 @@ def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
             raise PrepareError("frames", "too_few_frames", f"only {len(frames)} frames were read "
                                f"(at least {opt.min_frames} are needed)",
                                "give a longer clip, a wider --start/--end, a higher --fps or a larger --max-frames")
-        run.report["frames"] = {"read": len(frames), "source_indices": [f.source_index for f in frames]}
-        say("frames", 0.05, f"{len(frames)} frames at {info['working_size'][0]}x{info['working_size'][1]}")
+        run.report["frames"] = {"read": len(frames), "source_indices": [f.source_index for f in frames],
+                                "in_range": info.get("in_range", len(frames)), "stride": info.get("stride", 1)}
+        every = f" (every {_ordinal(info['stride'])})" if info.get("stride", 1) > 1 else ""
+        say("frames", 0.05, f"{len(frames)} of {run.report['frames']['in_range']} frames{every} at "
+            f"{info['working_size'][0]}x{info['working_size'][1]}")
 
     if posed is None:
         cap = _estimate_poses(frames, out, opt, flow_est, run)
     else:
         cap = _known_poses(posed, out, flow_est, run)
     return _common_stages(cap, out, opt, flow_est, run, kind)
+
+
+def _ordinal(k: int) -> str:
+    return f"{k}{'th' if 10 <= k % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(k % 10, 'th')}"
 
 
 def _pairs(images: list[np.ndarray], est: FlowEstimator, report) -> list[FlowPair]:

@@ -12,6 +12,8 @@ function prepareReport(p, state) {
   if (!p && state === 'canceled') return h('p', {}, 'None: the scene was canceled before its clip was prepared.');
   if (!p) return h('p', {}, 'Known once the clip is prepared.');
   const rows = [
+    ['Frames used', p.stride > 1 ? `${p.frames} of the clip's ${p.clip_frames} (one in ${p.stride}: about 30 train ` +
+      'best; set max_frames or fps on upload to choose others)' : `${p.frames}`],
     ['Frames registered', `${p.registered} of ${p.frames}`],
     ['Camera poses', p.pose_source === 'colmap' ? 'COLMAP (structure from motion)' : p.pose_source],
     ['3D points', p.points ?? ''],
