@@ -12,7 +12,7 @@ class Bar:
         from tqdm import tqdm
 
         self._tty = sys.stderr.isatty()
-        self._bar = tqdm(total=1000, desc=desc, bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}",
+        self._bar = tqdm(total=1000, desc=desc, bar_format="{desc} {percentage:3.0f}%|{bar}| {remaining} left · {postfix}",
                          disable=not self._tty)
         self._stage = None
 

@@ -225,6 +225,7 @@ class Trainer:
         deadline = t0 + minutes * 60 if minutes else None
         start_step = self.step
         fitted = (start_step, t0)  # the step and time the next schedule fit measures the step rate from
+        shown = 0.0  # the fraction last reported: it never goes back
         handlers = self._install_signals()
         stopped = "done"
         try:
@@ -240,11 +241,12 @@ class Trainer:
                         row["time_s"] = round(elapsed, 3)
                         log.write(json.dumps(row) + "\n")
                         log.flush()
-                        rate = (self.step - start_step) / max(elapsed, 1e-9)
-                        eta = (tc.steps - self.step) / max(rate, 1e-9)
-                        self.progress("train", self.step / tc.steps,
-                                      f"step {self.step}/{tc.steps} loss {row['loss']:.4f} "
-                                      f"psnr {row['psnr']:.2f} eta {eta:.0f}s")
+                        if deadline:  # the step total is refitted as the rate settles; the time share holds
+                            shown = max(shown, 1.0 if self.step >= tc.steps else min(elapsed / (deadline - t0), 1.0))
+                            what = f"step {self.step}"
+                        else:
+                            shown, what = self.step / tc.steps, f"step {self.step} of {tc.steps}"
+                        self.progress("train", shown, f"{what}, training-batch PSNR {row['psnr']:.1f} dB")
                     if self.step % tc.checkpoint_every == 0:
                         self.checkpoint()
                     if self.step % tc.preview_every == 0:

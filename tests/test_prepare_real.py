@@ -37,3 +37,31 @@ def test_real_clip_registers_most_frames(clip, tmp_path):
     assert saved["poses"]["registered_fraction"] >= 0.9
     assert len(read_json(tmp_path / "scene" / "transforms.json")["frames"]) == saved["poses"]["registered"]
     assert report["status"] == "done"
+
+
+def test_mapping_reports_frames_placed_and_stops_when_the_job_is_canceled(tmp_path):
+    """COLMAP's mapping is most of the pose stage: its progress counts the frames placed, never goes back; an
+    exception from the progress callback (the worker's Canceled) stops the mapper and comes out of prepare."""
+    clip = shared_data("clips/backpack.mp4")
+    seen = []
+    prepare(clip, tmp_path / "a", PrepareOptions(), lambda stage, f, msg: seen.append((stage, f, msg)))
+    mapping = [(f, m) for s, f, m in seen if s == "poses" and "frames placed" in m]
+    assert len(mapping) >= 10 and mapping[-1][1].endswith("29 of 29 frames placed")
+    fractions = [f for s, f, _ in seen if s == "poses"]
+    assert fractions == sorted(fractions)
+
+    class Stop(Exception):
+        pass
+
+    after = []
+
+    def cancel_at_five(stage, f, msg):
+        if after:
+            after.append(msg)
+        elif "5 of" in msg:
+            after.append(msg)
+            raise Stop(msg)
+
+    with pytest.raises(Stop, match="5 of 29 frames placed"):
+        prepare(clip, tmp_path / "b", PrepareOptions(), cancel_at_five)
+    assert after == ["incremental mapping: 5 of 29 frames placed"]  # nothing ran on after the cancel

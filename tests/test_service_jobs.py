@@ -157,6 +157,9 @@ def test_cancel_during_training_stops_it_and_frees_the_worker(stack, small_clip,
         while "step" not in ((scene := c.get(f"/v1/scenes/{sid}").json())["progress"] or {}).get("message", ""):
             assert time.monotonic() < deadline and scene["state"] in ("queued", "preparing", "training"), scene
             time.sleep(0.2)
+        # in words: the stage, then the step of the given total (no stage code, no second ETA)
+        assert scene["progress"]["message"].startswith("Training: step "), scene["progress"]
+        assert " of 100000, training-batch PSNR " in scene["progress"]["message"], scene["progress"]
         job = Job.fetch(f"train-{sid}", connection=stack.conn)
         assert job.get_status() == JobStatus.STARTED
         t0 = time.monotonic()

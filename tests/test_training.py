@@ -101,7 +101,12 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     _, scene = tiny
     cfg = tiny_config("rfct-cpu", "model.kernel.start_step=30", "train.log_every=1", "train.steps=1000000")
     # 24 s: on a slow, busy day this 2-core machine made only 51 steps in 15 s (the kernel from step 30)
-    result = Trainer(scene, tmp_path / "run", cfg).train(minutes=0.4)
+    seen = []
+    result = Trainer(scene, tmp_path / "run", cfg, progress=lambda *a: seen.append(a)).train(minutes=0.4)
+    # progress is the share of the budget, never going back, and names no step total (it is refitted)
+    fractions = [f for stage, f, _ in seen if stage == "train"]
+    assert len(fractions) > 20 and fractions == sorted(fractions) and fractions[-1] > 0.9
+    assert all(" of " not in m and m.startswith("step ") for stage, _, m in seen if stage == "train")
     log = read_log(tmp_path / "run")
     # "done" when the last steps ran faster than measured and the fitted length came a little before the deadline
     assert result.stopped in ("time", "done") and result.step > 60

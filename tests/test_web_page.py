@@ -104,6 +104,10 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)
     assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
+    # the preview says its size and is enlarged by whole pixels, at most 4x (not stretched to the column)
+    natural, shown = page.locator("#preview").evaluate("img => [img.naturalWidth, img.getBoundingClientRect().width]")
+    assert shown in (natural * k for k in (1, 2, 3, 4)), (natural, shown)
+    expect(page.locator(".preview figcaption")).to_contain_text(f"{natural}×")
 
     caption = page.locator("#designer-caption")
     expect(caption).to_have_attribute("data-cameras", "16", timeout=30_000)
@@ -141,6 +145,8 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     assert preview.locator("video").evaluate("v => new Promise(r => v.readyState >= 1 ? r([v.videoWidth, "
                                              "v.videoHeight]) : v.onloadedmetadata = () => r([v.videoWidth, "
                                              "v.videoHeight]))") == [28, 16]  # 96x54 scaled to 16 px high, even
+    assert preview.locator("video").evaluate("v => v.getBoundingClientRect().width") <= 240  # not stretched
+    expect(preview).to_contain_text("a quick preview: a quarter of the size")
     render = page.get_by_role("button", name="Render", exact=True)
     render.focus()
     page.keyboard.press("Enter")  # keyboard reachable

@@ -65,6 +65,14 @@ def progress_info(fraction: float, message: str, eta_s: float | None = None) -> 
             "updated_at": round(time.time(), 3)}
 
 
+# nsff_core's stage names in a studio's words, for the progress line
+STAGE_WORDS = {"frames": "reading the frames", "initial_masks": "first motion masks", "poses": "camera poses",
+               "undistort": "undistorting the frames", "triangulate": "placing the scene's points",
+               "flow": "optical flow", "depth": "depth prior", "motion_masks": "motion masks",
+               "bounds": "scene bounds", "write": "writing the scene", "train": "training", "eval": "scoring",
+               "render": "rendering"}
+
+
 class Reporter:
     """The progress callback handed to nsff_core: writes {fraction, message, eta_s} into the record and the
     job's meta at most once a second, and raises Canceled once the record is no longer in `state`."""
@@ -85,7 +93,8 @@ class Reporter:
         self.last = t
         rate = (fraction - self.f0) / max(t - self.t0, 1e-6)
         eta = round((1.0 - fraction) / rate, 1) if rate > 0 else None
-        progress = progress_info(fraction, f"{step}: {message}", eta)
+        words = STAGE_WORDS.get(step, step.replace("_", " ")).capitalize()
+        progress = progress_info(fraction, f"{words}: {message}", eta)
         rec = self.ctx.records.transition(self.kind, self.rid, only_from={self.state}, stage=self.stage,
                                           progress=progress)
         if rec is None:

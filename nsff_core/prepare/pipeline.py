@@ -386,7 +386,8 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             run.report["warnings"].append(
                 "no depth model was given, so nothing tells how far away the moving subject is: it will look right "
                 "from the cameras that filmed it, but may drift or fade in views far from them; a monocular depth "
-                "model (`bullettime prepare --depth-weights`) tells it (docs/subject.md)")
+                "model tells it (given to prepare with --depth-weights, on a server by its administrator; "
+                "docs/subject.md)")
 
     with run.stage("bounds"):
         if cap.bounds is not None:

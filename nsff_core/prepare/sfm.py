@@ -74,10 +74,11 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     sparse = workdir / "sparse"
     sparse.mkdir(exist_ok=True)
     models: dict = {}
+    report = _MappingProgress(progress, len(names))
     for seed in range(MAPPING_TRIES):
         # the mapper is not fully deterministic across threads: a clip it once split into several small
         # models (a test clip did, 4 of 16 frames in the largest) is mapped again from another start
-        attempt = _map(db, image_dir, sparse / f"try{seed}", seed)
+        attempt = _map(db, image_dir, sparse / f"try{seed}", seed, report.start(seed))
         if _registered(attempt) > _registered(models):
             models = attempt
         if len(attempt) <= 1:
@@ -94,7 +95,39 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     return _result(rec, len(models))
 
 
-def _map(db: Path, image_dir: Path, out: Path, seed: int) -> dict:
+class _MappingProgress:
+    """The mapper's callbacks as progress: the frames placed so far, of `total` (an initial pair, then one a
+    callback); the fraction never goes back, not even when a second attempt starts over. An exception from
+    `progress` (a canceled job) cannot unwind through COLMAP's C++: it is kept, the mapper is cancelled
+    through its token, and `_map` raises it afterwards."""
+
+    def __init__(self, progress, total: int):
+        self.progress, self.total, self.fraction = progress, total, 0.5
+
+    def start(self, attempt: int) -> "_MappingProgress":
+        import pycolmap
+
+        self.attempt, self.placed, self.error, self.token = attempt, 0, None, pycolmap.CancellationToken()
+        return self
+
+    def _say(self, placed: int) -> None:
+        self.placed = min(placed, self.total)
+        self.fraction = max(self.fraction, 0.5 + 0.5 * self.placed / self.total)
+        try:
+            again = f" (attempt {self.attempt + 1})" if self.attempt else ""
+            self.progress(self.fraction, f"incremental mapping{again}: {self.placed} of {self.total} frames placed")
+        except BaseException as e:  # noqa: BLE001 - re-raised by _map once the mapper has stopped
+            self.error = e
+            self.token.cancel()
+
+    def initial_pair(self) -> None:
+        self._say(2)
+
+    def next_image(self) -> None:
+        self._say(self.placed + 1)
+
+
+def _map(db: Path, image_dir: Path, out: Path, seed: int, report: _MappingProgress) -> dict:
     import pycolmap
 
     out.mkdir(parents=True, exist_ok=True)
@@ -103,7 +136,17 @@ def _map(db: Path, image_dir: Path, out: Path, seed: int) -> dict:
     options.random_seed = seed  # reproducible reconstructions, as far as the threads allow
     options.mapper.random_seed = seed
     options.triangulation.random_seed = seed
-    return pycolmap.incremental_mapping(db, image_dir, out, options=options)
+    try:
+        models = pycolmap.incremental_mapping(db, image_dir, out, options=options,
+                                              initial_image_pair_callback=report.initial_pair,
+                                              next_image_callback=report.next_image, cancellation_token=report.token)
+    except InterruptedError:  # what a cancelled token raises: the callback's own exception is the reason
+        if report.error is None:
+            raise
+        raise report.error from None
+    if report.error is not None:
+        raise report.error
+    return models
 
 
 def _registered(models: dict) -> int:

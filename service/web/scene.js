@@ -52,9 +52,16 @@ export function sceneView(main, sceneId, authLost) {
   const state = h('span');
   const actions = h('div', { class: 'actions' });
   const status = h('div', { id: 'scene-status' });
-  const preview = h('figure', { class: 'preview', hidden: true },
-    h('img', { alt: 'the latest training preview: a rendered training view', id: 'preview' }),
-    h('figcaption', {}, 'Latest training preview'));
+  const previewImg = h('img', { alt: 'the latest training preview: a rendered training view', id: 'preview' });
+  const previewCaption = h('figcaption', {}, 'Latest training preview');
+  const preview = h('figure', { class: 'preview', hidden: true }, previewImg, previewCaption);
+  previewImg.addEventListener('load', () => { // small on purpose: say so, and enlarge it by whole pixels only
+    const w = previewImg.naturalWidth, ht = previewImg.naturalHeight;
+    const scale = Math.max(1, Math.min(4, Math.floor(480 / Math.max(w, ht))));
+    previewImg.width = w * scale;
+    previewCaption.textContent = `Latest training preview: ${w}×${ht} px, rendered small so that training is ` +
+      `not slowed${scale > 1 ? `, shown ${scale}× its size` : ''}`;
+  });
   const report = h('div', { id: 'prepare-report' });
   const designerSlot = h('section', { class: 'card', 'aria-labelledby': 'designer-title' },
     h('h2', { id: 'designer-title' }, 'Shot designer'),
@@ -92,7 +99,7 @@ export function sceneView(main, sceneId, authLost) {
       replace(report, prepareReport(scene.prepare, scene.state));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;
-        preview.querySelector('img').src = `${scene.links.preview}?t=${previewAt}`; // the media cookie authorises it
+        previewImg.src = `${scene.links.preview}?t=${previewAt}`; // the media cookie authorises it
         preview.hidden = false;
       }
     }
