@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -359,6 +360,9 @@ def _coerce(t, raw: str, key: str) -> Any:
             if raw.lower() in ("0", "false", "no", "off"):
                 return False
             raise ValueError
-        return t(raw)
+        value = t(raw)
     except ValueError:
         raise ValueError(f"{key}={raw!r}: expected a {t.__name__}") from None
+    if t is float and not math.isfinite(value):  # nan / inf poison every weight they touch
+        raise ValueError(f"{key}={raw!r}: must be a finite number")
+    return value

@@ -15,7 +15,7 @@ RENDER_MODES = Literal["full", "static", "dynamic", "depth"]
 class SceneOptions(BaseModel):
     """Query parameters of `POST /v1/scenes` (the body is the clip or the frames-plus-poses zip itself)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # inf would be stored as null
 
     name: str | None = Field(None, max_length=200, description="a label for your own use")
     fps: float | None = Field(None, gt=0, le=240, description="subsample the clip to this frame rate")
@@ -47,7 +47,7 @@ class SceneOptions(BaseModel):
 class PresetSpec(BaseModel):
     """A camera path built from the scene's own cameras (see GET /v1/scenes/{id}/paths/{name})."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # inf would be stored as null
 
     name: PRESET_NAMES = "bullet"
     frames: int = Field(60, ge=1, le=2000, description="frames of the shot (replay: the captured frames)")
@@ -62,7 +62,7 @@ class PresetSpec(BaseModel):
 
 
 class RenderRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # inf would be stored as null
 
     camera_path: dict[str, Any] | None = Field(
         None, description="a nerfstudio camera path (camera_to_world, fov, render_time per camera)")

@@ -122,6 +122,11 @@ def test_bad_uploads(stack, keys, small_clip, tmp_path):
         assert body["field"] == "fps"
         body = error(c.post("/v1/scenes?start=4&end=2", content=small_clip.read_bytes()), 422, "invalid_request")
         assert "end" in body["message"]
+        for q in ("start=inf", "end=inf", "train_minutes=nan", "fps=-inf"):  # not stored as null
+            body = error(c.post(f"/v1/scenes?{q}", content=small_clip.read_bytes()), 422, "invalid_request")
+            assert body["field"] == q.split("=")[0], body
+        body = error(c.post("/v1/scenes?config=loss.dy=nan", content=small_clip.read_bytes()), 422, "invalid_request")
+        assert body["field"] == "config" and "finite" in body["message"]
         body = error(c.post("/v1/scenes?config=loss.nope=1", content=small_clip.read_bytes()), 422, "invalid_request")
         assert body["field"] == "config" and "loss.nope" in body["message"]
         body = error(c.post("/v1/scenes?config=train.checkpoint_every=0", content=small_clip.read_bytes()), 422,
@@ -170,7 +175,7 @@ def test_tenant_isolation(stack, keys, scene):
         assert [s["id"] for s in a.get("/v1/scenes").json()["items"]] == [sid]
 
 
-def test_unknown_ids_and_unready_files(stack, keys, scene):
+def test_unknown_ids_and_unready_files(stack, keys, scene, small_clip):
     with stack.client(keys["a"]) as c:
         error(c.get("/v2/scenes"), 404, "not_found")  # the same error shape off the routes too
         error(c.put("/v1/scenes"), 405, "method_not_allowed")
@@ -179,6 +184,18 @@ def test_unknown_ids_and_unready_files(stack, keys, scene):
         error(c.get("/v1/renders/rnd_0000000000000000/video.mp4"), 404, "not_found")
         error(c.get(f"/v1/scenes/{scene['id']}/cameras"), 409, "scene_not_prepared")
         error(c.get(f"/v1/scenes/{scene['id']}/preview.png"), 404, "no_preview")
+
+    # ids that name other Redis keys (a scene's render list, its waiting set, which exist once a render
+    # waits on it): not found, not a 503, and the same for every tenant, so they tell nobody it exists
+    key, _ = stack.create_key("id-prober")
+    with stack.client(key) as c:
+        sid = c.post("/v1/scenes", content=small_clip.read_bytes()).json()["id"]
+        assert c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet"}}).status_code == 202
+        for path in (f"/v1/scenes/{sid}:renders", f"/v1/scenes/{sid}:waiting", f"/v1/renders/{sid}",
+                     "/v1/scenes/scn_00000000000000000", "/v1/scenes/SCN_0000000000000000"):
+            error(c.get(path), 404, "not_found")
+            error(c.delete(path), 404, "not_found")
+        assert c.get(f"/v1/scenes/{sid}").status_code == 200  # and the connection still serves
 
 
 BAD_PATHS = [
@@ -218,6 +235,10 @@ def test_bad_render_requests(stack, keys, scene):
         assert body["field"] == "preset.width" and "multiple of 2" in body["message"]
         body = error(c.post(url, json={"preset": {"name": "bullet"}, "samples": 2}), 422, "invalid_request")
         assert body["field"] == "samples" and "4" in body["message"]
+        for bad in ("NaN", "Infinity"):  # JSON has no such numbers, but Python's parser takes them
+            body = error(c.post(url, content=f'{{"preset": {{"name": "bullet", "fps": {bad}}}}}',
+                                headers={"Content-Type": "application/json"}), 422, "invalid_request")
+            assert body["field"] == "preset.fps", body
         assert c.get(url).json()["items"] == []
 
 

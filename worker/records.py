@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import secrets
 import time
 
@@ -35,8 +36,19 @@ def _idem_key(tenant: str, key: str) -> str:
     return P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
 
 
+ID_PREFIX = {"scene": "scn_", "render": "rnd_"}
+ID_BYTES = 8  # random bytes, written as twice as many hex digits
+_ID = {kind: re.compile(re.escape(prefix) + f"[0-9a-f]{{{2 * ID_BYTES}}}") for kind, prefix in ID_PREFIX.items()}
+
+
 def new_id(kind: str) -> str:
-    return {"scene": "scn_", "render": "rnd_"}[kind] + secrets.token_hex(8)
+    return ID_PREFIX[kind] + secrets.token_hex(ID_BYTES)
+
+
+def is_id(kind: str, rid: str) -> bool:
+    """Whether rid has the exact form of a `kind` id: anything else (`scn_x:renders`, which names another
+    Redis key) never reaches Redis."""
+    return kind in _ID and isinstance(rid, str) and _ID[kind].fullmatch(rid) is not None
 
 
 class Records:
@@ -104,6 +116,8 @@ class Records:
         return rec
 
     def get(self, kind: str, rid: str) -> dict | None:
+        if not is_id(kind, rid):  # a malformed id is no record (and must not name another key)
+            return None
         raw = self.r.get(self._key(kind, rid))
         return json.loads(raw) if raw else None
 
