@@ -8,6 +8,7 @@ from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException
 
+from service.body_limit import BodyLimit
 from service.deps import Context
 from service.errors import (
     ApiError,
@@ -56,4 +57,7 @@ def create_app(settings: ApiSettings) -> FastAPI:
     app.include_router(session.router)
     app.include_router(web.router)
     app.mount("/web", web.static_files(), name="web")
+    # the clip upload streams to disk under its own limit (service/uploads.py); every other body is capped
+    app.add_middleware(BodyLimit, limit=settings.max_json_bytes,
+                       exempt=lambda scope: scope["method"] == "POST" and scope["path"] == scenes.UPLOAD_PATH)
     return app

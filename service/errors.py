@@ -24,7 +24,7 @@ def not_found(kind: str, rid: str) -> ApiError:
     return ApiError(404, "not_found", f"no {kind} {rid!r} for this API key; list yours with {where}")
 
 
-def _body(code: str, message: str, field: str | None) -> dict:
+def error_body(code: str, message: str, field: str | None) -> dict:
     err = {"code": code, "message": message}
     if field:
         err["field"] = field
@@ -32,19 +32,19 @@ def _body(code: str, message: str, field: str | None) -> dict:
 
 
 async def api_error_handler(request: Request, exc: ApiError) -> JSONResponse:
-    return JSONResponse(_body(exc.code, exc.message, exc.field), status_code=exc.status, headers=exc.headers)
+    return JSONResponse(error_body(exc.code, exc.message, exc.field), status_code=exc.status, headers=exc.headers)
 
 
 async def validation_error_handler(request: Request, exc: RequestValidationError) -> JSONResponse:
     first = exc.errors()[0]
     if first.get("type") == "json_invalid":
         ctx = first.get("ctx") or {}
-        return JSONResponse(_body("invalid_request", f"the request body is not valid JSON "
+        return JSONResponse(error_body("invalid_request", f"the request body is not valid JSON "
                                   f"({ctx.get('error', 'decode error')}); send a JSON object", None), status_code=422)
     loc = [str(x) for x in first.get("loc", ()) if x not in ("body", "query", "path", "header")]
     field = ".".join(loc).replace(".[", "[")
     msg = first.get("msg", "invalid value").removeprefix("Value error, ")
-    return JSONResponse(_body("invalid_request", f"{field or 'request'}: {msg}", field or None), status_code=422)
+    return JSONResponse(error_body("invalid_request", f"{field or 'request'}: {msg}", field or None), status_code=422)
 
 
 async def http_error_handler(request: Request, exc: HTTPException) -> JSONResponse:
@@ -52,13 +52,13 @@ async def http_error_handler(request: Request, exc: HTTPException) -> JSONRespon
     msg = {404: f"there is no {request.url.path}; the API is under /v1 (see /docs)",
            405: f"{request.method} is not allowed on {request.url.path} (see /docs)"}.get(exc.status_code,
                                                                                         str(exc.detail))
-    return JSONResponse(_body(code, msg, None), status_code=exc.status_code, headers=getattr(exc, "headers", None))
+    return JSONResponse(error_body(code, msg, None), status_code=exc.status_code, headers=getattr(exc, "headers", None))
 
 
 async def unexpected_error_handler(request: Request, exc: Exception) -> JSONResponse:
     if isinstance(exc, redis.RedisError):
-        return JSONResponse(_body("unavailable", "the queue's database cannot be reached right now; retry in a "
+        return JSONResponse(error_body("unavailable", "the queue's database cannot be reached right now; retry in a "
                                   "few seconds", None), status_code=503, headers={"Retry-After": "5"})
     log.exception("unexpected error on %s %s", request.method, request.url.path)
-    return JSONResponse(_body("internal_error", "the server failed on this request; it is logged. Retry, and "
+    return JSONResponse(error_body("internal_error", "the server failed on this request; it is logged. Retry, and "
                               "if it happens again report the time and request", None), status_code=500)

@@ -11,6 +11,7 @@ class ApiSettings:
     worker: Settings = field(default_factory=Settings)
     redis_url: str = ""  # the URL actually used (REDIS_URL or the embedded server's)
     max_upload_bytes: int = 2 * 1024**3
+    max_json_bytes: int = 4 * 1024**2  # any other request body: 4 MiB holds a 2000-camera path 10 times over
     rate_limit_per_minute: int = 600  # requests per API key per minute (a page polling at 1 Hz uses 60)
     max_active_jobs: int = 4  # scenes + renders queued or running, per tenant
     max_render_frames: int = 2000
@@ -21,6 +22,7 @@ class ApiSettings:
     def from_env(cls, redis_url: str, **worker_overrides) -> ApiSettings:
         return cls(worker=Settings.from_env(**worker_overrides), redis_url=redis_url,
                    max_upload_bytes=_env("BULLETTIME_MAX_UPLOAD_BYTES", 2 * 1024**3, int),
+                   max_json_bytes=_env("BULLETTIME_MAX_JSON_BYTES", 4 * 1024**2, int),
                    rate_limit_per_minute=_env("BULLETTIME_RATE_LIMIT_PER_MINUTE", 600, int),
                    max_active_jobs=_env("BULLETTIME_MAX_ACTIVE_JOBS", 4, int),
                    allow_private_webhooks=_env("BULLETTIME_ALLOW_PRIVATE_WEBHOOKS", "0") in ("1", "true", "yes"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 import sys
 import zipfile
 
@@ -239,6 +240,30 @@ def test_bad_render_requests(stack, keys, scene):
             body = error(c.post(url, content=f'{{"preset": {{"name": "bullet", "fps": {bad}}}}}',
                                 headers={"Content-Type": "application/json"}), 422, "invalid_request")
             assert body["field"] == "preset.fps", body
+        assert c.get(url).json()["items"] == []
+
+
+def test_a_huge_json_body_is_refused_before_it_is_parsed(stack, keys, scene):
+    """A 200,000-camera path (24 MB) is a 413 from its Content-Length, or as soon as a streamed body passes
+    the limit: nothing parses it (the old API spent 3.4 s on 100,000 cameras and 43 s on a million)."""
+    url = f"/v1/scenes/{scene['id']}/renders"
+    cam = {"camera_to_world": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], "fov": 50, "render_time": 0.5}
+    big = json.dumps({"camera_path": {"render_width": 64, "render_height": 36, "fps": 30,
+                                      "camera_path": [cam] * 200_000}}).encode()
+    assert len(big) > 20_000_000
+    json_headers = {"Content-Type": "application/json"}
+    with stack.client(keys["a"]) as c:
+        t0 = time.monotonic()
+        body = error(c.post(url, content=big, headers=json_headers), 413, "body_too_large")
+        assert time.monotonic() - t0 < 5  # a generous bound: it answers before reading the body
+        assert str(4 * 1024**2) in body["message"]
+
+        def chunks():  # no Content-Length
+            for k in range(0, len(big), 1_000_000):
+                yield big[k:k + 1_000_000]
+        error(c.post(url, content=chunks(), headers=json_headers), 413, "body_too_large")
+        assert c.get("/healthz").status_code == 200
+        error(c.post(url, json={}), 422, "invalid_request")  # a body under the limit is validated as before
         assert c.get(url).json()["items"] == []
 
 

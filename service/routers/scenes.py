@@ -12,7 +12,8 @@ from service.deps import CallerDep, CtxDep
 from service.schemas import PRESET_NAMES, PresetSpec, SceneOptions, ScenePage, SceneView
 from service.uploads import receive
 
-router = APIRouter(prefix="/v1/scenes", tags=["scenes"])
+UPLOAD_PATH = "/v1/scenes"  # POST: the clip itself is the body
+router = APIRouter(prefix=UPLOAD_PATH, tags=["scenes"])
 SceneId = Annotated[str, Path(description="a scene id, scn_...")]
 IdemKey = Annotated[str | None, Header(alias="Idempotency-Key", description="repeat a create safely")]
 
