@@ -91,8 +91,9 @@ def main() -> int:
         rows.append({"label": label, "minutes": minutes, **(r or {"failed": True})})
         print(f"{label}: " + ("failed" if r is None else f"{r['steps']} steps, final held-out "
                               f"{r['curve'][-1]['psnr']:.2f} dB"), flush=True)
-    info = {"scene": a.scene, "render_size": render_size, "device": torch.cuda.get_device_name() if cuda else "cpu", "torch": torch.__version__,
-            "python": platform.python_version(), "smoke": a.smoke, "total_s": round(time.perf_counter() - t0, 1)}
+    info = {"scene": a.scene, "render_size": render_size, "device": torch.cuda.get_device_name() if cuda else "cpu",
+            "torch": torch.__version__, "python": platform.python_version(), "smoke": a.smoke,
+            "total_s": round(time.perf_counter() - t0, 1)}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "gpu.json").write_text(json.dumps({**info, "runs": rows}, indent=1))
     print(f"\nsynthetic {a.scene} (sharp, known poses); {info['device']}, torch {info['torch']}, Python "

@@ -12,8 +12,8 @@ class Bar:
         from tqdm import tqdm
 
         self._tty = sys.stderr.isatty()
-        self._bar = tqdm(total=1000, desc=desc, bar_format="{desc} {percentage:3.0f}%|{bar}| {remaining} left · {postfix}",
-                         disable=not self._tty)
+        self._bar = tqdm(total=1000, desc=desc, disable=not self._tty,
+                         bar_format="{desc} {percentage:3.0f}%|{bar}| {remaining} left · {postfix}")
         self._stage = None
 
     def __call__(self, stage: str, fraction: float, message: str) -> None:

@@ -11,11 +11,12 @@ from bullettime.bars import Bar
 
 
 def _prepare_options(a):
-    from nsff_core.prepare.frames import TARGET_FRAMES, FrameSelection
+    from nsff_core.prepare.frames import FrameSelection
     from nsff_core.prepare.pipeline import PrepareOptions
 
     sel = FrameSelection(fps=a.fps, start=a.start, end=a.end, max_frames=a.max_frames,
-                         height=None if a.height == 0 else a.height, target_frames=None if a.all_frames else TARGET_FRAMES)
+                         height=None if a.height == 0 else a.height,
+                         **({"target_frames": None} if a.all_frames else {}))
     return PrepareOptions(selection=sel, camera_model=a.camera_model, matching=a.matching,
                           flow_weights=a.flow_weights, depth_weights=a.depth_weights, force=a.force)
 

@@ -402,8 +402,7 @@ def _sweep_curve(centres: np.ndarray, focus: np.ndarray, up: np.ndarray, extend:
             return (focus + np.maximum(r[:, 0], 0.0)[:, None] * (np.cos(uq)[:, None] * e1 + np.sin(uq)[:, None] * e2)
                     + r[:, 1:2] * up)
     else:
-        mean = centres.mean(0)
-        axes = np.linalg.svd(centres - mean)[2]  # rows: the centres' main axis first
+        mean, axes = _main_axes(centres)
         u = (centres - mean) @ axes[0]
         rest = (centres - mean) @ axes[1:].T
 
@@ -423,11 +422,18 @@ def _sweep_curve(centres: np.ndarray, focus: np.ndarray, up: np.ndarray, extend:
     return (lambda q: point(uq(q), fit(uq(q)))), u, uq
 
 
+def _main_axes(centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean [3], axes [3, 3]) of centres [N, 3]: the rows of axes are their principal directions, main first."""
+    mean = centres.mean(0)
+    return mean, np.linalg.svd(centres - mean)[2]
+
+
 def _longest_pass(centres: np.ndarray, turn: float = 0.05) -> np.ndarray:
     """Indices of the pass with the most cameras among centres [N, 3] (capture order): a pass runs one way
     along the main axis, and ends where the camera has come back by `turn` x the span from its farthest point.
     A track that hooks away at the end is not one line: sweeping it all would cross unseen space."""
-    u = (centres - centres.mean(0)) @ np.linalg.svd(centres - centres.mean(0))[2][0]
+    mean, axes = _main_axes(centres)
+    u = (centres - mean) @ axes[0]
     tol = turn * max(float(np.ptp(u)), 1e-12)
     cuts, start, way, far = [0], 0, 0.0, u[0]
     for i in range(1, len(u)):

@@ -27,8 +27,8 @@ def mark_canceled(ctx: Context, caller: Caller, kind: str, rid: str) -> dict:
         raise ApiError(409, "not_cancelable", f"{kind} {rid} is {rec['state']} already; only a "
                        f"{' or '.join(sorted(active))} {kind} can be canceled (DELETE removes it)")
     new = ctx.records.transition(kind, rid, "canceled", only_from=active,
-                                 error={"code": "canceled",
-                                        "message": f"canceled at your request; DELETE removes the {kind} and its files"})
+                                 error={"code": "canceled", "message": f"canceled at your request; DELETE "
+                                        f"removes the {kind} and its files"})
     if new is None:
         raise ApiError(409, "not_cancelable", f"{kind} {rid} became {owned(ctx, caller, kind, rid)['state']} "
                        "before the cancel arrived; DELETE removes it")

@@ -95,7 +95,8 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, ide
             "options": options, "webhook_url": str(opts.webhook_url) if opts.webhook_url else None,
             "input": {"kind": upload.kind, "file": name, "bytes": upload.size, "sha256": upload.sha256,
                       "content_type": upload.content_type},
-            "progress": {"fraction": 0.0, "message": "queued: waiting for a free worker to prepare the clip", "eta_s": None}})
+            "progress": {"fraction": 0.0, "message": "queued: waiting for a free worker to prepare the clip",
+                         "eta_s": None}})
         queue.enqueue_prepare(ctx.conn, ctx.settings.worker, sid)
     except BaseException:  # not accepted (the client gets a 5xx): leave nothing half-made behind
         upload.path.unlink(missing_ok=True)

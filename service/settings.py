@@ -21,8 +21,8 @@ class ApiSettings:
     @classmethod
     def from_env(cls, redis_url: str, **worker_overrides) -> ApiSettings:
         return cls(worker=Settings.from_env(**worker_overrides), redis_url=redis_url,
-                   max_upload_bytes=_env("BULLETTIME_MAX_UPLOAD_BYTES", 2 * 1024**3, int),
-                   max_json_bytes=_env("BULLETTIME_MAX_JSON_BYTES", 4 * 1024**2, int),
-                   rate_limit_per_minute=_env("BULLETTIME_RATE_LIMIT_PER_MINUTE", 600, int),
-                   max_active_jobs=_env("BULLETTIME_MAX_ACTIVE_JOBS", 4, int),
+                   max_upload_bytes=_env("BULLETTIME_MAX_UPLOAD_BYTES", cls.max_upload_bytes, int),
+                   max_json_bytes=_env("BULLETTIME_MAX_JSON_BYTES", cls.max_json_bytes, int),
+                   rate_limit_per_minute=_env("BULLETTIME_RATE_LIMIT_PER_MINUTE", cls.rate_limit_per_minute, int),
+                   max_active_jobs=_env("BULLETTIME_MAX_ACTIVE_JOBS", cls.max_active_jobs, int),
                    allow_private_webhooks=_env("BULLETTIME_ALLOW_PRIVATE_WEBHOOKS", "0") in ("1", "true", "yes"))

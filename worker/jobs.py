@@ -192,7 +192,8 @@ def prepare_job(scene_id: str) -> str:
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"]}
     budget = _train_budget_s(ctx.settings, scene["options"])
     if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
-                              prepare=summary, progress=progress_info(0.0, "queued: waiting for a free training worker")):
+                              prepare=summary,
+                              progress=progress_info(0.0, "queued: waiting for a free training worker")):
         queue.enqueue_train(ctx.conn, ctx.settings, scene_id, budget)
     return "prepared"
 
@@ -291,8 +292,8 @@ def render_job(render_id: str) -> str:
         else:
             p, meta = r["preset"], model.meta
             cp = preset_path(p["name"], meta.world_cameras(), meta.times, meta.intrinsics, frames=p["frames"],
-                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"), extend=p.get("extend", SWEEP_EXTEND),
-                             width=p.get("width"), height=p.get("height"))
+                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"),
+                             extend=p.get("extend", SWEEP_EXTEND), width=p.get("width"), height=p.get("height"))
             write_camera_path(path_file, cp)
         result = render_path(model, cp, work, r.get("mode", "full"), progress=report)
         tmp_zip = work / "frames.zip.tmp"

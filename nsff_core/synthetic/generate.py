@@ -105,30 +105,30 @@ def _render_blurred(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, i: 
     return linear_to_srgb(acc / cfg.blur_subframes)
 
 
-def _view_truth(scene: SceneSet, c2w: np.ndarray, intr: Intrinsics, time: float) -> dict:
-    """An evaluation view's ground truth: depth [H, W] (view axis) and dynamic [H, W] (the movers' pixels)."""
+def _view_truth(scene: SceneSet, c2w: np.ndarray, intr: Intrinsics, time: float) -> tuple:
+    """A view's hits at pixel centres and its ground truth {depth [H, W] (view axis), dynamic [H, W] (the
+    movers' pixels)}."""
     hits, depth = geometry(scene, c2w, intr, time)
-    return {"depth": depth, "dynamic": scene.is_dynamic(hits.obj).reshape(intr.height, intr.width)}
+    return hits, {"depth": depth, "dynamic": scene.is_dynamic(hits.obj).reshape(intr.height, intr.width)}
 
 
 def _train_frame(scene: SceneSet, cfg: SyntheticConfig, intr: Intrinsics, poses: list, times: list, i: int,
                  shake_axis: np.ndarray) -> dict:
     """Training frame i: the sharp image [H, W, 3], its ground truth and (with sub-frames) the blurred one."""
     N = len(poses)
-    hits, depth = geometry(scene, poses[i], intr, times[i])
+    hits, truth = _view_truth(scene, poses[i], intr, times[i])
     zero = np.zeros((intr.height, intr.width, 2), np.float32)
     return {
-        "image": render(scene, poses[i], intr, times[i]), "depth": depth,
+        "image": render(scene, poses[i], intr, times[i]), **truth,
         "flow_fwd": flow_between(scene, hits, times[i], poses[i + 1], times[i + 1], intr) if i + 1 < N else zero,
         "flow_bwd": flow_between(scene, hits, times[i], poses[i - 1], times[i - 1], intr) if i > 0 else zero,
-        "dynamic": scene.is_dynamic(hits.obj).reshape(intr.height, intr.width),
         "blur": _render_blurred(scene, cfg, intr, i, shake_axis) if cfg.blur_subframes else None,
     }
 
 
 def _view(scene: SceneSet, intr: Intrinsics, c2w: np.ndarray, time: float, truth: bool) -> dict:
     """An evaluation view: the image [H, W, 3] and, with `truth`, its depth and movers' mask."""
-    return {"image": render(scene, c2w, intr, time), **(_view_truth(scene, c2w, intr, time) if truth else {})}
+    return {"image": render(scene, c2w, intr, time), **(_view_truth(scene, c2w, intr, time)[1] if truth else {})}
 
 
 def _map(fn, jobs: list[tuple], workers: int, done=lambda k: None) -> list:

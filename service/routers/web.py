@@ -24,7 +24,8 @@ def index() -> FileResponse:
 @router.get("/favicon.ico")
 def favicon() -> FileResponse:
     # an SVG under the name browsers ask for unprompted: they all read it by its media type
-    return FileResponse(WEB_DIR / "favicon.svg", media_type="image/svg+xml", headers={"Cache-Control": "max-age=86400"})
+    return FileResponse(WEB_DIR / "favicon.svg", media_type="image/svg+xml",
+                        headers={"Cache-Control": "max-age=86400"})
 
 
 def static_files() -> StaticFiles:
