@@ -16,6 +16,8 @@ from worker.connection import URL_FILE, EmbeddedRedis, running_embedded_url
 from worker.settings import Settings
 
 log = logging.getLogger("bullettime.serve")
+# a stop waits this long for open requests (a stalled upload held it 37 s), then cancels them
+GRACEFUL_SHUTDOWN_S = 10
 
 
 class LocalWorkers:
@@ -62,30 +64,41 @@ class LocalWorkers:
                     pass
 
 
+class Terminated(SystemExit):
+    """SIGTERM (`kill`, `docker stop`) as an exception, so the children are stopped on the way out."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated(128 + signum)
+
+
 def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int:
     import uvicorn
 
     from service.app import create_app
     from service.settings import ApiSettings
 
+    # uvicorn handles SIGTERM and SIGINT while it serves, then restores the handlers it found and raises the
+    # signal again: with SIGTERM's default handler the process died there, before `finally` stopped the
+    # embedded Redis and the workers, and the next `serve` on this storage refused to start
+    signal.signal(signal.SIGTERM, _raise_terminated)
     storage = storage.resolve()
     storage.mkdir(parents=True, exist_ok=True)
     settings = Settings.from_env(storage_root=storage)
-    embedded = None
+    embedded = local = None
     url = settings.redis_url
-    if not url:
-        if running_embedded_url(storage):
-            pid = (storage / URL_FILE).read_text().split()[1:2]
-            print(f"error: an embedded Redis (pid {pid[0] if pid else '?'}) already serves {storage}: another "
-                  "`bullettime serve` runs on it (stop it first), or one was killed and left its Redis running "
-                  "(stop that pid); or set REDIS_URL to share one Redis", file=sys.stderr)
-            return 2
-        embedded = EmbeddedRedis(storage / "redis")
-        url = embedded.url
-        (storage / URL_FILE).write_text(f"{url} {embedded.proc.pid}\n")
-        print(f"embedded redis-server at {url} (data in {storage / 'redis'})", flush=True)
-    local = None
     try:
+        if not url:
+            if running_embedded_url(storage):
+                pid = (storage / URL_FILE).read_text().split()[1:2]
+                print(f"error: an embedded Redis (pid {pid[0] if pid else '?'}) already serves {storage}: another "
+                      "`bullettime serve` runs on it (stop it first), or one was killed and left its Redis running "
+                      "(stop that pid); or set REDIS_URL to share one Redis", file=sys.stderr)
+                return 2
+            embedded = EmbeddedRedis(storage / "redis")
+            url = embedded.url
+            (storage / URL_FILE).write_text(f"{url} {embedded.proc.pid}\n")
+            print(f"embedded redis-server at {url} (data in {storage / 'redis'})", flush=True)
         if workers > 0:
             env = os.environ | {"REDIS_URL": url, "BULLETTIME_STORAGE": str(storage)}
             local = LocalWorkers(workers, queues, env, storage / "logs")
@@ -93,8 +106,12 @@ def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int
             print(f"{workers} local worker(s) on queues {queues}; logs in {storage / 'logs'}", flush=True)
         app = create_app(ApiSettings.from_env(url, storage_root=storage))
         print(f"API on http://{host}:{port} (docs at /docs); storage {storage}", flush=True)
-        uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="info")).run()
+        uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="info",
+                                      timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)).run()
+    except KeyboardInterrupt:  # SIGINT, raised again by uvicorn after its shutdown
+        return 130
     finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM must not cut the cleanup short
         if local is not None:
             local.stop()
         if embedded is not None:

@@ -58,6 +58,6 @@ def create_app(settings: ApiSettings) -> FastAPI:
     app.include_router(web.router)
     app.mount("/web", web.static_files(), name="web")
     # the clip upload streams to disk under its own limit (service/uploads.py); every other body is capped
-    app.add_middleware(BodyLimit, limit=settings.max_json_bytes,
+    app.add_middleware(BodyLimit, limit=settings.max_json_bytes, stall_s=settings.body_stall_s,
                        exempt=lambda scope: scope["method"] == "POST" and scope["path"] == scenes.UPLOAD_PATH)
     return app

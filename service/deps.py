@@ -33,9 +33,11 @@ def get_context(request: Request) -> Context:
     return request.app.state.ctx
 
 
-# The web page's <video>, <img> and download links cannot send a header: POST /v1/session puts the key in an
+# The web page's <video>, <img> and download links cannot send a header: POST /v1/session puts a session token
+# (random, stored hashed in Redis, expiring, ended on sign-out and with its key; never the key itself) in an
 # HttpOnly, SameSite=Strict cookie, honoured for reads only (GET/HEAD), so it cannot be used for cross-site writes.
-SESSION_COOKIE = "bt_key"
+SESSION_COOKIE = "bt_session"
+SESSION_TTL_S = 7 * 24 * 3600
 
 
 def presented_key(x_api_key: str | None, authorization: str | None) -> str | None:
@@ -49,16 +51,22 @@ def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
                x_api_key: Annotated[str | None, Header(description="your API key (or `Authorization: Bearer`)")] = None,
                authorization: Annotated[str | None, Header(include_in_schema=False)] = None) -> Caller:
     secret = presented_key(x_api_key, authorization)
-    if not secret and request.method in ("GET", "HEAD"):
-        secret = request.cookies.get(SESSION_COOKIE)
-    if not secret:
+    session = request.cookies.get(SESSION_COOKIE) if not secret and request.method in ("GET", "HEAD") else None
+    if not secret and not session:
         raise ApiError(401, "missing_api_key", "no API key: send your studio's key in the X-API-Key header; the "
                        "server's administrator creates keys (bullettime keys create NAME)",
                        headers={"WWW-Authenticate": "Bearer"})
-    key = ctx.records.key(secret)
-    if key is None:
-        raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked): check it for a typo, or "
-                       "ask the server's administrator for a new one", headers={"WWW-Authenticate": "Bearer"})
+    if session:
+        key = ctx.records.session_key(session)
+        if key is None:
+            raise ApiError(401, "session_expired", "this page's session has ended (signed out, expired after "
+                           f"{SESSION_TTL_S // 86400} days, or its key was revoked): sign in again with your API key",
+                           headers={"WWW-Authenticate": "Bearer"})
+    else:
+        key = ctx.records.key(secret)
+        if key is None:
+            raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked): check it for a typo, "
+                           "or ask the server's administrator for a new one", headers={"WWW-Authenticate": "Bearer"})
     n, reset_s = ctx.records.hit_rate(key["hash"])
     limit = ctx.settings.rate_limit_per_minute
     if n > limit:

@@ -61,18 +61,18 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
         if spec and (spec["width"] or 1) * (spec["height"] or 1) > ctx.settings.max_render_pixels:
             raise ApiError(422, "invalid_request", f"preset.width: {spec['width']}x{spec['height']} is over this "
                            f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
-        scenes.check_capacity(ctx, caller)
-        if cp is not None:
-            write_camera_path(ctx.storage.render_dir(rid) / "camera_path.json", cp)
-        waiting = scene["state"] != "ready"
-        ctx.records.create("render", {
-            "id": rid, "tenant": caller.tenant, "scene_id": sid, "state": "queued",
-            "stage": "waiting_for_training" if waiting else "render", "mode": req.mode, "label": req.label,
-            "samples": req.samples, "preset": spec,
-            "frames": len(cp) if cp is not None else (None if spec["name"] == "replay" else spec["frames"]),
-            "webhook_url": str(req.webhook_url) if req.webhook_url else None,
-            "progress": {"fraction": 0.0, "eta_s": None, "message": "waiting for the scene's training" if waiting
-                         else "queued: waiting for a free render worker"}})
+        with scenes.capacity_slot(ctx, caller) as slot:
+            if cp is not None:
+                write_camera_path(ctx.storage.render_dir(rid) / "camera_path.json", cp)
+            waiting = scene["state"] != "ready"
+            ctx.records.create("render", {
+                "id": rid, "tenant": caller.tenant, "scene_id": sid, "state": "queued",
+                "stage": "waiting_for_training" if waiting else "render", "mode": req.mode, "label": req.label,
+                "samples": req.samples, "preset": spec,
+                "frames": len(cp) if cp is not None else (None if spec["name"] == "replay" else spec["frames"]),
+                "webhook_url": str(req.webhook_url) if req.webhook_url else None,
+                "progress": {"fraction": 0.0, "eta_s": None, "message": "waiting for the scene's training" if waiting
+                             else "queued: waiting for a free render worker"}}, slot=slot)
         # park it on the scene first, then look: whoever takes it off (we or the train job) enqueues it
         ctx.records.add_waiting(sid, rid)
         now = ctx.records.get("scene", sid)

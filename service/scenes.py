@@ -2,9 +2,11 @@
 scene's cameras and preset paths. Route functions only call these."""
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 from service.deps import Caller, Context
@@ -38,13 +40,24 @@ def check_options(ctx: Context, opts: SceneOptions) -> None:
     check_webhook(ctx, opts.webhook_url)
 
 
-def check_capacity(ctx: Context, caller: Caller) -> None:
-    """429 when the tenant already has its limit of queued or running scenes and renders."""
+@contextlib.contextmanager
+def capacity_slot(ctx: Context, caller: Caller, needed: bool = True) -> Iterator[str | None]:
+    """A slot of the tenant's limit of queued or running scenes and renders, taken atomically before the body
+    is read (429 when none is free) and given back on the way out unless `create` made it the new job's.
+    `needed=False` (an Idempotency-Key replay, which creates nothing) takes none."""
+    if not needed:
+        yield None
+        return
     limit = ctx.settings.max_active_jobs
-    if ctx.records.active_count(caller.tenant) >= limit:
-        raise ApiError(429, "too_many_active_jobs", f"this key's tenant already has {limit} scenes or renders queued "
-                       "or running; wait for one to finish (or cancel one) and retry",
-                       headers={"Retry-After": "30"})
+    slot, active = ctx.records.reserve_slot(caller.tenant, limit)
+    if slot is None:
+        raise ApiError(429, "too_many_active_jobs", f"this key's tenant has {active} scenes or renders queued, "
+                       f"running or being uploaded, and this server's limit is {limit}; wait for one to finish "
+                       "(or cancel one) and retry", headers={"Retry-After": "30"})
+    try:
+        yield slot
+    finally:
+        ctx.records.release_slot(caller.tenant, slot)
 
 
 def is_replay(ctx: Context, caller: Caller, key: str | None) -> bool:
@@ -74,8 +87,10 @@ def idempotent(ctx: Context, caller: Caller, key: str | None, fp: str, kind: str
     return rec
 
 
-def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, idem_key: str | None) -> tuple[dict, bool]:
-    """(record, created): a new scene with the upload kept as sent and its prepare stage queued."""
+def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, idem_key: str | None,
+           slot: str | None) -> tuple[dict, bool]:
+    """(record, created): a new scene with the upload kept as sent and its prepare stage queued, in the
+    capacity slot `slot` (`capacity_slot`)."""
     options = opts.model_dump(mode="json", exclude={"name", "webhook_url"})
     fp = fingerprint("scene", options, opts.name, str(opts.webhook_url or ""), upload.sha256)
     try:
@@ -96,7 +111,7 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, ide
             "input": {"kind": upload.kind, "file": name, "bytes": upload.size, "sha256": upload.sha256,
                       "content_type": upload.content_type},
             "progress": {"fraction": 0.0, "message": "queued: waiting for a free worker to prepare the clip",
-                         "eta_s": None}})
+                         "eta_s": None}}, slot=slot)
         queue.enqueue_prepare(ctx.conn, ctx.settings.worker, sid)
     except BaseException:  # not accepted (the client gets a 5xx): leave nothing half-made behind
         upload.path.unlink(missing_ok=True)

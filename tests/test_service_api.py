@@ -3,24 +3,30 @@ isolation, bad inputs with their codes, idempotency, paging, cancel, delete and 
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import time
 import sys
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 
+import httpx
 import pytest
 from rq import Queue
 from rq.job import Job, JobStatus
 
 from tests.stack import ROOT, Stack, upload
+from worker.records import hash_key
 
 pytestmark = pytest.mark.service
+STALL_S = 1.5  # the stack's body stall timeout (20 s by default)
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     s = Stack(tmp_path_factory.mktemp("api"), BULLETTIME_MAX_UPLOAD_BYTES=str(2_000_000),
-              BULLETTIME_MAX_ACTIVE_JOBS="100", BULLETTIME_RATE_LIMIT_PER_MINUTE="10000")
+              BULLETTIME_MAX_ACTIVE_JOBS="100", BULLETTIME_RATE_LIMIT_PER_MINUTE="10000",
+              BULLETTIME_BODY_STALL_S=str(STALL_S))
     yield s
     s.close()
 
@@ -70,18 +76,36 @@ def test_auth(stack, keys):
 
 
 def test_session_cookie_is_for_reads_only(stack, keys):
-    """POST /v1/session checks the key and sets the page's media cookie: HttpOnly, SameSite=Strict, read-only."""
+    """POST /v1/session checks the key and sets the page's media cookie: HttpOnly, SameSite=Strict, read-only,
+    holding a session token (never the key), which sign-out and revoking the key end on the server."""
     with stack.client(None) as c:
         error(c.post("/v1/session", headers={"X-API-Key": "bt_wrong"}), 401, "invalid_api_key")
-        assert "bt_key" not in c.cookies
+        assert "bt_session" not in c.cookies
         r = c.post("/v1/session", headers={"X-API-Key": keys["a"]})
         assert r.status_code == 200 and r.json() == {"tenant": "a", "key_name": "key-a"}
         cookie = r.headers["set-cookie"].lower()
         assert "httponly" in cookie and "samesite=strict" in cookie and "path=/v1" in cookie
+        token = c.cookies["bt_session"]
+        assert keys["a"] not in r.headers["set-cookie"] and token.startswith("bts_")
         assert c.get("/v1/scenes").status_code == 200  # the cookie alone is enough to read
+        head = c.head("/v1/scenes")  # the GET routes answer HEAD: headers, no body
+        assert head.status_code == 200 and head.content == b"" and head.headers["content-type"] == "application/json"
         error(c.post("/v1/scenes", content=b"x"), 401, "missing_api_key")  # ... but never to write
         assert c.delete("/v1/session").status_code == 204
         error(c.get("/v1/scenes"), 401, "missing_api_key")
+    for stale in (token, keys["a"]):  # the old token, ended on the server; a key is no session token
+        with httpx.Client(base_url=stack.url, cookies={"bt_session": stale}) as c:
+            error(c.get("/v1/scenes"), 401, "session_expired")
+    key, _ = stack.create_key("session-revoked", tenant="a")
+    with stack.client(None) as c:
+        assert c.post("/v1/session", headers={"X-API-Key": key}).status_code == 200
+        assert c.get("/v1/scenes").status_code == 200
+        sessions = stack.conn.smembers(f"bt:keysessions:{hash_key(key)}")
+        assert len(sessions) == 1
+        subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "revoke", "session-revoked"], env=stack.env,
+                       cwd=ROOT, check=True, capture_output=True)
+        error(c.get("/v1/scenes"), 401, "session_expired")
+        assert not any(stack.conn.exists(b"bt:session:" + h) for h in sessions)  # gone from Redis too
 
 
 def test_the_page_and_its_files_are_served(stack):
@@ -267,6 +291,33 @@ def test_a_huge_json_body_is_refused_before_it_is_parsed(stack, keys, scene):
         assert c.get(url).json()["items"] == []
 
 
+def _stalled_request(stack, path: str, key: str, content_type: str) -> tuple[float, bytes]:
+    """Announce 5000 bytes, send 100 and wait: (seconds to the answer, the raw answer)."""
+    with socket.create_connection(("127.0.0.1", stack.port), timeout=STALL_S + 10) as sock:
+        sock.sendall(f"POST {path} HTTP/1.1\r\nHost: x\r\nX-API-Key: {key}\r\nContent-Type: {content_type}\r\n"
+                     "Content-Length: 5000\r\n\r\n".encode() + b"{" * 100)
+        t0, answer = time.monotonic(), b""
+        while chunk := sock.recv(65536):  # the server closes the connection after its answer
+            answer += chunk
+        return time.monotonic() - t0, answer
+
+
+def test_a_stalled_body_is_answered_408_and_frees_its_connection(stack, keys, scene):
+    """A request that announces 5000 bytes and sends 100 used to hold its connection (and a shutdown) with no
+    answer; now a body from which nothing arrives for the stall timeout is a 408, the clip upload's too, and
+    the upload leaves no temp file."""
+    for path, ctype in ((f"/v1/scenes/{scene['id']}/renders", "application/json"),
+                        ("/v1/scenes", "video/mp4")):
+        took, answer = _stalled_request(stack, path, keys["a"], ctype)
+        head, _, body = answer.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 408"), answer
+        assert json.loads(body)["error"]["code"] == "body_stalled"
+        assert STALL_S <= took < STALL_S + 5
+    assert not list((stack.storage / "tmp").glob("*.upload"))
+    with stack.client(keys["a"]) as c:  # a body that arrives whole is served as before
+        assert c.post(f"/v1/scenes/{scene['id']}/renders", json={}).status_code == 422
+
+
 def test_render_waits_for_training(stack, keys, scene):
     with stack.client(keys["a"]) as c:
         r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"preset": {"name": "bullet", "frames": 4}})
@@ -355,6 +406,34 @@ def test_limits(tmp_path, small_clip):
         other, _ = s.create_key("neighbour")
         with s.client(other) as c:  # limits are per key
             assert c.get("/v1/scenes").status_code == 200
+    finally:
+        s.close()
+
+
+def test_the_active_job_limit_holds_under_parallel_uploads(tmp_path, small_clip):
+    """10 parallel uploads from a tenant with a limit of 4: exactly 4 accepted (a check before the body and a
+    create after it let all 10 in). A request that fails after taking its slot gives the slot back."""
+    s = Stack(tmp_path, BULLETTIME_MAX_ACTIVE_JOBS="4", BULLETTIME_RATE_LIMIT_PER_MINUTE="10000")
+    try:
+        key, _ = s.create_key("racer")
+        body = small_clip.read_bytes()
+
+        def post(_):
+            with s.client(key) as c:
+                return c.post("/v1/scenes", content=body)
+        with ThreadPoolExecutor(10) as pool:
+            answers = list(pool.map(post, range(10)))
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [202] * 4 + [429] * 6, codes
+        refused = next(r for r in answers if r.status_code == 429)
+        assert "has 4 " in refused.json()["error"]["message"] and "limit is 4" in refused.json()["error"]["message"]
+        with s.client(key) as c:
+            first = next(r for r in answers if r.status_code == 202).json()["id"]
+            assert c.post(f"/v1/scenes/{first}/cancel").status_code == 200
+            error(c.post("/v1/scenes", content=b"not a video at all" * 10), 415, "not_a_video")
+            error(c.post("/v1/scenes", content=body[: len(body) // 2]), 400, "unreadable_video")
+            assert c.post("/v1/scenes", content=body).status_code == 202  # the failures gave their slots back
+            error(c.post("/v1/scenes", content=body), 429, "too_many_active_jobs")
     finally:
         s.close()
 

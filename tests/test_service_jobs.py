@@ -109,6 +109,9 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         part = c.get(render["links"]["video"], headers={"Range": "bytes=100-299"})
         assert part.status_code == 206 and part.content == video.content[100:300]
         assert part.headers["content-range"] == f"bytes 100-299/{len(video.content)}"
+        head = c.head(render["links"]["video"])  # what a player or `curl -I` asks first
+        assert head.status_code == 200 and head.content == b""
+        assert int(head.headers["content-length"]) == len(video.content)
 
         z = zipfile.ZipFile(io.BytesIO(c.get(render["links"]["frames_zip"]).content))
         assert sorted(z.namelist()) == [f"frames/{i:05d}.png" for i in range(8)]

@@ -32,6 +32,40 @@ def hash_key(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()
 
 
+def _active_key(tenant: str) -> str:
+    """The set of a tenant's queued or running jobs (`kind:id`) and of its reserved slots (`slot:token`)."""
+    return P + f"t:{tenant}:active"
+
+
+def _slots_key(tenant: str) -> str:
+    """When each reserved slot lapses (a request that died holding one gives it back then)."""
+    return P + f"t:{tenant}:slots"
+
+
+# take a slot when the tenant has fewer than ARGV[1] active jobs and slots, in one step (Lua runs atomically):
+# a check followed by a separate create let 10 parallel requests past a limit of 4
+_RESERVE = """
+for _, m in ipairs(redis.call('zrangebyscore', KEYS[2], '-inf', ARGV[3])) do
+  redis.call('srem', KEYS[1], m)
+  redis.call('zrem', KEYS[2], m)
+end
+local n = redis.call('scard', KEYS[1])
+if n >= tonumber(ARGV[1]) then return -n - 1 end
+redis.call('sadd', KEYS[1], ARGV[2])
+redis.call('zadd', KEYS[2], ARGV[3] + ARGV[4], ARGV[2])
+return n
+"""
+
+
+def _session_key(token_hash: str) -> str:
+    return P + f"session:{token_hash}"
+
+
+def _key_sessions(key_hash: str) -> str:
+    """The sessions opened with a key, so that revoking the key ends them."""
+    return P + f"keysessions:{key_hash}"
+
+
 def _idem_key(tenant: str, key: str) -> str:
     return P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
 
@@ -84,12 +118,45 @@ class Records:
         return sorted((json.loads(v) for v in self.r.hvals(P + "keys")), key=lambda k: k["created_at"])
 
     def revoke_key(self, name: str) -> bool:
+        """Remove a key and every browser session opened with it."""
         h = self.r.hget(P + "keynames", name)
         if h is None:
             return False
-        self.r.hdel(P + "keys", h)
-        self.r.hdel(P + "keynames", name)
+        h = h.decode()
+        sessions = [m.decode() for m in self.r.smembers(_key_sessions(h))]
+        with self.r.pipeline() as p:
+            p.hdel(P + "keys", h)
+            p.hdel(P + "keynames", name)
+            p.delete(_key_sessions(h), *(_session_key(s) for s in sessions))
+            p.execute()
         return True
+
+    # -- browser sessions: a random token in the page's cookie stands for a key, never the key itself -----------
+    def open_session(self, key_hash: str, ttl_s: int) -> str:
+        """A new session token for the key whose hash is `key_hash`, valid `ttl_s` seconds (only its hash is
+        stored, as for keys)."""
+        token = "bts_" + secrets.token_urlsafe(32)
+        h = hash_key(token)
+        with self.r.pipeline() as p:
+            p.set(_session_key(h), key_hash, ex=ttl_s)
+            p.sadd(_key_sessions(key_hash), h)
+            p.expire(_key_sessions(key_hash), ttl_s)  # the newest session's lifetime: older ones end sooner
+            p.execute()
+        return token
+
+    def session_key(self, token: str) -> dict | None:
+        """The key record a live session token stands for (None: unknown, expired, signed out or revoked)."""
+        key_hash = self.r.get(_session_key(hash_key(token)))
+        if key_hash is None:
+            return None
+        raw = self.r.hget(P + "keys", key_hash)
+        return json.loads(raw) | {"hash": key_hash.decode()} if raw else None
+
+    def close_session(self, token: str) -> None:
+        h = hash_key(token)
+        key_hash = self.r.getdel(_session_key(h))
+        if key_hash is not None:
+            self.r.srem(_key_sessions(key_hash.decode()), h)
 
     def webhook_secret(self, tenant: str) -> str | None:
         v = self.r.get(P + f"tenant:{tenant}:webhook_secret")
@@ -100,7 +167,8 @@ class Records:
     def _key(kind: str, rid: str) -> str:
         return P + f"{kind}:{rid}"
 
-    def create(self, kind: str, rec: dict) -> dict:
+    def create(self, kind: str, rec: dict, slot: str | None = None) -> dict:
+        """Store a new record; a slot reserved for it (`reserve_slot`) becomes its entry in the active set."""
         # listed by a creation sequence number: unique, so paging never skips records made in the same instant
         rec = rec | {"kind": kind, "created_at": now(), "updated_at": now(), "seq": self.r.incr(P + "seq")}
         score = rec["seq"]
@@ -110,7 +178,10 @@ class Records:
             if kind == "render":
                 p.zadd(P + f"scene:{rec['scene_id']}:renders", {rec["id"]: score})
             if rec["state"] not in TERMINAL[kind]:
-                p.sadd(P + f"t:{rec['tenant']}:active", f"{kind}:{rec['id']}")
+                p.sadd(_active_key(rec["tenant"]), f"{kind}:{rec['id']}")
+            if slot is not None:
+                p.srem(_active_key(rec["tenant"]), slot)
+                p.zrem(_slots_key(rec["tenant"]), slot)
             p.execute()
         self._notify(rec)
         return rec
@@ -142,7 +213,7 @@ class Records:
             pipe.multi()
             pipe.set(key, json.dumps(new))
             if new["state"] in TERMINAL[kind]:
-                pipe.srem(P + f"t:{rec['tenant']}:active", f"{kind}:{rid}")
+                pipe.srem(_active_key(rec["tenant"]), f"{kind}:{rid}")
             out["rec"], out["changed"] = new, changed
 
         self.r.transaction(tx, key)
@@ -162,7 +233,22 @@ class Records:
         return items, (int(ids[limit - 1][1]) if more and limit > 0 else None)
 
     def active_count(self, tenant: str) -> int:
-        return self.r.scard(P + f"t:{tenant}:active")
+        return self.r.scard(_active_key(tenant))
+
+    def reserve_slot(self, tenant: str, limit: int, ttl_s: float = 3600) -> tuple[str | None, int]:
+        """(a slot token, or None when the tenant's active jobs and reserved slots already reach `limit`;
+        how many it had). Give it to `create`, or back with `release_slot`; one not given back lapses after
+        `ttl_s` (the longest an upload may take)."""
+        slot = "slot:" + secrets.token_hex(8)
+        n = int(self.r.eval(_RESERVE, 2, _active_key(tenant), _slots_key(tenant), limit, slot, time.time(), ttl_s))
+        return (slot, n) if n >= 0 else (None, -n - 1)
+
+    def release_slot(self, tenant: str, slot: str) -> None:
+        """Give a reserved slot back (nothing happens once `create` has made it a job's)."""
+        with self.r.pipeline() as p:
+            p.srem(_active_key(tenant), slot)
+            p.zrem(_slots_key(tenant), slot)
+            p.execute()
 
     def delete(self, kind: str, rid: str) -> None:
         rec = self.get(kind, rid)
@@ -171,7 +257,7 @@ class Records:
         with self.r.pipeline() as p:
             p.delete(self._key(kind, rid))
             p.zrem(P + f"t:{rec['tenant']}:{kind}s", rid)
-            p.srem(P + f"t:{rec['tenant']}:active", f"{kind}:{rid}")
+            p.srem(_active_key(rec["tenant"]), f"{kind}:{rid}")
             if kind == "render":
                 p.zrem(P + f"scene:{rec['scene_id']}:renders", rid)
                 p.srem(P + f"scene:{rec['scene_id']}:waiting", rid)

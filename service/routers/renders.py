@@ -3,14 +3,15 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi import Header, Path, Query, Response
 from fastapi.responses import FileResponse
 
 from service import renders
 from service.deps import CallerDep, CtxDep
+from service.routers import ReadRouter
 from service.schemas import RenderPage, RenderRequest, RenderView
 
-router = APIRouter(tags=["renders"])
+router = ReadRouter(tags=["renders"])
 RenderId = Annotated[str, Path(description="a render id, rnd_...")]
 IdemKey = Annotated[str | None, Header(alias="Idempotency-Key", description="repeat a create safely")]
 

@@ -3,17 +3,18 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Path, Query, Request, Response
+from fastapi import Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from service import scenes
 from service.deps import CallerDep, CtxDep
+from service.routers import ReadRouter
 from service.schemas import PRESET_NAMES, PresetSpec, SceneOptions, ScenePage, SceneView
 from service.uploads import receive
 
 UPLOAD_PATH = "/v1/scenes"  # POST: the clip itself is the body
-router = APIRouter(prefix=UPLOAD_PATH, tags=["scenes"])
+router = ReadRouter(prefix=UPLOAD_PATH, tags=["scenes"])
 SceneId = Annotated[str, Path(description="a scene id, scn_...")]
 IdemKey = Annotated[str | None, Header(alias="Idempotency-Key", description="repeat a create safely")]
 
@@ -30,10 +31,9 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
     await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
-    if not scenes.is_replay(ctx, caller, idempotency_key):
-        scenes.check_capacity(ctx, caller)
-    upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
-    rec, created = scenes.create(ctx, caller, options, upload, idempotency_key)
+    with scenes.capacity_slot(ctx, caller, needed=not scenes.is_replay(ctx, caller, idempotency_key)) as slot:
+        upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
+        rec, created = scenes.create(ctx, caller, options, upload, idempotency_key, slot)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/scenes/{rec['id']}"
     return scenes.view(rec, ctx.storage)
