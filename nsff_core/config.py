@@ -15,6 +15,7 @@ ablation is one `--set key=value` away.
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
@@ -340,16 +341,60 @@ def apply_overrides(cfg: Config, assignments: list[str]) -> Config:
         if dataclasses.is_dataclass(getattr(obj, name)):
             valid = ", ".join(f"{key}.{f.name}" for f in fields(getattr(obj, name)))
             raise ValueError(f"{key!r} is a config section, not a value; set one of its keys: {valid}")
+        key = ".".join(parts)
         value = _coerce(_field_type(type(obj), name), raw.strip(), key)
-        if obj is cfg.train and name in _POSITIVE_TRAIN and not value > 0:
-            raise ValueError(f"{key}={raw.strip()}: must be positive")
+        _check_bounds(key, value)
         setattr(obj, name, value)
     return cfg
 
 
-# train.* values that break a run when zero or negative (a zero checkpoint_every would end resuming)
-_POSITIVE_TRAIN = {"steps", "rays", "lr", "chunk", "checkpoint_every", "keep_checkpoints", "preview_every",
-                   "preview_height", "log_every"}
+# The values an override (--set, the API's config=) may take: each numeric key's [low, high] (the first pattern
+# that matches), each text key's choices. Past them a run is no run (0 rays, a zero checkpoint_every that ends
+# resuming) or cannot fit in any memory (a field 10^8 wide); every key of Config has an entry (tests check).
+RANGES: dict[str, tuple[float, float]] = {
+    "model.*.deform.depth": (1, 16), "model.*.deform.width": (4, 1024), "model.*.deform.*_freqs": (0, 16),
+    "model.*.deform.lr_scale": (0, 100),
+    "model.kernel.points": (1, 16), "model.kernel.embed_dim": (1, 256), "model.kernel.width": (4, 512),
+    "model.kernel.depth": (1, 8), "model.kernel.max_offset_px": (0, 100), "model.kernel.start_step": (0, 10**7),
+    "model.kernel.lr": (0, 1),
+    "model.proposal.bins": (0, 256), "model.proposal.width": (1, 256), "model.proposal.padding": (0, 1),
+    "model.proposal.importance": (0, 1), "model.proposal.start_step": (0, 10**7),
+    "model.*.depth": (1, 16), "model.*.width": (4, 1024), "model.*.skip": (0, 16), "model.*.pos_freqs": (0, 16),
+    "model.*.dir_freqs": (0, 8), "model.*.hash_levels": (1, 32), "model.*.hash_features": (1, 8),
+    "model.*.hash_log2_size": (8, 24), "model.*.hash_min_res": (1, 4096), "model.*.hash_max_res": (1, 8192),
+    "model.*.plane_features": (1, 64), "model.*.plane_min_res": (2, 1024), "model.*.plane_scales": (1, 6),
+    "model.*.plane_time_res": (0, 10_000), "model.*.lr_scale": (0, 100),
+    "model.samples": (1, 512), "model.render_samples": (0, 512), "model.sigma_noise": (0, 10),
+    "loss.*_steps": (0, 10**8), "loss.*_step": (0, 10**8), "loss.dy_flow_threshold": (0, 1),
+    "loss.ds_window": (0, 1), "loss.*": (0, 10_000),  # the weights
+    "train.steps": (1, 10**8), "train.rays": (1, 65_536), "train.lr": (1e-8, 1), "train.lr_final": (0, 1),
+    "train.mining_fraction": (0, 1), "train.mining_steps": (0, 10**8), "train.chunk": (1, 2**20),
+    "train.seed": (0, 2**32 - 1), "train.holdout_every": (0, 10_000), "train.holdout_min_frames": (0, 10**6),
+    "train.log_every": (1, 10**9), "train.checkpoint_every": (1, 10**9), "train.keep_checkpoints": (1, 100),
+    "train.preview_every": (1, 10**9), "train.preview_height": (8, 4320),
+}
+CHOICES: dict[str, tuple[str, ...]] = {
+    "model.static.encoding": ("frequency", "hash", "planes"),
+    "model.dynamic.encoding": ("frequency", "planes", "deform"),
+    "model.density_activation": ("relu", "softplus"), "loss.depth_of": ("dynamic", "blended"),
+}
+
+
+def _check_bounds(key: str, value) -> None:
+    if isinstance(value, bool):
+        return
+    if isinstance(value, str):
+        if key not in CHOICES:
+            raise ValueError(f"{key!r} cannot be overridden")
+        if value not in CHOICES[key]:
+            raise ValueError(f"{key}={value!r}: choose one of {', '.join(CHOICES[key])}")
+        return
+    lo_hi = next((r for pattern, r in RANGES.items() if fnmatch.fnmatchcase(key, pattern)), None)
+    if lo_hi is None:
+        raise ValueError(f"{key!r} cannot be overridden")
+    lo, hi = lo_hi
+    if not lo <= value <= hi:
+        raise ValueError(f"{key}={value:g}: must be between {lo:g} and {hi:g}")
 
 
 def _coerce(t, raw: str, key: str) -> Any:

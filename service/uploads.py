@@ -2,8 +2,10 @@
 memory), with the size limit enforced while it arrives, then checked for what it claims to be."""
 from __future__ import annotations
 
+import errno
 import hashlib
 import re
+import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +15,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from service.errors import ApiError
+from worker import archives
 
 VIDEO_HINT = "upload an mp4, mov, mkv, webm or avi clip, or a .zip of frames with transforms.json / poses_bounds.npy"
 
@@ -40,30 +43,50 @@ def _sniff(head: bytes) -> tuple[str, str] | None:
     return None
 
 
+NO_VIDEO = "the file has no video stream"
+# what ffmpeg says of a damaged stream; a clean one says nothing at `-v error`
+_DAMAGE = ("partial file", "Invalid data", "moov atom not found", "Truncat", "Invalid NAL", "Error splitting",
+           "Decoding error", "received no packets")
+
+
 def _probe_video(path: Path) -> str | None:
-    """None when ffmpeg reads every packet of the first video stream cleanly, else what it said."""
+    """None when ffmpeg reads every packet of the first video stream cleanly and decodes its last seconds,
+    else what is wrong. Copying the packets finds a cut-off mdat; decoding the tail finds a moov-first file
+    missing its last bytes, which copies cleanly (decoding the whole clip would take minutes for a long one)."""
     import imageio_ffmpeg
 
-    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-nostdin", "-i", str(path), "-map", "0:v:0",
-           "-c", "copy", "-f", "null", "-"]
-    try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
-    except subprocess.TimeoutExpired:
-        return "reading the clip took over 2 minutes"
-    err = p.stderr.strip()
-    if p.returncode != 0 or any(s in err for s in ("partial file", "Invalid data", "moov atom not found",
-                                                    "Truncat", "matches no streams")):
-        # ffmpeg prefixes lines with "[demuxer @ 0x...]": keep what it says, not where
-        return re.sub(r"^\[[^\]]*\]\s*", "", err.splitlines()[-1]) if err else f"ffmpeg exited with {p.returncode}"
+    ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
+    for pass_args in (["-i", str(path), "-map", "0:v:0", "-c", "copy"],
+                      ["-sseof", "-3", "-i", str(path), "-map", "0:v:0"]):
+        try:
+            p = subprocess.run([ffmpeg, "-v", "error", "-nostdin", *pass_args, "-f", "null", "-"],
+                               capture_output=True, text=True, timeout=120, check=False)
+        except subprocess.TimeoutExpired:
+            return "reading the clip took over 2 minutes"
+        err = p.stderr.strip()
+        if "matches no streams" in err or "'0:v:0' for option 'map'" in err:
+            return NO_VIDEO
+        if p.returncode != 0 or any(s in err for s in _DAMAGE):
+            # ffmpeg prefixes lines with "[demuxer @ 0x...]": keep what it says, not where
+            first = next(ln for ln in err.splitlines() if ln.strip()) if err else ""
+            return re.sub(r"^(\[[^\]]*\]\s*)+", "", first) if first else f"ffmpeg exited with {p.returncode}"
     return None
 
 
+def _disk_full() -> ApiError:
+    return ApiError(507, "insufficient_storage", "the server's disk has no room for this upload; try again "
+                    "later, and tell the server's administrator if it persists")
+
+
 async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
-    """Stream the body to `tmp` and check it; raises ApiError (413, 400, 415) and leaves no file behind."""
+    """Stream the body to `tmp` and check it; raises ApiError (400, 413, 415, 507) and leaves no file behind."""
     length = request.headers.get("content-length")
     if length is not None and length.isdigit() and int(length) > max_bytes:
         raise ApiError(413, "upload_too_large", f"the upload is {int(length)} bytes, over this server's limit of "
                        f"{max_bytes} bytes; trim the clip (or lower its resolution) and upload again")
+    if length is not None and length.isdigit() and \
+            shutil.disk_usage(tmp.parent).free < int(length) + archives.DISK_MARGIN_BYTES:
+        raise _disk_full()
     digest, size = hashlib.sha256(), 0
     try:
         # plain file writes: local-disk chunks are brief, and a thread hop per chunk would cost more
@@ -87,9 +110,22 @@ async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
             raise ApiError(415, "not_a_video", f"the upload is not a video container or a zip; {VIDEO_HINT}")
         if kind[0] == "video":
             problem = await run_in_threadpool(_probe_video, tmp)
+            if problem == NO_VIDEO:
+                raise ApiError(400, "no_video_stream", f"{NO_VIDEO} (audio only?): upload the clip with its "
+                               "picture; " + VIDEO_HINT)
             if problem:
                 raise ApiError(400, "unreadable_video", f"the clip cannot be read to its end ({problem}); it may be "
                                "truncated or corrupt: export or copy it again and upload the whole file")
+        else:
+            try:
+                await run_in_threadpool(archives.check, tmp)
+            except archives.ArchiveProblem as e:
+                raise ApiError(413 if e.code == "archive_too_large" else 400, e.code, str(e)) from None
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.errno == errno.ENOSPC:
+            raise _disk_full() from None
+        raise
     except ClientDisconnect:
         tmp.unlink(missing_ok=True)
         raise ApiError(400, "truncated_upload", "the connection closed before the upload finished; upload the "

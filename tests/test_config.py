@@ -1,6 +1,8 @@
 """Presets and overrides: the paper's settings where the paper gives them, JSON round trips, clear errors."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from nsff_core.config import PRESETS, Config, apply_overrides, preset
@@ -41,10 +43,33 @@ def test_json_round_trip_and_save(tmp_path):
     ("loss.dy", "key=value"),
     ("train.steps=ten", "expected a int"),
     ("model.kernel.enabled=maybe", "expected a bool"),
+    ("model.static.width=100000000", "between 4 and 1024"),
+    ("train.rays=1000000000", "between 1 and 65536"),
+    ("train.checkpoint_every=0", "between 1 and"),
+    ("loss.dy=-1", "between 0 and"),
+    ("model.proposal.importance=1.5", "between 0 and 1"),
+    ("model.dynamic.encoding=hash", "choose one of frequency, planes, deform"),
+    ("preset=nsff-paper", "cannot be overridden"),
 ])
 def test_bad_overrides_say_what_is_wrong(bad, message):
     with pytest.raises(ValueError, match=message):
         apply_overrides(preset("nsff-cpu"), [bad])
+
+
+def test_every_config_key_has_its_bounds_and_every_preset_keeps_within_them():
+    """A new key must be given its range (or choices) in RANGES / CHOICES, and no preset's value lies outside."""
+    def leaves(obj, prefix=""):
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if dataclasses.is_dataclass(v):
+                yield from leaves(v, f"{prefix}{f.name}.")
+            else:
+                yield f"{prefix}{f.name}", v
+    for name in PRESETS:
+        for key, value in leaves(preset(name)):
+            if key == "preset":
+                continue
+            apply_overrides(preset(name), [f"{key}={str(value).lower() if isinstance(value, bool) else value}"])
 
 
 def test_unknown_preset_lists_the_choices():

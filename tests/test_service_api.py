@@ -11,6 +11,7 @@ import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
+import imageio_ffmpeg
 import pytest
 from rq import Queue
 from rq.job import Job, JobStatus
@@ -135,6 +136,15 @@ def test_bad_uploads(stack, keys, small_clip, tmp_path):
         cut.write_bytes(small_clip.read_bytes()[: small_clip.stat().st_size * 3 // 4])
         err = error(upload(c, cut), 400, "unreadable_video")
         assert "truncated" in err["message"]
+        assert small_clip.read_bytes().find(b"moov") < small_clip.read_bytes().find(b"mdat")
+        for missing in (1, 100, 2000):  # moov-first and short of its last bytes: its packets still copy cleanly
+            cut.write_bytes(small_clip.read_bytes()[:-missing])
+            error(upload(c, cut), 400, "unreadable_video")
+        audio = tmp_path / "audio.mp4"
+        subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-f", "lavfi", "-i",
+                        "sine=frequency=440:duration=1", "-c:a", "aac", str(audio)], check=True)
+        err = error(upload(c, audio), 400, "no_video_stream")
+        assert "no video stream" in err["message"] and "Invalid argument" not in err["message"]
         big = tmp_path / "big.mp4"
         big.write_bytes(small_clip.read_bytes() + bytes(2_000_000))
         error(upload(c, big), 413, "upload_too_large")
@@ -154,9 +164,11 @@ def test_bad_uploads(stack, keys, small_clip, tmp_path):
         assert body["field"] == "config" and "finite" in body["message"]
         body = error(c.post("/v1/scenes?config=loss.nope=1", content=small_clip.read_bytes()), 422, "invalid_request")
         assert body["field"] == "config" and "loss.nope" in body["message"]
-        body = error(c.post("/v1/scenes?config=train.checkpoint_every=0", content=small_clip.read_bytes()), 422,
-                     "invalid_request")
-        assert "must be positive" in body["message"]
+        for override, says in (("train.checkpoint_every=0", "between 1 and"), ("train.rays=1000000000", "65536"),
+                               ("model.static.width=100000000", "between 4 and 1024")):
+            body = error(c.post(f"/v1/scenes?config={override}", content=small_clip.read_bytes()), 422,
+                         "invalid_request")
+            assert body["field"] == "config" and says in body["message"], body
         # a webhook may not point the server at its own network (unless BULLETTIME_ALLOW_PRIVATE_WEBHOOKS)
         for url in ("http://127.0.0.1:6379/", "http://169.254.169.254/latest", "ftp://example.com/"):
             body = error(c.post("/v1/scenes", params={"webhook_url": url}, content=small_clip.read_bytes()), 422,
@@ -374,6 +386,49 @@ def test_cancel_and_delete_a_queued_scene(stack, small_clip):
         error(c.get(f"/v1/scenes/{sid}"), 404, "not_found")
         error(c.get(f"/v1/renders/{rid}"), 404, "not_found")
         assert not (stack.storage / "scenes" / sid).exists()
+
+
+def test_a_zip_is_checked_at_upload(stack, keys, tmp_path):
+    """A zip's central directory is read when it arrives: a broken or empty zip, a zip bomb (1 MB expanding to
+    1 GB), names that leave the archive, links and a zip without poses are 4xx at once with their reasons,
+    not a failed prepare later (an empty zip used to fail in the worker with a storage path in its message)."""
+    def make(name: str, entries: dict[str, bytes], link: str | None = None) -> bytes:
+        path = tmp_path / name
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+            for n, data in entries.items():
+                z.writestr(n, data)
+            if link:
+                info = zipfile.ZipInfo(link)
+                info.external_attr = (0o120777 << 16)
+                z.writestr(info, "../../etc/passwd")
+        return path.read_bytes()
+
+    bomb = tmp_path / "bomb.zip"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as z:
+        z.writestr("transforms.json", "{}")
+        with z.open("frames/00000.png", "w") as f:
+            for _ in range(1024):
+                f.write(bytes(1024**2))
+    assert bomb.stat().st_size < 2 * 1024**2
+    poses = {"transforms.json": b"{}", "frames/00000.png": b"png"}
+    cases = [
+        (b"PK\x03\x04" + bytes(range(256)) * 8, 400, "invalid_archive", "not a readable zip"),
+        (make("empty.zip", {}), 400, "invalid_archive", "empty"),
+        (bomb.read_bytes(), 413, "archive_too_large", "expands"),
+        (make("escape.zip", poses | {"../../outside.txt": b"x"}), 400, "invalid_archive", "outside"),
+        (make("absolute.zip", poses | {"/etc/cron.d/x": b"x"}), 400, "invalid_archive", "outside"),
+        (make("link.zip", poses, link="frames/link.png"), 400, "invalid_archive", "symbolic link"),
+        (make("noposes.zip", {"frames/00000.png": b"png"}), 400, "no_poses", "transforms.json"),
+    ]
+    with stack.client(keys["a"]) as c:
+        before = c.get("/v1/scenes").json()["items"]
+        for body, status, code, says in cases:
+            err = error(c.post("/v1/scenes", content=body, headers={"Content-Type": "application/zip"}), status, code)
+            assert says in err["message"] and str(stack.storage) not in err["message"], err
+        assert c.get("/v1/scenes").json()["items"] == before
+        assert c.post("/v1/scenes", content=make("good.zip", poses),
+                      headers={"Content-Type": "application/zip"}).status_code == 202
+    assert not list((stack.storage / "tmp").glob("*.upload"))
 
 
 def test_frames_and_poses_zip_is_accepted(stack, small_clip, tmp_path):

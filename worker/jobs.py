@@ -20,7 +20,7 @@ from pathlib import Path
 
 from rq import get_current_job
 
-from worker import queue
+from worker import archives, queue
 from worker.records import ACTIVE, Records
 from worker.settings import Settings
 from worker.storage import Storage
@@ -37,8 +37,6 @@ class Interrupted(Exception):
     without spending one of its retries."""
 
 
-MAX_ARCHIVE_BYTES = 64 * 1024**3  # unpacked size of a frames-plus-poses zip
-MAX_ARCHIVE_ENTRIES = 100_000
 
 
 def die_with_worker() -> None:
@@ -127,23 +125,16 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
     if not dest.exists():
         tmp = dest.with_name(dest.name + ".partial")
         shutil.rmtree(tmp, ignore_errors=True)
+        dest.parent.mkdir(parents=True, exist_ok=True)
         try:
+            archives.check(archive, unpack_to=dest.parent)
             with zipfile.ZipFile(archive) as z:
-                infos = z.infolist()
-                total = sum(i.file_size for i in infos)
-                if len(infos) > MAX_ARCHIVE_ENTRIES or total > MAX_ARCHIVE_BYTES:
-                    raise PrepareError("frames", "archive_too_large", f"the archive unpacks to {len(infos)} files, "
-                                       f"{total / 1024**3:.1f} GiB; the limit is {MAX_ARCHIVE_ENTRIES} files, "
-                                       f"{MAX_ARCHIVE_BYTES / 1024**3:.0f} GiB", "upload fewer or smaller frames")
-                for name in z.namelist():
-                    target = (tmp / name).resolve()
-                    if not target.is_relative_to(tmp.resolve()):
-                        raise PrepareError("frames", "invalid_archive", f"the archive entry {name!r} points outside "
-                                           "the archive", "zip the frames folder itself, with relative paths")
                 z.extractall(tmp)
-        except zipfile.BadZipFile as e:
-            raise PrepareError("frames", "invalid_archive", f"the upload is not a readable zip ({e})",
-                               "upload a .zip of the frames with transforms.json or poses_bounds.npy") from None
+        except archives.ArchiveProblem as e:
+            raise PrepareError("frames", e.code, e.message, e.hint) from None
+        except zipfile.BadZipFile as e:  # a sound directory over damaged data (a CRC error)
+            raise PrepareError("frames", "invalid_archive", f"the zip's contents are damaged ({e})",
+                               "zip the frames again and upload the new archive") from None
         os.replace(tmp, dest)
     for d in [dest, *sorted(p for p in dest.iterdir() if p.is_dir())]:
         if (d / "transforms.json").is_file() or (d / "poses_bounds.npy").is_file():
