@@ -10,6 +10,7 @@ from starlette.exceptions import HTTPException
 
 from service.body_limit import BodyLimit
 from service.deps import Context
+from service.openapi import document_errors
 from service.errors import (
     ApiError,
     api_error_handler,
@@ -51,11 +52,9 @@ def create_app(settings: ApiSettings) -> FastAPI:
     app.add_exception_handler(RequestValidationError, validation_error_handler)
     app.add_exception_handler(HTTPException, http_error_handler)
     app.add_exception_handler(Exception, unexpected_error_handler)
-    app.include_router(health.router)
-    app.include_router(scenes.router)
-    app.include_router(renders.router)
-    app.include_router(session.router)
-    app.include_router(web.router)
+    for r in (health.router, scenes.router, renders.router, session.router, web.router):
+        document_errors(r.routes)
+        app.include_router(r)
     app.mount("/web", web.static_files(), name="web")
     # the clip upload streams to disk under its own limit (service/uploads.py); every other body is capped
     app.add_middleware(BodyLimit, limit=settings.max_json_bytes, stall_s=settings.body_stall_s,

@@ -41,6 +41,11 @@ async def validation_error_handler(request: Request, exc: RequestValidationError
         ctx = first.get("ctx") or {}
         return JSONResponse(error_body("invalid_request", f"the request body is not valid JSON "
                                   f"({ctx.get('error', 'decode error')}); send a JSON object", None), status_code=422)
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if tuple(first.get("loc", ())) == ("body",) and not (ctype == "application/json" or ctype.endswith("+json")):
+        return JSONResponse(error_body("unsupported_media_type", f"the body must be a JSON object sent with "
+                                       f"Content-Type: application/json, not {ctype or 'no Content-Type'}", None),
+                            status_code=415)
     loc = [str(x) for x in first.get("loc", ()) if x not in ("body", "query", "path", "header")]
     field = ".".join(loc).replace(".[", "[")
     msg = first.get("msg", "invalid value").removeprefix("Value error, ")

@@ -92,6 +92,16 @@ class ErrorInfo(BaseModel):
     message: str
 
 
+class ErrorDetail(ErrorInfo):
+    field: str | None = None  # the request field at fault, where one is
+
+
+class ErrorResponse(BaseModel):
+    """Every 4xx and 5xx body."""
+
+    error: ErrorDetail
+
+
 class _ResourceView(BaseModel):
     """What scenes and renders both show: where they are, how far, what went wrong, where to go next."""
 

@@ -262,6 +262,10 @@ def test_bad_render_requests(stack, keys, scene):
     url = f"/v1/scenes/{scene['id']}/renders"
     with stack.client(keys["a"]) as c:
         error(c.post(url, content=b"{not json", headers={"Content-Type": "application/json"}), 422, "invalid_request")
+        preset = json.dumps({"preset": {"name": "bullet"}})
+        for ctype in ("text/plain", "application/x-www-form-urlencoded"):  # said "Input should be a valid dictionary"
+            body = error(c.post(url, content=preset, headers={"Content-Type": ctype}), 415, "unsupported_media_type")
+            assert "Content-Type: application/json" in body["message"] and ctype in body["message"]
         error(c.post(url, json={}), 422, "invalid_request")  # neither a path nor a preset
         error(c.post(url, json={"preset": {"name": "bullet"}, "camera_path": {}}), 422, "invalid_request")
         body = error(c.post(url, json={"preset": {"name": "orbit"}}), 422, "invalid_request")
@@ -491,6 +495,28 @@ def test_the_active_job_limit_holds_under_parallel_uploads(tmp_path, small_clip)
             error(c.post("/v1/scenes", content=body), 429, "too_many_active_jobs")
     finally:
         s.close()
+
+
+def test_the_spec_documents_every_error_status(stack):
+    """Each route lists the statuses it can answer with the one error shape: a key (401, 429, 503), a path id
+    (404), a body (408, 413, 415, 422), an Idempotency-Key (400, 409, 410), its own (409, 507)."""
+    spec = httpx.get(stack.url + "/openapi.json").json()
+    ref = {"$ref": "#/components/schemas/ErrorResponse"}
+    ops = {(m.upper(), path): op for path, item in spec["paths"].items() for m, op in item.items()}
+    for (method, path), op in ops.items():
+        codes = set(op["responses"])
+        if path.startswith("/v1/") and (method, path) != ("DELETE", "/v1/session"):
+            assert {"401", "429", "503"} <= codes, (method, path)
+        if "{" in path:
+            assert "404" in codes, (method, path)
+        for code, resp in op["responses"].items():
+            if code.startswith(("4", "5")) and path.startswith("/v1/"):
+                assert resp["content"]["application/json"]["schema"] == ref, (method, path, code)
+    for op in (ops["POST", "/v1/scenes"], ops["POST", "/v1/scenes/{scene_id}/renders"]):
+        assert {"400", "408", "409", "410", "413", "415", "422", "429"} <= set(op["responses"])
+    assert "507" in ops["POST", "/v1/scenes"]["responses"]
+    assert "409" in ops["GET", "/v1/renders/{render_id}/video.mp4"]["responses"]
+    assert "503" in ops["GET", "/readyz"]["responses"]
 
 
 def test_the_service_never_imports_torch():

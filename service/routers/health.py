@@ -18,7 +18,8 @@ def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="Redis answers and the storage is writable (workers are counted, not required)")
+@router.get("/readyz", summary="Redis answers and the storage is writable (workers are counted, not required)",
+            responses={503: {"description": "not ready: `checks` says which part failed"}})
 def readyz(ctx: CtxDep):
     checks: dict = {}
     try:

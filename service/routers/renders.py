@@ -8,6 +8,7 @@ from fastapi.responses import FileResponse
 
 from service import renders
 from service.deps import CallerDep, CtxDep
+from service.openapi import errors
 from service.routers import ReadRouter
 from service.schemas import RenderPage, RenderRequest, RenderView
 
@@ -39,7 +40,7 @@ def get_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
     return renders.view(renders.get(ctx, caller, render_id))
 
 
-@router.post("/v1/renders/{render_id}/cancel", response_model=RenderView)
+@router.post("/v1/renders/{render_id}/cancel", response_model=RenderView, responses=errors(409))
 def cancel_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
     return renders.view(renders.cancel(ctx, caller, render_id))
 
@@ -50,17 +51,20 @@ def delete_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
     return Response(status_code=204)
 
 
-@router.get("/v1/renders/{render_id}/video.mp4", response_class=FileResponse, summary="H.264 mp4 (Range requests)")
+@router.get("/v1/renders/{render_id}/video.mp4", response_class=FileResponse, summary="H.264 mp4 (Range requests)",
+            responses=errors(409))
 def get_video(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
     return FileResponse(renders.result_file(ctx, caller, render_id, "video.mp4"), media_type="video/mp4")
 
 
-@router.get("/v1/renders/{render_id}/frames.zip", response_class=FileResponse, summary="every frame as PNG, zipped")
+@router.get("/v1/renders/{render_id}/frames.zip", response_class=FileResponse, summary="every frame as PNG, zipped",
+            responses=errors(409))
 def get_frames_zip(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
     return FileResponse(renders.result_file(ctx, caller, render_id, "frames.zip"), media_type="application/zip",
                         filename=f"{render_id}-frames.zip")
 
 
-@router.get("/v1/renders/{render_id}/frames/{index}.png", response_class=FileResponse, summary="one frame")
+@router.get("/v1/renders/{render_id}/frames/{index}.png", response_class=FileResponse, summary="one frame",
+            responses=errors(409))
 def get_frame(render_id: RenderId, index: int, ctx: CtxDep, caller: CallerDep):
     return FileResponse(renders.frame_file(ctx, caller, render_id, index), media_type="image/png")

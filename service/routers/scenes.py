@@ -9,6 +9,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import scenes
 from service.deps import CallerDep, CtxDep
+from service.openapi import errors
 from service.routers import ReadRouter
 from service.schemas import PRESET_NAMES, PresetSpec, SceneOptions, ScenePage, SceneView
 from service.uploads import receive
@@ -27,7 +28,7 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
 
 @router.post("", status_code=202, response_model=SceneView, openapi_extra=UPLOAD_BODY,
              summary="upload a clip: queues prepare, then training",
-             responses={200: {"description": "an Idempotency-Key replay: the scene created before"}})
+             responses={200: {"description": "an Idempotency-Key replay: the scene created before"}} | errors(507))
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
     await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
@@ -51,7 +52,8 @@ def get_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return scenes.view(scenes.get(ctx, caller, scene_id), ctx.storage)
 
 
-@router.post("/{scene_id}/cancel", response_model=SceneView, summary="stop preparing or training")
+@router.post("/{scene_id}/cancel", response_model=SceneView, summary="stop preparing or training",
+             responses=errors(409))
 def cancel_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return scenes.view(scenes.cancel(ctx, caller, scene_id), ctx.storage)
 
@@ -62,7 +64,8 @@ def delete_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return Response(status_code=204)
 
 
-@router.get("/{scene_id}/cameras", summary="the scene's cameras (transforms.json), to design a path in a DCC tool")
+@router.get("/{scene_id}/cameras", summary="the scene's cameras (transforms.json), to design a path in a DCC tool",
+            responses=errors(409))
 def get_cameras(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return FileResponse(scenes.transforms_path(ctx, caller, scene_id), media_type="application/json")
 
@@ -73,7 +76,8 @@ def get_points(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return FileResponse(scenes.points_path(ctx, caller, scene_id), media_type="application/octet-stream")
 
 
-@router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras")
+@router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras",
+            responses=errors(409))
 def get_preset_path(scene_id: SceneId, name: PRESET_NAMES, ctx: CtxDep, caller: CallerDep,
                     spec: Annotated[PresetSpec, Query()]):
     return scenes.preset_path(ctx, caller, scene_id, spec.model_copy(update={"name": name}))

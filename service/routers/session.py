@@ -4,6 +4,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from service.deps import SESSION_COOKIE, SESSION_TTL_S, CallerDep, CtxDep
+from service.openapi import errors
 from service.schemas import SessionView
 
 router = APIRouter(prefix="/v1/session", tags=["session"])
@@ -17,7 +18,7 @@ def open_session(request: Request, response: Response, ctx: CtxDep, caller: Call
     return {"tenant": caller.tenant, "key_name": caller.key_name}
 
 
-@router.delete("", status_code=204, summary="sign out: end the session and drop its cookie")
+@router.delete("", status_code=204, summary="sign out: end the session and drop its cookie", responses=errors(503))
 def close_session(request: Request, ctx: CtxDep) -> Response:
     if token := request.cookies.get(SESSION_COOKIE):
         ctx.records.close_session(token)
