@@ -71,7 +71,7 @@ def get_cameras(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
 
 
 @router.get("/{scene_id}/points.ply", summary="the static 3D points (binary PLY, the cameras' frame)",
-            response_class=FileResponse)
+            response_class=FileResponse, responses=errors(409))
 def get_points(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return FileResponse(scenes.points_path(ctx, caller, scene_id), media_type="application/octet-stream")
 
