@@ -17,16 +17,18 @@ def _validated_path(ctx: Context, d: dict):
     """The posted nerfstudio camera path as a CameraPath; 422 naming the field that is wrong."""
     from nsff_core.camera_paths import CameraPathError, parse_camera_path
 
+    s = ctx.settings
+    cameras = d.get("camera_path")
+    n = len(cameras) if isinstance(cameras, list) else 0
+    if n > s.max_render_frames:  # counted before any camera is parsed
+        raise ApiError(422, "invalid_camera_path", f"camera_path.camera_path: {n} cameras is over this "
+                       f"server's limit of {s.max_render_frames} frames per render; split the shot",
+                       field="camera_path.camera_path")
     try:
         cp = parse_camera_path(d)
     except CameraPathError as e:
         field = "camera_path" + (f".{e.field}" if e.field else "")
         raise ApiError(422, "invalid_camera_path", f"{field}: {e.message}", field=field) from None
-    s = ctx.settings
-    if len(cp) > s.max_render_frames:
-        raise ApiError(422, "invalid_camera_path", f"camera_path.camera_path: {len(cp)} cameras is over this "
-                       f"server's limit of {s.max_render_frames} frames per render; split the shot",
-                       field="camera_path.camera_path")
     if cp.width * cp.height > s.max_render_pixels:
         raise ApiError(422, "invalid_camera_path", f"camera_path.render_width: {cp.width}x{cp.height} is over "
                        f"this server's limit of {s.max_render_pixels} pixels a frame", field="camera_path.render_width")

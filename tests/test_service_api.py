@@ -304,6 +304,10 @@ def test_a_huge_json_body_is_refused_before_it_is_parsed(stack, keys, scene):
         error(c.post(url, content=chunks(), headers=json_headers), 413, "body_too_large")
         assert c.get("/healthz").status_code == 200
         error(c.post(url, json={}), 422, "invalid_request")  # a body under the limit is validated as before
+        for camera in (cam, {"fov": "wide"}):  # the count is checked before any camera is parsed
+            path = {"render_width": 64, "render_height": 36, "fps": 30, "camera_path": [camera] * 3000}
+            body = error(c.post(url, json={"camera_path": path}), 422, "invalid_camera_path")
+            assert "3000 cameras" in body["message"] and "2000" in body["message"]
         assert c.get(url).json()["items"] == []
 
 
