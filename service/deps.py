@@ -56,18 +56,14 @@ def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
         raise ApiError(401, "missing_api_key", "no API key: send your studio's key in the X-API-Key header; the "
                        "server's administrator creates keys (bullettime keys create NAME)",
                        headers={"WWW-Authenticate": "Bearer"})
-    if session:
-        key = ctx.records.session_key(session)
-        if key is None:
-            raise ApiError(401, "session_expired", "this page's session has ended (signed out, expired after "
-                           f"{SESSION_TTL_S // 86400} days, or its key was revoked): sign in again with your API key",
-                           headers={"WWW-Authenticate": "Bearer"})
-    else:
-        key = ctx.records.key(secret)
-        if key is None:
-            raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked): check it for a typo, "
-                           "or ask the server's administrator for a new one", headers={"WWW-Authenticate": "Bearer"})
-    n, reset_s = ctx.records.hit_rate(key["hash"])
+    key, n, reset_s = ctx.records.authorize(secret, session=session)
+    if key is None and session:
+        raise ApiError(401, "session_expired", "this page's session has ended (signed out, expired after "
+                       f"{SESSION_TTL_S // 86400} days, or its key was revoked): sign in again with your API key",
+                       headers={"WWW-Authenticate": "Bearer"})
+    if key is None:
+        raise ApiError(401, "invalid_api_key", "this API key is not known (or was revoked): check it for a typo, "
+                       "or ask the server's administrator for a new one", headers={"WWW-Authenticate": "Bearer"})
     limit = ctx.settings.rate_limit_per_minute
     if n > limit:
         raise ApiError(429, "rate_limited", f"more than {limit} requests a minute with this key; retry in "

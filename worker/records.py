@@ -66,6 +66,26 @@ def _key_sessions(key_hash: str) -> str:
     return P + f"keysessions:{key_hash}"
 
 
+# resolve a key (ARGV[1] its hash, or "session": KEYS[1] holds the hash) and count the request in its rate
+# window (ARGV[2] the window number, ARGV[3] the counter's lifetime): the key, rate and session lookups one
+# round trip instead of three
+_AUTHORIZE = """
+local h = ARGV[1]
+local keys = KEYS[1]
+if h == 'session' then
+  h = redis.call('get', KEYS[1])
+  keys = KEYS[2]
+  if not h then return false end
+end
+local rec = redis.call('hget', keys, h)
+if not rec then return false end
+local counter = '""" + P + """rate:' .. h .. ':' .. ARGV[2]
+local n = redis.call('incr', counter)
+redis.call('expire', counter, ARGV[3])
+return {h, rec, n}
+"""
+
+
 def _idem_key(tenant: str, key: str) -> str:
     return P + f"idem:{tenant}:{hashlib.sha256(key.encode()).hexdigest()}"
 
@@ -109,11 +129,6 @@ class Records:
         self.r.setnx(P + f"tenant:{tenant}:webhook_secret", "whsec_" + secrets.token_urlsafe(32))
         return secret, rec
 
-    def key(self, secret: str) -> dict | None:
-        h = hash_key(secret)
-        raw = self.r.hget(P + "keys", h)
-        return json.loads(raw) | {"hash": h} if raw else None
-
     def list_keys(self) -> list[dict]:
         return sorted((json.loads(v) for v in self.r.hvals(P + "keys")), key=lambda k: k["created_at"])
 
@@ -143,14 +158,6 @@ class Records:
             p.expire(_key_sessions(key_hash), ttl_s)  # the newest session's lifetime: older ones end sooner
             p.execute()
         return token
-
-    def session_key(self, token: str) -> dict | None:
-        """The key record a live session token stands for (None: unknown, expired, signed out or revoked)."""
-        key_hash = self.r.get(_session_key(hash_key(token)))
-        if key_hash is None:
-            return None
-        raw = self.r.hget(P + "keys", key_hash)
-        return json.loads(raw) | {"hash": key_hash.decode()} if raw else None
 
     def close_session(self, token: str) -> None:
         h = hash_key(token)
@@ -299,16 +306,22 @@ class Records:
     def idempotency_release(self, tenant: str, key: str) -> None:
         self.r.delete(_idem_key(tenant, key))
 
-    # -- rate limiting -------------------------------------------------------------------------------------
-    def hit_rate(self, key_hash: str, window_s: int = 60) -> tuple[int, int]:
-        """Count a request in the key's fixed window; returns (requests so far, seconds until it resets)."""
+    def authorize(self, secret: str | None = None, *, session: str | None = None,
+                  window_s: int = 60) -> tuple[dict | None, int, int]:
+        """A request's key record (from its secret, or from a page session's token) and its place in the key's
+        rate window, in one round trip: (the record or None, requests so far, seconds until the window
+        resets). Nothing is counted for an unknown key."""
         window = int(time.time() // window_s)
-        k = P + f"rate:{key_hash}:{window}"
-        with self.r.pipeline() as p:
-            p.incr(k)
-            p.expire(k, window_s + 5)
-            n, _ = p.execute()
-        return int(n), int(window_s - time.time() % window_s) + 1
+        if session is not None:
+            keys, args = [_session_key(hash_key(session)), P + "keys"], ["session", window, window_s + 5]
+        else:
+            keys, args = [P + "keys"], [hash_key(secret), window, window_s + 5]
+        found = self.r.eval(_AUTHORIZE, len(keys), *keys, *args)
+        reset = int(window_s - time.time() % window_s) + 1
+        if not found:
+            return None, 0, reset
+        key_hash, raw, n = found[0].decode(), found[1], int(found[2])
+        return json.loads(raw) | {"hash": key_hash}, n, reset
 
     # -- webhooks ------------------------------------------------------------------------------------------
     def _notify(self, rec: dict) -> None:
