@@ -1,0 +1,123 @@
+"""Concurrent clients polling a scene's status against `bullettime serve` (issue 21): requests/s, latency
+percentiles and errors.
+
+    python bench/load.py [--clients 50] [--seconds 30] [--url URL --api-key KEY]
+
+Without --url it starts `bullettime serve --workers 0` on a temporary storage (embedded Redis, the rate limit
+lifted), makes a key with `bullettime keys create`, uploads a small real clip, and polls that scene. Each
+client sends its next GET /v1/scenes/{id} as soon as the last one is answered (no think time), so on the
+project's 2-core machine client and server share the cores. Run it alone: figures beside another job are not
+figures.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CLIP = ROOT.parent / "shared" / "data" / "clips" / "backpack.mp4"
+
+
+def _free_port() -> int:
+    from worker.connection import free_port
+    return free_port()
+
+
+@contextlib.contextmanager
+def local_server(storage: Path):
+    """(base URL, API key) of a fresh `bullettime serve` with one scene's worth of state."""
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"} | {
+        "BULLETTIME_STORAGE": str(storage), "BULLETTIME_RATE_LIMIT_PER_MINUTE": "100000000"}
+    cli = [sys.executable, "-m", "bullettime.cli"]
+    with open(storage.parent / "serve.log", "wb") as log:
+        proc = subprocess.Popen([*cli, "serve", "--storage", str(storage), "--port", str(port), "--workers", "0"],
+                                env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            with contextlib.suppress(httpx.TransportError):
+                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            if proc.poll() is not None:
+                raise SystemExit(f"serve exited: {(storage.parent / 'serve.log').read_text()[-2000:]}")
+            time.sleep(0.3)
+        out = subprocess.run([*cli, "keys", "create", "load"], env=env, cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout
+        yield url, out.splitlines()[1].strip()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def a_clip(tmp: Path) -> Path:
+    if CLIP.is_file():
+        return CLIP
+    from tests.stack import write_static_clip  # any real mp4: the scene only has to exist
+    return write_static_clip(tmp / "clip.mp4")
+
+
+async def poll(url: str, key: str, path: str, clients: int, seconds: float) -> tuple[list[float], int, int]:
+    latencies: list[float] = []
+    errors = non_200 = 0
+    deadline = time.perf_counter() + seconds
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=url, headers={"X-API-Key": key}, limits=limits, timeout=30) as c:
+        async def client():
+            nonlocal errors, non_200
+            while time.perf_counter() < deadline:
+                t0 = time.perf_counter()
+                try:
+                    r = await c.get(path)
+                    non_200 += r.status_code != 200
+                except httpx.HTTPError:
+                    errors += 1
+                    continue
+                latencies.append(time.perf_counter() - t0)
+        await asyncio.gather(*(client() for _ in range(clients)))
+    return latencies, errors, non_200
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--clients", type=int, default=50)
+    p.add_argument("--seconds", type=float, default=30)
+    p.add_argument("--url")
+    p.add_argument("--api-key")
+    p.add_argument("--scene", help="the scene to poll (default: one uploaded for the run)")
+    a = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
+        if a.url:
+            url, key = a.url.rstrip("/"), a.api_key
+        else:
+            url, key = stack.enter_context(local_server(Path(tmp) / "storage"))
+        sid = a.scene
+        if sid is None:
+            r = httpx.post(url + "/v1/scenes", content=a_clip(Path(tmp)).read_bytes(), headers={"X-API-Key": key},
+                           timeout=120)
+            r.raise_for_status()
+            sid = r.json()["id"]
+        lat, errors, non_200 = asyncio.run(poll(url, key, f"/v1/scenes/{sid}", a.clients, a.seconds))
+    ms = np.array(lat) * 1000
+    print(f"{a.clients} clients, {a.seconds:g} s against {url if a.url else 'bullettime serve --workers 0'}: "
+          f"{len(ms) / a.seconds:.0f} requests/s, latency p50 {np.percentile(ms, 50):.1f} ms, "
+          f"p99 {np.percentile(ms, 99):.1f} ms, max {ms.max():.1f} ms; {errors} transport errors, "
+          f"{non_200} answers other than 200")
+    return 0 if errors == 0 and non_200 == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
