@@ -46,8 +46,9 @@ class FieldConfig:
     dir_freqs: int = 4
     use_viewdirs: bool = True
     # how points are encoded: "frequency" (NeRF's, the paper's), "hash" (multi-resolution hash grid, 3D
-    # only: the static field), "planes" (K-planes: tri-planes in 3D, + space-time planes in 4D) or "deform"
-    # (the dynamic field only: tri-planes of a canonical space, reached through the `deform` motion MLP)
+    # only: the static field), "planes" (K-planes: tri-planes in 3D, + space-time planes in 4D), "deform"
+    # (the dynamic field only: tri-planes of a canonical space, reached through the `deform` motion MLP) or
+    # "frames" (the dynamic field only: tri-planes of its own for each frame, `plane_time_res` of them)
     encoding: str = "frequency"
     hash_levels: int = 16
     hash_features: int = 2
@@ -375,7 +376,7 @@ RANGES: dict[str, tuple[float, float]] = {
 }
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.static.encoding": ("frequency", "hash", "planes"),
-    "model.dynamic.encoding": ("frequency", "planes", "deform"),
+    "model.dynamic.encoding": ("frequency", "planes", "deform", "frames"),
     "model.density_activation": ("relu", "softplus"), "loss.depth_of": ("dynamic", "blended"),
 }
 

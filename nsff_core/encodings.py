@@ -133,6 +133,46 @@ class PlaneEncoding(nn.Module):
         return torch.cat(out, -1).reshape(*lead, self.out_dim)
 
 
+class FramePlaneEncoding(nn.Module):
+    """Tri-planes of their own for each of `frames` times: points (x, y, z, t) [..., 4] -> [..., S F].
+
+    Frame k sits at field time -1 + 2k / (frames - 1); a point's feature is the linear blend, in time, of its
+    tri-plane features (`PlaneEncoding(3)`) in the two nearest frames' planes. Nothing is shared across time,
+    so what a moving subject looks like at each instant is a lookup of its own: a frequency MLP of (x, t) and
+    K-planes' products both learnt the movers' texture only as a blur in the training budget (docs/subject.md).
+    """
+
+    def __init__(self, frames: int, features: int = 16, min_res: int = 32, scales: int = 3):
+        super().__init__()
+        if frames < 2:
+            raise ValueError(f"FramePlaneEncoding needs at least 2 frames, not {frames}")
+        self.frames = nn.ModuleList(PlaneEncoding(3, features, min_res, scales) for _ in range(frames))
+        self.out_dim = features * scales
+
+    def space_planes(self) -> list[torch.Tensor]:
+        return [p for f in self.frames for p in f.space_planes()]
+
+    def time_planes(self) -> list[torch.Tensor]:
+        return []
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        p = x.reshape(-1, 4).float()
+        last = len(self.frames) - 1
+        u = (p[:, 3].clamp(-1, 1) + 1) / 2 * last
+        k0 = u.floor().clamp(max=last - 1).long()
+        w = (u - k0)[:, None]  # [P, 1] the later frame's share
+        out = p.new_zeros(len(p), self.out_dim)
+        for k in k0.unique().tolist():
+            m = k0 == k
+            pts, wm = p[m, :3], w[m]
+            f = self.frames[k](pts)
+            if bool((wm > 0).any()):  # a training frame's own time needs one lookup, not two
+                f = (1 - wm) * f + wm * self.frames[k + 1](pts)
+            out[m] = f
+        return out.reshape(*lead, self.out_dim)
+
+
 class FrequencyEncoding(nn.Module):
     """`positional_encoding` as a module with its output width."""
 

@@ -12,6 +12,7 @@ from torch import nn
 
 from nsff_core.config import FieldConfig, ProposalConfig
 from nsff_core.encodings import (
+    FramePlaneEncoding,
     FrequencyEncoding,
     HashEncoding,
     PlaneEncoding,
@@ -61,7 +62,10 @@ def make_encoder(cfg: FieldConfig, channels: int) -> nn.Module:
                             cfg.hash_max_res)
     if cfg.encoding == "planes":
         return PlaneEncoding(channels, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales, cfg.plane_time_res)
-    raise ValueError(f"encoding {cfg.encoding!r} is not one of frequency, hash (static field only), planes")
+    if cfg.encoding == "frames" and channels == 4:
+        return FramePlaneEncoding(cfg.plane_time_res, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales)
+    raise ValueError(f"encoding {cfg.encoding!r} is not one of frequency, hash (static field only), planes, "
+                     "frames (dynamic field only)")
 
 
 class _Field(nn.Module):

@@ -15,7 +15,7 @@ from torch import nn
 from nsff_core import rendering as vr
 from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
 from nsff_core.config import ModelConfig
-from nsff_core.encodings import PlaneEncoding
+from nsff_core.encodings import FramePlaneEncoding, PlaneEncoding
 from nsff_core.fields import DynamicOutput, ProposalField, StaticField, StaticOutput, dynamic_field
 from nsff_core.rays import NDCRays, camera_rays, ndc_to_world, project, stratified_depths, to_ndc
 from nsff_core.sampling import bin_points, bin_weights, outer_bound, sample_histogram, sample_intervals
@@ -244,7 +244,7 @@ class NSFFModel(nn.Module):
         dynamic field's space-time planes (empty lists for frequency-encoded fields)."""
         space, time = [], []
         for enc in (getattr(self.static, "encoder", None), getattr(self.dynamic, "encoder", None)):
-            if isinstance(enc, PlaneEncoding):  # any field may be swapped for another with the same interface
+            if isinstance(enc, (PlaneEncoding, FramePlaneEncoding)):  # any field may be swapped for another
                 space += enc.space_planes()
                 time += enc.time_planes()
         return {"space_planes": space, "time_planes": time}

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from nsff_core.config import FieldConfig
-from nsff_core.encodings import HashEncoding, PlaneEncoding, hash_level_resolutions
+from nsff_core.encodings import FramePlaneEncoding, HashEncoding, PlaneEncoding, hash_level_resolutions
 from nsff_core.fields import DynamicField, StaticField
 
 
@@ -95,6 +95,23 @@ def test_space_time_planes_start_static():
     assert torch.allclose(at[0], at[1]) and torch.allclose(at[0], at[2])
 
 
+def test_frame_planes_are_each_frames_own_and_blend_linearly_between_frames():
+    """At frame k's time the feature is frame k's tri-plane lookup alone (its gradient reaches no other frame);
+    a quarter of the way to frame k + 1 it is 3/4 of one and 1/4 of the other."""
+    enc = FramePlaneEncoding(frames=5, features=3, min_res=4, scales=2)
+    assert enc.out_dim == 6 and len(enc.space_planes()) == 5 * 2 and enc.time_planes() == []
+    x = torch.rand(8, 3) * 2 - 1
+    times = torch.tensor([-1.0, -0.5, 0.0, 0.5, 1.0])  # frames 0..4
+    for k, t in enumerate(times):
+        assert torch.allclose(enc(torch.cat([x, t.expand(8, 1)], -1)), enc.frames[k](x))
+    quarter = enc(torch.cat([x, torch.full((8, 1), 0.125)], -1))  # 1/4 of the way from frame 2 to frame 3
+    assert torch.allclose(quarter, 0.75 * enc.frames[2](x) + 0.25 * enc.frames[3](x), atol=1e-6)
+    mixed = torch.cat([torch.cat([x[:4], torch.full((4, 1), -0.5)], -1), torch.cat([x[4:], torch.ones(4, 1)], -1)])
+    enc(mixed).sum().backward()  # points of two times in one batch: each reads its own frame's planes
+    touched = [any(p.grad is not None and p.grad.abs().sum() > 0 for p in f.parameters()) for f in enc.frames]
+    assert touched == [False, True, False, False, True]
+
+
 def test_fields_run_on_grid_encodings():
     st = StaticField(FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="hash", hash_levels=4,
                                  hash_log2_size=8, hash_min_res=4, hash_max_res=32))
@@ -106,6 +123,11 @@ def test_fields_run_on_grid_encodings():
     assert out.flow_fwd.shape == (5, 7, 3) and out.disocc_bwd.shape == (5, 7)
     with pytest.raises(ValueError, match="static field only"):
         DynamicField(FieldConfig(encoding="hash"))
+    dy = DynamicField(FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="frames",
+                                  plane_features=4, plane_min_res=8, plane_scales=2, plane_time_res=4))
+    assert dy(torch.rand(5, 7, 3) * 2 - 1, torch.rand(5, 7) * 2 - 1).rgb.shape == (5, 7, 3)
+    with pytest.raises(ValueError, match="dynamic field only"):
+        StaticField(FieldConfig(encoding="frames"))
 
 
 def test_deformed_dynamic_field_reads_its_canonical_space_at_the_offset():

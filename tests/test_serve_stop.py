@@ -4,6 +4,8 @@ starts. SIGTERM used to leave the redis-server running and the restart exited 2.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -27,21 +29,27 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError):
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+    return out
+
+
 def _workers_of(serve_pid: int) -> list[int]:
-    """The local workers' pids (their own sessions, so found by the name serve gives them)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        with contextlib.suppress(OSError):
-            if d.name.isdigit() and f"local-{serve_pid}-".encode() in (d / "cmdline").read_bytes():
-                found.append(int(d.name))
-    return found
+    """The local workers' pids: serve's children by the name it gives them (a job's work horse, a fork of its
+    worker, has the same command line and the worker as its parent)."""
+    return [pid for pid in _children(serve_pid)
+            if f"local-{serve_pid}-".encode() in Path(f"/proc/{pid}/cmdline").read_bytes()]
 
 
 def _serve(storage: Path, port: int) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "BULLETTIME_DEVICE")}
     log = open(storage.parent / "serve.log", "ab")  # noqa: SIM115 (the child keeps it)
     return subprocess.Popen([sys.executable, "-m", "bullettime.cli", "serve", "--storage", str(storage),
-                             "--port", str(port), "--workers", "1", "--queues", "cpu"],
+                             "--port", str(port), "--workers", "1", "--queues", "cpu,gpu"],
                             env=env | {"BULLETTIME_STORAGE": str(storage)}, cwd=ROOT, stdout=log,
                             stderr=subprocess.STDOUT)
 
@@ -88,3 +96,68 @@ def test_a_signal_stops_the_embedded_redis_and_the_workers_and_serve_restarts(tm
         for p in (proc,):
             if p.poll() is None:
                 p.kill()
+
+
+def test_everything_sigkilled_mid_training_and_restarted_finishes_from_the_checkpoint(tmp_path, small_clip):
+    """A training job runs; its worker is SIGKILLed, then the embedded Redis and `serve` together. `serve` is
+    started again on the same storage: the scene finishes from its newest checkpoint, and its record, upload
+    and prepared scene are all still there."""
+    storage, log = tmp_path / "storage", tmp_path / "serve.log"
+    storage.mkdir()
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "BULLETTIME_DEVICE")}
+    env["BULLETTIME_STORAGE"] = str(storage)
+    proc = _serve(storage, port)
+    again = None
+    try:
+        _wait_ready(proc, port, log, workers=1)
+        out = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "crash"], env=env,
+                             cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        key = out.splitlines()[1].strip()
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"X-API-Key": key}, timeout=60) as c:
+            r = c.post("/v1/scenes", content=small_clip.read_bytes(), params={
+                "train_steps": 150, "config": ["train.checkpoint_every=10", "train.log_every=5"]})
+            assert r.status_code == 202, r.text
+            sid, before = r.json()["id"], r.json()
+        run = storage / "scenes" / sid / "run"
+        deadline = time.monotonic() + 240
+        while not any(int(p.stem[5:]) >= 30 for p in (run / "checkpoints").glob("step_*.pt")):
+            assert time.monotonic() < deadline and proc.poll() is None, log.read_text()[-3000:]
+            time.sleep(0.2)
+        (worker,) = _workers_of(proc.pid)
+        horses = _children(worker)
+        redis_pid = int((storage / URL_FILE).read_text().split()[1])
+        os.kill(worker, signal.SIGKILL)
+        for pid in (redis_pid, proc.pid):
+            os.kill(pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 10
+        while any(map(_alive, [redis_pid, worker, *horses])):
+            assert time.monotonic() < deadline, "a process outlived its SIGKILL"
+            time.sleep(0.1)
+        steps_at_kill = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
+        ckpt_at_kill = max(int(p.stem[5:]) for p in (run / "checkpoints").glob("step_*.pt"))
+
+        again = _serve(storage, port)  # its stale redis.url names a dead server: it starts anyway
+        _wait_ready(again, port, log, workers=1)
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"X-API-Key": key}, timeout=60) as c:
+            deadline = time.monotonic() + 400
+            while (scene := c.get(f"/v1/scenes/{sid}").json())["state"] not in ("ready", "failed"):
+                assert time.monotonic() < deadline and again.poll() is None, (scene, log.read_text()[-3000:])
+                time.sleep(1)
+            assert scene["state"] == "ready", scene
+            assert scene["train"]["steps"] == 150
+            assert scene["input"] == before["input"] and scene["created_at"] == before["created_at"]
+            assert [s["id"] for s in c.get("/v1/scenes").json()["items"]] == [sid]
+        steps = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
+        assert steps[: len(steps_at_kill)] == steps_at_kill
+        assert steps[len(steps_at_kill)] == ckpt_at_kill + 5 and steps[-1] == 150  # resumed, not restarted
+        kept = storage / "scenes" / sid / "upload" / "clip.mp4"
+        assert hashlib.sha256(kept.read_bytes()).hexdigest() == before["input"]["sha256"]
+        assert (storage / "scenes" / sid / "scene" / "transforms.json").is_file()
+    finally:
+        for p in (proc, again):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(60)
