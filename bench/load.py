@@ -70,25 +70,43 @@ def a_clip(tmp: Path) -> Path:
     return write_static_clip(tmp / "clip.mp4")
 
 
+async def _one_client(host: str, port: int, request: bytes, deadline: float, latencies: list[float],
+                      counts: dict) -> None:
+    """Keep-alive HTTP/1.1 on raw asyncio streams: a client this thin leaves the cores to the server (httpx's
+    own overhead capped an earlier version of this bench at the same rate for /healthz as for a scene)."""
+    reader = writer = None
+    while time.perf_counter() < deadline:
+        try:
+            if writer is None:
+                reader, writer = await asyncio.open_connection(host, port)
+            t0 = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            status = int(head.split(b" ", 2)[1])
+            length = next((int(h.split(b":", 1)[1]) for h in head.split(b"\r\n")
+                           if h.lower().startswith(b"content-length:")), 0)
+            await reader.readexactly(length)
+            latencies.append(time.perf_counter() - t0)
+            counts["non_200"] += status != 200
+            if b"connection: close" in head.lower():
+                writer.close()
+                reader = writer = None
+        except (OSError, asyncio.IncompleteReadError, ValueError):
+            counts["errors"] += 1
+            reader = writer = None
+    if writer is not None:
+        writer.close()
+
+
 async def poll(url: str, key: str, path: str, clients: int, seconds: float) -> tuple[list[float], int, int]:
+    u = httpx.URL(url)
+    request = (f"GET {path} HTTP/1.1\r\nHost: {u.host}:{u.port}\r\nX-API-Key: {key}\r\n\r\n").encode()
     latencies: list[float] = []
-    errors = non_200 = 0
+    counts = {"errors": 0, "non_200": 0}
     deadline = time.perf_counter() + seconds
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, headers={"X-API-Key": key}, limits=limits, timeout=30) as c:
-        async def client():
-            nonlocal errors, non_200
-            while time.perf_counter() < deadline:
-                t0 = time.perf_counter()
-                try:
-                    r = await c.get(path)
-                    non_200 += r.status_code != 200
-                except httpx.HTTPError:
-                    errors += 1
-                    continue
-                latencies.append(time.perf_counter() - t0)
-        await asyncio.gather(*(client() for _ in range(clients)))
-    return latencies, errors, non_200
+    await asyncio.gather(*(_one_client(u.host, u.port, request, deadline, latencies, counts)
+                           for _ in range(clients)))
+    return latencies, counts["errors"], counts["non_200"]
 
 
 def main() -> int:
@@ -98,6 +116,7 @@ def main() -> int:
     p.add_argument("--url")
     p.add_argument("--api-key")
     p.add_argument("--scene", help="the scene to poll (default: one uploaded for the run)")
+    p.add_argument("--path", help="poll this path instead of the scene (e.g. /healthz: the client's own ceiling)")
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         if a.url:
@@ -110,9 +129,10 @@ def main() -> int:
                            timeout=120)
             r.raise_for_status()
             sid = r.json()["id"]
-        lat, errors, non_200 = asyncio.run(poll(url, key, f"/v1/scenes/{sid}", a.clients, a.seconds))
+        lat, errors, non_200 = asyncio.run(poll(url, key, a.path or f"/v1/scenes/{sid}", a.clients, a.seconds))
     ms = np.array(lat) * 1000
-    print(f"{a.clients} clients, {a.seconds:g} s against {url if a.url else 'bullettime serve --workers 0'}: "
+    print(f"{a.clients} clients polling {a.path or 'GET /v1/scenes/{id}'} for {a.seconds:g} s against "
+          f"{url if a.url else 'bullettime serve --workers 0'}: "
           f"{len(ms) / a.seconds:.0f} requests/s, latency p50 {np.percentile(ms, 50):.1f} ms, "
           f"p99 {np.percentile(ms, 99):.1f} ms, max {ms.max():.1f} ms; {errors} transport errors, "
           f"{non_200} answers other than 200")

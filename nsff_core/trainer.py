@@ -134,7 +134,10 @@ class Trainer:
         self.model.amp = self.cfg.train.amp
         if self.cfg.train.compile:
             self.model.compile_fields()
-        self.optimizer = torch.optim.Adam(parameter_groups(self.model, self.cfg.train.lr), lr=self.cfg.train.lr)
+        # fused: one kernel for all parameters; the default per-tensor loop took 174 ms a step for the 18.6 M
+        # parameters of per-frame planes against 28 ms on this CPU (and is the larger share of a small step)
+        self.optimizer = torch.optim.Adam(parameter_groups(self.model, self.cfg.train.lr), lr=self.cfg.train.lr,
+                                          fused=True)
         self.generator = torch.Generator().manual_seed(self.cfg.train.seed)
         self.step = 0
         if ckpt is not None:

@@ -30,10 +30,14 @@ body), poll the scene until it is `ready`, then `POST /v1/scenes/{id}/renders` w
 and download `video.mp4`. Send your API key in the `X-API-Key` header."""
 
 
+# every Redis call of the API is bounded: the status routes and the auth dependency run on the event loop
+REDIS_TIMEOUT_S = 5.0
+
+
 def create_app(settings: ApiSettings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        conn = connect(settings.redis_url)
+        conn = connect(settings.redis_url, timeout_s=REDIS_TIMEOUT_S)
         storage = Storage(settings.worker.storage_root)
         storage.root.mkdir(parents=True, exist_ok=True)
         app.state.ctx = Context(settings, conn, Records(conn), storage)

@@ -29,7 +29,7 @@ class Caller:
     key_hash: str
 
 
-def get_context(request: Request) -> Context:
+async def get_context(request: Request) -> Context:
     return request.app.state.ctx
 
 
@@ -47,7 +47,7 @@ def presented_key(x_api_key: str | None, authorization: str | None) -> str | Non
     return x_api_key
 
 
-def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
+async def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
                x_api_key: Annotated[str | None, Header(description="your API key (or `Authorization: Bearer`)")] = None,
                authorization: Annotated[str | None, Header(include_in_schema=False)] = None) -> Caller:
     secret = presented_key(x_api_key, authorization)

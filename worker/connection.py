@@ -14,8 +14,11 @@ import redis
 URL_FILE = "redis.url"  # written by the process that runs the embedded server, read by `bullettime keys` etc.
 
 
-def connect(url: str) -> redis.Redis:
-    return redis.Redis.from_url(url, health_check_interval=30)
+def connect(url: str, timeout_s: float | None = None) -> redis.Redis:
+    """A client; `timeout_s` bounds every call (the API's: its status routes run on the event loop, so a hung
+    Redis must become a 503, not a stalled server; workers block on the queue and pass none)."""
+    return redis.Redis.from_url(url, health_check_interval=30, socket_timeout=timeout_s,
+                                socket_connect_timeout=timeout_s)
 
 
 def redis_server_binary() -> str:

@@ -36,7 +36,7 @@ def list_renders(scene_id: str, ctx: CtxDep, caller: CallerDep, limit: Annotated
 
 
 @router.get("/v1/renders/{render_id}", response_model=RenderView)
-def get_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
+async def get_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
     return renders.view(renders.get(ctx, caller, render_id))
 
 

@@ -48,7 +48,7 @@ def list_scenes(ctx: CtxDep, caller: CallerDep, limit: Annotated[int, Query(ge=1
 
 
 @router.get("/{scene_id}", response_model=SceneView, summary="state, stage, progress with ETA, error")
-def get_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+async def get_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
     return scenes.view(scenes.get(ctx, caller, scene_id), ctx.storage)
 
 
