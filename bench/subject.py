@@ -3,6 +3,7 @@
     .venv/bin/python bench/subject.py train --minutes 6 [--preset rfct-fast] [--set KEY=VALUE ...] [--tag T]
     .venv/bin/python bench/subject.py eval RUN [RUN ...] [--sheet]
     .venv/bin/python bench/subject.py probe RUN          # what each part of the model does at the movers' pixels
+    .venv/bin/python bench/subject.py lowpass RUN [RUN ...]   # the movers' render: blurred in time or in space?
     .venv/bin/python bench/subject.py sheet RUN --out sheet.png [--time 0.5]   # a real clip's frozen moment
 
 `train` trains a preset on the sharp (or `--blur`) synthetic scene of bench/scenes.py (known poses) for
@@ -220,6 +221,42 @@ def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, 
     return {"step": model.step, "threshold": thr, "frames": rows}
 
 
+def lowpass(model, capture: Path, scene: Path, frames=(10, 14, 21)) -> dict:
+    """Is the movers' render blurred in time or in space? At training frames (their own camera and time):
+    PSNR on the movers' pixels against the truth, against the truth averaged over +-0.5, 1 and 2 frames (5
+    instants, same camera: what a field smeared in time would match) and against the truth blurred by a
+    Gaussian of 1, 2 and 3 pixels (what a low-passed field would match), means over the frames."""
+    import cv2
+
+    from nsff_core.files import read_json
+    from nsff_core.novel_views import render_view
+    from nsff_core.synthetic.generate import SyntheticConfig, arc_pose, frame_theta, frame_time, intrinsics
+    from nsff_core.synthetic.scene import default_set, render
+
+    meta = read_json(capture / "meta.json")["config"]
+    cfg = SyntheticConfig(**meta)
+    world, intr = default_set(cfg.texture_detail), intrinsics(cfg)
+    tf = read_json(scene / "transforms.json")
+    rows = []
+    for i in frames:
+        fr = tf["frames"][i]
+        pred = render_view(model, np.array(fr["transform_matrix"]), model.meta.intrinsics, model.meta.times[i])
+        mov = np.load(capture / "train" / "gt" / f"{fr.get('frame_index', i):05d}.npz")["dynamic"]
+        pose = arc_pose(cfg, frame_theta(cfg, i))
+
+        def psnr(truth):
+            return float(-10 * np.log10(((pred - truth) ** 2)[mov].mean()))
+        truth = render(world, pose, intr, frame_time(cfg, i)).astype(np.float32)
+        row = [psnr(truth)]
+        for half in (0.5, 1, 2):
+            row.append(psnr(np.mean([render(world, pose, intr, frame_time(cfg, u))
+                                     for u in np.linspace(i - half, i + half, 5)], 0)))
+        row += [psnr(cv2.GaussianBlur(truth, (0, 0), sigma)) for sigma in (1, 2, 3)]
+        rows.append(row)
+    m = np.mean(rows, 0)
+    return {"truth": m[0], "time_averaged_0.5_1_2": list(m[1:4]), "blurred_1_2_3px": list(m[4:7])}
+
+
 def read_rgb_float(path: Path) -> np.ndarray:
     from nsff_core.images import read_rgb
     return read_rgb(path).astype(np.float32) / 255.0
@@ -282,6 +319,8 @@ def main() -> int:
     pr = sub.add_parser("probe")
     pr.add_argument("runs", nargs="+", type=Path)
     pr.add_argument("--scene", type=Path, help="the scene the runs trained on (default: bench/scenes.py's sharp one)")
+    lp = sub.add_parser("lowpass")
+    lp.add_argument("runs", nargs="+", type=Path)
     sh = sub.add_parser("sheet")
     sh.add_argument("run", type=Path)
     sh.add_argument("--out", type=Path, required=True)
@@ -297,6 +336,12 @@ def main() -> int:
         print(HEAD)
         for run in a.runs:
             report(run, a.sheet)
+    elif a.cmd == "lowpass":
+        from nsff_core.novel_views import load_trained_model
+        scenes = synthetic_scenes()
+        for run in a.runs:
+            r = lowpass(load_trained_model(run), scenes["capture"], scenes["sharp"])
+            print(run.name, json.dumps({k: np.round(v, 2).tolist() for k, v in r.items()}), flush=True)
     elif a.cmd == "sheet":
         print(frozen_sheet(a.run, a.out, a.time))
     else:
