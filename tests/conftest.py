@@ -43,3 +43,16 @@ def small_clip(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("small_clip") / "capture"
     generate(out, SMALL_CLIP)
     return out / "clip.mp4"
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 4 MiB filesystem (tmpfs): the disk-full paths, tested without pretending."""
+    import subprocess
+
+    d = tmp_path / "small_disk"
+    d.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(d)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root with CAP_SYS_ADMIN)")
+    yield d
+    subprocess.run(["umount", "-l", str(d)], check=False)

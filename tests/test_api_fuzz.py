@@ -24,7 +24,8 @@ def test_no_server_error_and_no_undocumented_status(tmp_path, small_clip):
         key, _ = s.create_key("fuzz")
         with s.client(key) as c:
             scene = upload(c, small_clip).json()["id"]
-            render = c.post(f"/v1/scenes/{scene}/renders", json={"preset": {"name": "bullet", "frames": 4}}).json()["id"]
+            render = c.post(f"/v1/scenes/{scene}/renders",
+                            json={"preset": {"name": "bullet", "frames": 4}}).json()["id"]
         (tmp_path / "schemathesis.toml").write_text(
             f'[parameters]\n"path.scene_id" = "{scene}"\n"path.render_id" = "{render}"\n')
         run = subprocess.run(

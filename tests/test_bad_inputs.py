@@ -137,3 +137,24 @@ def test_cli_prints_the_error_and_exits_nonzero(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 1
     assert "error: prepare failed at frames" in r.stderr and "clip.mov" in r.stderr
+
+
+def test_a_zip_that_does_not_fit_the_disk_is_refused_before_unpacking(tmp_path, small_disk):
+    import zipfile
+
+    from worker.jobs import _extract_capture
+
+    archive = tmp_path / "capture.zip"
+    with zipfile.ZipFile(archive, "w", zipfile.ZIP_STORED) as z:  # 16 MiB of frames for a 4 MiB disk
+        z.writestr("transforms.json", "{}")
+        z.writestr("frames/00000.png", np.random.default_rng(0).bytes(16 * 1024**2))
+    with pytest.raises(PrepareError) as e:
+        _extract_capture(archive, small_disk / "capture")
+    assert e.value.code == "disk_full" and "GiB free" in e.value.cause
+    assert list(small_disk.iterdir()) == []  # nothing half-unpacked
+
+
+def test_a_clip_whose_scene_does_not_fit_the_disk_is_refused_before_anything_is_written(small_clip, small_disk):
+    err = _fails(small_clip, small_disk / "scene", "disk_full")  # 16 frames at 160x90: up to 7 MiB
+    assert "MiB free" in err.cause and "--max-frames" in err.hint
+    assert not (small_disk / "scene" / "images").exists()

@@ -439,6 +439,18 @@ def test_a_zip_is_checked_at_upload(stack, keys, tmp_path):
     assert not list((stack.storage / "tmp").glob("*.upload"))
 
 
+def test_an_upload_the_disk_cannot_hold_is_a_507(tmp_path, small_clip, small_disk):
+    s = Stack(tmp_path, BULLETTIME_STORAGE=str(small_disk))  # the storage root on a 4 MiB filesystem
+    try:
+        key, _ = s.create_key("full")
+        with s.client(key) as c:
+            body = error(c.post("/v1/scenes", content=small_clip.read_bytes()), 507, "insufficient_storage")
+            assert "disk" in body["message"] and c.get("/v1/scenes").json()["items"] == []
+        assert not list((small_disk / "tmp").glob("*.upload"))
+    finally:
+        s.close()
+
+
 def test_frames_and_poses_zip_is_accepted(stack, small_clip, tmp_path):
     key, _ = stack.create_key("zipper")
     z = tmp_path / "capture.zip"

@@ -141,6 +141,23 @@ def _input_kind(inp: Path) -> str:
                        "or poses_bounds.npy")
 
 
+# what one pixel of one frame costs the scene on disk, at most: the PNG (3), two float16 flows (8) and
+# validity masks (2), a float32 depth (4), the motion mask (1), with room for COLMAP's database and the copy
+# of the frames it undistorts
+BYTES_PER_FRAME_PIXEL = 32
+
+
+def _check_disk(out: Path, frames: int, width: int, height: int) -> None:
+    """Refuse before writing anything when the scene cannot fit on the disk under `out`."""
+    need = frames * width * height * BYTES_PER_FRAME_PIXEL
+    where = next(p for p in (out, *out.parents) if p.exists())
+    free = shutil.disk_usage(where).free
+    if free < need:
+        raise PrepareError("frames", "disk_full", f"the scene's {frames} frames at {width}x{height} need up to "
+                           f"{need / 1024**2:.0f} MiB and the disk holding {where} has {free / 1024**2:.0f} MiB "
+                           "free", "free disk space, or prepare fewer frames (--max-frames) or smaller ones (--height)")
+
+
 def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
     kind = _input_kind(inp)
     say = run.progress
@@ -161,6 +178,7 @@ def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
             raise PrepareError("frames", "too_few_frames", f"only {len(frames)} frames were read "
                                f"(at least {opt.min_frames} are needed)",
                                "give a longer clip, a wider --start/--end, a higher --fps or a larger --max-frames")
+        _check_disk(out, len(frames), *info["working_size"])
         run.report["frames"] = {"read": len(frames), "source_indices": [f.source_index for f in frames],
                                 "in_range": info.get("in_range", len(frames)), "stride": info.get("stride", 1)}
         every = f" (every {_ordinal(info['stride'])})" if info.get("stride", 1) > 1 else ""
