@@ -4,10 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service import scenes
 from service.deps import Caller, Context
 from service.errors import ApiError
-from service.resources import mark_canceled, owned, public
+from service.resources import (
+    capacity_slot,
+    check_webhook,
+    fingerprint,
+    idempotent,
+    mark_canceled,
+    owned,
+    parse_cursor,
+    public,
+)
 from service.schemas import RenderRequest
 from worker import queue
 from worker.records import ACTIVE, new_id
@@ -49,21 +57,21 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
     """(record, created): a render queued now when the scene is trained, else when its training ends."""
     from nsff_core.camera_paths import write_camera_path
 
-    scene = scenes.get(ctx, caller, sid)
-    fp = scenes.fingerprint("render", sid, req.model_dump(mode="json"))
-    earlier = scenes.idempotent(ctx, caller, idem_key, fp, "render")
+    scene = owned(ctx, caller, "scene", sid)
+    fp = fingerprint("render", sid, req.model_dump(mode="json"))
+    earlier = idempotent(ctx, caller, idem_key, fp, "render")
     if earlier is not None:
         return earlier, False
     rid = new_id("render")
     try:
         _check_scene(scene)
-        scenes.check_webhook(ctx, req.webhook_url)
+        check_webhook(ctx, req.webhook_url)
         cp = _validated_path(ctx, req.camera_path) if req.camera_path is not None else None
         spec = req.preset.model_dump() if req.preset is not None else None
         if spec and (spec["width"] or 1) * (spec["height"] or 1) > ctx.settings.max_render_pixels:
             raise ApiError(422, "invalid_request", f"preset.width: {spec['width']}x{spec['height']} is over this "
                            f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
-        with scenes.capacity_slot(ctx, caller) as slot:
+        with capacity_slot(ctx, caller) as slot:
             if cp is not None:
                 write_camera_path(ctx.storage.render_dir(rid) / "camera_path.json", cp)
             waiting = scene["state"] != "ready"
@@ -123,8 +131,8 @@ def delete(ctx: Context, caller: Caller, rid: str) -> None:
 
 
 def page(ctx: Context, caller: Caller, sid: str, limit: int, cursor: str | None) -> tuple[list[dict], str | None]:
-    scenes.get(ctx, caller, sid)
-    items, nxt = ctx.records.page("render", caller.tenant, limit, scenes.parse_cursor(cursor), scene_id=sid)
+    owned(ctx, caller, "scene", sid)
+    items, nxt = ctx.records.page("render", caller.tenant, limit, parse_cursor(cursor), scene_id=sid)
     return items, (str(nxt) if nxt is not None else None)
 
 

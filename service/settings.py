@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from worker.settings import Settings, _env
+from worker.settings import Settings, env_value
 
 
 @dataclass
@@ -22,9 +22,9 @@ class ApiSettings:
     @classmethod
     def from_env(cls, redis_url: str, **worker_overrides) -> ApiSettings:
         return cls(worker=Settings.from_env(**worker_overrides), redis_url=redis_url,
-                   max_upload_bytes=_env("BULLETTIME_MAX_UPLOAD_BYTES", cls.max_upload_bytes, int),
-                   max_json_bytes=_env("BULLETTIME_MAX_JSON_BYTES", cls.max_json_bytes, int),
-                   body_stall_s=_env("BULLETTIME_BODY_STALL_S", cls.body_stall_s, float),
-                   rate_limit_per_minute=_env("BULLETTIME_RATE_LIMIT_PER_MINUTE", cls.rate_limit_per_minute, int),
-                   max_active_jobs=_env("BULLETTIME_MAX_ACTIVE_JOBS", cls.max_active_jobs, int),
-                   allow_private_webhooks=_env("BULLETTIME_ALLOW_PRIVATE_WEBHOOKS", "0") in ("1", "true", "yes"))
+                   max_upload_bytes=env_value("BULLETTIME_MAX_UPLOAD_BYTES", cls.max_upload_bytes, int),
+                   max_json_bytes=env_value("BULLETTIME_MAX_JSON_BYTES", cls.max_json_bytes, int),
+                   body_stall_s=env_value("BULLETTIME_BODY_STALL_S", cls.body_stall_s, float),
+                   rate_limit_per_minute=env_value("BULLETTIME_RATE_LIMIT_PER_MINUTE", cls.rate_limit_per_minute, int),
+                   max_active_jobs=env_value("BULLETTIME_MAX_ACTIVE_JOBS", cls.max_active_jobs, int),
+                   allow_private_webhooks=env_value("BULLETTIME_ALLOW_PRIVATE_WEBHOOKS", "0") in ("1", "true", "yes"))

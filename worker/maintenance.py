@@ -14,6 +14,7 @@ from rq.timeouts import TimerDeathPenalty
 
 from worker import webhooks
 from worker.queue import CPU, GPU
+from worker.records import Records
 
 log = logging.getLogger("bullettime.maintenance")
 
@@ -47,7 +48,8 @@ def start(conn: redis.Redis, allow_private_webhooks: bool = False, reap_every_s:
         threading.Thread(target=_loop, args=(stop, reap_every_s, "re-queue", lambda: requeue_abandoned(conn)),
                          name="bullettime-requeue", daemon=True),
         threading.Thread(target=_loop, args=(stop, deliver_every_s, "webhooks",
-                                             lambda: webhooks.dispatch_due(conn, allow_private_webhooks)),
+                                             lambda: webhooks.dispatch_due(conn, Records(conn).webhook_secret,
+                                                                           allow_private_webhooks)),
                          name="bullettime-webhooks", daemon=True)]
     for t in threads:
         t.start()

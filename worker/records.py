@@ -15,8 +15,8 @@ import time
 import redis
 
 from worker import webhooks
+from worker.keyspace import PREFIX as P
 
-P = "bt:"
 SCENE_STATES = ("queued", "preparing", "training", "ready", "failed", "canceled")
 RENDER_STATES = ("queued", "rendering", "ready", "failed", "canceled")
 TERMINAL = {"scene": {"ready", "failed", "canceled"}, "render": {"ready", "failed", "canceled"}}

@@ -6,7 +6,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 
-def _env(name: str, default, cast=str):
+def env_value(name: str, default, cast=str):
     raw = os.environ.get(name)
     if raw is None or raw == "":
         return default
@@ -43,17 +43,17 @@ class Settings:
     @classmethod
     def from_env(cls, **overrides) -> Settings:
         s = cls(
-            redis_url=_env("REDIS_URL", ""),
-            storage_root=Path(_env("BULLETTIME_STORAGE", "bullettime_data")),
-            prepare_timeout_s=_env("BULLETTIME_PREPARE_TIMEOUT_S", 3600, int),
-            render_timeout_s=_env("BULLETTIME_RENDER_TIMEOUT_S", 7200, int),
-            retries=_env("BULLETTIME_RETRIES", 2, int),
-            monitor_interval_s=_env("BULLETTIME_MONITOR_INTERVAL_S", 10, int),
-            train_preset=_env("BULLETTIME_TRAIN_PRESET", "rfct-fast"),
-            train_minutes=_env("BULLETTIME_TRAIN_MINUTES", 4.0, float),
-            checkpoint_every=_env("BULLETTIME_CHECKPOINT_EVERY", 100, int),
-            preview_every=_env("BULLETTIME_PREVIEW_EVERY", 200, int),
-            device=_env("BULLETTIME_DEVICE", "auto"),
+            redis_url=env_value("REDIS_URL", ""),
+            storage_root=Path(env_value("BULLETTIME_STORAGE", "bullettime_data")),
+            prepare_timeout_s=env_value("BULLETTIME_PREPARE_TIMEOUT_S", 3600, int),
+            render_timeout_s=env_value("BULLETTIME_RENDER_TIMEOUT_S", 7200, int),
+            retries=env_value("BULLETTIME_RETRIES", 2, int),
+            monitor_interval_s=env_value("BULLETTIME_MONITOR_INTERVAL_S", 10, int),
+            train_preset=env_value("BULLETTIME_TRAIN_PRESET", "rfct-fast"),
+            train_minutes=env_value("BULLETTIME_TRAIN_MINUTES", 4.0, float),
+            checkpoint_every=env_value("BULLETTIME_CHECKPOINT_EVERY", 100, int),
+            preview_every=env_value("BULLETTIME_PREVIEW_EVERY", 200, int),
+            device=env_value("BULLETTIME_DEVICE", "auto"),
         )
         names = {f.name for f in fields(cls)}
         for k, v in overrides.items():

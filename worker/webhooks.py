@@ -18,11 +18,13 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 
 import redis
 
+from worker.keyspace import PREFIX as P
+
 log = logging.getLogger("bullettime.webhooks")
-P = "bt:"
 HEADER = "BulletTime-Signature"
 MAX_ATTEMPTS = 6
 BACKOFF_S = (1, 4, 15, 60, 300)  # before attempts 2..6
@@ -92,11 +94,9 @@ def _post(url: str, body: bytes, signature: str, timeout_s: float) -> int:
         return e.code
 
 
-def dispatch_due(conn: redis.Redis, allow_private: bool = False, timeout_s: float = 5.0, batch: int = 20) -> int:
-    """Deliver the deliveries that are due; returns how many were attempted."""
-    from worker.records import Records
-
-    records = Records(conn)
+def dispatch_due(conn: redis.Redis, secret_of: Callable[[str], str | None], allow_private: bool = False,
+                 timeout_s: float = 5.0, batch: int = 20) -> int:
+    """Deliver the deliveries that are due, signed with `secret_of(tenant)`; returns how many were attempted."""
     due = conn.zrangebyscore(P + "hooks", "-inf", time.time(), start=0, num=batch)
     done = 0
     for raw_id in due:
@@ -109,7 +109,7 @@ def dispatch_due(conn: redis.Redis, allow_private: bool = False, timeout_s: floa
         d = json.loads(raw)
         d["attempt"] += 1
         body = json.dumps(d["payload"], sort_keys=True).encode()
-        secret = records.webhook_secret(d["tenant"]) or ""
+        secret = secret_of(d["tenant"]) or ""
         problem = url_problem(d["url"], allow_private)  # again at delivery: DNS may have changed
         if problem:
             ok, d["last"], d["attempt"] = False, f"refused: {problem}", MAX_ATTEMPTS

@@ -10,6 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from service import scenes
 from service.deps import CallerDep, CtxDep
 from service.openapi import errors
+from service.resources import capacity_slot, is_replay
 from service.routers import ReadRouter
 from service.schemas import PRESET_NAMES, PresetSpec, SceneOptions, ScenePage, SceneView
 from service.uploads import receive
@@ -32,7 +33,7 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
     await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
-    with scenes.capacity_slot(ctx, caller, needed=not scenes.is_replay(ctx, caller, idempotency_key)) as slot:
+    with capacity_slot(ctx, caller, needed=not is_replay(ctx, caller, idempotency_key)) as slot:
         upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
         rec, created = scenes.create(ctx, caller, options, upload, idempotency_key, slot)
     response.status_code = 202 if created else 200
