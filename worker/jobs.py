@@ -37,8 +37,6 @@ class Interrupted(Exception):
     without spending one of its retries."""
 
 
-
-
 def die_with_worker() -> None:
     """A work horse must not outlive its worker: the job of a SIGKILLed worker is re-queued, and an orphaned
     horse would go on writing beside the retry. Linux delivers SIGKILL to us when the worker dies."""

@@ -44,12 +44,12 @@ def start(conn: redis.Redis, allow_private_webhooks: bool = False, reap_every_s:
           deliver_every_s: float = 1.0) -> tuple[list[threading.Thread], threading.Event]:
     """Two daemon threads, so a slow webhook receiver never delays re-queuing a dead worker's job."""
     stop = threading.Event()
+    secret_of = Records(conn).webhook_secret
     threads = [
         threading.Thread(target=_loop, args=(stop, reap_every_s, "re-queue", lambda: requeue_abandoned(conn)),
                          name="bullettime-requeue", daemon=True),
         threading.Thread(target=_loop, args=(stop, deliver_every_s, "webhooks",
-                                             lambda: webhooks.dispatch_due(conn, Records(conn).webhook_secret,
-                                                                           allow_private_webhooks)),
+                                             lambda: webhooks.dispatch_due(conn, secret_of, allow_private_webhooks)),
                          name="bullettime-webhooks", daemon=True)]
     for t in threads:
         t.start()

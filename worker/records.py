@@ -239,9 +239,6 @@ class Records:
         more = len(ids) > limit
         return items, (int(ids[limit - 1][1]) if more and limit > 0 else None)
 
-    def active_count(self, tenant: str) -> int:
-        return self.r.scard(_active_key(tenant))
-
     def reserve_slot(self, tenant: str, limit: int, ttl_s: float = 3600) -> tuple[str | None, int]:
         """(a slot token, or None when the tenant's active jobs and reserved slots already reach `limit`;
         how many it had). Give it to `create`, or back with `release_slot`; one not given back lapses after
