@@ -4,7 +4,7 @@ seen region renders streaks).
     python bench/paths.py SCENE [SCENE ...] [--preset bullet] [--frames 48] [--extend 0]
 
 SCENE: a prepared scene (its transforms.json). For each it prints the capture's kind (an orbit about its focus
-point, or a track: see nsff_core.camera_paths.looks_at_focus), the distance the cameras travelled against the
+point, or a track: see nsff_core.shots.looks_at_focus), the distance the cameras travelled against the
 span of their main axis (a back-and-forth capture travels several times its span), and for the path: the share
 of its cameras inside the captured extent along the sweep, the largest distance from a path camera to the
 nearest captured one (as a share of the captured span), the steps it backs up, and the largest angle between
@@ -20,7 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from nsff_core.camera_paths import SWEEP_EXTEND, capture_kind, preset_path, scene_cameras  # noqa: E402
+from nsff_core.camera_paths import scene_cameras  # noqa: E402
+from nsff_core.shots import SWEEP_EXTEND, Shot, capture_kind, shot_path  # noqa: E402
 
 
 def geometry(c2w: np.ndarray, path: np.ndarray) -> dict:
@@ -53,7 +54,7 @@ def main() -> int:
     for scene in a.scenes:
         c2w, times, intr = scene_cameras(scene)
         kind = capture_kind(c2w, intr)
-        g = geometry(c2w, preset_path(a.preset, c2w, times, intr, frames=a.frames, extend=a.extend).c2w)
+        g = geometry(c2w, shot_path(Shot(a.preset, frames=a.frames, extend=a.extend), c2w, times, intr).c2w)
         print(f"| {scene} | {len(c2w)} | {kind} | {g['travelled']:.1f} / {g['span']:.1f} | {g['inside']:.0%} | "
               f"{g['nearest']:.0%} of the span | {g['backs_up']} steps | {g['view_deg']:.1f} deg |")
     return 0

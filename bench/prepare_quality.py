@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from nsff_core.pose_eval import pose_errors  # noqa: E402
-from nsff_core.prepare.frames import FrameSelection  # noqa: E402
+from nsff_core.prepare.options import FrameSelection  # noqa: E402
 from nsff_core.prepare.known_poses import llff_to_opengl  # noqa: E402
 from nsff_core.prepare.pipeline import PrepareOptions, prepare  # noqa: E402
 from nsff_core.prepare.quality import against_synthetic, scene_poses  # noqa: E402

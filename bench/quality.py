@@ -34,7 +34,7 @@ def main() -> int:
 
     from nsff_core.config import apply_overrides, preset
     from nsff_core.novel_views import load_trained_model, render_view
-    from nsff_core.trainer import Trainer, pick_device
+    from nsff_core.trainer import Trainer
 
     scenes = synthetic_scenes()
     cap = scenes["capture"]
@@ -45,7 +45,7 @@ def main() -> int:
         t0 = time.perf_counter()
         result = Trainer(scenes["sharp"], run, cfg, device=a.device).train(minutes=a.minutes)
         train_s = time.perf_counter() - t0
-        model = load_trained_model(run, pick_device(a.device))
+        model = load_trained_model(run, a.device)
         row = {"preset": name, "steps": result.step, "train_s": round(train_s, 1), "overrides": a.set}
         row.update(evaluate_sets(model, cap))
         meta = model.meta

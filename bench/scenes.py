@@ -16,7 +16,7 @@ def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36, foot
     """{"capture": the synthetic capture, "sharp": its scene, "blur": the motion-blurred scene}. Without
     `footage`, the sharp frames alone, no blurred variant and no mp4 (a quarter of the rendering, and no
     ffmpeg needed: the GPU machine has none), unless the whole capture is cached already."""
-    from nsff_core.prepare.frames import FrameSelection
+    from nsff_core.prepare.options import FrameSelection
     from nsff_core.prepare.pipeline import PrepareOptions, prepare
     from nsff_core.synthetic import SyntheticConfig, generate
 

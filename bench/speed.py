@@ -38,8 +38,8 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
     import torch
 
     from nsff_core.config import apply_overrides, preset
-    from nsff_core.novel_views import load_trained_model
-    from nsff_core.trainer import Trainer, pick_device
+    from nsff_core.novel_views import load_trained_model, pick_device
+    from nsff_core.trainer import Trainer
 
     scenes = synthetic_scenes(*size, footage=False)
     run = OUT / "speed" / f"{name}_{minutes:g}min_{time.strftime('%Y%m%d-%H%M%S')}"  # never reused

@@ -11,8 +11,7 @@ from bullettime.bars import Bar
 
 
 def _prepare_options(a):
-    from nsff_core.prepare.frames import FrameSelection
-    from nsff_core.prepare.pipeline import PrepareOptions
+    from nsff_core.prepare.options import FrameSelection, PrepareOptions
 
     sel = FrameSelection(fps=a.fps, start=a.start, end=a.end, max_frames=a.max_frames,
                          height=None if a.height == 0 else a.height,
@@ -64,7 +63,7 @@ def cmd_synthetic(a) -> int:
 
 
 def cmd_train(a) -> int:
-    from nsff_core.config import apply_overrides, preset
+    from nsff_core.config import DEFAULT_PRESET, apply_overrides, preset
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import RunError, Trainer
 
@@ -74,7 +73,7 @@ def cmd_train(a) -> int:
         return 2
     bar = None
     try:
-        cfg = None if a.resume else apply_overrides(preset(a.preset or "rfct-fast"), a.set)
+        cfg = None if a.resume else apply_overrides(preset(a.preset or DEFAULT_PRESET), a.set)
         bar = Bar("train")
         trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=bar)
         result = trainer.train(steps=a.steps, minutes=a.minutes)
@@ -102,13 +101,13 @@ def quality_line(q: dict) -> str:
 
 def _load_path(a, model):
     """The camera path to render: a studio's JSON, or a preset built from the run's own cameras."""
-    from nsff_core.camera_paths import preset_path, read_camera_path
+    from nsff_core.camera_paths import read_camera_path
+    from nsff_core.shots import shot_path
 
     if a.path:
         return read_camera_path(a.path)
     meta = model.meta
-    return preset_path(a.preset, meta.world_cameras(), meta.times, meta.intrinsics, frames=a.frames, fps=a.fps,
-                       time=a.time, time_end=a.time_end)
+    return shot_path(_shot(a), meta.world_cameras(), meta.times, meta.intrinsics)
 
 
 def _samples_option(p) -> None:
@@ -118,10 +117,11 @@ def _samples_option(p) -> None:
 
 
 def cmd_path(a) -> int:
-    from nsff_core.camera_paths import preset_path, scene_cameras, write_camera_path
+    from nsff_core.camera_paths import scene_cameras, write_camera_path
+    from nsff_core.shots import shot_path
 
     c2w, times, intr = scene_cameras(a.scene)
-    cp = preset_path(a.preset, c2w, times, intr, frames=a.frames, fps=a.fps, time=a.time, time_end=a.time_end)
+    cp = shot_path(_shot(a), c2w, times, intr)
     write_camera_path(a.out, cp)
     print(f"camera path '{a.preset}' with {len(cp)} frames: {a.out}")
     return 0
@@ -130,7 +130,6 @@ def cmd_path(a) -> int:
 def cmd_render(a) -> int:
     from nsff_core.camera_paths import CameraPathError, write_camera_path
     from nsff_core.novel_views import load_trained_model, render_path
-    from nsff_core.trainer import pick_device
 
     out = Path(a.out)
     if out.exists() and any(out.iterdir()) and not a.force:
@@ -140,7 +139,7 @@ def cmd_render(a) -> int:
         print("error: give --path PATH.json (a nerfstudio camera path) or --preset NAME", file=sys.stderr)
         return 2
     try:
-        model = load_trained_model(a.run, pick_device(a.device), render_samples=a.samples)
+        model = load_trained_model(a.run, a.device, render_samples=a.samples)
         cp = _load_path(a, model)
     except (FileNotFoundError, CameraPathError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -157,10 +156,9 @@ def cmd_eval(a) -> int:
     from nsff_core.evaluation import evaluate
     from nsff_core.files import write_json
     from nsff_core.novel_views import load_trained_model
-    from nsff_core.trainer import pick_device
 
     try:
-        model = load_trained_model(a.run, pick_device(a.device), render_samples=a.samples)
+        model = load_trained_model(a.run, a.device, render_samples=a.samples)
         bar = Bar("eval")
         metrics = evaluate(model, a.views, a.mode, a.render_dir, bar)
     except (FileNotFoundError, ValueError) as e:
@@ -189,7 +187,10 @@ def cmd_demo(a) -> int:
 def cmd_serve(a) -> int:
     from bullettime.serve import serve
 
-    return serve(a.host, a.port, Path(a.storage), a.workers, a.queues)
+    from worker.settings import Settings
+
+    storage = Path(a.storage) if a.storage else Settings.from_env().storage_root
+    return serve(a.host, a.port, storage, a.workers, a.queues)
 
 
 def cmd_worker(a) -> int:
@@ -243,15 +244,25 @@ def cmd_keys(a) -> int:
 
 
 def _path_options(p, required: bool) -> None:
-    p.add_argument("--preset", required=required, choices=["bullet", "slowmo", "spiral", "replay"],
-                   help="a path made from the scene's own cameras")
-    p.add_argument("--time", type=float, default=0.5, help="frozen time (bullet, spiral) or start time (slowmo)")
+    from nsff_core.shots import SHOT_PRESETS, Shot
+
+    p.add_argument("--preset", required=required, choices=SHOT_PRESETS, help="a path made from the scene's own cameras")
+    p.add_argument("--time", type=float, default=Shot.time, help="frozen time (bullet, spiral) or start time (slowmo)")
     p.add_argument("--time-end", type=float, help="slowmo: the time reached at the end")
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--frames", type=int, default=Shot.frames)
+    p.add_argument("--fps", type=float, default=Shot.fps)
+
+
+def _shot(a):
+    from nsff_core.shots import Shot
+
+    return Shot(a.preset, frames=a.frames, fps=a.fps, time=a.time, time_end=a.time_end)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from nsff_core.config import DEFAULT_PRESET, RENDER_MODES, TRAINING_PRESETS
+    from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection
+
     p = argparse.ArgumentParser(prog="bullettime", description="Bullet-time shots from one moving camera.")
     s = p.add_subparsers(dest="command", required=True)
 
@@ -264,8 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--all-frames", action="store_true", help="keep every frame (without --fps or --max-frames)")
     pr.add_argument("--start", type=float, help="first second to use")
     pr.add_argument("--end", type=float, help="last second to use")
-    pr.add_argument("--height", type=int, default=288, help="working height in pixels (0: source size)")
-    pr.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"])
+    pr.add_argument("--height", type=int, default=FrameSelection.height, help="working height in pixels (0: source size)")
+    pr.add_argument("--camera-model", default=CAMERA_MODELS[0], choices=CAMERA_MODELS)
     pr.add_argument("--matching", default="auto", choices=["auto", "sequential", "exhaustive"])
     pr.add_argument("--flow-weights", help="local TorchScript optical-flow model (default: OpenCV DIS)")
     pr.add_argument("--depth-weights", help="local TorchScript monocular depth model (default: SfM points)")
@@ -283,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr = s.add_parser("train", help="train NSFF-RFCT on a prepared scene")
     tr.add_argument("scene", help="a scene folder made by `bullettime prepare`")
     tr.add_argument("--out", required=True, help="run folder (new, or an existing run with --resume)")
-    tr.add_argument("--preset", help="rfct-fast (default), nsff-fast, rfct-cpu, nsff-cpu, rfct-paper, nsff-paper")
+    tr.add_argument("--preset", choices=TRAINING_PRESETS, help=f"training preset (default {DEFAULT_PRESET})")
     tr.add_argument("--steps", type=int, help="total steps (default: the preset's)")
     tr.add_argument("--minutes", type=float, help="train for this much wall time instead")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -303,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--path", help="nerfstudio camera-path JSON in the world frame of the scene's transforms.json")
     re_.add_argument("--out", required=True, help="folder for frames/ and video.mp4")
     _path_options(re_, required=False)
-    re_.add_argument("--mode", default="full", choices=["full", "static", "dynamic", "depth"])
+    re_.add_argument("--mode", default=RENDER_MODES[0], choices=RENDER_MODES)
     _samples_option(re_)
     re_.add_argument("--device", default="auto")
     re_.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
@@ -313,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("run")
     ev.add_argument("--views", required=True, help="transforms.json of the views (with a time per frame)")
     ev.add_argument("--out", required=True, help="metrics JSON to write")
-    ev.add_argument("--mode", default="full", choices=["full", "static", "dynamic"])
+    ev.add_argument("--mode", default=RENDER_MODES[0], choices=[m for m in RENDER_MODES if m != "depth"])
     ev.add_argument("--render-dir", help="also write the rendered views here")
     _samples_option(ev)
     ev.add_argument("--device", default="auto")
@@ -331,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     se = s.add_parser("serve", help="the HTTP API, with an embedded Redis (no REDIS_URL) and local workers")
     se.add_argument("--host", default="127.0.0.1")
     se.add_argument("--port", type=int, default=8000)
-    se.add_argument("--storage", default=os.environ.get("BULLETTIME_STORAGE", "bullettime_data"), help=storage_help)
+    se.add_argument("--storage", help=storage_help)
     se.add_argument("--workers", type=int, default=1, help="local worker processes (0: run workers elsewhere)")
     se.add_argument("--queues", default="cpu,gpu", help="queues the local workers take")
     se.set_defaults(func=cmd_serve)

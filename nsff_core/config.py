@@ -254,60 +254,34 @@ def _nsff_cpu() -> Config:
 def _nsff_fast() -> Config:
     """The CPU sizes, with a grid encoding for the static field (tri-planes, a small head, grid-sized learning
     rates) and the CPU presets' MLP for the dynamic field and its scene flow, both sampled by a proposal
-    field. Every loss and the kernel are the same as the CPU presets'."""
+    field. Every loss and the kernel are the same as the CPU presets'. Why each value is what it is, with the
+    runs that chose it: docs/speed.md, "Why the fast presets are set as they are"."""
     cfg = _nsff_cpu()
     cfg.preset = "nsff-fast"
     head = {"depth": 2, "width": 64, "skip": 2, "use_viewdirs": False}  # skip >= depth - 1: no re-concat
-    # tri-planes, not the hash grid, for the static field: on this CPU a hash lookup in pure PyTorch costs 6x
-    # a tri-plane one (bench notes in issue 5); the hash grid stays selectable (`encoding=hash`)
-    # 8 features a plane: 908 steps and 16.11 dB in 3 minutes against 545 and 15.94 with 16 (bench/speed.py)
+    # tri-planes, not the hash grid (6x slower in pure PyTorch here), 8 features a plane
     cfg.model.static = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
-    # the dynamic field: the CPU presets' frequency-encoded MLP (4x96) at their lr (5e-3 -> 5e-4), not K-planes
-    # (`encoding=planes` stays selectable). K-planes see each time from one camera only and rendered the movers
-    # worse from new angles; the MLP is also cheaper here (87 against 99 ms a step). After 1500 steps held-out
-    # 19.03 / 19.18 dB against 18.53 / 18.49 (seeds 0 / 1); fewer time rows (6, 12, 18) or a coarser K-planes
-    # field changed nothing beyond the seeds' 0.4 dB (2026-12-15, stop 15; docs/speed.md)
+    # the dynamic field: the CPU presets' frequency-encoded MLP at their lr (5e-3 -> 5e-4), not K-planes
     cfg.model.dynamic = dataclasses.replace(cfg.model.dynamic, lr_scale=1 / 6)
-    # grids want a high lr: 16.73 dB after 3 minutes at 3e-2 -> 3e-3 against 16.11 at 1e-2 -> 1e-3 (bench/speed.py)
-    cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3
-    # 512 rays a step, not 256: a step costs 1.4x (a step is mostly per-operation overhead on this CPU), so a
-    # budget sees 1.4x the rays. At the cost of 4000 steps of 256, 2800 steps of 512 gave 19.75 dB held-out
-    # against 19.25 (the K-planes dynamic field; 1024 rays were worse after the equivalent of 1500 steps)
-    cfg.train.rays = 512
-    # 8 samples a ray, not 32: after 3 minutes 17.35 dB (1515 steps) against 17.54 (16 samples), 16.98 (12) and
-    # 16.73 (32), and a 512x288 frame in 1.82 s against 3.08, 2.12 and 6.88 (bench/speed.py; runs vary by ~0.3 dB)
+    cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3  # grids want a high lr
+    cfg.train.rays = 512  # a step costs 1.4x of 256 rays' (mostly per-operation overhead on a CPU)
     cfg.model.samples = 8
-    # ... drawn from a proposal field's 16-bin histogram after 400 steps of stratified samples: after 6 minutes
-    # held-out 19.29 dB against 18.31 with stratified samples, and 3 minutes with warm-ups of 0 / 400 / 800 steps
-    # gave 17.19 / 18.26 / 18.17 dB against 17.98 (bench/speed.py --presets rfct-fast --set model.proposal...,
-    # 2026-12-15, stop 13; docs/speed.md). With the proposal, 8 render samples give 19.17 dB and a 512x288
-    # frame in 2.25 s, 16 give 19.29 dB in 4.42 s (bench/render_samples.py): renders take the training count
-    # a quarter of them stay stratified (`importance` 0.75): with every sample drawn from the histogram, the space in
-    # front of the nearest static surface was never sampled again once the proposal had learnt the static scene,
-    # and a subject passing there was rendered behind it, at the nearest place samples reached (docs/subject.md)
+    # drawn from a proposal field's 16-bin histogram after 400 stratified steps; a quarter stay stratified, so
+    # the space in front of the nearest static surface is still sampled (a subject passing there, docs/subject.md)
     cfg.model.proposal = ProposalConfig(bins=16, start_step=400, importance=0.75)
-    # ReLU density (official) with training noise of std 0.5 on its raw value, not 0.1: after 2930 steps held-out
-    # 20.64 / 20.38 / 20.30 dB (seeds 0 / 1 / 2) against 20.28 / 20.18 with noise 0.1 and 20.06 / 20.02 with
-    # softplus (the stop 15 preset); blur set 20.40 against 20.13 (ReLU, 0.1). Without noise the ReLU static
-    # field dies (density 0 everywhere, static-only 4.5 dB), as it did before the static render was supervised;
-    # noise 1.0 gave 20.28 (2026-12-15, stop 16; docs/speed.md)
+    # ReLU density with training noise of std 0.5 on its raw value: without noise the static field dies
     cfg.model.density_activation = "relu"
     cfg.model.sigma_noise = 0.5
-    # the grid-encoded dynamic field learns the static background before the static field does, and the
-    # static-only render was then noise (11-13 dB on static pixels). Supervising the static render outside
-    # the motion masks, and K-planes' TV on the space planes: after 3 minutes held-out 17.38 dB against 16.96,
-    # static-only 18.0 dB on static pixels with the masked loss alone (bench/speed.py --presets rfct-fast
-    # --minutes 3 --set ..., 2026-12-15; runs vary by ~0.3 dB)
+    # the static render supervised outside the motion masks, and K-planes' TV on the space planes: else the
+    # grid-encoded dynamic field learns the background first and the static-only render is noise
     cfg.loss.static_masked = 1.0
     cfg.loss.plane_tv = 1e-3
-    # L_z on the full render's depth, not the dynamic-only one: the dynamic field is made empty on the static
-    # scene here (the masked static loss, L_dy), so its depth there is no surface's and the loss fought both
-    # (docs/subject.md: with importance 0.75, orbit movers +1.2 dB over NSFF's choice, 2 seeds)
+    # L_z on the full render's depth: the dynamic field is empty on the static scene here
     cfg.loss.depth_of = "blended"
     return cfg
 
 
-PRESETS = {
+TRAINING_PRESETS = {
     "nsff-paper": _nsff_paper,
     "rfct-paper": lambda: _rfct(_nsff_paper(), "rfct-paper"),
     "nsff-cpu": _nsff_cpu,
@@ -315,13 +289,16 @@ PRESETS = {
     "nsff-fast": _nsff_fast,
     "rfct-fast": lambda: _rfct(_nsff_fast(), "rfct-fast"),
 }
+DEFAULT_PRESET = "rfct-fast"  # the service's, the workers' and the command line's when none is named
+# what a render may show: the full blend, either field alone, or the full render's depth
+RENDER_MODES = ("full", "static", "dynamic", "depth")
 
 
 def preset(name: str) -> Config:
     """A fresh Config for a named preset."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return PRESETS[name]()
+    if name not in TRAINING_PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(TRAINING_PRESETS)}")
+    return TRAINING_PRESETS[name]()
 
 
 def apply_overrides(cfg: Config, assignments: list[str]) -> Config:

@@ -16,25 +16,32 @@ import torch
 from nsff_core import rendering as vr
 from nsff_core.cameras import Intrinsics
 from nsff_core.checkpoints import latest_checkpoint, load_checkpoint
-from nsff_core.config import Config
+from nsff_core.config import RENDER_MODES, Config
 from nsff_core.images import read_rgb, write_mp4, write_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import ndc_to_world, project
 from nsff_core.scene_data import SceneMeta
 
-MODES = ("full", "static", "dynamic", "depth")
 _ALPHA_MIN = 1e-4  # samples more transparent than this are not splatted (they add nothing visible)
 
 
 RENDER_SAMPLES = (4, 256)  # the samples a ray a render may ask for
 
 
+def pick_device(name: str = "auto") -> torch.device:
+    """The torch device named `name`: "auto" is CUDA where there is a GPU, else the CPU; others as torch spells
+    them (cpu, cuda:1)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
                        checkpoint: str | Path | None = None, render_samples: int = 0) -> NSFFModel:
-    """The model of a run's newest checkpoint (or of `checkpoint`), in eval mode. render_samples: samples a
-    ray for its renders (0: the run's own `model.render_samples`); fewer for a quick preview, more for a
-    cleaner final render."""
+    """The model of a run's newest checkpoint (or of `checkpoint`), in eval mode, on `device` (a name as
+    `pick_device` takes it, "auto" included). render_samples: samples a ray for its renders (0: the run's own
+    `model.render_samples`); fewer for a quick preview, more for a cleaner final render."""
     lo, hi = RENDER_SAMPLES
     if render_samples and not lo <= render_samples <= hi:
         raise ValueError(f"render samples must be {lo} to {hi} a ray (or 0: the run's own), not {render_samples}")
@@ -45,7 +52,8 @@ def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
     cfg = Config.from_json(state["config"])
     if render_samples:
         cfg.model.render_samples = render_samples
-    model = NSFFModel(cfg.model, SceneMeta.from_json(state["scene_meta"])).to(device)
+    model = NSFFModel(cfg.model, SceneMeta.from_json(state["scene_meta"])).to(
+        pick_device(device) if isinstance(device, str) else device)
     model.load_state_dict(state["model"])
     model.amp = cfg.train.amp
     model.step = int(state["step"])
@@ -145,8 +153,8 @@ def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time:
 
     Returns [H, W, 3] float in [0, 1]: the blended render (full), the static field alone (static: dynamic
     objects removed), the dynamic field alone (dynamic), or disparity 1 - s (depth: near bright)."""
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    if mode not in RENDER_MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(RENDER_MODES)}")
     dev = model.c2w.device
     c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=dev)
     n, r = frame_interval(model.meta.times, time)

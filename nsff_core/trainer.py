@@ -28,7 +28,7 @@ from nsff_core.config import Config, resolve_schedule
 from nsff_core.files import read_json, write_json
 from nsff_core.images import write_rgb
 from nsff_core.model import NSFFModel
-from nsff_core.novel_views import render_image
+from nsff_core.novel_views import pick_device, render_image
 from nsff_core.objective import total_loss
 from nsff_core.progress import Progress, silent
 from nsff_core.scene_data import SceneData, SceneMeta
@@ -45,12 +45,6 @@ class TrainResult:
     stopped: str  # "done", "time", "signal" (SIGTERM / SIGINT), "stopped" (request_stop)
     checkpoint: Path
     quality: dict | None = None  # the held-out frames' scores (None: none held out, or stopped by a signal)
-
-
-def pick_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def parameter_groups(model: NSFFModel, base_lr: float) -> list[dict]:

@@ -9,6 +9,7 @@ from service.errors import ApiError
 from service.resources import (
     capacity_slot,
     check_webhook,
+    creating,
     fingerprint,
     idempotent,
     mark_canceled,
@@ -63,7 +64,13 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
     if earlier is not None:
         return earlier, False
     rid = new_id("render")
-    try:
+
+    def undo():
+        ctx.records.claim_waiting(sid, rid)
+        ctx.records.delete("render", rid)
+        ctx.storage.delete_render(rid)
+
+    with creating(ctx, caller, idem_key, fp, rid, undo):
         _check_scene(scene)
         check_webhook(ctx, req.webhook_url)
         cp = _validated_path(ctx, req.camera_path) if req.camera_path is not None else None
@@ -92,15 +99,6 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
                     "code": "scene_failed", "message": f"its scene {sid} is {now['state'] if now else 'gone'}"})
         elif now["state"] == "ready" and ctx.records.claim_waiting(sid, rid):
             queue.enqueue_render(ctx.conn, ctx.settings.worker, rid)
-    except BaseException:  # not accepted: leave nothing half-made behind
-        ctx.records.claim_waiting(sid, rid)
-        ctx.records.delete("render", rid)
-        ctx.storage.delete_render(rid)
-        if idem_key:
-            ctx.records.idempotency_release(caller.tenant, idem_key)
-        raise
-    if idem_key:
-        ctx.records.idempotency_store(caller.tenant, idem_key, fp, rid)
     return ctx.records.get("render", rid), True
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from service.deps import Caller, Context
 from service.errors import ApiError, not_found
@@ -97,6 +97,23 @@ def idempotent(ctx: Context, caller: Caller, key: str | None, fp: str, kind: str
         raise ApiError(410, "idempotent_resource_deleted", f"the {kind} this Idempotency-Key created "
                        f"({seen['id']}) was deleted since; use a new key to create another")
     return rec
+
+
+@contextlib.contextmanager
+def creating(ctx: Context, caller: Caller, key: str | None, fp: str, rid: str,
+             undo: Callable[[], None]) -> Iterator[None]:
+    """The creation of resource `rid` under an Idempotency-Key `key` (or none): a failure (the client then gets
+    a 5xx or 4xx) runs `undo`, which removes whatever was half-made, and frees the key for a retry; success
+    stores key -> rid, so a replay finds the resource."""
+    try:
+        yield
+    except BaseException:
+        undo()
+        if key:
+            ctx.records.idempotency_release(caller.tenant, key)
+        raise
+    if key:
+        ctx.records.idempotency_store(caller.tenant, key, fp, rid)
 
 
 def parse_cursor(cursor: str | None) -> int | None:

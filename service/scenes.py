@@ -8,29 +8,30 @@ from pathlib import Path
 from service import renders
 from service.deps import Caller, Context
 from service.errors import ApiError
-from service.resources import check_webhook, fingerprint, idempotent, mark_canceled, owned, parse_cursor, public
+from service.resources import check_webhook, creating, fingerprint, idempotent, mark_canceled, owned
+from service.resources import parse_cursor, public
 from service.schemas import PresetSpec, SceneOptions
 from service.uploads import Upload
 from worker import queue
 from worker.records import ACTIVE, new_id
 
 
-def check_options(ctx: Context, opts: SceneOptions) -> None:
-    """422 now, not a failed training later: config overrides the training preset does not take, or a
-    webhook URL that will not be called. (May resolve DNS: call it off the event loop.)"""
-    from nsff_core.config import apply_overrides, preset
-
+def check_options(ctx: Context, opts: SceneOptions) -> dict:
+    """The scene's resolved training config (JSON), or a 422 now, not a failed training later: config overrides
+    the training preset does not take, or a webhook URL that will not be called. (May resolve DNS: call it off
+    the event loop.)"""
     try:
-        apply_overrides(preset(opts.preset or ctx.settings.worker.train_preset), opts.config)
+        train_config = ctx.settings.worker.training(opts.preset, opts.config).to_json()
     except ValueError as e:
         raise ApiError(422, "invalid_request", f"config: {e}", field="config") from None
     check_webhook(ctx, opts.webhook_url)
+    return train_config
 
 
-def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, idem_key: str | None,
-           slot: str | None) -> tuple[dict, bool]:
+def create(ctx: Context, caller: Caller, opts: SceneOptions, train_config: dict, upload: Upload,
+           idem_key: str | None, slot: str | None) -> tuple[dict, bool]:
     """(record, created): a new scene with the upload kept as sent and its prepare stage queued, in the
-    capacity slot `slot` (`resources.capacity_slot`)."""
+    capacity slot `slot` (`resources.capacity_slot`); `train_config` is `check_options`'s."""
     options = opts.model_dump(mode="json", exclude={"name", "webhook_url"})
     fp = fingerprint("scene", options, opts.name, str(opts.webhook_url or ""), upload.sha256)
     try:
@@ -42,26 +43,24 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, upload: Upload, ide
         upload.path.unlink(missing_ok=True)
         return earlier, False
     sid = new_id("scene")
-    try:
+
+    def undo():
+        upload.path.unlink(missing_ok=True)
+        ctx.records.delete("scene", sid)
+        ctx.storage.delete_scene(sid)
+
+    with creating(ctx, caller, idem_key, fp, sid, undo):
         name = "clip" + upload.ext if upload.kind == "video" else "capture.zip"
         ctx.storage.commit(upload.path, ctx.storage.upload_dir(sid) / name)
         rec = ctx.records.create("scene", {
             "id": sid, "tenant": caller.tenant, "name": opts.name, "state": "queued", "stage": "prepare",
-            "options": options, "webhook_url": str(opts.webhook_url) if opts.webhook_url else None,
+            "options": options, "train_config": train_config,
+            "webhook_url": str(opts.webhook_url) if opts.webhook_url else None,
             "input": {"kind": upload.kind, "file": name, "bytes": upload.size, "sha256": upload.sha256,
                       "content_type": upload.content_type},
             "progress": {"fraction": 0.0, "message": "queued: waiting for a free worker to prepare the clip",
                          "eta_s": None}}, slot=slot)
         queue.enqueue_prepare(ctx.conn, ctx.settings.worker, sid)
-    except BaseException:  # not accepted (the client gets a 5xx): leave nothing half-made behind
-        upload.path.unlink(missing_ok=True)
-        ctx.records.delete("scene", sid)
-        ctx.storage.delete_scene(sid)
-        if idem_key:
-            ctx.records.idempotency_release(caller.tenant, idem_key)
-        raise
-    if idem_key:
-        ctx.records.idempotency_store(caller.tenant, idem_key, fp, sid)
     return rec, True
 
 
@@ -115,13 +114,11 @@ def transforms_path(ctx: Context, caller: Caller, sid: str) -> Path:
 
 def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dict:
     """A preset camera path (nerfstudio JSON) from the scene's cameras, to edit and post back as a render."""
-    from nsff_core.camera_paths import preset_path as build
     from nsff_core.camera_paths import scene_cameras
+    from nsff_core.shots import Shot, shot_path
 
     c2w, times, intr = scene_cameras(transforms_path(ctx, caller, sid))
-    cp = build(spec.name, c2w, times, intr, frames=spec.frames, fps=spec.fps, time=spec.time,
-               time_end=spec.time_end, extend=spec.extend, width=spec.width, height=spec.height)
-    return cp.to_json()
+    return shot_path(Shot(**spec.model_dump()), c2w, times, intr).to_json()
 
 
 def points_path(ctx: Context, caller: Caller, sid: str) -> Path:

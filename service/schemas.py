@@ -5,11 +5,15 @@ from typing import Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, model_validator
 
-from nsff_core.camera_paths import SWEEP_EXTEND
+from nsff_core.config import RENDER_MODES, TRAINING_PRESETS
+from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions
+from nsff_core.shots import SHOT_PRESETS, Shot
+from worker.records import RENDER_STATES, SCENE_STATES
 
-PRESET_NAMES = Literal["bullet", "slowmo", "spiral", "replay"]
-TRAIN_PRESETS = Literal["rfct-cpu", "nsff-cpu", "rfct-fast", "nsff-fast", "rfct-paper", "nsff-paper"]
-RENDER_MODES = Literal["full", "static", "dynamic", "depth"]
+# the choices are nsff_core's own lists
+ShotName = Literal[SHOT_PRESETS]
+TrainPreset = Literal[tuple(TRAINING_PRESETS)]
+RenderMode = Literal[RENDER_MODES]
 
 
 class SceneOptions(BaseModel):
@@ -23,9 +27,9 @@ class SceneOptions(BaseModel):
     end: float | None = Field(None, gt=0, description="last second of the clip to use")
     max_frames: int | None = Field(None, ge=8, le=2000, description="keep at most this many frames, spread over "
                                    "the clip (default: without fps, every k-th frame, about 30)")
-    height: int = Field(288, ge=0, le=4320, description="working height in pixels; 0 keeps the source size")
-    camera_model: Literal["SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE"] = "SIMPLE_RADIAL"
-    preset: TRAIN_PRESETS | None = Field(None, description="training preset (default: the server's)")
+    height: int = Field(FrameSelection.height, ge=0, le=4320, description="working height in pixels; 0 keeps the source size")
+    camera_model: Literal[CAMERA_MODELS] = PrepareOptions.camera_model
+    preset: TrainPreset | None = Field(None, description="training preset (default: the server's)")
     train_minutes: float | None = Field(None, gt=0, le=24 * 60, description="training wall time")
     train_steps: int | None = Field(None, ge=1, le=1_000_000, description="train this many steps instead")
     config: list[str] = Field(default_factory=list, max_length=50,
@@ -49,12 +53,12 @@ class PresetSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # inf would be stored as null
 
-    name: PRESET_NAMES = "bullet"
-    frames: int = Field(60, ge=1, le=2000, description="frames of the shot (replay: the captured frames)")
-    fps: float = Field(30.0, gt=0, le=240)
-    time: float = Field(0.5, ge=0, le=1, description="the frozen moment (bullet, spiral) or the start (slowmo)")
+    name: ShotName = Shot.name
+    frames: int = Field(Shot.frames, ge=1, le=2000, description="frames of the shot (replay: the captured frames)")
+    fps: float = Field(Shot.fps, gt=0, le=240)
+    time: float = Field(Shot.time, ge=0, le=1, description="the frozen moment (bullet, spiral) or the start (slowmo)")
     time_end: float | None = Field(None, ge=0, le=1, description="slowmo: the moment reached at the end")
-    extend: float = Field(SWEEP_EXTEND, ge=0, le=1, description="bullet, slowmo: how far the sweep goes past the "
+    extend: float = Field(Shot.extend, ge=0, le=1, description="bullet, slowmo: how far the sweep goes past the "
                           "azimuths the clip saw, at each end, as a share of their range (0: only where it was seen)")
     width: int | None = Field(None, ge=16, le=4096, multiple_of=2,
                               description="default: the scene's working size (even: H.264 needs it)")
@@ -67,7 +71,7 @@ class RenderRequest(BaseModel):
     camera_path: dict[str, Any] | None = Field(
         None, description="a nerfstudio camera path (camera_to_world, fov, render_time per camera)")
     preset: PresetSpec | None = None
-    mode: RENDER_MODES = Field("full", description="full, or the static / dynamic field alone, or depth")
+    mode: RenderMode = Field(RENDER_MODES[0], description="full, or the static / dynamic field alone, or depth")
     label: str | None = Field(None, max_length=100, description="a label for your own use, e.g. preview")
     samples: int | None = Field(None, ge=4, le=256, description="samples a ray (default: the trained run's own, "
                                 "8 for rfct-fast): fewer renders a quicker preview, more a cleaner final shot")
@@ -131,7 +135,7 @@ class Quality(BaseModel):
 
 class SceneView(_ResourceView):
     name: str | None = None
-    state: Literal["queued", "preparing", "training", "ready", "failed", "canceled"]
+    state: Literal[SCENE_STATES]
     options: dict[str, Any]
     input: dict[str, Any]
     prepare: dict[str, Any] | None = None
@@ -141,7 +145,7 @@ class SceneView(_ResourceView):
 
 class RenderView(_ResourceView):
     scene_id: str
-    state: Literal["queued", "rendering", "ready", "failed", "canceled"]
+    state: Literal[RENDER_STATES]
     mode: str
     label: str | None = None
     samples: int | None = Field(None, description="samples a ray, when the request chose them")

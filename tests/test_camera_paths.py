@@ -1,4 +1,5 @@
-"""Camera paths: nerfstudio JSON round trips and validation, and presets built from jittered captured cameras."""
+"""Camera paths: nerfstudio JSON round trips and validation (camera_paths), and preset shots built from jittered
+captured cameras (shots)."""
 import copy
 import json
 import math
@@ -7,18 +8,16 @@ import numpy as np
 import pytest
 
 from nsff_core.camera_paths import (
-    PRESETS,
     CameraPath,
     CameraPathError,
-    focus_point,
-    looks_at_focus,
     parse_camera_path,
-    preset_path,
     read_camera_path,
     scene_cameras,
     write_camera_path,
 )
 from nsff_core.cameras import Intrinsics, look_at, project
+from nsff_core.shots import SHOT_PRESETS, Shot, focus_point, looks_at_focus, shot_path
+from nsff_core.shots import SHOT_PRESETS, Shot, focus_point, looks_at_focus, shot_path
 
 # height 100, fy 50: vertical fov = 2 atan(100 / (2 * 50)) = 2 atan(1) = 90 degrees
 INTR = Intrinsics(50.0, 50.0, 60.0, 50.0, 120, 100)
@@ -95,7 +94,7 @@ def test_nerfstudio_path_parses_with_its_intrinsics():
 
 def test_round_trip_through_json_text_and_file(tmp_path):
     c2w, times = arc_capture()
-    cp = preset_path("slowmo", c2w, times, INTR, frames=7, fps=24.0)
+    cp = shot_path(Shot("slowmo", frames=7, fps=24.0), c2w, times, INTR)
     d = cp.to_json()
     assert d["camera_type"] == "perspective" and (d["render_width"], d["render_height"]) == (120, 100)
     assert d["seconds"] == pytest.approx(7 / 24)
@@ -105,7 +104,7 @@ def test_round_trip_through_json_text_and_file(tmp_path):
     back = read_camera_path(tmp_path / "paths" / "p.json")
     assert back == cp
     np.testing.assert_array_equal(back.c2w, cp.c2w)  # == compares arrays exactly; say so once explicitly
-    assert back != preset_path("bullet", c2w, times, INTR, frames=7, fps=24.0)
+    assert back != shot_path(Shot("bullet", frames=7, fps=24.0), c2w, times, INTR)
 
 
 def test_nested_4x4_matrix_and_small_aspect_rounding_are_accepted():
@@ -250,7 +249,7 @@ def view_angles_deg(c2w, focus):
 
 def test_bullet_sweeps_the_seen_arc_at_frozen_time_looking_at_the_focus():
     c2w, times = arc_capture()
-    cp = preset_path("bullet", c2w, times, INTR, frames=60, time=0.3)
+    cp = shot_path(Shot("bullet", frames=60, time=0.3), c2w, times, INTR)
     assert len(cp) == 60 and (cp.width, cp.height) == (120, 100)
     np.testing.assert_array_equal(cp.times, np.full(60, 0.3))
     np.testing.assert_allclose(cp.fov_deg, 90.0)
@@ -273,7 +272,7 @@ def test_bullet_sweeps_the_seen_arc_at_frozen_time_looking_at_the_focus():
     np.testing.assert_allclose(np.linalg.norm(cp.c2w[:, :3, 3], axis=1), R, rtol=0.02)
 
     # extend 0.15 of the 40 seen degrees is 6 degrees past each end, at the same distance
-    wide = azimuth_deg(preset_path("bullet", c2w, times, INTR, frames=60, extend=0.15).c2w[:, :3, 3])
+    wide = azimuth_deg(shot_path(Shot("bullet", frames=60, extend=0.15), c2w, times, INTR).c2w[:, :3, 3])
     assert 5.0 < az_in.min() - wide[0] < 7.0 and 5.0 < wide[-1] - az_in.max() < 7.0
     assert np.all(np.diff(wide) > 0)
 
@@ -281,7 +280,7 @@ def test_bullet_sweeps_the_seen_arc_at_frozen_time_looking_at_the_focus():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_bullet_is_smooth_on_jittered_cameras(seed):
     c2w, times = arc_capture(noise=0.03, seed=seed)
-    c = preset_path("bullet", c2w, times, INTR, frames=60, extend=0.15).c2w[:, :3, 3]
+    c = shot_path(Shot("bullet", frames=60, extend=0.15), c2w, times, INTR).c2w[:, :3, 3]
     # a circle sampled 60 times over 40 * 1.3 = 52 degrees turns 52 / 59 = 0.88 degrees per step; constant speed
     # means equal steps. The jittered input turns by tens of degrees per step (checked below, so this can fail).
     assert turn_angles_deg(c).max() < 3 * 52 / 59
@@ -294,7 +293,7 @@ def test_bullet_is_smooth_on_jittered_cameras(seed):
 
 def test_bullet_without_extension_ends_at_the_capture_ends():
     c2w, times = arc_capture(noise=0.0)
-    cp = preset_path("bullet", c2w, times, INTR, frames=30, extend=0.0)
+    cp = shot_path(Shot("bullet", frames=30, extend=0.0), c2w, times, INTR)
     # noise-free arc: the sweep starts and ends at the first and last captured centres
     np.testing.assert_allclose(cp.c2w[0][:3, 3], c2w[0][:3, 3], atol=1e-6)
     np.testing.assert_allclose(cp.c2w[-1][:3, 3], c2w[-1][:3, 3], atol=1e-6)
@@ -311,7 +310,7 @@ def test_bullet_stays_inside_a_back_and_forth_capture():
     c2w = np.stack([look_at(e, a) for e, a in zip(eyes, rng.normal(0, 0.03, (60, 3)))])
     travelled = np.linalg.norm(np.diff(eyes, axis=0), axis=1).sum()
     assert travelled > 2.5 * R * np.radians(30)  # the capture did go back and forth
-    cp = preset_path("bullet", c2w, np.linspace(0, 1, 60), INTR, frames=48)
+    cp = shot_path(Shot("bullet", frames=48), c2w, np.linspace(0, 1, 60), INTR)
     az, az_in = azimuth_deg(cp.c2w[:, :3, 3]), azimuth_deg(c2w[:, :3, 3])
     assert np.all(np.diff(az) > 0)  # the net direction of the capture (-15 -> +10) and no backing up
     assert az_in.min() - 0.1 <= az.min() and az.max() <= az_in.max() + 0.1
@@ -330,7 +329,7 @@ def test_bullet_of_a_sideways_dolly_stays_on_its_track():
     c2w = np.stack([np.eye(4)] * 12)
     c2w[:, 0, 3] = x
     assert not looks_at_focus(c2w, focus_point(c2w), np.array([0.0, 1.0, 0.0]), INTR)
-    cp = preset_path("bullet", c2w, np.linspace(0, 1, 12), INTR, frames=20)
+    cp = shot_path(Shot("bullet", frames=20), c2w, np.linspace(0, 1, 12), INTR)
     np.testing.assert_allclose(cp.c2w[:, :3, 3], np.stack([np.linspace(-1, 1, 20), np.zeros(20), np.zeros(20)], 1),
                                atol=1e-9)
     np.testing.assert_allclose(cp.c2w[:, :3, :3], np.repeat(np.eye(3)[None], 20, axis=0), atol=1e-9)
@@ -349,7 +348,7 @@ def test_bullet_of_a_tracking_shot_looks_where_the_capture_looked():
     c2w = np.stack([np.eye(4)] * n)
     c2w[:, 0, 3] = walk
     c2w[:, 0, 0], c2w[:, 0, 2], c2w[:, 2, 0], c2w[:, 2, 2] = np.cos(yaw), np.sin(yaw), -np.sin(yaw), np.cos(yaw)
-    cp = preset_path("bullet", c2w, np.linspace(0, 1, n), INTR, frames=30)
+    cp = shot_path(Shot("bullet", frames=30), c2w, np.linspace(0, 1, n), INTR)
     c = cp.c2w[:, :3, 3]
     assert np.all(np.diff(c[:, 0]) > 0) and abs(c[0, 0]) < 1e-6 and abs(c[-1, 0] - walk.max()) < 1e-6
     yaw_out = np.degrees(np.arctan2(cp.c2w[:, 0, 2], cp.c2w[:, 0, 0]))
@@ -367,7 +366,7 @@ def test_bullet_of_a_track_that_hooks_back_keeps_to_its_longest_pass():
     hook = np.stack([np.linspace(6.0, -4.0, 15), np.zeros(15), np.linspace(0.5, 3.0, 15)], 1)
     c2w = np.stack([np.eye(4)] * 75)
     c2w[:, :3, 3] = np.concatenate([first, hook])
-    c = preset_path("bullet", c2w, np.linspace(0, 1, 75), INTR, frames=40).c2w[:, :3, 3]
+    c = shot_path(Shot("bullet", frames=40), c2w, np.linspace(0, 1, 75), INTR).c2w[:, :3, 3]
     nearest = np.linalg.norm(c[:, None] - first[None], axis=-1).min(1)
     assert nearest.max() < 0.05
     assert np.all(np.diff(c[:, 0]) > 0) and c[0, 0] < 0.1 and c[-1, 0] > 5.9
@@ -375,20 +374,20 @@ def test_bullet_of_a_track_that_hooks_back_keeps_to_its_longest_pass():
 
 def test_slowmo_ramps_time_slowly_along_the_bullet_sweep():
     c2w, times = arc_capture()
-    cp = preset_path("slowmo", c2w, times, INTR, frames=40, time=0.2, time_end=0.4)
+    cp = shot_path(Shot("slowmo", frames=40, time=0.2, time_end=0.4), c2w, times, INTR)
     assert cp.times[0] == 0.2 and cp.times[-1] == pytest.approx(0.4)
     assert np.all(np.diff(cp.times) > 0)
     np.testing.assert_allclose(np.diff(cp.times), 0.2 / 39)  # linear
-    bullet = preset_path("bullet", c2w, times, INTR, frames=40, time=0.2)
+    bullet = shot_path(Shot("bullet", frames=40, time=0.2), c2w, times, INTR)
     np.testing.assert_allclose(cp.c2w, bullet.c2w)
     # default end: a quarter of the clip later, clipped to the clip's end
-    assert preset_path("slowmo", c2w, times, INTR, time=0.5).times[-1] == pytest.approx(0.75)
-    assert preset_path("slowmo", c2w, times, INTR, time=0.9).times[-1] == pytest.approx(1.0)
+    assert shot_path(Shot("slowmo", time=0.5), c2w, times, INTR).times[-1] == pytest.approx(0.75)
+    assert shot_path(Shot("slowmo", time=0.9), c2w, times, INTR).times[-1] == pytest.approx(1.0)
 
 
 def test_replay_returns_the_inputs_exactly():
     c2w, times = arc_capture(n=13)
-    cp = preset_path("replay", c2w, times, INTR, frames=99)
+    cp = shot_path(Shot("replay", frames=99), c2w, times, INTR)
     assert len(cp) == 13
     np.testing.assert_array_equal(cp.c2w, c2w)
     np.testing.assert_array_equal(cp.times, times)
@@ -397,7 +396,7 @@ def test_replay_returns_the_inputs_exactly():
 
 def test_spiral_circles_the_mean_centre_at_frozen_time():
     c2w, times = arc_capture()
-    cp = preset_path("spiral", c2w, times, INTR, frames=36, time=0.7)
+    cp = shot_path(Shot("spiral", frames=36, time=0.7), c2w, times, INTR)
     np.testing.assert_array_equal(cp.times, np.full(36, 0.7))
     c = cp.c2w[:, :3, 3]
     mean = c2w[:, :3, 3].mean(0)
@@ -421,27 +420,27 @@ def test_spiral_circles_the_mean_centre_at_frozen_time():
         np.testing.assert_allclose(uv, [[60.0, 50.0]], atol=1e-6)
 
 
-@pytest.mark.parametrize("name", PRESETS)
+@pytest.mark.parametrize("name", SHOT_PRESETS)
 def test_every_preset_is_a_valid_nerfstudio_path(name):
     c2w, times = arc_capture()
-    cp = preset_path(name, c2w, times, INTR, frames=12, fps=24.0, width=60, height=50)
+    cp = shot_path(Shot(name, frames=12, fps=24.0, width=60, height=50), c2w, times, INTR)
     assert (cp.width, cp.height) == (60, 50)
     assert parse_camera_path(json.loads(json.dumps(cp.to_json()))) == cp
 
 
 def test_times_are_clipped_to_the_clip():
     c2w, times = arc_capture()
-    assert np.all(preset_path("bullet", c2w, times, INTR, time=1.5).times == 1.0)
-    assert np.all(preset_path("spiral", c2w, times, INTR, time=-0.5).times == 0.0)
-    out = preset_path("replay", c2w, np.linspace(-0.5, 1.5, len(c2w)), INTR).times
+    assert np.all(shot_path(Shot("bullet", time=1.5), c2w, times, INTR).times == 1.0)
+    assert np.all(shot_path(Shot("spiral", time=-0.5), c2w, times, INTR).times == 0.0)
+    out = shot_path(Shot("replay"), c2w, np.linspace(-0.5, 1.5, len(c2w)), INTR).times
     assert out.min() == 0.0 and out.max() == 1.0
 
 
 def test_unknown_preset_lists_the_valid_ones():
     c2w, times = arc_capture()
     with pytest.raises(ValueError) as e:
-        preset_path("dolly-zoom", c2w, times, INTR)
-    assert all(n in str(e.value) for n in PRESETS)
+        shot_path(Shot("dolly-zoom"), c2w, times, INTR)
+    assert all(n in str(e.value) for n in SHOT_PRESETS)
 
 
 def test_camera_path_checks_shapes():

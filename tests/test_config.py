@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from nsff_core.config import PRESETS, Config, apply_overrides, preset
+from nsff_core.config import TRAINING_PRESETS, Config, apply_overrides, preset
 
 
 def test_paper_presets_match_the_paper():
@@ -28,7 +28,7 @@ def test_cpu_presets_differ_from_nsff_only_by_the_rfct_switches():
 
 
 def test_json_round_trip_and_save(tmp_path):
-    for name in PRESETS:
+    for name in TRAINING_PRESETS:
         cfg = preset(name)
         assert Config.from_json(cfg.to_json()) == cfg
     cfg = apply_overrides(preset("rfct-cpu"), ["loss.dy=0.05", "model.kernel.enabled=false", "train.steps=7"])
@@ -65,7 +65,7 @@ def test_every_config_key_has_its_bounds_and_every_preset_keeps_within_them():
                 yield from leaves(v, f"{prefix}{f.name}.")
             else:
                 yield f"{prefix}{f.name}", v
-    for name in PRESETS:
+    for name in TRAINING_PRESETS:
         for key, value in leaves(preset(name)):
             if key == "preset":
                 continue

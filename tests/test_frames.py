@@ -4,7 +4,8 @@ import pytest
 
 from nsff_core.images import write_mp4, write_rgb
 from nsff_core.prepare.errors import PrepareError
-from nsff_core.prepare.frames import TARGET_FRAMES, FrameSelection, read_image_folder, read_video, working_size
+from nsff_core.prepare.frames import read_image_folder, read_video, working_size
+from nsff_core.prepare.options import TARGET_FRAMES, FrameSelection
 
 
 @pytest.fixture(scope="module")

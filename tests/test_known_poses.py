@@ -3,7 +3,7 @@
 import numpy as np
 
 from nsff_core.files import read_json
-from nsff_core.prepare.frames import FrameSelection
+from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.prepare.quality import against_synthetic
 from tests.conftest import shared_data

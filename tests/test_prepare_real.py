@@ -4,7 +4,7 @@ import pytest
 
 from nsff_core.files import read_json
 from nsff_core.pose_eval import pose_errors
-from nsff_core.prepare.frames import FrameSelection
+from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.prepare.quality import scene_poses
 from tests.conftest import shared_data

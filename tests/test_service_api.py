@@ -197,6 +197,25 @@ def test_create_queues_prepare_and_keeps_the_upload(stack, scene, small_clip):
     assert job.func_name == "worker.jobs.prepare_job"
 
 
+def test_the_training_config_is_resolved_once_at_upload(stack, keys, small_clip):
+    """The record holds the whole config the worker trains: the preset named, the server's checkpoint interval,
+    the overrides (the worker no longer rebuilds it from the raw options)."""
+    from worker.records import Records
+    from worker.settings import Settings
+
+    with stack.client(keys["b"]) as c:
+        r = upload(c, small_clip, preset="nsff-fast", config=["loss.dy=0.02", "train.rays=128"])
+        assert r.status_code == 202, r.text
+        try:
+            cfg = Records(stack.conn).get("scene", r.json()["id"])["train_config"]
+            assert cfg["preset"] == "nsff-fast" and cfg["loss"]["dy"] == 0.02 and cfg["train"]["rays"] == 128
+            assert cfg["train"]["checkpoint_every"] == Settings().checkpoint_every
+            assert cfg["model"]["static"]["encoding"] == "planes"  # the preset's own value, resolved
+            assert "train_config" not in r.json()  # the API shows the options as given, not the resolved blob
+        finally:
+            assert c.delete(f"/v1/scenes/{r.json()['id']}").status_code == 204
+
+
 def test_tenant_isolation(stack, keys, scene):
     sid = scene["id"]
     with stack.client(keys["b"]) as b:

@@ -14,7 +14,7 @@ import numpy as np
 from nsff_core.config import apply_overrides, preset
 from nsff_core.evaluation import read_views
 from nsff_core.novel_views import load_trained_model, render_view
-from nsff_core.prepare.frames import FrameSelection
+from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.synthetic import SyntheticConfig, generate
 from nsff_core.trainer import Trainer

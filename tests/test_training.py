@@ -18,7 +18,7 @@ from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
 from nsff_core.evaluation import evaluate, mean_colour_baseline
 from nsff_core.metrics import psnr
 from nsff_core.novel_views import load_trained_model, render_image, render_splatted
-from nsff_core.prepare.frames import FrameSelection
+from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.scene_data import SceneMeta
 from nsff_core.synthetic import SyntheticConfig, generate

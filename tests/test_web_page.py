@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from nsff_core.config import TRAINING_PRESETS
 from tests.stack import Stack, write_static_clip
 
 pytestmark = [pytest.mark.service, pytest.mark.browser]
@@ -86,6 +87,9 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     sign_in(page, key)
     expect(page.get_by_role("heading", name="Scenes", exact=True)).to_be_visible()
     expect(page.locator("#who")).to_have_text("web-studio")  # the key is named after its tenant: once
+    presets = page.locator("select[name=preset] option")  # the API's own list, from its OpenAPI document
+    expect(presets).to_have_count(len(TRAINING_PRESETS) + 1)
+    assert presets.evaluate_all("els => els.map((e) => e.value)") == ["", *TRAINING_PRESETS]
 
     page.locator("input[name=clip]").set_input_files(str(small_clip))
     page.get_by_label("Name").fill("web take")

@@ -153,8 +153,8 @@ def prepare_job(scene_id: str) -> str:
             return "prepared earlier; training queued"
         return "skipped: not queued"
     from nsff_core.prepare.errors import PrepareError
-    from nsff_core.prepare.frames import FrameSelection
-    from nsff_core.prepare.pipeline import PrepareOptions, prepare
+    from nsff_core.prepare.options import FrameSelection, PrepareOptions
+    from nsff_core.prepare.pipeline import prepare
 
     opt = scene["options"]
     upload = ctx.storage.upload_dir(scene_id) / scene["input"]["file"]
@@ -165,8 +165,8 @@ def prepare_job(scene_id: str) -> str:
         options = PrepareOptions(
             selection=FrameSelection(fps=opt.get("fps"), start=opt.get("start"), end=opt.get("end"),
                                      max_frames=opt.get("max_frames"),
-                                     height=None if opt.get("height", 288) == 0 else opt.get("height", 288)),
-            camera_model=opt.get("camera_model", "SIMPLE_RADIAL"), force=True)  # force: a retried attempt's leftovers
+                                     height=opt["height"] or None),  # 0: the source size
+            camera_model=opt["camera_model"], force=True)  # force: a retried attempt's leftovers
         result = prepare(inp, ctx.storage.prepared_dir(scene_id), options, report)
     except PrepareError as e:
         _fail(ctx, "scene", scene_id, e.code, str(e))
@@ -203,7 +203,7 @@ def train_job(scene_id: str) -> str:
     if scene is None or scene["state"] != "training":
         return "skipped: not training"
     from nsff_core.checkpoints import latest_checkpoint
-    from nsff_core.config import apply_overrides, preset
+    from nsff_core.config import Config
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import RunError, Trainer
 
@@ -217,9 +217,7 @@ def train_job(scene_id: str) -> str:
         else:
             if run.exists():  # an attempt that died before its first checkpoint: keep it, start afresh
                 os.replace(run, run.with_name(f"run.incomplete-{int(time.time())}"))
-            cfg = apply_overrides(preset(opt.get("preset") or s.train_preset), [
-                f"train.checkpoint_every={s.checkpoint_every}", f"train.preview_every={s.preview_every}",
-                *opt.get("config", [])])
+            cfg = Config.from_json(scene["train_config"])
             trainer = Trainer(ctx.storage.prepared_dir(scene_id), run, cfg, device=s.device, progress=report)
             steps = opt.get("train_steps")
             result = trainer.train(steps=steps, minutes=None if steps else (opt.get("train_minutes") or s.train_minutes))
@@ -232,7 +230,7 @@ def train_job(scene_id: str) -> str:
         raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                               train={"steps": result.step, "checkpoint": result.checkpoint.name,
-                                     "preset": opt.get("preset") or s.train_preset},
+                                     "preset": scene["train_config"]["preset"]},
                               quality=result.quality,
                               progress=progress_info(1.0, f"trained {result.step} steps", 0.0)):
         release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
@@ -257,15 +255,9 @@ def render_job(render_id: str) -> str:
                                error=None)
     if r is None:
         return "skipped: not queued"
-    from nsff_core.camera_paths import (
-        SWEEP_EXTEND,
-        CameraPathError,
-        preset_path,
-        read_camera_path,
-        write_camera_path,
-    )
+    from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path
+    from nsff_core.shots import Shot, shot_path
     from nsff_core.novel_views import load_trained_model, render_path
-    from nsff_core.trainer import pick_device
 
     out = ctx.storage.render_dir(render_id)
     for old in out.glob("work-*"):  # what a killed earlier attempt left half-done
@@ -273,18 +265,16 @@ def render_job(render_id: str) -> str:
     work = out / f"work-{int(time.time() * 1000)}"
     report = Reporter(ctx, "render", render_id, "rendering", "render")
     try:
-        model = load_trained_model(ctx.storage.run_dir(r["scene_id"]), pick_device(ctx.settings.device),
+        model = load_trained_model(ctx.storage.run_dir(r["scene_id"]), ctx.settings.device,
                                    render_samples=r.get("samples") or 0)
         path_file = out / "camera_path.json"
         if path_file.exists():
             cp = read_camera_path(path_file)
         else:
-            p, meta = r["preset"], model.meta
-            cp = preset_path(p["name"], meta.world_cameras(), meta.times, meta.intrinsics, frames=p["frames"],
-                             fps=p["fps"], time=p["time"], time_end=p.get("time_end"),
-                             extend=p.get("extend", SWEEP_EXTEND), width=p.get("width"), height=p.get("height"))
+            meta = model.meta
+            cp = shot_path(Shot.from_json(r["preset"]), meta.world_cameras(), meta.times, meta.intrinsics)
             write_camera_path(path_file, cp)
-        result = render_path(model, cp, work, r.get("mode", "full"), progress=report)
+        result = render_path(model, cp, work, r["mode"], progress=report)
         tmp_zip = work / "frames.zip.tmp"
         with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
             for f in result.frames:

@@ -11,7 +11,7 @@ from rq import Queue, Worker
 
 from worker.connection import connect
 from worker.jobs import on_horse_killed
-from worker.settings import Settings
+from worker.settings import Settings, env_name
 
 
 class BulletTimeWorker(Worker):
@@ -30,7 +30,7 @@ def run_worker(redis_url: str, queues: list[str], settings: Settings, burst: boo
                name: str | None = None) -> bool:
     conn = connect(redis_url)
     settings.storage_root.mkdir(parents=True, exist_ok=True)
-    os.environ["BULLETTIME_STORAGE"] = str(settings.storage_root.resolve())  # the jobs read it
+    os.environ[env_name(Settings, "storage_root")] = str(settings.storage_root.resolve())  # the jobs read it
     w = BulletTimeWorker([Queue(q, connection=conn) for q in queues], connection=conn, name=name,
                          job_monitoring_interval=settings.monitor_interval_s,
                          maintenance_interval=settings.maintenance_interval_s,

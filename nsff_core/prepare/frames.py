@@ -10,10 +10,11 @@ import cv2
 import numpy as np
 
 from nsff_core.prepare.errors import PrepareError
+from nsff_core.prepare.options import FRAMES_STAGE as STAGE
+from nsff_core.prepare.options import FrameSelection
 
 VIDEO_EXTENSIONS = {".mp4", ".mov", ".avi", ".webm", ".mkv", ".m4v"}
 IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
-STAGE = "frames"
 
 
 @dataclass
@@ -24,35 +25,6 @@ class Frame:
     timestamp: float
     image: np.ndarray
     source_name: str = ""
-
-
-TARGET_FRAMES = 30
-
-
-@dataclass(frozen=True)
-class FrameSelection:
-    """Which frames to keep: seconds for start/end, a target rate, a cap, and the working height."""
-
-    fps: float | None = None
-    start: float | None = None
-    end: float | None = None
-    max_frames: int | None = None
-    height: int | None = 288  # None keeps the source size
-    # without fps or max_frames, every k-th frame with k = round(frames in range / target_frames): NSFF's
-    # authors train 20-50 frames (about 30); a 7 s phone clip's 141 frames spread a training budget over a
-    # tenth of an epoch. An even stride keeps the time step between neighbours, which the scene flow assumes.
-    # None keeps every frame.
-    target_frames: int | None = TARGET_FRAMES
-
-    def validate(self) -> None:
-        for name in ("fps", "max_frames", "height", "target_frames"):
-            v = getattr(self, name)
-            if v is not None and v <= 0:
-                raise PrepareError(STAGE, "bad_option", f"--{name.replace('_', '-')} must be positive, got {v}",
-                                   "pass a positive value or leave the option out")
-        if self.start is not None and self.end is not None and self.end <= self.start:
-            raise PrepareError(STAGE, "bad_option", f"--end ({self.end}s) is not after --start ({self.start}s)",
-                               "choose an end time later than the start time")
 
 
 def working_size(width: int, height: int, target_height: int | None) -> tuple[int, int]:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -33,31 +33,14 @@ from nsff_core.prepare import depth as depth_prior
 from nsff_core.prepare.bounds import depth_bounds, normalization
 from nsff_core.prepare.errors import PrepareError
 from nsff_core.prepare.flow import FlowEstimator, FlowPair, make_estimator
-from nsff_core.prepare.frames import VIDEO_EXTENSIONS, Frame, FrameSelection, read_image_folder, read_video
+from nsff_core.prepare.frames import VIDEO_EXTENSIONS, Frame, read_image_folder, read_video
 from nsff_core.prepare.known_poses import PosedCapture, read_llff, read_transforms
 from nsff_core.prepare.masks import (
     clean_mask, fundamental_from_flow, fundamental_from_poses, motion_evidence, rigid_flow,
 )
+from nsff_core.prepare.options import FrameSelection, PrepareOptions
 from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
-
-
-@dataclass(frozen=True)
-class PrepareOptions:
-    selection: FrameSelection = field(default_factory=FrameSelection)
-    camera_model: str = "SIMPLE_RADIAL"
-    matching: str = "auto"  # auto: exhaustive up to `exhaustive_max` frames, else sequential
-    exhaustive_max: int = 100
-    flow_weights: str | None = None
-    depth_weights: str | None = None
-    epipolar_px: float = 1.0  # design note: epipolar distance above 1 px is motion
-    residual_px: float = 1.5  # rigid-flow residual threshold: residual_px + residual_rel * |rigid flow|
-    residual_rel: float = 0.25
-    mask_dilate_px: int = 4
-    min_frames: int = 8
-    min_registered: float = 0.6  # fail when COLMAP registers less than this fraction of the frames
-    min_camera_motion_px: float = 1.0
-    force: bool = False  # replace an existing, non-empty output folder
 
 
 @dataclass

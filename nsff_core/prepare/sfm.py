@@ -14,12 +14,12 @@ import numpy as np
 
 from nsff_core.cameras import Intrinsics, opencv_to_opengl
 from nsff_core.prepare.errors import PrepareError
+from nsff_core.prepare.options import CAMERA_MODELS
 
 if TYPE_CHECKING:
     import pycolmap
 
 STAGE = "poses"
-CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")
 MAPPING_TRIES = 3  # incremental mapping runs, while it splits the clip into several models
 
 
@@ -39,7 +39,7 @@ class SfmResult:
 
 
 def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[str], sequential: bool,
-            camera_model: str = "SIMPLE_RADIAL", progress=lambda frac, msg="": None) -> SfmResult:
+            camera_model: str = CAMERA_MODELS[0], progress=lambda frac, msg="": None) -> SfmResult:
     import pycolmap  # here, not at the top: scenes with known poses are prepared where COLMAP is not installed
 
     if camera_model not in CAMERA_MODELS:

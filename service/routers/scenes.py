@@ -12,7 +12,7 @@ from service.deps import CallerDep, CtxDep
 from service.openapi import errors
 from service.resources import capacity_slot, is_replay
 from service.routers import ReadRouter
-from service.schemas import PRESET_NAMES, PresetSpec, SceneOptions, ScenePage, SceneView
+from service.schemas import PresetSpec, ShotName, SceneOptions, ScenePage, SceneView
 from service.uploads import receive
 
 UPLOAD_PATH = "/v1/scenes"  # POST: the clip itself is the body
@@ -32,10 +32,10 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
              responses={200: {"description": "an Idempotency-Key replay: the scene created before"}} | errors(507))
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
-    await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
+    train_config = await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
     with capacity_slot(ctx, caller, needed=not is_replay(ctx, caller, idempotency_key)) as slot:
         upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
-        rec, created = scenes.create(ctx, caller, options, upload, idempotency_key, slot)
+        rec, created = scenes.create(ctx, caller, options, train_config, upload, idempotency_key, slot)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/scenes/{rec['id']}"
     return scenes.view(rec, ctx.storage)
@@ -79,7 +79,7 @@ def get_points(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
 
 @router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras",
             responses=errors(409))
-def get_preset_path(scene_id: SceneId, name: PRESET_NAMES, ctx: CtxDep, caller: CallerDep,
+def get_preset_path(scene_id: SceneId, name: ShotName, ctx: CtxDep, caller: CallerDep,
                     spec: Annotated[PresetSpec, Query()]):
     return scenes.preset_path(ctx, caller, scene_id, spec.model_copy(update={"name": name}))
 

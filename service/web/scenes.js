@@ -2,7 +2,12 @@
 import { get, poll, upload } from './api.js';
 import { badge, bytes, field, h, replace, when } from './dom.js';
 
-const PRESETS = ['rfct-cpu', 'nsff-cpu', 'rfct-fast', 'nsff-fast', 'rfct-paper', 'nsff-paper'];
+// the training presets are the API's own list, read from its OpenAPI document rather than copied here
+async function trainPresets() {
+  const spec = await (await fetch('/openapi.json')).json();
+  const param = spec.paths['/v1/scenes'].post.parameters.find((x) => x.name === 'preset');
+  return (param.schema.anyOf || [param.schema]).flatMap((s) => s.enum || []);
+}
 
 function number(name, props = {}) {
   return h('input', { type: 'number', name, inputmode: 'decimal', ...props });
@@ -19,9 +24,10 @@ function uploadCard() {
     start: number('start', { min: 0, step: 'any', placeholder: '0' }),
     end: number('end', { min: 0, step: 'any', placeholder: 'the end' }),
     train_minutes: number('train_minutes', { min: 0.1, max: 1440, step: 'any', placeholder: 'server default' }),
-    preset: h('select', { name: 'preset' }, h('option', { value: '' }, 'server default'),
-      PRESETS.map((p) => h('option', { value: p }, p))),
+    preset: h('select', { name: 'preset' }, h('option', { value: '' }, 'server default')),
   };
+  trainPresets().then((names) => options.preset.append(...names.map((p) => h('option', { value: p }, p))),
+    () => {}); // without the list only the server default is offered, which always works
   const bar = h('progress', { max: 100, value: 0, 'aria-label': 'upload progress', hidden: true });
   const status = h('p', { class: 'progress-text', 'aria-live': 'polite' });
   const alert = h('p', { class: 'alert', role: 'alert', id: 'upload-error', hidden: true });
