@@ -189,24 +189,25 @@ def cmd_serve(a) -> int:
 
     from worker.settings import Settings
 
-    storage = Path(a.storage) if a.storage else Settings.from_env().storage_root
-    return serve(a.host, a.port, storage, a.workers, a.queues)
+    return serve(a.host, a.port, a.storage or Settings.from_env().storage, a.workers, a.queues)
 
 
 def cmd_worker(a) -> int:
     from worker.connection import running_embedded_url
     from worker.runner import run_worker
     from worker.settings import Settings
+    from worker.storage import is_object_store
 
-    settings = Settings.from_env(**({"storage_root": Path(a.storage)} if a.storage else {}))
+    settings = Settings.from_env(**({"storage": a.storage} if a.storage else {}))
     queues = [q.strip() for q in a.queues.split(",") if q.strip()]
     if not queues or any(q not in ("cpu", "gpu") for q in queues):
         print(f"error: --queues takes cpu, gpu or cpu,gpu; got {a.queues!r}", file=sys.stderr)
         return 2
-    url = settings.redis_url or running_embedded_url(settings.storage_root)
+    url = settings.redis_url or (None if is_object_store(settings.storage) else
+                                 running_embedded_url(settings.storage_root))
     if not url:
-        print(f"error: no Redis: set REDIS_URL, or start `bullettime serve --storage {settings.storage_root}` "
-              "first (its embedded Redis is then found through the storage folder)", file=sys.stderr)
+        print(f"error: no Redis: set REDIS_URL, or start `bullettime serve --storage {settings.storage}` first (its "
+              "embedded Redis is then found through the storage folder; a bucket has none)", file=sys.stderr)
         return 2
     run_worker(url, queues, settings, burst=a.burst, name=a.name)
     return 0
@@ -217,7 +218,7 @@ def cmd_keys(a) -> int:
     from worker.records import Records
     from worker.settings import Settings
 
-    settings = Settings.from_env(**({"storage_root": Path(a.storage)} if a.storage else {}))
+    settings = Settings.from_env(**({"storage": a.storage} if a.storage else {}))
     with redis_for(settings) as url:
         records = Records(connect(url))
         if a.action == "create":
@@ -275,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--all-frames", action="store_true", help="keep every frame (without --fps or --max-frames)")
     pr.add_argument("--start", type=float, help="first second to use")
     pr.add_argument("--end", type=float, help="last second to use")
-    pr.add_argument("--height", type=int, default=FrameSelection.height, help="working height in pixels (0: source size)")
+    pr.add_argument("--height", type=int, default=FrameSelection.height,
+                    help="working height in pixels (0: source size)")
     pr.add_argument("--camera-model", default=CAMERA_MODELS[0], choices=CAMERA_MODELS)
     pr.add_argument("--matching", default="auto", choices=["auto", "sequential", "exhaustive"])
     pr.add_argument("--flow-weights", help="local TorchScript optical-flow model (default: OpenCV DIS)")
@@ -338,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--api-key", default=os.environ.get("BULLETTIME_API_KEY"), help="key for --url")
     de.set_defaults(func=cmd_demo)
 
-    storage_help = "storage root shared by API and workers (env BULLETTIME_STORAGE, default bullettime_data)"
+    storage_help = ("storage shared by API and workers: a folder, or s3://BUCKET/PREFIX with REDIS_URL and the AWS "
+                    "variables (env BULLETTIME_STORAGE, default bullettime_data)")
     se = s.add_parser("serve", help="the HTTP API, with an embedded Redis (no REDIS_URL) and local workers")
     se.add_argument("--host", default="127.0.0.1")
     se.add_argument("--port", type=int, default=8000)
@@ -364,8 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from worker.settings import StorageError
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except StorageError as e:  # e.g. a bucket as the storage without REDIS_URL
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -8,12 +8,14 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 from worker.connection import URL_FILE, EmbeddedRedis, running_embedded_url
-from worker.settings import Settings
+from worker.settings import Settings, env_name
+from worker.storage import is_object_store
 
 log = logging.getLogger("bullettime.serve")
 # a stop waits this long for open requests (a stalled upload held it 37 s), then cancels them
@@ -72,7 +74,8 @@ def _raise_terminated(signum, frame) -> None:
     raise Terminated(128 + signum)
 
 
-def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int:
+def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
+    """`storage`: a folder (made if missing) or s3://BUCKET/PREFIX (then REDIS_URL must be set)."""
     import uvicorn
 
     from service.app import create_app
@@ -82,29 +85,38 @@ def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int
     # signal again: with SIGTERM's default handler the process died there, before `finally` stopped the
     # embedded Redis and the workers, and the next `serve` on this storage refused to start
     signal.signal(signal.SIGTERM, _raise_terminated)
-    storage = storage.resolve()
-    storage.mkdir(parents=True, exist_ok=True)
-    settings = Settings.from_env(storage_root=storage)
+    if is_object_store(storage):
+        settings = Settings.from_env(storage=storage)
+        if not settings.redis_url:
+            print(f"error: the storage is a bucket ({storage}), which has no folder for an embedded Redis: set "
+                  "REDIS_URL to a Redis server the API and every worker can reach", file=sys.stderr)
+            return 2
+        logs = Path(settings.scratch or tempfile.gettempdir()) / "bullettime-logs"
+    else:
+        folder = Path(storage).resolve()
+        folder.mkdir(parents=True, exist_ok=True)
+        storage, logs = str(folder), folder / "logs"
+        settings = Settings.from_env(storage=storage)
     embedded = local = None
     url = settings.redis_url
     try:
-        if not url:
-            if running_embedded_url(storage):
-                pid = (storage / URL_FILE).read_text().split()[1:2]
-                print(f"error: an embedded Redis (pid {pid[0] if pid else '?'}) already serves {storage}: another "
+        if not url:  # a local folder (a bucket without REDIS_URL was refused above)
+            if running_embedded_url(folder):
+                pid = (folder / URL_FILE).read_text().split()[1:2]
+                print(f"error: an embedded Redis (pid {pid[0] if pid else '?'}) already serves {folder}: another "
                       "`bullettime serve` runs on it (stop it first), or one was killed and left its Redis running "
                       "(stop that pid); or set REDIS_URL to share one Redis", file=sys.stderr)
                 return 2
-            embedded = EmbeddedRedis(storage / "redis")
+            embedded = EmbeddedRedis(folder / "redis")
             url = embedded.url
-            (storage / URL_FILE).write_text(f"{url} {embedded.proc.pid}\n")
-            print(f"embedded redis-server at {url} (data in {storage / 'redis'})", flush=True)
+            (folder / URL_FILE).write_text(f"{url} {embedded.proc.pid}\n")
+            print(f"embedded redis-server at {url} (data in {folder / 'redis'})", flush=True)
         if workers > 0:
-            env = os.environ | {"REDIS_URL": url, "BULLETTIME_STORAGE": str(storage)}
-            local = LocalWorkers(workers, queues, env, storage / "logs")
+            env = os.environ | {"REDIS_URL": url, env_name(Settings, "storage"): storage}
+            local = LocalWorkers(workers, queues, env, logs)
             local.start()
-            print(f"{workers} local worker(s) on queues {queues}; logs in {storage / 'logs'}", flush=True)
-        app = create_app(ApiSettings.from_env(url, storage_root=storage))
+            print(f"{workers} local worker(s) on queues {queues}; logs in {logs}", flush=True)
+        app = create_app(ApiSettings.from_env(url, storage=storage))
         print(f"API on http://{host}:{port} (docs at /docs); storage {storage}", flush=True)
         uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="info",
                                       timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)).run()
@@ -115,6 +127,6 @@ def serve(host: str, port: int, storage: Path, workers: int, queues: str) -> int
         if local is not None:
             local.stop()
         if embedded is not None:
-            (storage / URL_FILE).unlink(missing_ok=True)
+            (folder / URL_FILE).unlink(missing_ok=True)
             embedded.stop()
     return 0

@@ -257,8 +257,13 @@ def scene_cameras(transforms_path: str | Path) -> tuple[np.ndarray, np.ndarray, 
     p = Path(transforms_path)
     if p.is_dir():
         p = p / "transforms.json"
+    return cameras_of(p.read_bytes(), str(p))
+
+
+def cameras_of(transforms: bytes, p: str = "transforms.json") -> tuple[np.ndarray, np.ndarray, Intrinsics]:
+    """`scene_cameras` of a transforms.json's bytes (read from a store); `p` names it in errors."""
     try:
-        meta = read_json(p)
+        meta = json.loads(transforms)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{p} is not valid JSON ({e})") from e
     frames = meta.get("frames") if isinstance(meta, dict) else None

@@ -18,6 +18,11 @@ def checkpoint_dir(run_dir: str | Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
+def is_checkpoint(name: str) -> bool:
+    """Whether a file (name or path) is a complete checkpoint, not one being written."""
+    return _NAME.match(Path(name).name) is not None
+
+
 def checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
     """(step, path) of every complete checkpoint, oldest first."""
     d = checkpoint_dir(run_dir)

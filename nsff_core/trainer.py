@@ -12,6 +12,7 @@ as if it had never stopped. SIGTERM (and SIGINT) write a checkpoint before the p
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import random
@@ -88,6 +89,13 @@ def _set_rng_state(s: dict, generator: torch.Generator) -> None:
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
+def scene_fingerprint(scene_dir: str | Path) -> str | None:
+    """SHA-256 of a prepared scene's transforms.json (its cameras, times and file list): the same scene in
+    another folder has the same one."""
+    p = Path(scene_dir) / "transforms.json"
+    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
 class Trainer:
     """Create a run (`resume=False`, the folder must be new or empty) or reopen one (`resume=True`)."""
 
@@ -101,11 +109,14 @@ class Trainer:
             if not (self.run_dir / "config.json").exists():
                 raise RunError(f"{self.run_dir} is not a run (no config.json); start it without --resume")
             self.cfg = Config.load(self.run_dir / "config.json")
-            trained_on = read_json(self.run_dir / "run.json")["scene"]
-            if scene_dir is not None and Path(scene_dir).resolve() != Path(trained_on).resolve():
+            run = read_json(self.run_dir / "run.json")
+            trained_on = run["scene"]
+            # the same scene elsewhere (a worker's copy of it on another host) is the same: its transforms.json
+            moved = scene_dir is not None and Path(scene_dir).resolve() != Path(trained_on).resolve()
+            if moved and run.get("scene_sha256") != scene_fingerprint(scene_dir):
                 raise RunError(f"{self.run_dir} was trained on {trained_on}, not {scene_dir}: resume it on its own "
                                "scene, or start a new run for this one")
-            scene_dir = trained_on
+            scene_dir = scene_dir if moved else trained_on
         else:
             if self.run_dir.exists() and any(self.run_dir.iterdir()):
                 raise RunError(f"{self.run_dir} already holds a run; pass --resume to continue it, or choose "
@@ -146,8 +157,10 @@ class Trainer:
     def _start_new(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg.save(self.run_dir / "config.json")
-        write_json(self.run_dir / "run.json", {"scene": str(self.scene_dir.resolve()), "preset": self.cfg.preset,
-                                               "device": str(self.device), "started": time.time(),
+        write_json(self.run_dir / "run.json", {"scene": str(self.scene_dir.resolve()),
+                                               "scene_sha256": scene_fingerprint(self.scene_dir),
+                                               "preset": self.cfg.preset, "device": str(self.device),
+                                               "started": time.time(),
                                                "held_out_frames": [self.data.meta.names[k] for k in self.held_out]})
 
     def _restore(self, state: dict) -> None:

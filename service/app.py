@@ -23,7 +23,6 @@ from service.settings import ApiSettings
 from worker import maintenance
 from worker.connection import connect
 from worker.records import Records
-from worker.storage import Storage
 
 DESCRIPTION = """Bullet-time shots from one moving camera. Upload a clip (`POST /v1/scenes`, the file as the
 body), poll the scene until it is `ready`, then `POST /v1/scenes/{id}/renders` with a camera path or a preset
@@ -38,8 +37,7 @@ def create_app(settings: ApiSettings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         conn = connect(settings.redis_url, timeout_s=REDIS_TIMEOUT_S)
-        storage = Storage(settings.worker.storage_root)
-        storage.root.mkdir(parents=True, exist_ok=True)
+        storage = settings.worker.open_storage()
         app.state.ctx = Context(settings, conn, Records(conn), storage)
         storage.sweep_tmp()
         threads, stop = maintenance.start(conn, settings.allow_private_webhooks)

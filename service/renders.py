@@ -2,7 +2,7 @@
 training, read, cancel, delete, and find the result files."""
 from __future__ import annotations
 
-from pathlib import Path
+import json
 
 from service.deps import Caller, Context
 from service.errors import ApiError
@@ -20,6 +20,7 @@ from service.resources import (
 from service.schemas import RenderRequest
 from worker import queue
 from worker.records import ACTIVE, new_id
+from worker.storage import render_key
 
 
 def _validated_path(ctx: Context, d: dict):
@@ -56,8 +57,6 @@ def _check_scene(scene: dict) -> None:
 
 def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key: str | None) -> tuple[dict, bool]:
     """(record, created): a render queued now when the scene is trained, else when its training ends."""
-    from nsff_core.camera_paths import write_camera_path
-
     scene = owned(ctx, caller, "scene", sid)
     fp = fingerprint("render", sid, req.model_dump(mode="json"))
     earlier = idempotent(ctx, caller, idem_key, fp, "render")
@@ -80,7 +79,7 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
                            f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
         with capacity_slot(ctx, caller) as slot:
             if cp is not None:
-                write_camera_path(ctx.storage.render_dir(rid) / "camera_path.json", cp)
+                ctx.storage.put_bytes(f"{render_key(rid)}/camera_path.json", json.dumps(cp.to_json()).encode())
             waiting = scene["state"] != "ready"
             ctx.records.create("render", {
                 "id": rid, "tenant": caller.tenant, "scene_id": sid, "state": "queued",
@@ -136,7 +135,7 @@ def page(ctx: Context, caller: Caller, sid: str, limit: int, cursor: str | None)
 
 # -- results -------------------------------------------------------------------------------------------------
 
-def result_file(ctx: Context, caller: Caller, rid: str, name: str) -> Path:
+def result_key(ctx: Context, caller: Caller, rid: str, name: str) -> str:
     rec = get(ctx, caller, rid)
     if rec["state"] in ("failed", "canceled"):
         err = rec.get("error") or {}
@@ -145,18 +144,18 @@ def result_file(ctx: Context, caller: Caller, rid: str, name: str) -> Path:
     if rec["state"] != "ready":
         raise ApiError(409, "render_not_ready", f"render {rid} is {rec['state']}; its files are there once it is "
                        "ready: poll the render and retry")
-    p = ctx.storage.render_dir(rid) / "result" / name
-    if not p.is_file():
+    key = f"{render_key(rid)}/result/{name}"
+    if ctx.storage.size(key) is None:
         raise ApiError(404, "not_found", f"render {rid} has no {name}")
-    return p
+    return key
 
 
-def frame_file(ctx: Context, caller: Caller, rid: str, index: int) -> Path:
+def frame_key(ctx: Context, caller: Caller, rid: str, index: int) -> str:
     rec = get(ctx, caller, rid)
     n = (rec.get("result") or {}).get("frames")
     if rec["state"] == "ready" and n is not None and not 0 <= index < n:
         raise ApiError(404, "not_found", f"render {rid} has frames 0..{n - 1}; there is no frame {index}")
-    return result_file(ctx, caller, rid, f"frames/{index:05d}.png")
+    return result_key(ctx, caller, rid, f"frames/{index:05d}.png")
 
 
 def view(rec: dict) -> dict:

@@ -2,9 +2,6 @@
 scene's cameras and preset paths. Route functions only call these."""
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 from service import renders
 from service.deps import Caller, Context
 from service.errors import ApiError
@@ -14,6 +11,7 @@ from service.schemas import PresetSpec, SceneOptions
 from service.uploads import Upload
 from worker import queue
 from worker.records import ACTIVE, new_id
+from worker.storage import Storage, prepared_key, run_key, upload_key
 
 
 def check_options(ctx: Context, opts: SceneOptions) -> dict:
@@ -51,7 +49,7 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, train_config: dict,
 
     with creating(ctx, caller, idem_key, fp, sid, undo):
         name = "clip" + upload.ext if upload.kind == "video" else "capture.zip"
-        ctx.storage.commit(upload.path, ctx.storage.upload_dir(sid) / name)
+        ctx.storage.put_file(f"{upload_key(sid)}/{name}", upload.path, move=True)
         rec = ctx.records.create("scene", {
             "id": sid, "tenant": caller.tenant, "name": opts.name, "state": "queued", "stage": "prepare",
             "options": options, "train_config": train_config,
@@ -101,48 +99,52 @@ def page(ctx: Context, caller: Caller, limit: int, cursor: str | None) -> tuple[
 
 # -- files ---------------------------------------------------------------------------------------------------
 
-def transforms_path(ctx: Context, caller: Caller, sid: str) -> Path:
+def transforms_key(ctx: Context, caller: Caller, sid: str) -> str:
     rec = get(ctx, caller, sid)
-    p = ctx.storage.prepared_dir(sid) / "transforms.json"
-    if rec["state"] in ("queued", "preparing") or not p.is_file():
+    key = f"{prepared_key(sid)}/transforms.json"
+    if rec["state"] in ("queued", "preparing") or ctx.storage.size(key) is None:
         hint = ("create a new scene" if rec["state"] in ("failed", "canceled") else
                 "poll the scene and retry")
         raise ApiError(409, "scene_not_prepared", f"scene {sid} is {rec['state']}: its cameras are known once "
                        f"prepare has finished; {hint}")
-    return p
+    return key
 
 
 def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dict:
     """A preset camera path (nerfstudio JSON) from the scene's cameras, to edit and post back as a render."""
-    from nsff_core.camera_paths import scene_cameras
+    from nsff_core.camera_paths import cameras_of
     from nsff_core.shots import Shot, shot_path
 
-    c2w, times, intr = scene_cameras(transforms_path(ctx, caller, sid))
+    c2w, times, intr = cameras_of(ctx.storage.read_bytes(transforms_key(ctx, caller, sid)))
     return shot_path(Shot(**spec.model_dump()), c2w, times, intr).to_json()
 
 
-def points_path(ctx: Context, caller: Caller, sid: str) -> Path:
+def points_key(ctx: Context, caller: Caller, sid: str) -> str:
     """The static 3D points (binary PLY) in the cameras' world frame, to draw the scene in a shot designer."""
-    p = transforms_path(ctx, caller, sid).parent / "sparse" / "points3D.ply"
-    if not p.is_file():
+    transforms_key(ctx, caller, sid)
+    key = f"{prepared_key(sid)}/sparse/points3D.ply"
+    if ctx.storage.size(key) is None:
         raise ApiError(404, "no_points", f"scene {sid} has no point cloud")
-    return p
+    return key
 
 
-def preview_path(ctx: Context, caller: Caller, sid: str) -> Path:
+def preview_key(ctx: Context, caller: Caller, sid: str) -> str:
     get(ctx, caller, sid)
-    p = ctx.storage.run_dir(sid) / "previews" / "latest.png"
-    if not p.is_file():
+    key = _PREVIEW.format(run=run_key(sid))
+    if ctx.storage.size(key) is None:
         raise ApiError(404, "no_preview", f"scene {sid} has no preview yet; one appears during training")
-    return p
+    return key
 
 
-def view(rec: dict, storage) -> dict:
+_PREVIEW = "{run}/previews/latest.png"
+
+
+def view(rec: dict, storage: Storage) -> dict:
     sid = rec["id"]
     links = {"self": f"/v1/scenes/{sid}", "renders": f"/v1/scenes/{sid}/renders"}
-    if os.path.isfile(storage.prepared_dir(sid) / "transforms.json"):
+    if storage.size(f"{prepared_key(sid)}/transforms.json") is not None:
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
         links["points"] = f"/v1/scenes/{sid}/points.ply"
-    if os.path.isfile(storage.run_dir(sid) / "previews" / "latest.png"):
+    if storage.size(_PREVIEW.format(run=run_key(sid))) is not None:
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
     return public(rec) | {"links": links}

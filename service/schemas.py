@@ -27,7 +27,8 @@ class SceneOptions(BaseModel):
     end: float | None = Field(None, gt=0, description="last second of the clip to use")
     max_frames: int | None = Field(None, ge=8, le=2000, description="keep at most this many frames, spread over "
                                    "the clip (default: without fps, every k-th frame, about 30)")
-    height: int = Field(FrameSelection.height, ge=0, le=4320, description="working height in pixels; 0 keeps the source size")
+    height: int = Field(FrameSelection.height, ge=0, le=4320,
+                        description="working height in pixels; 0 keeps the source size")
     camera_model: Literal[CAMERA_MODELS] = PrepareOptions.camera_model
     preset: TrainPreset | None = Field(None, description="training preset (default: the server's)")
     train_minutes: float | None = Field(None, gt=0, le=24 * 60, description="training wall time")

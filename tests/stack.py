@@ -37,9 +37,9 @@ class Stack:
             self.close()
             raise
 
-    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, args: list[str], **env: str) -> subprocess.Popen:
         with open(self.root / f"{name}.log", "ab") as log:
-            return subprocess.Popen([sys.executable, "-m", "bullettime.cli", *args], env=self.env, cwd=ROOT,
+            return subprocess.Popen([sys.executable, "-m", "bullettime.cli", *args], env=self.env | env, cwd=ROOT,
                                     stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
     def _wait_ready(self, timeout: float = 60) -> None:
@@ -56,8 +56,8 @@ class Stack:
         p = self.root / f"{name}.log"
         return p.read_text(errors="replace")[-4000:] if p.exists() else ""
 
-    def start_worker(self, queues: str = "cpu,gpu") -> subprocess.Popen:
-        w = self._spawn(f"worker-{len(self.workers)}", ["worker", "--queues", queues])
+    def start_worker(self, queues: str = "cpu,gpu", **env: str) -> subprocess.Popen:
+        w = self._spawn(f"worker-{len(self.workers)}", ["worker", "--queues", queues], **env)
         self.workers.append(w)
         return w
 

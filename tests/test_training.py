@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from nsff_core.checkpoints import is_checkpoint
 from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
 from nsff_core.evaluation import evaluate, mean_colour_baseline
 from nsff_core.metrics import psnr
@@ -178,6 +179,25 @@ def test_a_run_is_never_overwritten(tiny, tmp_path):
         Trainer(scene, tmp_path / "empty", resume=True)
     with pytest.raises(RunError, match="was trained on"):
         Trainer(tmp_path, tmp_path / "run", resume=True)
+
+
+def test_a_run_resumes_on_a_copy_of_its_scene_elsewhere(tiny, tmp_path):
+    """A worker on another host resumes on its own copy of the scene: the same transforms.json is the same
+    scene; another scene's is refused."""
+    _, scene = tiny
+    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=2", "train.checkpoint_every=1")).train()
+    copy = shutil.copytree(scene, tmp_path / "elsewhere" / "scene")
+    assert Trainer(copy, tmp_path / "run", resume=True).scene_dir == copy
+    t = json.loads((copy / "transforms.json").read_text())
+    t["frames"] = t["frames"][:-1]
+    (copy / "transforms.json").write_text(json.dumps(t))
+    with pytest.raises(RunError, match="was trained on"):
+        Trainer(copy, tmp_path / "run", resume=True)
+
+
+def test_checkpoint_names():
+    assert is_checkpoint("run/checkpoints/step_0000100.pt") and is_checkpoint("step_0000000.pt")
+    assert not is_checkpoint("run/checkpoints/.step_0000100.pt.tmp") and not is_checkpoint("step_100.pt")
 
 
 def _cli(*args: str) -> list[str]:

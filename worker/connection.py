@@ -94,7 +94,7 @@ def redis_for(settings):
     if settings.redis_url:
         yield settings.redis_url
         return
-    url = running_embedded_url(settings.storage_root)
+    url = running_embedded_url(settings.storage_root)  # a bucket: StorageError saying REDIS_URL is needed
     if url:
         yield url
         return

@@ -23,9 +23,13 @@ from rq import get_current_job
 from worker import archives, queue
 from worker.records import ACTIVE, Records
 from worker.settings import Settings
-from worker.storage import Storage
+from worker.storage import prepared_key, render_key, run_key, scene_key, upload_key
 
 log = logging.getLogger("bullettime.jobs")
+# with a bucket as the storage, a new checkpoint is pushed at the next progress report (within a second), so a
+# worker host lost mid-train costs at most a checkpoint interval and that second; the log and the preview follow
+# at least this often
+SYNC_INTERVAL_S = 10.0
 
 
 class Canceled(Exception):
@@ -52,7 +56,7 @@ class _Context:
         self.conn = job.connection
         self.settings = Settings.from_env()
         self.records = Records(self.conn)
-        self.storage = Storage(self.settings.storage_root)
+        self.storage = self.settings.open_storage()
 
 
 def progress_info(fraction: float, message: str, eta_s: float | None = None) -> dict:
@@ -79,6 +83,9 @@ class Reporter:
         self.t0 = time.monotonic()
         self.f0: float | None = None
         self.last = 0.0
+        self.sync_folder: Path | None = None  # a workdir whose new files go to the store as the stage runs
+        self.last_sync = time.monotonic()
+        self.synced: list = []  # the checkpoints as last pushed
 
     def __call__(self, step: str, fraction: float, message: str) -> None:
         t = time.monotonic()
@@ -97,6 +104,17 @@ class Reporter:
             raise Canceled(self.rid)
         self.ctx.job.meta["progress"] = progress
         self.ctx.job.save_meta()
+        if self.sync_folder is not None:
+            self._sync(t)
+
+    def _sync(self, t: float) -> None:
+        from nsff_core.checkpoints import checkpoint_dir, checkpoints
+
+        now = checkpoints(self.sync_folder)
+        if now != self.synced or t - self.last_sync >= SYNC_INTERVAL_S:
+            last = checkpoint_dir(self.sync_folder).relative_to(self.sync_folder).as_posix() + "/"
+            self.ctx.storage.sync(self.sync_folder, last=(last,))
+            self.synced, self.last_sync = now, time.monotonic()
 
 
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
@@ -120,7 +138,7 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
     transforms.json or poses_bounds.npy (the archive's top level or its single top folder)."""
     from nsff_core.prepare.errors import PrepareError
 
-    if not dest.exists():
+    if not dest.exists() or not any(dest.iterdir()):
         tmp = dest.with_name(dest.name + ".partial")
         shutil.rmtree(tmp, ignore_errors=True)
         dest.parent.mkdir(parents=True, exist_ok=True)
@@ -133,7 +151,7 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
         except zipfile.BadZipFile as e:  # a sound directory over damaged data (a CRC error)
             raise PrepareError("frames", "invalid_archive", f"the zip's contents are damaged ({e})",
                                "zip the frames again and upload the new archive") from None
-        os.replace(tmp, dest)
+        os.replace(tmp, dest)  # over an empty folder too
     for d in [dest, *sorted(p for p in dest.iterdir() if p.is_dir())]:
         if (d / "transforms.json").is_file() or (d / "poses_bounds.npy").is_file():
             return d
@@ -156,22 +174,24 @@ def prepare_job(scene_id: str) -> str:
     from nsff_core.prepare.options import FrameSelection, PrepareOptions
     from nsff_core.prepare.pipeline import prepare
 
-    opt = scene["options"]
-    upload = ctx.storage.upload_dir(scene_id) / scene["input"]["file"]
+    opt, st = scene["options"], ctx.storage
     report = Reporter(ctx, "scene", scene_id, "preparing", "prepare")
-    try:
-        inp = upload if scene["input"]["kind"] == "video" else _extract_capture(
-            upload, ctx.storage.scene_dir(scene_id) / "capture")
-        options = PrepareOptions(
-            selection=FrameSelection(fps=opt.get("fps"), start=opt.get("start"), end=opt.get("end"),
-                                     max_frames=opt.get("max_frames"),
-                                     height=opt["height"] or None),  # 0: the source size
-            camera_model=opt["camera_model"], force=True)  # force: a retried attempt's leftovers
-        result = prepare(inp, ctx.storage.prepared_dir(scene_id), options, report)
-    except PrepareError as e:
-        _fail(ctx, "scene", scene_id, e.code, str(e))
-        return f"failed: {e.code}"
-    except Canceled:
+    options = PrepareOptions(
+        selection=FrameSelection(fps=opt.get("fps"), start=opt.get("start"), end=opt.get("end"),
+                                 max_frames=opt.get("max_frames"), height=opt["height"] or None),  # 0: source size
+        camera_model=opt["camera_model"], force=True)  # force: a retried attempt's leftovers
+    try:  # the prepared scene is pushed when the stage ends, failed or not (its report.json says why)
+        with st.workdir(upload_key(scene_id), pull=True, push=False) as up, \
+                st.workdir(f"{scene_key(scene_id)}/capture", pull=False, push=False) as capture, \
+                st.workdir(prepared_key(scene_id), pull=False, push=True) as out:
+            upload = up / scene["input"]["file"]
+            try:
+                inp = upload if scene["input"]["kind"] == "video" else _extract_capture(upload, capture)
+                result = prepare(inp, out, options, report)
+            except PrepareError as e:
+                _fail(ctx, "scene", scene_id, e.code, str(e))
+                return f"failed: {e.code}"
+    except Canceled:  # nothing pushed: the scene may be gone
         return "canceled"
     p = result["poses"]
     summary = {"frames": p["total"], "registered": p["registered"], "pose_source": p["source"],
@@ -202,32 +222,40 @@ def train_job(scene_id: str) -> str:
         release_waiting_renders(ctx.records, ctx.conn, ctx.settings, scene_id)
     if scene is None or scene["state"] != "training":
         return "skipped: not training"
-    from nsff_core.checkpoints import latest_checkpoint
+    from nsff_core.checkpoints import is_checkpoint, latest_checkpoint
     from nsff_core.config import Config
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import RunError, Trainer
 
-    opt, s = scene["options"], ctx.settings
-    run = ctx.storage.run_dir(scene_id)
+    opt, s, st = scene["options"], ctx.settings, ctx.storage
+    run_prefix = run_key(scene_id)
+    if st.keys(run_prefix) and not any(is_checkpoint(k) for k in st.keys(f"{run_prefix}/checkpoints")):
+        # an attempt that died before its first checkpoint: keep it aside, start afresh
+        st.move_prefix(run_prefix, f"{scene_key(scene_id)}/run.incomplete-{int(time.time())}")
     report = Reporter(ctx, "scene", scene_id, "training", "train")
     try:
-        if latest_checkpoint(run) is not None:  # a retry, or a job whose worker died: go on from there
-            trainer = Trainer(None, run, resume=True, device=s.device, progress=report)
-            result = trainer.train()
-        else:
-            if run.exists():  # an attempt that died before its first checkpoint: keep it, start afresh
-                os.replace(run, run.with_name(f"run.incomplete-{int(time.time())}"))
-            cfg = Config.from_json(scene["train_config"])
-            trainer = Trainer(ctx.storage.prepared_dir(scene_id), run, cfg, device=s.device, progress=report)
-            steps = opt.get("train_steps")
-            result = trainer.train(steps=steps, minutes=None if steps else (opt.get("train_minutes") or s.train_minutes))
-    except (SceneError, RunError, ValueError) as e:
-        _fail(ctx, "scene", scene_id, "train_failed", str(e))
-        return "failed: train_failed"
+        with st.workdir(prepared_key(scene_id), pull=True, push=False) as prepared, \
+                st.workdir(run_prefix, pull=True, push=True) as run:
+            report.sync_folder = run  # checkpoints reach the store while training runs
+            try:
+                if latest_checkpoint(run) is not None:  # a retry, or a job whose worker died: go on from there
+                    trainer = Trainer(prepared, run, resume=True, device=s.device, progress=report)
+                    result = trainer.train()
+                else:
+                    cfg = Config.from_json(scene["train_config"])
+                    trainer = Trainer(prepared, run, cfg, device=s.device, progress=report)
+                    steps = opt.get("train_steps")
+                    minutes = None if steps else (opt.get("train_minutes") or s.train_minutes)
+                    result = trainer.train(steps=steps, minutes=minutes)
+            except (SceneError, RunError, ValueError) as e:
+                _fail(ctx, "scene", scene_id, "train_failed", str(e))
+                return "failed: train_failed"
+            if result.stopped == "signal":  # SIGTERM from a worker shutting down: back on the queue, resumes there
+                st.sync(run)  # the checkpoint it just wrote
+                raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the "
+                                  "checkpoint")
     except Canceled:
         return "canceled"
-    if result.stopped == "signal":  # SIGTERM from a worker shutting down: back on the queue, resumes there
-        raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the checkpoint")
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                               train={"steps": result.step, "checkpoint": result.checkpoint.name,
                                      "preset": scene["train_config"]["preset"]},
@@ -259,41 +287,47 @@ def render_job(render_id: str) -> str:
     from nsff_core.shots import Shot, shot_path
     from nsff_core.novel_views import load_trained_model, render_path
 
-    out = ctx.storage.render_dir(render_id)
-    for old in out.glob("work-*"):  # what a killed earlier attempt left half-done
-        shutil.rmtree(old, ignore_errors=True)
-    work = out / f"work-{int(time.time() * 1000)}"
+    st = ctx.storage
     report = Reporter(ctx, "render", render_id, "rendering", "render")
-    try:
-        model = load_trained_model(ctx.storage.run_dir(r["scene_id"]), ctx.settings.device,
-                                   render_samples=r.get("samples") or 0)
-        path_file = out / "camera_path.json"
-        if path_file.exists():
-            cp = read_camera_path(path_file)
-        else:
-            meta = model.meta
-            cp = shot_path(Shot.from_json(r["preset"]), meta.world_cameras(), meta.times, meta.intrinsics)
-            write_camera_path(path_file, cp)
-        result = render_path(model, cp, work, r["mode"], progress=report)
-        tmp_zip = work / "frames.zip.tmp"
-        with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
-            for f in result.frames:
-                z.write(f, f"frames/{f.name}")
-        os.replace(tmp_zip, work / "frames.zip")
-    except (CameraPathError, FileNotFoundError, ValueError) as e:
-        _fail(ctx, "render", render_id, "render_failed", str(e))
-        return "failed: render_failed"
+    try:  # the result is pushed once it is whole; the render is ready only after that
+        with st.workdir(run_key(r["scene_id"]), pull=True, push=False) as run, \
+                st.workdir(render_key(render_id), pull=True, push=True) as out:
+            for old in out.glob("work-*"):  # what a killed earlier attempt left half-done
+                shutil.rmtree(old, ignore_errors=True)
+            work = out / f"work-{int(time.time() * 1000)}"
+            try:
+                model = load_trained_model(run, ctx.settings.device, render_samples=r.get("samples") or 0)
+                path_file = out / "camera_path.json"
+                if path_file.exists():
+                    cp = read_camera_path(path_file)
+                else:
+                    meta = model.meta
+                    cp = shot_path(Shot.from_json(r["preset"]), meta.world_cameras(), meta.times, meta.intrinsics)
+                    write_camera_path(path_file, cp)
+                result = render_path(model, cp, work, r["mode"], progress=report)
+                tmp_zip = work / "frames.zip.tmp"
+                with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
+                    for f in result.frames:
+                        z.write(f, f"frames/{f.name}")
+                os.replace(tmp_zip, work / "frames.zip")
+            except (CameraPathError, FileNotFoundError, ValueError) as e:
+                shutil.rmtree(work, ignore_errors=True)
+                _fail(ctx, "render", render_id, "render_failed", str(e))
+                return "failed: render_failed"
+            except Canceled:
+                shutil.rmtree(work, ignore_errors=True)
+                raise
+            final = out / "result"
+            if final.exists():  # an earlier attempt finished but its record was not updated: keep the first
+                shutil.rmtree(work)
+            else:
+                os.replace(work, final)
+            video_bytes = (final / "video.mp4").stat().st_size
     except Canceled:
-        shutil.rmtree(work, ignore_errors=True)
         return "canceled"
-    final = out / "result"
-    if final.exists():  # an earlier attempt finished but its record was not updated: keep the first
-        shutil.rmtree(work)
-    else:
-        os.replace(work, final)
     ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
         "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
-        "video_bytes": (final / "video.mp4").stat().st_size},
+        "video_bytes": video_bytes},
         progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0))
     return f"rendered {len(result.frames)} frames"
 

@@ -12,6 +12,7 @@ from rq import Queue, Worker
 from worker.connection import connect
 from worker.jobs import on_horse_killed
 from worker.settings import Settings, env_name
+from worker.storage import is_object_store
 
 
 class BulletTimeWorker(Worker):
@@ -29,8 +30,11 @@ class BulletTimeWorker(Worker):
 def run_worker(redis_url: str, queues: list[str], settings: Settings, burst: bool = False,
                name: str | None = None) -> bool:
     conn = connect(redis_url)
-    settings.storage_root.mkdir(parents=True, exist_ok=True)
-    os.environ[env_name(Settings, "storage_root")] = str(settings.storage_root.resolve())  # the jobs read it
+    if not is_object_store(settings.storage):
+        settings.storage_root.mkdir(parents=True, exist_ok=True)
+        settings.storage = str(settings.storage_root.resolve())
+    os.environ[env_name(Settings, "storage")] = settings.storage  # the jobs read it
+    os.environ[env_name(Settings, "scratch")] = settings.scratch
     w = BulletTimeWorker([Queue(q, connection=conn) for q in queues], connection=conn, name=name,
                          job_monitoring_interval=settings.monitor_interval_s,
                          maintenance_interval=settings.maintenance_interval_s,

@@ -1,7 +1,6 @@
 """Liveness and readiness, without an API key (for load balancers and orchestrators)."""
 from __future__ import annotations
 
-import os
 
 import redis
 from fastapi import APIRouter
@@ -28,7 +27,6 @@ def readyz(ctx: CtxDep):
         checks["workers"] = Worker.count(connection=ctx.conn)
     except redis.RedisError as e:
         checks["redis"] = f"unreachable: {e}"
-    root = ctx.storage.root
-    checks["storage"] = "ok" if root.is_dir() and os.access(root, os.W_OK) else f"{root} is not a writable folder"
+    checks["storage"] = ctx.storage.check()
     ok = checks["redis"] == "ok" and checks["storage"] == "ok"
     return JSONResponse({"status": "ready" if ok else "not_ready", "checks": checks}, status_code=200 if ok else 503)

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Header, Path, Query, Response
+from fastapi import Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse
 
 from service import renders
 from service.deps import CallerDep, CtxDep
+from service.downloads import stored_file
 from service.openapi import errors
 from service.routers import ReadRouter
 from service.schemas import RenderPage, RenderRequest, RenderView
@@ -53,18 +54,18 @@ def delete_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
 
 @router.get("/v1/renders/{render_id}/video.mp4", response_class=FileResponse, summary="H.264 mp4 (Range requests)",
             responses=errors(409))
-def get_video(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
-    return FileResponse(renders.result_file(ctx, caller, render_id, "video.mp4"), media_type="video/mp4")
+def get_video(render_id: RenderId, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, renders.result_key(ctx, caller, render_id, "video.mp4"), request, "video/mp4")
 
 
 @router.get("/v1/renders/{render_id}/frames.zip", response_class=FileResponse, summary="every frame as PNG, zipped",
             responses=errors(409))
-def get_frames_zip(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
-    return FileResponse(renders.result_file(ctx, caller, render_id, "frames.zip"), media_type="application/zip",
-                        filename=f"{render_id}-frames.zip")
+def get_frames_zip(render_id: RenderId, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, renders.result_key(ctx, caller, render_id, "frames.zip"), request,
+                       "application/zip", filename=f"{render_id}-frames.zip")
 
 
 @router.get("/v1/renders/{render_id}/frames/{index}.png", response_class=FileResponse, summary="one frame",
             responses=errors(409))
-def get_frame(render_id: RenderId, index: int, ctx: CtxDep, caller: CallerDep):
-    return FileResponse(renders.frame_file(ctx, caller, render_id, index), media_type="image/png")
+def get_frame(render_id: RenderId, index: int, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, renders.frame_key(ctx, caller, render_id, index), request, "image/png")

@@ -9,10 +9,11 @@ from starlette.concurrency import run_in_threadpool
 
 from service import scenes
 from service.deps import CallerDep, CtxDep
+from service.downloads import stored_file
 from service.openapi import errors
 from service.resources import capacity_slot, is_replay
 from service.routers import ReadRouter
-from service.schemas import PresetSpec, ShotName, SceneOptions, ScenePage, SceneView
+from service.schemas import PresetSpec, SceneOptions, ScenePage, SceneView, ShotName
 from service.uploads import receive
 
 UPLOAD_PATH = "/v1/scenes"  # POST: the clip itself is the body
@@ -35,10 +36,12 @@ async def create_scene(request: Request, response: Response, ctx: CtxDep, caller
     train_config = await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
     with capacity_slot(ctx, caller, needed=not is_replay(ctx, caller, idempotency_key)) as slot:
         upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
-        rec, created = scenes.create(ctx, caller, options, train_config, upload, idempotency_key, slot)
+        # off the event loop: with a bucket, storing the upload is a multipart upload of it
+        rec, created = await run_in_threadpool(scenes.create, ctx, caller, options, train_config, upload,
+                                               idempotency_key, slot)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/scenes/{rec['id']}"
-    return scenes.view(rec, ctx.storage)
+    return await run_in_threadpool(scenes.view, rec, ctx.storage)
 
 
 @router.get("", response_model=ScenePage, summary="your scenes, newest first")
@@ -50,7 +53,8 @@ def list_scenes(ctx: CtxDep, caller: CallerDep, limit: Annotated[int, Query(ge=1
 
 @router.get("/{scene_id}", response_model=SceneView, summary="state, stage, progress with ETA, error")
 async def get_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
-    return scenes.view(scenes.get(ctx, caller, scene_id), ctx.storage)
+    # the view's links look at the storage (a bucket: requests of their own), off the event loop
+    return await run_in_threadpool(scenes.view, scenes.get(ctx, caller, scene_id), ctx.storage)
 
 
 @router.post("/{scene_id}/cancel", response_model=SceneView, summary="stop preparing or training",
@@ -67,14 +71,14 @@ def delete_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
 
 @router.get("/{scene_id}/cameras", summary="the scene's cameras (transforms.json), to design a path in a DCC tool",
             responses=errors(409))
-def get_cameras(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
-    return FileResponse(scenes.transforms_path(ctx, caller, scene_id), media_type="application/json")
+def get_cameras(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, scenes.transforms_key(ctx, caller, scene_id), request, "application/json")
 
 
 @router.get("/{scene_id}/points.ply", summary="the static 3D points (binary PLY, the cameras' frame)",
             response_class=FileResponse, responses=errors(409))
-def get_points(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
-    return FileResponse(scenes.points_path(ctx, caller, scene_id), media_type="application/octet-stream")
+def get_points(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, scenes.points_key(ctx, caller, scene_id), request, "application/octet-stream")
 
 
 @router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras",
@@ -85,6 +89,6 @@ def get_preset_path(scene_id: SceneId, name: ShotName, ctx: CtxDep, caller: Call
 
 
 @router.get("/{scene_id}/preview.png", summary="the latest training preview", response_class=FileResponse)
-def get_preview(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
-    return FileResponse(scenes.preview_path(ctx, caller, scene_id), media_type="image/png",
-                        headers={"Cache-Control": "no-store"})
+def get_preview(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, scenes.preview_key(ctx, caller, scene_id), request, "image/png",
+                       headers={"Cache-Control": "no-store"})

@@ -1,0 +1,51 @@
+"""A stored file as an HTTP response: from a storage folder as a file (Starlette answers Range itself), from a
+bucket streamed through the API with one byte range (the page's video seeks; its CSP allows no other origin)."""
+from __future__ import annotations
+
+import re
+
+from fastapi import Request, Response
+from fastapi.responses import FileResponse, StreamingResponse
+
+from worker.storage import Storage
+
+_RANGE = re.compile(r"bytes=(\d*)-(\d*)$")
+
+
+def byte_range(header: str | None, size: int) -> tuple[int, int] | None | bool:
+    """(start, end) inclusive for a single-range `Range` header; None without one (the whole file); False when
+    it cannot be satisfied (416)."""
+    if not header:
+        return None
+    m = _RANGE.match(header.strip())
+    if not m or not (m[1] or m[2]):
+        return None  # several ranges or another unit: RFC 9110 lets a server send the whole file
+    if not m[1]:  # a suffix: the last N bytes
+        n = int(m[2])
+        return (max(size - n, 0), size - 1) if n > 0 and size > 0 else False
+    start = int(m[1])
+    end = min(int(m[2]), size - 1) if m[2] else size - 1
+    return (start, end) if start <= end and start < size else False
+
+
+def stored_file(storage: Storage, key: str, request: Request, media_type: str,
+                headers: dict[str, str] | None = None, filename: str | None = None) -> Response:
+    path = storage.local_file(key)
+    if path is not None:
+        return FileResponse(path, media_type=media_type, headers=headers, filename=filename)
+    size = storage.size(key) or 0
+    h = {"Accept-Ranges": "bytes", **(headers or {})}
+    if filename:
+        h["Content-Disposition"] = f'attachment; filename="{filename}"'
+    rng = byte_range(request.headers.get("range"), size)
+    if rng is False:
+        return Response(status_code=416, headers=h | {"Content-Range": f"bytes */{size}"})
+    start, end = rng or (0, size - 1)
+    status = 206 if rng else 200
+    h["Content-Length"] = str(end - start + 1)
+    if rng:
+        h["Content-Range"] = f"bytes {start}-{end}/{size}"
+    if request.method == "HEAD" or size == 0:
+        return Response(status_code=status, headers=h, media_type=media_type)
+    return StreamingResponse(storage.read_range(key, start, end), status_code=status, headers=h,
+                             media_type=media_type)
