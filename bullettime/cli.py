@@ -62,6 +62,18 @@ def cmd_synthetic(a) -> int:
     return 0
 
 
+def cmd_config(a) -> int:
+    from nsff_core.config import describe, preset
+
+    rows = describe(preset(a.preset))
+    width = max(len(k) for k, _, _ in rows)
+    print(f"# preset {a.preset}: every key, its value, and what `--set KEY=VALUE` (the API's config=) may set")
+    for key, value, allowed in rows:
+        shown = str(value).lower() if isinstance(value, bool) else value
+        print(f"{key:<{width}} = {shown!s:<12} {allowed}")
+    return 0
+
+
 def cmd_train(a) -> int:
     from nsff_core.config import DEFAULT_PRESET, apply_overrides, preset
     from nsff_core.scene_data import SceneError
@@ -300,10 +312,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--steps", type=int, help="total steps (default: the preset's)")
     tr.add_argument("--minutes", type=float, help="train for this much wall time instead")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a config value, e.g. loss.dy=0.02 (repeatable)")
+                    help="override a config value, e.g. loss.dy=0.02 (repeatable; `bullettime config` lists them)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     tr.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
     tr.set_defaults(func=cmd_train)
+
+    co = s.add_parser("config", help="every training config key of a preset, its value and what --set may set")
+    co.add_argument("--preset", choices=TRAINING_PRESETS, default=DEFAULT_PRESET)
+    co.set_defaults(func=cmd_config)
 
     pa = s.add_parser("path", help="write a preset camera path (nerfstudio JSON) from a scene's cameras")
     pa.add_argument("scene", help="a prepared scene folder (or its transforms.json)")

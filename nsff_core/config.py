@@ -358,6 +358,10 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+def _range(key: str) -> tuple[float, float] | None:
+    return next((r for pattern, r in RANGES.items() if fnmatch.fnmatchcase(key, pattern)), None)
+
+
 def _check_bounds(key: str, value) -> None:
     if isinstance(value, bool):
         return
@@ -367,12 +371,37 @@ def _check_bounds(key: str, value) -> None:
         if value not in CHOICES[key]:
             raise ValueError(f"{key}={value!r}: choose one of {', '.join(CHOICES[key])}")
         return
-    lo_hi = next((r for pattern, r in RANGES.items() if fnmatch.fnmatchcase(key, pattern)), None)
+    lo_hi = _range(key)
     if lo_hi is None:
         raise ValueError(f"{key!r} cannot be overridden")
     lo, hi = lo_hi
     if not lo <= value <= hi:
         raise ValueError(f"{key}={value:g}: must be between {lo:g} and {hi:g}")
+
+
+def describe(cfg: Config) -> list[tuple[str, Any, str]]:
+    """(key, value, what an override may set it to) for every value of `cfg`, in the order of the dataclasses:
+    what `bullettime config` prints for a preset."""
+    rows = []
+
+    def walk(obj, prefix: str) -> None:
+        for f in fields(obj):
+            key, value = f"{prefix}{f.name}", getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, key + ".")
+            elif key == "preset":
+                rows.append((key, value, "fixed: choose it with --preset"))
+            elif isinstance(value, bool):
+                rows.append((key, value, "true or false"))
+            elif isinstance(value, str):
+                rows.append((key, value, " | ".join(CHOICES.get(key, ())) or "fixed"))
+            else:
+                lo_hi = _range(key)
+                shown = (lambda x: str(int(x))) if isinstance(value, int) else (lambda x: f"{x:g}")
+                rows.append((key, value, f"{shown(lo_hi[0])} to {shown(lo_hi[1])}" if lo_hi else "fixed"))
+
+    walk(cfg, "")
+    return rows
 
 
 def _coerce(t, raw: str, key: str) -> Any:

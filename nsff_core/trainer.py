@@ -89,6 +89,9 @@ def _set_rng_state(s: dict, generator: torch.Generator) -> None:
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
+PREVIEW_LATEST = "previews/latest.png"  # the newest preview, in the run folder
+
+
 def scene_fingerprint(scene_dir: str | Path) -> str | None:
     """SHA-256 of a prepared scene's transforms.json (its cameras, times and file list): the same scene in
     another folder has the same one."""
@@ -328,10 +331,9 @@ class Trainer:
             img = render_image(self.model, self.model.c2w[k], intr, SceneMeta.field_time(meta.times[k]),
                                self.cfg.train.chunk)["rgb"]
         self.model.train()
-        d = self.run_dir / "previews"
-        path = d / f"step_{self.step:07d}.png"
+        path = self.run_dir / "previews" / f"step_{self.step:07d}.png"
         write_rgb(path, img.cpu().numpy())
-        write_rgb(d / "latest.png", img.cpu().numpy())
+        write_rgb(self.run_dir / PREVIEW_LATEST, img.cpu().numpy())
         return path
 
 

@@ -11,7 +11,7 @@ from service.schemas import PresetSpec, SceneOptions
 from service.uploads import Upload
 from worker import queue
 from worker.records import ACTIVE, new_id
-from worker.storage import Storage, prepared_key, run_key, upload_key
+from worker.storage import prepared_key, upload_key
 
 
 def check_options(ctx: Context, opts: SceneOptions) -> dict:
@@ -129,22 +129,20 @@ def points_key(ctx: Context, caller: Caller, sid: str) -> str:
 
 
 def preview_key(ctx: Context, caller: Caller, sid: str) -> str:
-    get(ctx, caller, sid)
-    key = _PREVIEW.format(run=run_key(sid))
-    if ctx.storage.size(key) is None:
+    """The training preview's key, which the train stage records once the preview is stored."""
+    key = get(ctx, caller, sid).get("preview")
+    if key is None:
         raise ApiError(404, "no_preview", f"scene {sid} has no preview yet; one appears during training")
     return key
 
 
-_PREVIEW = "{run}/previews/latest.png"
-
-
-def view(rec: dict, storage: Storage) -> dict:
+def view(rec: dict) -> dict:
+    """The scene as the API shows it, its links from the record alone (no storage request: a page polls it)."""
     sid = rec["id"]
     links = {"self": f"/v1/scenes/{sid}", "renders": f"/v1/scenes/{sid}/renders"}
-    if storage.size(f"{prepared_key(sid)}/transforms.json") is not None:
+    if rec.get("prepare"):  # recorded when the prepared scene was stored
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
         links["points"] = f"/v1/scenes/{sid}/points.ply"
-    if storage.size(_PREVIEW.format(run=run_key(sid))) is not None:
+    if rec.get("preview"):
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
     return public(rec) | {"links": links}

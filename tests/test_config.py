@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from nsff_core.config import TRAINING_PRESETS, Config, apply_overrides, preset
+from nsff_core.config import TRAINING_PRESETS, Config, apply_overrides, describe, preset
 
 
 def test_paper_presets_match_the_paper():
@@ -58,18 +58,42 @@ def test_bad_overrides_say_what_is_wrong(bad, message):
 
 def test_every_config_key_has_its_bounds_and_every_preset_keeps_within_them():
     """A new key must be given its range (or choices) in RANGES / CHOICES, and no preset's value lies outside."""
-    def leaves(obj, prefix=""):
-        for f in dataclasses.fields(obj):
-            v = getattr(obj, f.name)
-            if dataclasses.is_dataclass(v):
-                yield from leaves(v, f"{prefix}{f.name}.")
-            else:
-                yield f"{prefix}{f.name}", v
     for name in TRAINING_PRESETS:
-        for key, value in leaves(preset(name)):
+        for key, value in _leaves(preset(name)):
             if key == "preset":
                 continue
             apply_overrides(preset(name), [f"{key}={str(value).lower() if isinstance(value, bool) else value}"])
+
+
+def test_describe_lists_every_key_with_what_an_override_may_set():
+    """`bullettime config`: each row's stated bounds are the ones apply_overrides enforces."""
+    import subprocess
+    import sys
+
+    cfg = preset("rfct-fast")
+    rows = describe(cfg)
+    assert len(rows) == len({k for k, _, _ in rows}) == len(list(_leaves(cfg)))
+    for key, value, allowed in rows:
+        if " to " in allowed:
+            lo, hi = (type(value)(float(x)) for x in allowed.split(" to "))
+            apply_overrides(preset("rfct-fast"), [f"{key}={lo}", f"{key}={hi}"])  # the stated ends are allowed
+            with pytest.raises(ValueError, match="must be between"):  # ... and just past them is not
+                apply_overrides(preset("rfct-fast"), [f"{key}={hi * 2 + 1}"])
+        elif " | " in allowed:
+            assert value in allowed.split(" | ")
+    out = subprocess.run([sys.executable, "-m", "bullettime.cli", "config", "--preset", "nsff-paper"],
+                         capture_output=True, text=True, check=True).stdout
+    rays = next(line for line in out.splitlines() if line.startswith("train.rays "))
+    assert rays.split()[2] == str(preset("nsff-paper").train.rays) and rays.endswith("1 to 65536")
+
+
+def _leaves(obj, prefix=""):
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            yield from _leaves(v, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", v
 
 
 def test_unknown_preset_lists_the_choices():

@@ -86,6 +86,8 @@ class Reporter:
         self.sync_folder: Path | None = None  # a workdir whose new files go to the store as the stage runs
         self.last_sync = time.monotonic()
         self.synced: list = []  # the checkpoints as last pushed
+        # (local file, its key): once the file exists (and is in the store) the record says so, under `preview`
+        self.announce: tuple[Path, str] | None = None
 
     def __call__(self, step: str, fraction: float, message: str) -> None:
         t = time.monotonic()
@@ -98,14 +100,19 @@ class Reporter:
         eta = round((1.0 - fraction) / rate, 1) if rate > 0 else None
         words = STAGE_WORDS.get(step, step.replace("_", " ")).capitalize()
         progress = progress_info(fraction, f"{words}: {message}", eta)
+        if self.sync_folder is not None:
+            self._sync(t)
+        extra = {}
+        if self.announce is not None and self.announce[0].exists():
+            if self.sync_folder is not None:
+                self.ctx.storage.sync(self.sync_folder)  # in the store before the record points at it
+            extra["preview"], self.announce = self.announce[1], None
         rec = self.ctx.records.transition(self.kind, self.rid, only_from={self.state}, stage=self.stage,
-                                          progress=progress)
+                                          progress=progress, **extra)
         if rec is None:
             raise Canceled(self.rid)
         self.ctx.job.meta["progress"] = progress
         self.ctx.job.save_meta()
-        if self.sync_folder is not None:
-            self._sync(t)
 
     def _sync(self, t: float) -> None:
         from nsff_core.checkpoints import checkpoint_dir, checkpoints
@@ -225,7 +232,7 @@ def train_job(scene_id: str) -> str:
     from nsff_core.checkpoints import is_checkpoint, latest_checkpoint
     from nsff_core.config import Config
     from nsff_core.scene_data import SceneError
-    from nsff_core.trainer import RunError, Trainer
+    from nsff_core.trainer import PREVIEW_LATEST, RunError, Trainer
 
     opt, s, st = scene["options"], ctx.settings, ctx.storage
     run_prefix = run_key(scene_id)
@@ -237,6 +244,7 @@ def train_job(scene_id: str) -> str:
         with st.workdir(prepared_key(scene_id), pull=True, push=False) as prepared, \
                 st.workdir(run_prefix, pull=True, push=True) as run:
             report.sync_folder = run  # checkpoints reach the store while training runs
+            report.announce = (run / PREVIEW_LATEST, f"{run_prefix}/{PREVIEW_LATEST}")
             try:
                 if latest_checkpoint(run) is not None:  # a retry, or a job whose worker died: go on from there
                     trainer = Trainer(prepared, run, resume=True, device=s.device, progress=report)
@@ -250,6 +258,8 @@ def train_job(scene_id: str) -> str:
             except (SceneError, RunError, ValueError) as e:
                 _fail(ctx, "scene", scene_id, "train_failed", str(e))
                 return "failed: train_failed"
+            # the last preview may come after the last progress report: the ready record names it (once pushed)
+            preview = {"preview": report.announce[1]} if report.announce and report.announce[0].exists() else {}
             if result.stopped == "signal":  # SIGTERM from a worker shutting down: back on the queue, resumes there
                 st.sync(run)  # the checkpoint it just wrote
                 raise Interrupted(f"training stopped by a signal at step {result.step}; it resumes from the "
@@ -259,7 +269,7 @@ def train_job(scene_id: str) -> str:
     if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                               train={"steps": result.step, "checkpoint": result.checkpoint.name,
                                      "preset": scene["train_config"]["preset"]},
-                              quality=result.quality,
+                              quality=result.quality, **preview,
                               progress=progress_info(1.0, f"trained {result.step} steps", 0.0)):
         release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
     return f"trained {result.step} steps"

@@ -41,26 +41,25 @@ async def create_scene(request: Request, response: Response, ctx: CtxDep, caller
                                                idempotency_key, slot)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/scenes/{rec['id']}"
-    return await run_in_threadpool(scenes.view, rec, ctx.storage)
+    return scenes.view(rec)
 
 
 @router.get("", response_model=ScenePage, summary="your scenes, newest first")
 def list_scenes(ctx: CtxDep, caller: CallerDep, limit: Annotated[int, Query(ge=1, le=100)] = 20,
                 cursor: str | None = None):
     items, nxt = scenes.page(ctx, caller, limit, cursor)
-    return {"items": [scenes.view(r, ctx.storage) for r in items], "next_cursor": nxt}
+    return {"items": [scenes.view(r) for r in items], "next_cursor": nxt}
 
 
 @router.get("/{scene_id}", response_model=SceneView, summary="state, stage, progress with ETA, error")
 async def get_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
-    # the view's links look at the storage (a bucket: requests of their own), off the event loop
-    return await run_in_threadpool(scenes.view, scenes.get(ctx, caller, scene_id), ctx.storage)
+    return scenes.view(scenes.get(ctx, caller, scene_id))
 
 
 @router.post("/{scene_id}/cancel", response_model=SceneView, summary="stop preparing or training",
              responses=errors(409))
 def cancel_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
-    return scenes.view(scenes.cancel(ctx, caller, scene_id), ctx.storage)
+    return scenes.view(scenes.cancel(ctx, caller, scene_id))
 
 
 @router.delete("/{scene_id}", status_code=204, summary="delete the scene, its renders and all their files")
