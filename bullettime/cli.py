@@ -208,18 +208,17 @@ def cmd_worker(a) -> int:
     from worker.connection import running_embedded_url
     from worker.runner import run_worker
     from worker.settings import Settings
-    from worker.storage import is_object_store
 
     settings = Settings.from_env(**({"storage": a.storage} if a.storage else {}))
     queues = [q.strip() for q in a.queues.split(",") if q.strip()]
     if not queues or any(q not in ("cpu", "gpu") for q in queues):
         print(f"error: --queues takes cpu, gpu or cpu,gpu; got {a.queues!r}", file=sys.stderr)
         return 2
-    url = settings.redis_url or (None if is_object_store(settings.storage) else
-                                 running_embedded_url(settings.storage_root))
+    # a bucket has no folder to find an embedded Redis through: StorageError, saying REDIS_URL is needed
+    url = settings.redis_url or running_embedded_url(settings.storage_root)
     if not url:
         print(f"error: no Redis: set REDIS_URL, or start `bullettime serve --storage {settings.storage}` first (its "
-              "embedded Redis is then found through the storage folder; a bucket has none)", file=sys.stderr)
+              "embedded Redis is then found through the storage folder)", file=sys.stderr)
         return 2
     run_worker(url, queues, settings, burst=a.burst, name=a.name)
     return 0

@@ -87,10 +87,6 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     signal.signal(signal.SIGTERM, _raise_terminated)
     if is_object_store(storage):
         settings = Settings.from_env(storage=storage)
-        if not settings.redis_url:
-            print(f"error: the storage is a bucket ({storage}), which has no folder for an embedded Redis: set "
-                  "REDIS_URL to a Redis server the API and every worker can reach", file=sys.stderr)
-            return 2
         logs = Path(settings.scratch or tempfile.gettempdir()) / "bullettime-logs"
     else:
         folder = Path(storage).resolve()
@@ -100,7 +96,8 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     embedded = local = None
     url = settings.redis_url
     try:
-        if not url:  # a local folder (a bucket without REDIS_URL was refused above)
+        if not url:
+            folder = settings.storage_root  # a bucket has none: StorageError, saying REDIS_URL is needed
             if running_embedded_url(folder):
                 pid = (folder / URL_FILE).read_text().split()[1:2]
                 print(f"error: an embedded Redis (pid {pid[0] if pid else '?'}) already serves {folder}: another "

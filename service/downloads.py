@@ -3,11 +3,21 @@ bucket streamed through the API with one byte range (the page's video seeks; its
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
+from typing import NamedTuple
 
 from fastapi import Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
+from service.errors import ApiError
 from worker.storage import Storage
+
+
+class Stored(NamedTuple):
+    """A stored file to send, and the error to answer when it is not there (made only then)."""
+
+    key: str
+    missing: Callable[[], ApiError]
 
 _RANGE = re.compile(r"bytes=(\d*)-(\d*)$")
 
@@ -28,12 +38,16 @@ def byte_range(header: str | None, size: int) -> tuple[int, int] | None | bool:
     return (start, end) if start <= end and start < size else False
 
 
-def stored_file(storage: Storage, key: str, request: Request, media_type: str,
+def stored_file(storage: Storage, stored: Stored, request: Request, media_type: str,
                 headers: dict[str, str] | None = None, filename: str | None = None) -> Response:
+    """The file, looked up once: its absence is `stored.missing()`, raised here for every route."""
+    key = stored.key
     path = storage.local_file(key)
     if path is not None:
         return FileResponse(path, media_type=media_type, headers=headers, filename=filename)
-    size = storage.size(key) or 0
+    size = storage.size(key)
+    if size is None:
+        raise stored.missing()
     h = {"Accept-Ranges": "bytes", **(headers or {})}
     if filename:
         h["Content-Disposition"] = f'attachment; filename="{filename}"'

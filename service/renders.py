@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from service.deps import Caller, Context
+from service.downloads import Stored
 from service.errors import ApiError
 from service.resources import (
     capacity_slot,
@@ -135,7 +136,7 @@ def page(ctx: Context, caller: Caller, sid: str, limit: int, cursor: str | None)
 
 # -- results -------------------------------------------------------------------------------------------------
 
-def result_key(ctx: Context, caller: Caller, rid: str, name: str) -> str:
+def result_file(ctx: Context, caller: Caller, rid: str, name: str) -> Stored:
     rec = get(ctx, caller, rid)
     if rec["state"] in ("failed", "canceled"):
         err = rec.get("error") or {}
@@ -144,18 +145,16 @@ def result_key(ctx: Context, caller: Caller, rid: str, name: str) -> str:
     if rec["state"] != "ready":
         raise ApiError(409, "render_not_ready", f"render {rid} is {rec['state']}; its files are there once it is "
                        "ready: poll the render and retry")
-    key = f"{render_key(rid)}/result/{name}"
-    if ctx.storage.size(key) is None:
-        raise ApiError(404, "not_found", f"render {rid} has no {name}")
-    return key
+    return Stored(f"{render_key(rid)}/result/{name}",
+                  lambda: ApiError(404, "not_found", f"render {rid} has no {name}"))
 
 
-def frame_key(ctx: Context, caller: Caller, rid: str, index: int) -> str:
+def frame_file(ctx: Context, caller: Caller, rid: str, index: int) -> Stored:
     rec = get(ctx, caller, rid)
     n = (rec.get("result") or {}).get("frames")
     if rec["state"] == "ready" and n is not None and not 0 <= index < n:
         raise ApiError(404, "not_found", f"render {rid} has frames 0..{n - 1}; there is no frame {index}")
-    return result_key(ctx, caller, rid, f"frames/{index:05d}.png")
+    return result_file(ctx, caller, rid, f"frames/{index:05d}.png")
 
 
 def view(rec: dict) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from service import renders
 from service.deps import Caller, Context
+from service.downloads import Stored
 from service.errors import ApiError
 from service.resources import check_webhook, creating, fingerprint, idempotent, mark_canceled, owned
 from service.resources import parse_cursor, public
@@ -99,15 +100,17 @@ def page(ctx: Context, caller: Caller, limit: int, cursor: str | None) -> tuple[
 
 # -- files ---------------------------------------------------------------------------------------------------
 
-def transforms_key(ctx: Context, caller: Caller, sid: str) -> str:
+def _not_prepared(rec: dict) -> ApiError:
+    hint = "create a new scene" if rec["state"] in ("failed", "canceled") else "poll the scene and retry"
+    return ApiError(409, "scene_not_prepared", f"scene {rec['id']} is {rec['state']}: its cameras are known once "
+                    f"prepare has finished; {hint}")
+
+
+def transforms_file(ctx: Context, caller: Caller, sid: str) -> Stored:
     rec = get(ctx, caller, sid)
-    key = f"{prepared_key(sid)}/transforms.json"
-    if rec["state"] in ("queued", "preparing") or ctx.storage.size(key) is None:
-        hint = ("create a new scene" if rec["state"] in ("failed", "canceled") else
-                "poll the scene and retry")
-        raise ApiError(409, "scene_not_prepared", f"scene {sid} is {rec['state']}: its cameras are known once "
-                       f"prepare has finished; {hint}")
-    return key
+    if rec["state"] in ("queued", "preparing"):
+        raise _not_prepared(rec)
+    return Stored(f"{prepared_key(sid)}/transforms.json", lambda: _not_prepared(rec))
 
 
 def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dict:
@@ -115,25 +118,37 @@ def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dic
     from nsff_core.camera_paths import cameras_of
     from nsff_core.shots import Shot, shot_path
 
-    c2w, times, intr = cameras_of(ctx.storage.read_bytes(transforms_key(ctx, caller, sid)))
+    transforms = transforms_file(ctx, caller, sid)
+    try:
+        data = ctx.storage.read_bytes(transforms.key)
+    except FileNotFoundError:
+        raise transforms.missing() from None
+    c2w, times, intr = cameras_of(data)
     return shot_path(Shot(**spec.model_dump()), c2w, times, intr).to_json()
 
 
-def points_key(ctx: Context, caller: Caller, sid: str) -> str:
+def points_file(ctx: Context, caller: Caller, sid: str) -> Stored:
     """The static 3D points (binary PLY) in the cameras' world frame, to draw the scene in a shot designer."""
-    transforms_key(ctx, caller, sid)
-    key = f"{prepared_key(sid)}/sparse/points3D.ply"
-    if ctx.storage.size(key) is None:
-        raise ApiError(404, "no_points", f"scene {sid} has no point cloud")
-    return key
+    transforms = transforms_file(ctx, caller, sid)
+
+    def missing() -> ApiError:  # no prepared scene at all is the cameras' 409, as for the cameras themselves
+        if ctx.storage.size(transforms.key) is None:
+            return transforms.missing()
+        return ApiError(404, "no_points", f"scene {sid} has no point cloud")
+
+    return Stored(f"{prepared_key(sid)}/sparse/points3D.ply", missing)
 
 
-def preview_key(ctx: Context, caller: Caller, sid: str) -> str:
-    """The training preview's key, which the train stage records once the preview is stored."""
+def preview_file(ctx: Context, caller: Caller, sid: str) -> Stored:
+    """The training preview, whose key the train stage records once the preview is stored."""
     key = get(ctx, caller, sid).get("preview")
+
+    def missing() -> ApiError:
+        return ApiError(404, "no_preview", f"scene {sid} has no preview yet; one appears during training")
+
     if key is None:
-        raise ApiError(404, "no_preview", f"scene {sid} has no preview yet; one appears during training")
-    return key
+        raise missing()
+    return Stored(key, missing)
 
 
 def view(rec: dict) -> dict:

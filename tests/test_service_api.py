@@ -240,6 +240,16 @@ def test_unknown_ids_and_unready_files(stack, keys, scene, small_clip):
         error(c.get("/v1/renders/rnd_0000000000000000/video.mp4"), 404, "not_found")
         error(c.get(f"/v1/scenes/{scene['id']}/cameras"), 409, "scene_not_prepared")
         error(c.get(f"/v1/scenes/{scene['id']}/preview.png"), 404, "no_preview")
+        # a preview the record names but the storage no longer holds (its run moved aside for a retry): the
+        # same 404, not an empty 200
+        from worker.records import Records
+
+        records = Records(stack.conn)
+        records.transition("scene", scene["id"], preview=f"scenes/{scene['id']}/run/previews/latest.png")
+        try:
+            error(c.get(f"/v1/scenes/{scene['id']}/preview.png"), 404, "no_preview")
+        finally:
+            records.transition("scene", scene["id"], preview=None)
 
     # ids that name other Redis keys (a scene's render list, its waiting set, which exist once a render
     # waits on it): not found, not a 503, and the same for every tenant, so they tell nobody it exists

@@ -100,12 +100,11 @@ class Reporter:
         eta = round((1.0 - fraction) / rate, 1) if rate > 0 else None
         words = STAGE_WORDS.get(step, step.replace("_", " ")).capitalize()
         progress = progress_info(fraction, f"{words}: {message}", eta)
+        announcing = self.announce is not None and self.announce[0].exists()
         if self.sync_folder is not None:
-            self._sync(t)
+            self._sync(t, now=announcing)  # the preview in the store before the record points at it
         extra = {}
-        if self.announce is not None and self.announce[0].exists():
-            if self.sync_folder is not None:
-                self.ctx.storage.sync(self.sync_folder)  # in the store before the record points at it
+        if announcing:
             extra["preview"], self.announce = self.announce[1], None
         rec = self.ctx.records.transition(self.kind, self.rid, only_from={self.state}, stage=self.stage,
                                           progress=progress, **extra)
@@ -114,14 +113,15 @@ class Reporter:
         self.ctx.job.meta["progress"] = progress
         self.ctx.job.save_meta()
 
-    def _sync(self, t: float) -> None:
+    def _sync(self, t: float, now: bool = False) -> None:
+        """Push the workdir when a checkpoint came or went, every SYNC_INTERVAL_S, or `now`."""
         from nsff_core.checkpoints import checkpoint_dir, checkpoints
 
-        now = checkpoints(self.sync_folder)
-        if now != self.synced or t - self.last_sync >= SYNC_INTERVAL_S:
+        found = checkpoints(self.sync_folder)
+        if now or found != self.synced or t - self.last_sync >= SYNC_INTERVAL_S:
             last = checkpoint_dir(self.sync_folder).relative_to(self.sync_folder).as_posix() + "/"
             self.ctx.storage.sync(self.sync_folder, last=(last,))
-            self.synced, self.last_sync = now, time.monotonic()
+            self.synced, self.last_sync = found, time.monotonic()
 
 
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
@@ -236,7 +236,8 @@ def train_job(scene_id: str) -> str:
 
     opt, s, st = scene["options"], ctx.settings, ctx.storage
     run_prefix = run_key(scene_id)
-    if st.keys(run_prefix) and not any(is_checkpoint(k) for k in st.keys(f"{run_prefix}/checkpoints")):
+    stored = st.keys(run_prefix)
+    if stored and not any(is_checkpoint(k) for k in stored):
         # an attempt that died before its first checkpoint: keep it aside, start afresh
         st.move_prefix(run_prefix, f"{scene_key(scene_id)}/run.incomplete-{int(time.time())}")
     report = Reporter(ctx, "scene", scene_id, "training", "train")

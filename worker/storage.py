@@ -109,8 +109,11 @@ class Storage:
         the two leaves a log that reaches the newest stored checkpoint)."""
 
     def temp_path(self, suffix: str = "") -> Path:
-        """A fresh local path for a file being received (an upload), removed by `sweep_tmp` if left behind."""
-        raise NotImplementedError
+        """A fresh local path for a file being received (an upload), removed by `sweep_tmp` if left behind: in
+        the storage folder's own tmp (same filesystem, so `put_file(move=True)` is a rename), or in a bucket's
+        local scratch (it is probed there, then put in the bucket)."""
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        return self.tmp_dir / f"{uuid.uuid4().hex}{suffix}"
 
     def sweep_tmp(self, older_than_s: float = 86400) -> int:
         """Remove temp files a crashed process left (an upload cut off by an API restart)."""
@@ -207,11 +210,6 @@ class LocalStorage(Storage):
         d.mkdir(parents=True, exist_ok=True)
         yield d
 
-    def temp_path(self, suffix: str = "") -> Path:
-        """In the storage's own tmp folder (same filesystem, so `put_file(move=True)` is a rename)."""
-        self.tmp_dir.mkdir(parents=True, exist_ok=True)
-        return self.tmp_dir / f"{uuid.uuid4().hex}{suffix}"
-
     def check(self) -> str:
         return "ok" if self.root.is_dir() and os.access(self.root, os.W_OK) else f"{self.root} is not a writable folder"
 
@@ -234,16 +232,23 @@ class S3Storage(Storage):
     def _key(self, key: str) -> str:
         return f"{self.prefix}/{key}" if self.prefix else key
 
-    def _exists_error(self, e) -> bool:
-        return e.response.get("Error", {}).get("Code") in ("PreconditionFailed", "412")
+    @contextlib.contextmanager
+    def _never_overwritten(self, key: str) -> Iterator[None]:
+        """A conditional put the store refused (an object is there already) as FileExistsError."""
+        from botocore.exceptions import ClientError
+
+        try:
+            yield
+        except ClientError as e:
+            if e.response.get("Error", {}).get("Code") in ("PreconditionFailed", "412"):
+                raise FileExistsError(f"{self!r}/{key} already exists; artifacts are never overwritten") from None
+            raise
 
     def _put(self, key: str, src: Path, *, overwrite: bool) -> None:
         """A multipart upload, one part in memory at a time; conditional (If-None-Match: *) unless `overwrite`."""
-        from botocore.exceptions import ClientError
-
         cond = {} if overwrite else {"IfNoneMatch": "*"}
         k = self._key(key)
-        try:
+        with self._never_overwritten(key):
             if src.stat().st_size <= PART_BYTES:
                 self.client.put_object(Bucket=self.bucket, Key=k, Body=src.read_bytes(), **cond)
                 return
@@ -262,10 +267,6 @@ class S3Storage(Storage):
                 with contextlib.suppress(Exception):
                     self.client.abort_multipart_upload(Bucket=self.bucket, Key=k, UploadId=up)
                 raise
-        except ClientError as e:
-            if self._exists_error(e):
-                raise FileExistsError(f"{self!r}/{key} already exists; artifacts are never overwritten") from None
-            raise
 
     def put_file(self, key: str, src: Path, *, move: bool = False) -> None:
         self._put(key, src, overwrite=False)
@@ -273,14 +274,8 @@ class S3Storage(Storage):
             src.unlink(missing_ok=True)
 
     def put_bytes(self, key: str, data: bytes) -> None:
-        from botocore.exceptions import ClientError
-
-        try:
+        with self._never_overwritten(key):
             self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=data, IfNoneMatch="*")
-        except ClientError as e:
-            if self._exists_error(e):
-                raise FileExistsError(f"{self!r}/{key} already exists; artifacts are never overwritten") from None
-            raise
 
     def read_bytes(self, key: str) -> bytes:
         from botocore.exceptions import ClientError
@@ -376,11 +371,6 @@ class S3Storage(Storage):
             self.client.delete_objects(Bucket=self.bucket, Delete={
                 "Objects": [{"Key": self._key(f"{prefix}/{rel}")} for rel in gone], "Quiet": True})
         self._pushed[folder] = now
-
-    def temp_path(self, suffix: str = "") -> Path:
-        """In the local scratch folder: an upload is received (and probed) there, then put in the bucket."""
-        self.tmp_dir.mkdir(parents=True, exist_ok=True)
-        return self.tmp_dir / f"{uuid.uuid4().hex}{suffix}"
 
     def check(self) -> str:
         from botocore.exceptions import BotoCoreError, ClientError

@@ -30,10 +30,12 @@ class FrameSelection:
         for name in ("fps", "max_frames", "height", "target_frames"):
             v = getattr(self, name)
             if v is not None and v <= 0:
-                raise PrepareError(FRAMES_STAGE, "bad_option", f"--{name.replace('_', '-')} must be positive, got {v}",
+                raise PrepareError(FRAMES_STAGE, "bad_option",
+                                   f"--{name.replace('_', '-')} must be positive, got {v}",
                                    "pass a positive value or leave the option out")
         if self.start is not None and self.end is not None and self.end <= self.start:
-            raise PrepareError(FRAMES_STAGE, "bad_option", f"--end ({self.end}s) is not after --start ({self.start}s)",
+            raise PrepareError(FRAMES_STAGE, "bad_option",
+                               f"--end ({self.end}s) is not after --start ({self.start}s)",
                                "choose an end time later than the start time")
 
 

@@ -55,17 +55,17 @@ def delete_render(render_id: RenderId, ctx: CtxDep, caller: CallerDep):
 @router.get("/v1/renders/{render_id}/video.mp4", response_class=FileResponse, summary="H.264 mp4 (Range requests)",
             responses=errors(409))
 def get_video(render_id: RenderId, request: Request, ctx: CtxDep, caller: CallerDep):
-    return stored_file(ctx.storage, renders.result_key(ctx, caller, render_id, "video.mp4"), request, "video/mp4")
+    return stored_file(ctx.storage, renders.result_file(ctx, caller, render_id, "video.mp4"), request, "video/mp4")
 
 
 @router.get("/v1/renders/{render_id}/frames.zip", response_class=FileResponse, summary="every frame as PNG, zipped",
             responses=errors(409))
 def get_frames_zip(render_id: RenderId, request: Request, ctx: CtxDep, caller: CallerDep):
-    return stored_file(ctx.storage, renders.result_key(ctx, caller, render_id, "frames.zip"), request,
+    return stored_file(ctx.storage, renders.result_file(ctx, caller, render_id, "frames.zip"), request,
                        "application/zip", filename=f"{render_id}-frames.zip")
 
 
 @router.get("/v1/renders/{render_id}/frames/{index}.png", response_class=FileResponse, summary="one frame",
             responses=errors(409))
 def get_frame(render_id: RenderId, index: int, request: Request, ctx: CtxDep, caller: CallerDep):
-    return stored_file(ctx.storage, renders.frame_key(ctx, caller, render_id, index), request, "image/png")
+    return stored_file(ctx.storage, renders.frame_file(ctx, caller, render_id, index), request, "image/png")

@@ -71,13 +71,13 @@ def delete_scene(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
 @router.get("/{scene_id}/cameras", summary="the scene's cameras (transforms.json), to design a path in a DCC tool",
             responses=errors(409))
 def get_cameras(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
-    return stored_file(ctx.storage, scenes.transforms_key(ctx, caller, scene_id), request, "application/json")
+    return stored_file(ctx.storage, scenes.transforms_file(ctx, caller, scene_id), request, "application/json")
 
 
 @router.get("/{scene_id}/points.ply", summary="the static 3D points (binary PLY, the cameras' frame)",
             response_class=FileResponse, responses=errors(409))
 def get_points(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
-    return stored_file(ctx.storage, scenes.points_key(ctx, caller, scene_id), request, "application/octet-stream")
+    return stored_file(ctx.storage, scenes.points_file(ctx, caller, scene_id), request, "application/octet-stream")
 
 
 @router.get("/{scene_id}/paths/{name}", summary="a preset camera path (nerfstudio JSON) built from the cameras",
@@ -89,5 +89,5 @@ def get_preset_path(scene_id: SceneId, name: ShotName, ctx: CtxDep, caller: Call
 
 @router.get("/{scene_id}/preview.png", summary="the latest training preview", response_class=FileResponse)
 def get_preview(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
-    return stored_file(ctx.storage, scenes.preview_key(ctx, caller, scene_id), request, "image/png",
+    return stored_file(ctx.storage, scenes.preview_file(ctx, caller, scene_id), request, "image/png",
                        headers={"Cache-Control": "no-store"})
