@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nsff_core.cameras import Intrinsics
+from nsff_core.cameras import Intrinsics, view_camera
 from nsff_core.files import read_json, write_json
 
 MAX_RENDER_SIZE = 4096
@@ -251,7 +251,8 @@ def write_camera_path(path: str | Path, cp: CameraPath) -> Path:
 def scene_cameras(transforms_path: str | Path) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
     """A scene's cameras from its transforms.json (or the folder holding it): c2w [N, 4, 4], times [N], intrinsics.
 
-    Frames are returned in time order. Intrinsics are the top-level ones, else the first frame's. Without any
+    Frames are returned in time order. Intrinsics are the scene's view camera (`cameras.view_camera` of the
+    frames' own, else the top-level ones). Without any
     `time` entries the frames are taken as evenly spaced in time in file order.
     """
     p = Path(transforms_path)
@@ -286,7 +287,7 @@ def cameras_of(transforms: bytes, p: str = "transforms.json") -> tuple[np.ndarra
     order = np.argsort(times, kind="stable")  # presets sweep in capture order, i.e. time order
 
     keys = ("fl_x", "fl_y", "cx", "cy", "w", "h")
-    src = meta if all(k in meta for k in keys) else frames[0]
-    if not all(k in src for k in keys):
-        raise ValueError(f"{p}: no intrinsics (fl_x, fl_y, cx, cy, w, h) at the top level or in the first frame")
-    return c2w[order], np.clip(times[order], 0.0, 1.0), Intrinsics.from_json(src)
+    cams = [{**meta, **fr} for fr in frames]
+    if not all(k in c for c in cams for k in keys):
+        raise ValueError(f"{p}: no intrinsics (fl_x, fl_y, cx, cy, w, h) for every frame, at the top level or its own")
+    return c2w[order], np.clip(times[order], 0.0, 1.0), view_camera([Intrinsics.from_json(c) for c in cams])

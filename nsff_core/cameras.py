@@ -45,6 +45,12 @@ class Intrinsics:
         return asdict(self)
 
 
+def view_camera(frame_intrinsics: list[Intrinsics]) -> Intrinsics:
+    """The camera new views of a scene are rendered with: its frames' camera, or for a rig of several cameras
+    the one of median focal length (its typical field of view)."""
+    return sorted(frame_intrinsics, key=lambda i: i.fx)[len(frame_intrinsics) // 2]
+
+
 def opengl_to_opencv(c2w: np.ndarray) -> np.ndarray:
     """c2w: [..., 4, 4] OpenGL -> OpenCV (involution: also converts back)."""
     return c2w @ GL_CV_FLIP

@@ -62,10 +62,10 @@ def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progres
     weights) and of the PSNR inside the frames' motion masks (`psnr_moving`: the subject's pixels; None where
     no frame has moving pixels), with the frames' indices and names."""
     lpips = load_lpips(model.c2w.device)
-    intr = model.meta.intrinsics
     rows, moving = [], []
     for n, k in enumerate(frames):
-        img = render_frame(model, model.c2w[k], intr, SceneMeta.field_time(model.meta.times[k]))["rgb"].clamp(0, 1)
+        img = render_frame(model, model.c2w[k], model.meta.frame_intrinsics[k],
+                           SceneMeta.field_time(model.meta.times[k]))["rgb"].clamp(0, 1)
         gt = data.images[k].to(img.device)
         rows.append(image_metrics(img, gt, lpips))
         mask = data.masks[k].to(img.device)

@@ -190,12 +190,12 @@ class NSFFModel(nn.Module):
     def training_pass(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         """Everything eq. 17's terms need for one batch of rays from frame i (see `objective.total_loss`)."""
         self.step = step
-        intr, dev = self.meta.intrinsics, self.c2w.device
-        fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
+        dev = self.c2w.device
         i, N = batch.frame, len(self.meta.names)
+        cam = self.meta.frame_intrinsics
         uv = batch.uv.to(dev)
         noise = self.cfg.sigma_noise
-        rays = self.ndc_rays(self.c2w[i], uv, fx, fy, cx, cy)
+        rays = self.ndc_rays(self.c2w[i], uv, cam[i].fx, cam[i].fy, cam[i].cx, cam[i].cy)
         rs = self.sample_rays(rays, self.field_times[i], perturb=True, noise=noise)
         dy = rs.dynamic
         rgb, w_st, w_dy = vr.blended_composite(rs.alpha_static, rs.static.rgb, rs.alpha_dynamic, dy.rgb,
@@ -226,9 +226,9 @@ class NSFFModel(nn.Module):
             canon.append(wj.canonical)
             flows.append(f_ij)
             disocc.append(p_ij)
-            cj = self.c2w[j]
-            pred_px.append(vr.ray_points_to_pixels(
-                w_dyo, xj, lambda X, cj=cj: project(ndc_to_world(X, self.meta.ndc), cj, fx, fy, cx, cy)[0]))
+            cj, kj = self.c2w[j], cam[j]  # the neighbour's pose and its own camera (a rig's frames differ)
+            pred_px.append(vr.ray_points_to_pixels(w_dyo, xj, lambda X, cj=cj, kj=kj: project(
+                ndc_to_world(X, self.meta.ndc), cj, kj.fx, kj.fy, kj.cx, kj.cy)[0]))
         out.update(warped=torch.stack(warped), disocc_weight=torch.stack(disocc_w), pred_pixels=torch.stack(pred_px),
                    flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc))
         if dy.canonical is not None:
@@ -254,7 +254,7 @@ class NSFFModel(nn.Module):
         """The blurred colour of each pixel from N kernel rays (design note section 4). depths: [R, S] the
         pixel's own sample depths, which its kernel rays (a few pixels apart) then share, or None: each kernel
         ray is sampled on its own."""
-        intr = self.meta.intrinsics
+        intr = self.meta.frame_intrinsics[i]
         kr = self.kernel(torch.full((uv.shape[0],), i, device=uv.device), uv, intr.width, intr.height)
         R, K = kr.weights.shape
         rays = self.ndc_rays(self.c2w[i], (uv[:, None] + kr.pixel_offsets).reshape(-1, 2),

@@ -324,8 +324,9 @@ class Trainer:
         """A small render of the middle training view at its own time."""
         meta: SceneMeta = self.data.meta
         k = len(meta.names) // 2
-        h = min(self.cfg.train.preview_height, meta.intrinsics.height)
-        intr = meta.intrinsics.scaled(round(meta.intrinsics.width * h / meta.intrinsics.height), h)
+        cam = meta.frame_intrinsics[k]
+        h = min(self.cfg.train.preview_height, cam.height)
+        intr = cam.scaled(round(cam.width * h / cam.height), h)
         self.model.eval()
         with torch.no_grad():
             img = render_image(self.model, self.model.c2w[k], intr, SceneMeta.field_time(meta.times[k]),

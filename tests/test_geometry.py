@@ -7,7 +7,8 @@ from nsff_core.cameras import Intrinsics, look_at, opengl_to_opencv, pixel_rays,
 from nsff_core.pose_eval import align_similarity, pose_errors, rotation_angle_deg
 from nsff_core.prepare.flow import consistency_mask, end_point_error, warp
 from nsff_core.prepare.masks import (
-    clean_mask, epipolar_distance, fundamental_from_flow, fundamental_from_poses, iou, rigid_flow,
+    agreed_motion, clean_mask, depth_from_flow, epipolar_distance, flow_residual, fundamental_from_flow,
+    fundamental_from_poses, iou, rigid_flow,
 )
 
 INTR = Intrinsics(100.0, 100.0, 32.0, 24.0, 64, 48)
@@ -102,6 +103,49 @@ def test_fundamental_from_flow_matches_the_true_geometry(synthetic):
     F = fundamental_from_flow(gt["flow_fwd"], ~gt["dynamic"])
     d = epipolar_distance(gt["flow_fwd"], F)
     assert np.median(d[~gt["dynamic"]]) < 0.05
+
+
+def test_depth_from_flow_hand_worked():
+    # camera j 1 unit to the right of camera i (OpenGL x), same K: a point at depth z moves f * 1 / z px left
+    cj = np.eye(4)
+    cj[0, 3] = 1.0
+    flow = np.zeros((48, 64, 2))
+    flow[..., 0] = -100.0 / 4.0  # f = 100: depth 4
+    flow[0, 0] = [-50.0, 0.0]  # depth 2
+    flow[1, 1] = [10.0, 0.0]  # moving right: only a point behind the camera (depth -10) would
+    z = depth_from_flow(flow, np.eye(4), cj, INTR.matrix(), INTR.matrix())
+    assert z[0, 0] == pytest.approx(2.0) and z[1, 1] == pytest.approx(-10.0)
+    z[0, 0], z[1, 1] = 4.0, 4.0
+    np.testing.assert_allclose(z, 4.0)
+
+
+def test_depth_from_flow_is_the_true_depth_on_static_pixels(synthetic):
+    K, (ci, cj), gt = _synthetic_pair(synthetic, 10, 11)
+    z = depth_from_flow(gt["flow_fwd"].astype(np.float64), ci, cj, K, K)
+    static = ~gt["dynamic"]
+    assert np.median((np.abs(z - gt["depth"]) / gt["depth"])[static]) < 1e-3
+    # the three-view test: frame 10's depth from its flow to 11 predicts its flow to 9 where static, not where
+    # the movers are
+    _, (_, c9), _ = _synthetic_pair(synthetic, 10, 9)
+    pred = rigid_flow(z, ci, c9, K, K)
+    assert end_point_error(pred, gt["flow_bwd"], static) < 0.05
+    assert end_point_error(pred, gt["flow_bwd"], gt["dynamic"]) > 0.5
+
+
+def test_flow_residual_and_agreed_motion_hand_worked():
+    flow = np.zeros((1, 3, 2))
+    flow[0, 1] = [3.0, 4.0]  # 5 px from a predicted 0
+    flow[0, 2] = [12.0, 0.0]  # 2 px from a predicted 10: under 1.5 + 0.25 * 10 = 4
+    pred = np.zeros((1, 3, 2))
+    pred[0, 2] = [10.0, 0.0]
+    np.testing.assert_array_equal(flow_residual(flow, pred, 1.5, 0.25), [[False, True, False]])
+    pred[0, 1] = np.nan  # nothing predicted: no evidence
+    np.testing.assert_array_equal(flow_residual(flow, pred, 1.5, 0.25), [[False, False, False]])
+    # pixels: moving to both / to one of two consistent neighbours / to the only consistent one / no neighbour
+    fwd, fwd_valid = np.array([[True, True, True, False]]), np.array([[True, True, True, False]])
+    bwd, bwd_valid = np.array([[True, False, False, False]]), np.array([[True, True, False, False]])
+    np.testing.assert_array_equal(agreed_motion([(fwd, fwd_valid), (bwd, bwd_valid)]),
+                                  [[True, False, True, False]])
 
 
 def test_clean_mask_and_iou():

@@ -61,9 +61,36 @@ class FlowEstimator:
         ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
         return self._dis.calc(ga, gb, None).astype(np.float32)
 
-    def pair(self, a: np.ndarray, b: np.ndarray) -> FlowPair:
-        fwd, bwd = self(a, b), self(b, a)
+    def pair(self, a: np.ndarray, b: np.ndarray, K_a: np.ndarray | None = None, K_b: np.ndarray | None = None
+             ) -> FlowPair:
+        """Flow both ways between a and b. Frames of different cameras (K_a, K_b [3, 3] differ, as in a rig
+        of several cameras) are compared in one camera: each flow is measured from one image to the other
+        resampled to its intrinsics, then mapped back. A change of intrinsics alone is an exact 2D affine
+        map, and without it a zoom between the frames is motion that a flow method cannot follow."""
+        if K_a is None or K_b is None or np.allclose(K_a, K_b):
+            fwd, bwd = self(a, b), self(b, a)
+        else:
+            A = K_a @ np.linalg.inv(K_b)  # pixels of camera b -> the same rays in camera a
+            fwd = _through(self(a, resample(b, A)), np.linalg.inv(A))
+            bwd = _through(self(b, resample(a, np.linalg.inv(A))), A)
         return FlowPair(fwd, bwd, consistency_mask(fwd, bwd), consistency_mask(bwd, fwd))
+
+
+def resample(img: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """`img` [H, W, C] seen through the affine pixel map A [3, 3] (pixel centres at col + 0.5): out(A x) = img(x);
+    where no pixel of `img` lands stays black."""
+    h, w = img.shape[:2]
+    M = A[:2].copy()
+    M[:, 2] += M[:, :2] @ [0.5, 0.5] - 0.5  # OpenCV puts pixel centres at integers
+    return cv2.warpAffine(img, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def _through(flow: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """A flow [H, W, 2] whose matches x + f lie in a resampled image, with the matches mapped by A [3, 3]."""
+    h, w = flow.shape[:2]
+    x = pixel_grid(w, h)
+    y = (x + flow) @ A[:2, :2].T + A[:2, 2]
+    return (y - x).astype(np.float32)
 
 
 class TorchScriptFlow(FlowEstimator):

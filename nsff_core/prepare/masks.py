@@ -1,10 +1,16 @@
 """Motion masks: pixels whose optical flow no static scene point could produce.
 
-Two tests, united, then cleaned and dilated:
+Per neighbour j of frame i, the union of three tests, each only where the flow i -> j is consistent:
 - epipolar distance: a static point's match lies on its epipolar line (design note: > 1 px is motion).
   It cannot see motion along the epipolar line, e.g. a subject moving in the direction the camera moves;
-- rigid-flow residual: once poses and a depth prior of the static scene exist, a static pixel's flow is
-  predicted exactly; a measured flow far from it is motion (catches motion along epipolar lines).
+- rigid-flow residual against the depth prior: once poses and a depth prior of the static scene exist, a
+  static pixel's flow is predicted; a measured flow far from it is motion (catches motion along epipolar
+  lines, such as a subject the camera follows, whose flow is near zero);
+- three-view residual: the depth that explains the flow to the other neighbour predicts the flow to j; a
+  static point's two flows agree with one depth, a mover's seldom do. Needs no depth prior, so it holds at
+  depth edges and thin structures, where an interpolated prior is wrong.
+A pixel is moving when every neighbour whose flow is consistent there says so: one pair's flow error (thin
+leaves, reflections, large displacements on real footage) then no longer marks a static pixel.
 Before SfM only the first test is available, with a fundamental matrix fitted to the flow by RANSAC.
 """
 from __future__ import annotations
@@ -74,13 +80,37 @@ def clean_mask(raw: np.ndarray, dilate_px: int) -> np.ndarray:
     return m.astype(bool)
 
 
-def motion_evidence(flow: np.ndarray, valid: np.ndarray, F: np.ndarray | None, predicted: np.ndarray | None,
+def depth_from_flow(flow: np.ndarray, c2w_i: np.ndarray, c2w_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray
+                    ) -> np.ndarray:
+    """View-axis depth [H, W] in camera i of the static point that best explains each match x + flow(x) in camera j
+    (least squares over both image coordinates); <= 0 or inf where no point in front of camera i does."""
+    h, w = flow.shape[:2]
+    ones = np.ones((h, w, 1))
+    r = np.concatenate([pixel_grid(w, h), ones], -1) @ np.linalg.inv(K_i).T  # ray in camera i, z = 1 (OpenCV)
+    y = np.concatenate([pixel_grid(w, h) + flow, ones], -1) @ np.linalg.inv(K_j).T  # match in camera j, z = 1
+    rel = world_to_camera_cv(c2w_j) @ np.linalg.inv(world_to_camera_cv(c2w_i))
+    Rr = r @ rel[:3, :3].T
+    # the point z R r + t in camera j projects onto y: (z Rr + t)_xy = y_xy (z Rr + t)_z, linear in z
+    a = Rr[..., :2] - y[..., :2] * Rr[..., 2:3]
+    b = rel[:2, 3] - y[..., :2] * rel[2, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return -np.sum(a * b, -1) / np.sum(a * a, -1)
+
+
+def flow_residual(flow: np.ndarray, predicted: np.ndarray, residual_px: float, residual_rel: float) -> np.ndarray:
+    """Measured flow [H, W, 2] far from the predicted one [H, W, 2]: bool [H, W]. The threshold residual_px +
+    residual_rel * |predicted| grows with parallax (depth errors do); no evidence where nothing is predicted."""
+    ok = np.isfinite(predicted).all(axis=-1)
+    res = np.linalg.norm(flow - np.where(ok[..., None], predicted, flow), axis=-1)
+    return ok & (res > residual_px + residual_rel * np.linalg.norm(np.nan_to_num(predicted), axis=-1))
+
+
+def motion_evidence(flow: np.ndarray, valid: np.ndarray, F: np.ndarray | None, predicted: list[np.ndarray],
                     epipolar_px: float, residual_px: float, residual_rel: float) -> np.ndarray:
     """Raw per-pixel motion evidence [H, W] bool from one flow field (only where the flow is consistent).
 
-    predicted: the rigid flow of the static scene for the same pair, or None before poses exist.
-    A residual counts when it exceeds residual_px + residual_rel * |predicted| (depth-prior error scales
-    with parallax).
+    predicted: rigid flows [H, W, 2] the same pair would have if the pixel were static (from the depth prior,
+    from the other neighbour's flow), empty before poses exist.
     """
     moving = np.zeros(flow.shape[:2], bool)
     if F is not None:
@@ -89,11 +119,18 @@ def motion_evidence(flow: np.ndarray, valid: np.ndarray, F: np.ndarray | None, p
         # threshold with the typical distance of the (mostly static) consistent pixels.
         typical = float(np.median(d[valid])) if valid.any() else 0.0
         moving |= d > max(epipolar_px, 4.0 * typical)
-    if predicted is not None:
-        ok = np.isfinite(predicted).all(axis=-1)
-        res = np.linalg.norm(flow - np.where(ok[..., None], predicted, flow), axis=-1)
-        moving |= ok & (res > residual_px + residual_rel * np.linalg.norm(np.nan_to_num(predicted), axis=-1))
+    for p in predicted:
+        moving |= flow_residual(flow, p, residual_px, residual_rel)
     return moving & valid
+
+
+def agreed_motion(evidence: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Moving [H, W] where every neighbour's consistent flow says so: evidence is (moving, valid) per neighbour."""
+    seen, agree = np.zeros(evidence[0][0].shape, bool), np.ones(evidence[0][0].shape, bool)
+    for m, v in evidence:
+        seen |= v
+        agree &= m | ~v
+    return seen & agree
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

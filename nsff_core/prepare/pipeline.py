@@ -36,7 +36,8 @@ from nsff_core.prepare.flow import FlowEstimator, FlowPair, make_estimator
 from nsff_core.prepare.frames import VIDEO_EXTENSIONS, Frame, read_image_folder, read_video
 from nsff_core.prepare.known_poses import PosedCapture, read_llff, read_transforms
 from nsff_core.prepare.masks import (
-    clean_mask, fundamental_from_flow, fundamental_from_poses, motion_evidence, rigid_flow,
+    agreed_motion, clean_mask, depth_from_flow, fundamental_from_flow, fundamental_from_poses, motion_evidence,
+    rigid_flow,
 )
 from nsff_core.prepare.options import FrameSelection, PrepareOptions
 from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
@@ -179,11 +180,12 @@ def _ordinal(k: int) -> str:
     return f"{k}{'th' if 10 <= k % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(k % 10, 'th')}"
 
 
-def _pairs(images: list[np.ndarray], est: FlowEstimator, report) -> list[FlowPair]:
-    """Flow between each consecutive pair (i, i + 1)."""
+def _pairs(images: list[np.ndarray], intrinsics: list[Intrinsics], est: FlowEstimator, report) -> list[FlowPair]:
+    """Flow between each consecutive pair (i, i + 1), each pair compared in one camera (`FlowEstimator.pair`)."""
     out = []
+    K = [intr.matrix() for intr in intrinsics]
     for i in range(len(images) - 1):
-        out.append(est.pair(images[i], images[i + 1]))
+        out.append(est.pair(images[i], images[i + 1], K[i], K[i + 1]))
         report((i + 1) / (len(images) - 1), f"flow {i + 1}/{len(images) - 1}")
     return out
 
@@ -194,6 +196,26 @@ def _neighbour_flows(pairs: list[FlowPair], k: int):
         yield k + 1, pairs[k].fwd, pairs[k].fwd_valid
     if k > 0:
         yield k - 1, pairs[k - 1].bwd, pairs[k - 1].bwd_valid
+
+
+def _frame_motion(k: int, cap: Capture, pairs: list[FlowPair], depth: np.ndarray, opt: PrepareOptions) -> np.ndarray:
+    """Raw motion evidence [H, W] of frame k from its posed neighbours (`masks` module docstring): the flow to
+    each neighbour tested against its epipolar line, the depth prior's rigid flow and the rigid flow of the
+    depth the other neighbour's flow triangulates; moving where every consistent neighbour agrees."""
+    flows = list(_neighbour_flows(pairs, k))
+    K = lambda i: cap.intrinsics[i].matrix()  # noqa: E731
+    evidence = []
+    for j, flow, valid in flows:
+        predicted = [rigid_flow(depth, cap.c2w[k], cap.c2w[j], K(k), K(j))]
+        for o, flow_o, valid_o in flows:
+            if o != j:
+                z = depth_from_flow(flow_o, cap.c2w[k], cap.c2w[o], K(k), K(o))
+                z = np.where(valid_o & (z > 0) & np.isfinite(z), z, np.nan)
+                predicted.append(rigid_flow(z, cap.c2w[k], cap.c2w[j], K(k), K(j)))
+        F = fundamental_from_poses(cap.c2w[k], cap.c2w[j], K(k), K(j))
+        evidence.append((motion_evidence(flow, valid, F, predicted, opt.epipolar_px, opt.residual_px,
+                                         opt.residual_rel), valid))
+    return agreed_motion(evidence)
 
 
 def _check_camera_moves(images: list[np.ndarray], est: FlowEstimator, min_px: float) -> float:
@@ -229,7 +251,7 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
                     p = pairs[a, b]
                     flow, valid = (p.fwd, p.fwd_valid) if j > k else (p.bwd, p.bwd_valid)
                     F = fundamental_from_flow(flow, valid)
-                    evidence |= motion_evidence(flow, valid, F, None, opt.epipolar_px, 0, 0)
+                    evidence |= motion_evidence(flow, valid, F, [], opt.epipolar_px, 0, 0)
             for a, b in [ab for ab in pairs if ab[0] <= k - 3]:
                 del pairs[a, b]  # no later frame needs it
             moving = clean_mask(evidence, 2 * opt.mask_dilate_px)
@@ -310,10 +332,10 @@ def _known_poses(posed: PosedCapture, out: Path, est: FlowEstimator, run: _Run) 
         n = len(frames)
         for i in range(n):
             j = i + 3 if i + 3 < n else max(i - 3, 0)  # n >= min_frames > 3
-            pair = est.pair(frames[i].image, frames[j].image)
-            X, uv = depth_prior.triangulate_flow(pair.fwd, pair.fwd_valid, c2w[i], c2w[j],
-                                                 posed.intrinsics[i].matrix(), posed.intrinsics[j].matrix())
-            _, z = project(X, c2w[i], posed.intrinsics[i].matrix())
+            Ki, Kj = posed.intrinsics[i].matrix(), posed.intrinsics[j].matrix()
+            pair = est.pair(frames[i].image, frames[j].image, Ki, Kj)
+            X, uv = depth_prior.triangulate_flow(pair.fwd, pair.fwd_valid, c2w[i], c2w[j], Ki, Kj)
+            _, z = project(X, c2w[i], Ki)
             sparse.append((uv, z))
             pts.append(X)
             px = np.clip(uv.astype(int), 0, [frames[i].image.shape[1] - 1, frames[i].image.shape[0] - 1])
@@ -334,7 +356,7 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
         write_rgb(out / "images" / f"{names[k]}.png", img)
 
     with run.stage("flow"):
-        pairs = _pairs(images, est, sub(say, "flow", 0.55, 0.7))
+        pairs = _pairs(images, cap.intrinsics, est, sub(say, "flow", 0.55, 0.7))
         h, w = images[0].shape[:2]
         none_flow, none_valid = np.zeros((h, w, 2), np.float16), np.zeros((h, w), bool)
         for k in range(n):
@@ -361,27 +383,20 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             np.save(out / "depth" / f"{names[k]}.npy", d)
             depths.append(d)
             say("depth", 0.7 + 0.1 * (k + 1) / n, f"depth prior {k + 1}/{n}")
-        run.report["depth_prior"] = {"source": source,
-                                     "sparse_points_per_frame": round(float(np.mean([len(s[1]) for s in cap.sparse])), 1)}
+        points = round(float(np.mean([len(s[1]) for s in cap.sparse])), 1)
+        run.report["depth_prior"] = {"source": source, "sparse_points_per_frame": points}
 
     with run.stage("motion_masks"):
         masked = []
         for k in range(n):
-            evidence = np.zeros((h, w), bool)
-            Ki = cap.intrinsics[k].matrix()
-            for j, flow, valid in _neighbour_flows(pairs, k):
-                Kj = cap.intrinsics[j].matrix()
-                F = fundamental_from_poses(cap.c2w[k], cap.c2w[j], Ki, Kj)
-                predicted = rigid_flow(depths[k], cap.c2w[k], cap.c2w[j], Ki, Kj)
-                evidence |= motion_evidence(flow, valid, F, predicted, opt.epipolar_px, opt.residual_px,
-                                            opt.residual_rel)
-            m = clean_mask(evidence, opt.mask_dilate_px)
+            m = clean_mask(_frame_motion(k, cap, pairs, depths[k], opt), opt.mask_dilate_px)
             write_mask(out / "masks" / f"{names[k]}.png", m)
             if mono is None:  # interpolated from static points, the prior gives a mover the depth behind it
                 np.save(out / "depth" / f"{names[k]}.npy", np.where(m, np.nan, depths[k]).astype(np.float32))
             masked.append(m.mean())
             say("motion_masks", 0.8 + 0.1 * (k + 1) / n, f"motion mask {k + 1}/{n}")
-        run.report["motion_masks"] = {"method": "epipolar+rigid-flow", "masked_fraction": round(float(np.mean(masked)), 4)}
+        run.report["motion_masks"] = {"method": "epipolar+rigid-flow+three-view",
+                                      "masked_fraction": round(float(np.mean(masked)), 4)}
         run.report["depth_prior"]["inside_motion_masks"] = "learned prior" if mono else "none (static points only)"
         if mono is None and np.mean(masked) > 0.005:
             run.report["warnings"].append(
