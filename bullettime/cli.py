@@ -43,6 +43,9 @@ def _print_prepare_summary(report: dict, out) -> None:
           f"poses from {p['source']}"
           + (f", mean reprojection error {p['mean_reprojection_error_px']:.2f} px" if "mean_reprojection_error_px"
              in p else ""))
+    if p.get("registered_by_flow"):
+        print(f"  {len(p['registered_by_flow'])} of them placed by tracking COLMAP's points with optical flow "
+              f"(reprojection error {p['flow_registration_error_px']:.2f} px)")
     if p.get("failed_frames"):
         print(f"  failed to register: {', '.join(p['failed_frames'])}")
     print(f"  flow: {report['flow']['method']}; depth prior: {report['depth_prior']['source']}; "

@@ -28,15 +28,41 @@ def test_fern_estimated_poses_match_reference(tmp_path):
 @pytest.mark.parametrize("clip", ["skate.mp4", "backpack.mp4"])
 def test_real_clip_registers_most_frames(clip, tmp_path):
     path = shared_data(f"clips/{clip}")
-    report = prepare(path, tmp_path / "scene", PrepareOptions(selection=FrameSelection(max_frames=48)))
+    report = prepare(path, tmp_path / "scene", PrepareOptions(selection=FrameSelection(max_frames=32)))
     saved = read_json(tmp_path / "scene" / "report.json")
     print(clip, "registered", saved["poses"]["registered"], "/", saved["poses"]["total"],
           "in", saved["timings_s"]["total"], "s")
     assert saved["source"]["working_size"][1] == 288
-    assert saved["poses"]["total"] <= 48
+    assert saved["poses"]["total"] <= 32
     assert saved["poses"]["registered_fraction"] >= 0.9
     assert len(read_json(tmp_path / "scene" / "transforms.json")["frames"]) == saved["poses"]["registered"]
     assert report["status"] == "done"
+
+
+@pytest.mark.slow
+def test_a_panning_clip_is_placed_by_tracking_colmaps_points(tmp_path):
+    """DAVIS tennis: a camera panning after the player, low parallax, blur. COLMAP places fewer than half of its
+    frames; flow tracking places the rest, and the motion masks find the player (its true masks)."""
+    import cv2
+
+    from nsff_core.images import read_mask
+    from nsff_core.prepare.masks import iou
+
+    clip = shared_data("clips/tennis")
+    report = prepare(clip / "frames", tmp_path / "scene", PrepareOptions())
+    p = report["poses"]
+    print("tennis:", {k: p[k] for k in ("registered", "total", "registered_by_colmap", "flow_registration_error_px",
+                                        "mean_reprojection_error_px")})
+    assert p["registered_fraction"] >= 0.9 and p["registered_by_colmap"] < p["registered"]
+    assert p["mean_reprojection_error_px"] < 1.0 and p["flow_registration_error_px"] < 1.0
+    frames = read_json(tmp_path / "scene" / "transforms.json")["frames"]
+    ious = []
+    for f in frames:
+        ours = read_mask(tmp_path / "scene" / f["mask_path"])
+        truth = cv2.imread(str(clip / "masks" / f"{f['frame_index']:05d}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        ious.append(iou(ours, truth))
+    print(f"tennis motion masks against the player's: IoU mean {np.mean(ious):.3f}, min {np.min(ious):.3f}")
+    assert np.mean(ious) > 0.3  # the true masks take in the player's long shadow, which flow cannot see
 
 
 def test_mapping_reports_frames_placed_and_stops_when_the_job_is_canceled(tmp_path):

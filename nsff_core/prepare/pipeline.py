@@ -40,6 +40,7 @@ from nsff_core.prepare.masks import (
     rigid_flow,
 )
 from nsff_core.prepare.options import FrameSelection, PrepareOptions
+from nsff_core.prepare.register import Registration, register_by_flow
 from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
 
@@ -262,42 +263,56 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
     with run.stage("poses"):
         sequential = opt.matching == "sequential" or (opt.matching == "auto" and len(frames) > opt.exhaustive_max)
         sfm = run_sfm(work / "images", work / "masks", work, names, sequential, opt.camera_model,
-                      sub(say, "poses", 0.15, 0.55))
-        failed = [n for n in names if n not in sfm.c2w]
+                      sub(say, "poses", 0.15, 0.5))
+        # COLMAP's camera without its distortion from here on: the frames as pinhole images
+        maps = undistort_maps(sfm.intrinsics, sfm.k1) if sfm.k1 != 0 else None
+        pinhole = [img if maps is None else cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR,
+                                                      borderMode=cv2.BORDER_REFLECT) for img in images]
+        by_name = {n: k for k, n in enumerate(names)}
+        reg = Registration({by_name[n]: c2w for n, c2w in sfm.c2w.items()}, sfm.points, sfm.colors,
+                           {by_name[n]: (undistort_points(uv, sfm.intrinsics, sfm.k1), idx)
+                            for n, (uv, idx) in sfm.observations.items()})
+        mapped = sorted(reg.c2w)
+        if len(mapped) < len(names):
+            register_by_flow(pinhole, reg, sfm.intrinsics.matrix(), est, sub(say, "poses", 0.5, 0.55))
+        failed = [n for k, n in enumerate(names) if k not in reg.c2w]
         frac = 1 - len(failed) / len(names)
+        placed = {k: v for k, v in reg.by_flow.items() if v["placed"]}
         run.report["poses"] = {
             "source": "colmap", "camera_model": opt.camera_model, "matching": "sequential" if sequential else
             "exhaustive", "registered": len(names) - len(failed), "total": len(names),
             "registered_fraction": round(frac, 4), "failed_frames": failed,
             "failed_source_indices": [frames[names.index(n)].source_index for n in failed],
-            "mean_reprojection_error_px": round(sfm.mean_reprojection_error, 4), "models": sfm.num_models,
+            "registered_by_colmap": len(mapped), "registered_by_flow": [names[k] for k in sorted(placed)],
+            "mean_reprojection_error_px": round(sfm.mean_reprojection_error, 4),
+            "flow_registration_error_px": round(float(np.mean([v["error_px"] for v in placed.values()])), 4)
+            if placed else None, "models": sfm.num_models,
             "points": len(sfm.points), "k1": sfm.k1, "intrinsics": sfm.intrinsics.as_dict(),
         }
         if frac < opt.min_registered:
-            raise PrepareError("poses", "sfm_too_few_registered", f"COLMAP registered only {len(names) - len(failed)}"
-                               f" of {len(names)} frames (failed: {', '.join(failed[:12])}"
+            raise PrepareError("poses", "sfm_too_few_registered", f"only {len(names) - len(failed)} of {len(names)} "
+                               f"frames could be placed, {len(mapped)} by COLMAP (failed: {', '.join(failed[:12])}"
                                f"{' ...' if len(failed) > 12 else ''})",
                                "film more slowly with more overlap and a textured static background, use more "
                                "frames (--fps), or give known poses")
+        if placed:
+            run.report["warnings"].append(f"COLMAP placed {len(mapped)} of {len(names)} frames; {len(placed)} more "
+                                          "were placed by tracking its points with optical flow")
         if failed:
             run.report["warnings"].append(f"{len(failed)} frames failed to register and were dropped: "
                                           f"{', '.join(failed)}")
 
     with run.stage("undistort"):
-        keep = [k for k, n in enumerate(names) if n in sfm.c2w]
-        maps = undistort_maps(sfm.intrinsics, sfm.k1) if sfm.k1 != 0 else None
+        keep = sorted(reg.c2w)
         kept_frames, sparse = [], []
         for k in keep:
-            img = frames[k].image
-            if maps is not None:
-                img = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-            kept_frames.append(replace(frames[k], image=img))
-            uv, idx = sfm.observations[names[k]]
-            _, z = project(sfm.points[idx].reshape(-1, 3), sfm.c2w[names[k]], sfm.intrinsics.matrix())
-            sparse.append((undistort_points(uv, sfm.intrinsics, sfm.k1), z))
+            kept_frames.append(replace(frames[k], image=pinhole[k]))
+            uv, idx = reg.observations[k]
+            _, z = project(reg.points[idx].reshape(-1, 3), reg.c2w[k], sfm.intrinsics.matrix())
+            sparse.append((uv, z))
     t = _times(kept_frames)
-    return Capture(kept_frames, [sfm.c2w[names[k]] for k in keep], [sfm.intrinsics] * len(keep), t,
-                   sfm.points, sfm.colors, sparse)
+    return Capture(kept_frames, [reg.c2w[k] for k in keep], [sfm.intrinsics] * len(keep), t, reg.points,
+                   reg.colors, sparse)
 
 
 def _times(frames: list[Frame]) -> list[float]:
