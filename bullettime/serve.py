@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -87,7 +86,7 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     signal.signal(signal.SIGTERM, _raise_terminated)
     if is_object_store(storage):
         settings = Settings.from_env(storage=storage)
-        logs = Path(settings.scratch or tempfile.gettempdir()) / "bullettime-logs"
+        logs = settings.scratch_root / "logs"
     else:
         folder = Path(storage).resolve()
         folder.mkdir(parents=True, exist_ok=True)

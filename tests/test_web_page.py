@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 
 from nsff_core.config import TRAINING_PRESETS
+from nsff_core.prepare.options import FrameSelection
+from service.schemas import SceneOptions
 from tests.stack import Stack, write_static_clip
 
 pytestmark = [pytest.mark.service, pytest.mark.browser]
@@ -90,6 +92,13 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     presets = page.locator("select[name=preset] option")  # the API's own list, from its OpenAPI document
     expect(presets).to_have_count(len(TRAINING_PRESETS) + 1)
     assert presets.evaluate_all("els => els.map((e) => e.value)") == ["", *TRAINING_PRESETS]
+    # the options' ranges and defaults are the API's too
+    height = page.locator("input[name=height]")
+    expect(height).to_have_attribute("placeholder", str(FrameSelection.height))
+    h = SceneOptions.model_json_schema()["properties"]["height"]
+    assert (height.get_attribute("min"), height.get_attribute("max")) == (str(h["minimum"]), str(h["maximum"]))
+    m = SceneOptions.model_json_schema()["properties"]["max_frames"]["anyOf"][0]
+    assert page.locator("input[name=max_frames]").get_attribute("min") == str(m["minimum"])
 
     page.locator("input[name=clip]").set_input_files(str(small_clip))
     page.get_by_label("Name").fill("web take")

@@ -144,6 +144,7 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
     """Unpack a frames-plus-poses zip (refusing paths that leave `dest`); returns the folder holding
     transforms.json or poses_bounds.npy (the archive's top level or its single top folder)."""
     from nsff_core.prepare.errors import PrepareError
+    from nsff_core.prepare.options import FRAMES_STAGE
 
     if not dest.exists() or not any(dest.iterdir()):
         tmp = dest.with_name(dest.name + ".partial")
@@ -154,15 +155,15 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
             with zipfile.ZipFile(archive) as z:
                 z.extractall(tmp)
         except archives.ArchiveProblem as e:
-            raise PrepareError("frames", e.code, e.message, e.hint) from None
+            raise PrepareError(FRAMES_STAGE, e.code, e.message, e.hint) from None
         except zipfile.BadZipFile as e:  # a sound directory over damaged data (a CRC error)
-            raise PrepareError("frames", "invalid_archive", f"the zip's contents are damaged ({e})",
+            raise PrepareError(FRAMES_STAGE, "invalid_archive", f"the zip's contents are damaged ({e})",
                                "zip the frames again and upload the new archive") from None
         os.replace(tmp, dest)  # over an empty folder too
     for d in [dest, *sorted(p for p in dest.iterdir() if p.is_dir())]:
         if (d / "transforms.json").is_file() or (d / "poses_bounds.npy").is_file():
             return d
-    raise PrepareError("frames", "no_poses", "the archive holds no transforms.json or poses_bounds.npy",
+    raise PrepareError(FRAMES_STAGE, "no_poses", "the archive holds no transforms.json or poses_bounds.npy",
                        "put the frames and transforms.json (or poses_bounds.npy) at the top of the zip")
 
 

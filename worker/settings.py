@@ -6,6 +6,7 @@ Each setting is declared once: its default and, where the environment may set it
 from __future__ import annotations
 
 import os
+import tempfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -92,8 +93,13 @@ class Settings:
                                "Redis: set REDIS_URL to a Redis server every host can reach")
         return Path(self.storage)
 
+    @property
+    def scratch_root(self) -> Path:
+        """This host's local folder for a bucket's working copies and for `serve`'s logs beside a bucket."""
+        return Path(self.scratch) if self.scratch else Path(tempfile.gettempdir()) / "bullettime-scratch"
+
     def open_storage(self) -> Storage:
-        return open_storage(self.storage, self.scratch or None)
+        return open_storage(self.storage, self.scratch_root)
 
     @classmethod
     def from_env(cls, **overrides) -> Settings:

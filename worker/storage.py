@@ -48,14 +48,14 @@ def is_object_store(location: str | Path) -> bool:
     return str(location).startswith(S3_SCHEME)
 
 
-def open_storage(location: str | Path, scratch: str | Path | None = None) -> Storage:
+def open_storage(location: str | Path, scratch: str | Path) -> Storage:
     """The storage at `location`: a folder, or `s3://BUCKET[/PREFIX]` with a local `scratch` folder for the
-    stages' working copies (default: a fresh temp folder)."""
+    stages' working copies."""
     if is_object_store(location):
         bucket, _, prefix = str(location)[len(S3_SCHEME):].partition("/")
         if not bucket:
             raise ValueError(f"storage {location!r} names no bucket: use s3://BUCKET/PREFIX")
-        return S3Storage(bucket, prefix.strip("/"), Path(scratch) if scratch else None)
+        return S3Storage(bucket, prefix.strip("/"), Path(scratch))
     return LocalStorage(location)
 
 
@@ -215,13 +215,13 @@ class LocalStorage(Storage):
 
 
 class S3Storage(Storage):
-    def __init__(self, bucket: str, prefix: str = "", scratch: Path | None = None):
+    def __init__(self, bucket: str, prefix: str, scratch: Path):
         import boto3  # only where a bucket is the store
 
         # endpoint, region and credentials: AWS_ENDPOINT_URL, AWS_DEFAULT_REGION, AWS_ACCESS_KEY_ID, ...
         self.client = boto3.client("s3")
         self.bucket, self.prefix = bucket, prefix
-        self.scratch = Path(scratch) if scratch else Path(tempfile.gettempdir()) / "bullettime-scratch"
+        self.scratch = Path(scratch)
         self.tmp_dir = self.scratch / "tmp"
         self._pushed: dict[Path, dict[str, tuple[int, int]]] = {}  # workdir -> {relative path: (size, mtime)}
         self._prefixes: dict[Path, str] = {}

@@ -39,7 +39,7 @@ from nsff_core.prepare.masks import (
     agreed_motion, clean_mask, depth_from_flow, fundamental_from_flow, fundamental_from_poses, motion_evidence,
     rigid_flow,
 )
-from nsff_core.prepare.options import FrameSelection, PrepareOptions
+from nsff_core.prepare.options import FRAMES_STAGE, FrameSelection, PrepareOptions
 from nsff_core.prepare.register import Registration, register_by_flow
 from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
@@ -112,7 +112,7 @@ def _claim_output(out: Path, force: bool) -> None:
 
 def _input_kind(inp: Path) -> str:
     if not inp.exists():
-        raise PrepareError("frames", "input_missing", f"{inp} does not exist", "check the input path")
+        raise PrepareError(FRAMES_STAGE, "input_missing", f"{inp} does not exist", "check the input path")
     if inp.is_dir():
         if (inp / "transforms.json").is_file():
             return "transforms"
@@ -121,9 +121,9 @@ def _input_kind(inp: Path) -> str:
         return "images"
     if inp.suffix.lower() in VIDEO_EXTENSIONS:
         return "video"
-    raise PrepareError("frames", "not_a_video", f"{inp.name} is not a video ({', '.join(sorted(VIDEO_EXTENSIONS))}) "
-                       "nor a folder", "give a video file, a folder of frames, or a folder with transforms.json "
-                       "or poses_bounds.npy")
+    raise PrepareError(FRAMES_STAGE, "not_a_video", f"{inp.name} is not a video "
+                       f"({', '.join(sorted(VIDEO_EXTENSIONS))}) nor a folder", "give a video file, a folder of "
+                       "frames, or a folder with transforms.json or poses_bounds.npy")
 
 
 # what one pixel of one frame costs the scene on disk, at most: the PNG (3), two float16 flows (8) and
@@ -138,7 +138,7 @@ def _check_disk(out: Path, frames: int, width: int, height: int) -> None:
     where = next(p for p in (out, *out.parents) if p.exists())
     free = shutil.disk_usage(where).free
     if free < need:
-        raise PrepareError("frames", "disk_full", f"the scene's {frames} frames at {width}x{height} need up to "
+        raise PrepareError(FRAMES_STAGE, "disk_full", f"the scene's {frames} frames at {width}x{height} need up to "
                            f"{need / 1024**2:.0f} MiB and the disk holding {where} has {free / 1024**2:.0f} MiB "
                            "free", "free disk space, or prepare fewer frames (--max-frames) or smaller ones (--height)")
 
@@ -147,8 +147,8 @@ def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
     kind = _input_kind(inp)
     say = run.progress
     flow_est = make_estimator(opt.flow_weights)
-    with run.stage("frames"):
-        say("frames", 0.0, "reading frames")
+    with run.stage(FRAMES_STAGE):
+        say(FRAMES_STAGE, 0.0, "reading frames")
         if kind == "video":
             frames, info = read_video(inp, opt.selection)
             posed = None
@@ -160,14 +160,14 @@ def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
             frames, info = posed.frames, posed.info
         run.report["source"] = info
         if len(frames) < opt.min_frames:
-            raise PrepareError("frames", "too_few_frames", f"only {len(frames)} frames were read "
+            raise PrepareError(FRAMES_STAGE, "too_few_frames", f"only {len(frames)} frames were read "
                                f"(at least {opt.min_frames} are needed)",
                                "give a longer clip, a wider --start/--end, a higher --fps or a larger --max-frames")
         _check_disk(out, len(frames), *info["working_size"])
         run.report["frames"] = {"read": len(frames), "source_indices": [f.source_index for f in frames],
                                 "in_range": info.get("in_range", len(frames)), "stride": info.get("stride", 1)}
         every = f" (every {_ordinal(info['stride'])})" if info.get("stride", 1) > 1 else ""
-        say("frames", 0.05, f"{len(frames)} of {run.report['frames']['in_range']} frames{every} at "
+        say(FRAMES_STAGE, 0.05, f"{len(frames)} of {run.report['frames']['in_range']} frames{every} at "
             f"{info['working_size'][0]}x{info['working_size'][1]}")
 
     if posed is None:

@@ -2,11 +2,20 @@
 import { get, poll, upload } from './api.js';
 import { badge, bytes, field, h, replace, when } from './dom.js';
 
-// the training presets are the API's own list, read from its OpenAPI document rather than copied here
-async function trainPresets() {
+// the upload's options (presets, ranges, defaults) are the API's own, read from its OpenAPI document rather
+// than copied here
+async function uploadParameters() {
   const spec = await (await fetch('/openapi.json')).json();
-  const param = spec.paths['/v1/scenes'].post.parameters.find((x) => x.name === 'preset');
-  return (param.schema.anyOf || [param.schema]).flatMap((s) => s.enum || []);
+  // an optional parameter's schema is anyOf [the value's, null]; the default sits beside it
+  const value = (s) => ({ ...((s.anyOf || [s]).find((x) => x.type !== 'null') || s), default: s.default });
+  return Object.fromEntries(spec.paths['/v1/scenes'].post.parameters.map((p) => [p.name, value(p.schema)]));
+}
+
+function constrain(input, schema) {
+  if (!schema) return;
+  if (schema.minimum !== undefined) input.min = schema.minimum;
+  if (schema.maximum !== undefined) input.max = schema.maximum;
+  if (schema.default !== undefined && schema.default !== null) input.placeholder = String(schema.default);
 }
 
 function number(name, props = {}) {
@@ -18,16 +27,18 @@ function uploadCard() {
     accept: 'video/*,.mp4,.mov,.mkv,.webm,.avi,.zip,application/zip' });
   const name = h('input', { type: 'text', name: 'name', maxlength: 200, placeholder: 'take 1' });
   const options = {
-    max_frames: number('max_frames', { min: 8, max: 2000, step: 1, placeholder: 'all' }),
-    height: number('height', { min: 0, max: 4320, step: 1, placeholder: '288' }),
-    fps: number('fps', { min: 0.1, max: 240, step: 'any', placeholder: 'the clip\'s' }),
-    start: number('start', { min: 0, step: 'any', placeholder: '0' }),
-    end: number('end', { min: 0, step: 'any', placeholder: 'the end' }),
-    train_minutes: number('train_minutes', { min: 0.1, max: 1440, step: 'any', placeholder: 'server default' }),
+    max_frames: number('max_frames', { step: 1, placeholder: 'about 30' }),
+    height: number('height', { step: 1 }),
+    fps: number('fps', { step: 'any', placeholder: 'the clip\'s' }),
+    start: number('start', { step: 'any', placeholder: '0' }),
+    end: number('end', { step: 'any', placeholder: 'the end' }),
+    train_minutes: number('train_minutes', { step: 'any', placeholder: 'server default' }),
     preset: h('select', { name: 'preset' }, h('option', { value: '' }, 'server default')),
   };
-  trainPresets().then((names) => options.preset.append(...names.map((p) => h('option', { value: p }, p))),
-    () => {}); // without the list only the server default is offered, which always works
+  uploadParameters().then((schema) => {
+    for (const [k, input] of Object.entries(options)) if (input.type === 'number') constrain(input, schema[k]);
+    options.preset.append(...(schema.preset?.enum || []).map((p) => h('option', { value: p }, p)));
+  }, () => {}); // without the document the server still checks every option; only its default preset is offered
   const bar = h('progress', { max: 100, value: 0, 'aria-label': 'upload progress', hidden: true });
   const status = h('p', { class: 'progress-text', 'aria-live': 'polite' });
   const alert = h('p', { class: 'alert', role: 'alert', id: 'upload-error', hidden: true });
@@ -39,7 +50,8 @@ function uploadCard() {
     h('div', { class: 'row' }, field('Clip', file), field('Name', name)),
     h('details', {}, h('summary', {}, 'Options'),
       h('div', { class: 'grid' },
-        field('Max frames', options.max_frames), field('Working height (px)', options.height, '0 keeps the source size'),
+        field('Max frames', options.max_frames),
+        field('Working height (px)', options.height, '0 keeps the source size'),
         field('Frame rate', options.fps), field('Start (s)', options.start), field('End (s)', options.end),
         field('Training preset', options.preset), field('Training minutes', options.train_minutes))),
     h('div', { class: 'actions' }, button), bar, status, alert);
