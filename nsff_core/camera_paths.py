@@ -286,8 +286,9 @@ def cameras_of(transforms: bytes, p: str = "transforms.json") -> tuple[np.ndarra
         raise ValueError(f"{p}: only some frames have a 'time'; give every frame one or none")
     order = np.argsort(times, kind="stable")  # presets sweep in capture order, i.e. time order
 
-    keys = ("fl_x", "fl_y", "cx", "cy", "w", "h")
-    cams = [{**meta, **fr} for fr in frames]
-    if not all(k in c for c in cams for k in keys):
-        raise ValueError(f"{p}: no intrinsics (fl_x, fl_y, cx, cy, w, h) for every frame, at the top level or its own")
-    return c2w[order], np.clip(times[order], 0.0, 1.0), view_camera([Intrinsics.from_json(c) for c in cams])
+    try:
+        cams = [Intrinsics.of_frame(meta, fr) for fr in frames]
+    except KeyError as e:
+        raise ValueError(f"{p}: no intrinsics (fl_x, fl_y, cx, cy, w, h) for every frame, at the top level or its "
+                         f"own ({e} is missing)") from None
+    return c2w[order], np.clip(times[order], 0.0, 1.0), view_camera(cams)

@@ -41,6 +41,12 @@ class Intrinsics:
     def from_json(d: dict) -> "Intrinsics":
         return Intrinsics(float(d["fl_x"]), float(d["fl_y"]), float(d["cx"]), float(d["cy"]), int(d["w"]), int(d["h"]))
 
+    @staticmethod
+    def of_frame(transforms: dict, frame: dict) -> "Intrinsics":
+        """A transforms.json frame's camera: its own fl_x, fl_y, cx, cy, w, h over the ones all frames share
+        (nerfstudio's convention); KeyError names one neither gives."""
+        return Intrinsics.from_json({**transforms, **frame})
+
     def as_dict(self) -> dict:
         return asdict(self)
 

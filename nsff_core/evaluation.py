@@ -24,7 +24,7 @@ def read_views(transforms: str | Path) -> list[dict]:
     for k, f in enumerate(tf.get("frames") or []):
         if "time" not in f:
             raise ValueError(f"{transforms}: frames[{k}] has no 'time'; every evaluation view needs one in [0, 1]")
-        intr = Intrinsics.from_json({**tf, **f})
+        intr = Intrinsics.of_frame(tf, f)
         img = read_rgb(transforms.parent / f["file_path"]).astype(np.float32) / 255.0
         if img.shape[:2] != (intr.height, intr.width):
             intr = intr.scaled(img.shape[1], img.shape[0])

@@ -22,26 +22,30 @@ class SceneError(ValueError):
 class SceneMeta:
     """What rendering needs from a scene, without its images: saved in every checkpoint."""
 
-    intrinsics: Intrinsics  # the camera new views are rendered with (`cameras.view_camera`)
+    frame_intrinsics: list[Intrinsics]  # [N] each frame's own camera (all the same for one camera)
     c2w: np.ndarray  # [N, 4, 4] normalised OpenGL camera-to-world
     times: np.ndarray  # [N] in [0, 1], increasing
     normalization: dict  # {"average_pose": 4x4, "scale": s}: world of transforms.json -> normalised
     ndc: NDC
     names: list[str]
-    frame_intrinsics: list[Intrinsics]  # [N] each frame's own camera (all the same for one camera)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """The camera new views are rendered with (`cameras.view_camera` of the frames')."""
+        return view_camera(self.frame_intrinsics)
 
     def to_json(self) -> dict:
-        return {"intrinsics": self.intrinsics.as_dict(), "c2w": self.c2w.tolist(), "times": self.times.tolist(),
-                "normalization": self.normalization, "ndc": self.ndc.as_dict(), "names": self.names,
-                "frame_intrinsics": [i.as_dict() for i in self.frame_intrinsics]}
+        return {"frame_intrinsics": [i.as_dict() for i in self.frame_intrinsics], "c2w": self.c2w.tolist(),
+                "times": self.times.tolist(), "normalization": self.normalization, "ndc": self.ndc.as_dict(),
+                "names": self.names}
 
     @staticmethod
     def from_json(d: dict) -> "SceneMeta":
-        intr = Intrinsics(**d["intrinsics"])
-        # checkpoints from before per-frame cameras: every frame had the scene's
-        frames = [Intrinsics(**i) for i in d["frame_intrinsics"]] if "frame_intrinsics" in d else [intr] * len(d["c2w"])
-        return SceneMeta(intr, np.asarray(d["c2w"]), np.asarray(d["times"]), d["normalization"], NDC(**d["ndc"]),
-                         list(d["names"]), frames)
+        # checkpoints from before per-frame cameras hold the one camera every frame had
+        cams = ([Intrinsics(**i) for i in d["frame_intrinsics"]] if "frame_intrinsics" in d
+                else [Intrinsics(**d["intrinsics"])] * len(d["c2w"]))
+        return SceneMeta(cams, np.asarray(d["c2w"]), np.asarray(d["times"]), d["normalization"], NDC(**d["ndc"]),
+                         list(d["names"]))
 
     def normalize(self, c2w_world: np.ndarray) -> np.ndarray:
         """Cameras [..., 4, 4] in the frame of transforms.json -> the normalised training frame."""
@@ -93,22 +97,22 @@ class SceneData:
         cams = []
         for k, f in enumerate(frames):
             try:
-                cams.append(Intrinsics.from_json({**tf, **f}))
+                cams.append(Intrinsics.of_frame(tf, f))
             except KeyError as e:
                 raise SceneError(f"{tp}: frame {k} has no {e} (intrinsics fl_x, fl_y, cx, cy, w, h), neither of its "
                                  "own nor for all frames; prepare the scene again with this version") from e
         if len({(c.width, c.height) for c in cams}) > 1:
             raise SceneError(f"{tp}: frames of different sizes ({sorted({(c.width, c.height) for c in cams})}); "
                              "prepare the capture again, which resizes every frame to one working size")
-        intr = view_camera(cams)
         c2w = normalize_poses(np.array([f["transform_matrix"] for f in frames], dtype=np.float64),
                               tf["normalization"])
         times = np.array([f["time"] for f in frames], dtype=np.float64)
         if np.any(np.diff(times) <= 0):
             raise SceneError(f"{tp}: frame times must increase strictly")
-        self.meta = SceneMeta(intr, c2w, times, tf["normalization"],
+        intr = view_camera(cams)  # the NDC warp's constants: any fixed camera's, so the view camera's
+        self.meta = SceneMeta(cams, c2w, times, tf["normalization"],
                               NDC(2 * intr.fx / intr.width, 2 * intr.fy / intr.height, 1.0),
-                              [Path(f["file_path"]).stem for f in frames], cams)
+                              [Path(f["file_path"]).stem for f in frames])
         imgs, ff, fb, fv, bv, masks, disp = [], [], [], [], [], [], []
         for f in frames:
             try:

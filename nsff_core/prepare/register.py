@@ -17,7 +17,7 @@ import numpy as np
 
 from nsff_core.cameras import opencv_to_opengl, project, world_to_camera_cv
 from nsff_core.prepare.depth import triangulate_flow
-from nsff_core.prepare.flow import FlowEstimator, FlowPair
+from nsff_core.prepare.flow import FlowEstimator
 
 MIN_MATCHES = 30  # 2D-3D matches a frame needs to be placed (after RANSAC)
 MAX_ERROR_PX = 1.0  # mean reprojection error of the inliers a placed frame may have
@@ -33,22 +33,8 @@ class Registration:
     points: np.ndarray  # [P, 3]
     colors: np.ndarray  # [P, 3] uint8
     observations: dict[int, tuple[np.ndarray, np.ndarray]]
-    by_flow: dict[int, dict] = field(default_factory=dict)  # frame -> {"matches", "inliers", "error_px"}
-
-
-class _Flows:
-    """Flow pairs between frames a < b, computed once."""
-
-    def __init__(self, images: list[np.ndarray], est: FlowEstimator):
-        self.images, self.est, self.cache = images, est, {}
-
-    def __call__(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """Flow [H, W, 2] from frame i to j and its validity [H, W]."""
-        a, b = min(i, j), max(i, j)
-        if (a, b) not in self.cache:
-            self.cache[a, b] = self.est.pair(self.images[a], self.images[b])
-        p: FlowPair = self.cache[a, b]
-        return (p.fwd, p.fwd_valid) if i < j else (p.bwd, p.bwd_valid)
+    # frame -> {"from", "matches", "inliers", "error_px", "placed", "new_points"}: how flow tracking did
+    by_flow: dict[int, dict] = field(default_factory=dict)
 
 
 def carry(uv: np.ndarray, flow: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -88,9 +74,6 @@ def register_by_flow(images: list[np.ndarray], reg: Registration, K: np.ndarray,
     a frame whose tracked points do not give a pose within MAX_ERROR_PX stays out, and so does everything past
     it on that side. Returns `reg`, extended in place."""
     n = len(images)
-    flows = _Flows(images, est)
-    points, colors = [reg.points], [reg.colors]
-    n_points = len(reg.points)
     stuck: set[int] = set()
     while True:
         todo = [u for u in range(n) if u not in reg.c2w and u not in stuck
@@ -100,16 +83,15 @@ def register_by_flow(images: list[np.ndarray], reg: Registration, K: np.ndarray,
         for u in todo:
             r = u - 1 if u - 1 in reg.c2w else u + 1
             uv_r, idx = reg.observations[r]
-            uv_u, kept = carry(uv_r, *flows(r, u))
-            all_points = points[0] if len(points) == 1 else np.concatenate(points)
-            points = [all_points]
+            pair = est.pair(images[u], images[r])  # each pair is needed once: not kept
+            uv_u, kept = carry(uv_r, pair.bwd, pair.bwd_valid)
             info = {"from": r, "matches": int(kept.sum())}
             if kept.sum() < MIN_MATCHES:
                 stuck.add(u)
                 reg.by_flow[u] = {**info, "placed": False}
                 continue
-            c2w, inl = place(all_points[idx[kept]], uv_u[kept], K, reg.c2w[r])
-            err = _reprojection_error(all_points[idx[kept]][inl], uv_u[kept][inl], c2w, K)
+            c2w, inl = place(reg.points[idx[kept]], uv_u[kept], K, reg.c2w[r])
+            err = _reprojection_error(reg.points[idx[kept]][inl], uv_u[kept][inl], c2w, K)
             info.update(inliers=int(inl.sum()), error_px=round(err, 3))
             if inl.sum() < MIN_MATCHES or not err < MAX_ERROR_PX:
                 stuck.add(u)
@@ -122,19 +104,18 @@ def register_by_flow(images: list[np.ndarray], reg: Registration, K: np.ndarray,
             partner = partner if partner in reg.c2w else r
             X, uv_new = np.zeros((0, 3)), np.zeros((0, 2))
             if inl.sum() < FRESH_BELOW:
-                flow, valid = flows(u, partner)
-                X, uv_new = triangulate_flow(flow, valid, c2w, reg.c2w[partner], K, K)
+                if partner != r:
+                    pair = est.pair(images[u], images[partner])
+                X, uv_new = triangulate_flow(pair.fwd, pair.fwd_valid, c2w, reg.c2w[partner], K, K)
             if len(X):
-                points.append(X)
                 px = np.clip(uv_new.astype(int), 0, [images[u].shape[1] - 1, images[u].shape[0] - 1])
-                colors.append(images[u][px[:, 1], px[:, 0]])
                 obs_uv = np.concatenate([obs_uv, uv_new])
-                obs_idx = np.concatenate([obs_idx, n_points + np.arange(len(X))])
-                n_points += len(X)
+                obs_idx = np.concatenate([obs_idx, len(reg.points) + np.arange(len(X))])
+                reg.points = np.concatenate([reg.points, X])
+                reg.colors = np.concatenate([reg.colors, images[u][px[:, 1], px[:, 0]]])
             reg.observations[u] = (obs_uv, obs_idx)
             reg.by_flow[u] = {**info, "placed": True, "new_points": int(len(X))}
             progress(len(reg.c2w) / n, f"frame {u} placed by flow tracking: {len(reg.c2w)} of {n} frames placed")
-    reg.points, reg.colors = np.concatenate(points), np.concatenate(colors)
     return reg
 
 
