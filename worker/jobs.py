@@ -90,10 +90,15 @@ class Reporter:
         self.announce: tuple[Path, str] | None = None
 
     def __call__(self, step: str, fraction: float, message: str) -> None:
+        from nsff_core.checkpoints import checkpoints
+
         t = time.monotonic()
         if self.f0 is None:
             self.f0, self.t0 = fraction, t
-        if t - self.last < self.interval_s and fraction < 1.0:
+        # a new checkpoint goes to the store at once, not at the next throttled report: a fast run writes
+        # several a second, and a host lost before they are pushed would lose them all
+        found = checkpoints(self.sync_folder) if self.sync_folder is not None else []
+        if t - self.last < self.interval_s and fraction < 1.0 and found == self.synced:
             return
         self.last = t
         rate = (fraction - self.f0) / max(t - self.t0, 1e-6)
@@ -102,7 +107,7 @@ class Reporter:
         progress = progress_info(fraction, f"{words}: {message}", eta)
         announcing = self.announce is not None and self.announce[0].exists()
         if self.sync_folder is not None:
-            self._sync(t, now=announcing)  # the preview in the store before the record points at it
+            self._sync(t, found, now=announcing)  # the preview in the store before the record points at it
         extra = {}
         if announcing:
             extra["preview"], self.announce = self.announce[1], None
@@ -113,11 +118,11 @@ class Reporter:
         self.ctx.job.meta["progress"] = progress
         self.ctx.job.save_meta()
 
-    def _sync(self, t: float, now: bool = False) -> None:
-        """Push the workdir when a checkpoint came or went, every SYNC_INTERVAL_S, or `now`."""
-        from nsff_core.checkpoints import checkpoint_dir, checkpoints
+    def _sync(self, t: float, found: list, now: bool = False) -> None:
+        """Push the workdir when a checkpoint came or went (`found`: the checkpoints there now), every
+        SYNC_INTERVAL_S, or `now`."""
+        from nsff_core.checkpoints import checkpoint_dir
 
-        found = checkpoints(self.sync_folder)
         if now or found != self.synced or t - self.last_sync >= SYNC_INTERVAL_S:
             last = checkpoint_dir(self.sync_folder).relative_to(self.sync_folder).as_posix() + "/"
             self.ctx.storage.sync(self.sync_folder, last=(last,))
