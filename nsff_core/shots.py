@@ -6,7 +6,7 @@ which one and how; `shot_path` turns it and the cameras into a `camera_paths.Cam
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,14 +32,6 @@ class Shot:
     extend: float = SWEEP_EXTEND
     width: int | None = None
     height: int | None = None
-
-    @classmethod
-    def from_json(cls, d: dict) -> Shot:
-        """A Shot from its JSON form (a render record's `preset`); keys it lacks take the defaults."""
-        return cls(**{f.name: d[f.name] for f in fields(cls) if d.get(f.name) is not None})
-
-    def to_json(self) -> dict:
-        return asdict(self)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -74,19 +74,19 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
         _check_scene(scene)
         check_webhook(ctx, req.webhook_url)
         cp = _validated_path(ctx, req.camera_path) if req.camera_path is not None else None
-        spec = req.preset.model_dump() if req.preset is not None else None
-        if spec and (spec["width"] or 1) * (spec["height"] or 1) > ctx.settings.max_render_pixels:
-            raise ApiError(422, "invalid_request", f"preset.width: {spec['width']}x{spec['height']} is over this "
+        spec = req.spec()
+        shot = spec.preset
+        if shot and (shot.width or 1) * (shot.height or 1) > ctx.settings.max_render_pixels:
+            raise ApiError(422, "invalid_request", f"preset.width: {shot.width}x{shot.height} is over this "
                            f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
         with capacity_slot(ctx, caller) as slot:
             if cp is not None:
                 ctx.storage.put_bytes(f"{render_key(rid)}/camera_path.json", json.dumps(cp.to_json()).encode())
             waiting = scene["state"] != "ready"
-            ctx.records.create("render", {
+            ctx.records.create("render", spec.model_dump(mode="json") | {
                 "id": rid, "tenant": caller.tenant, "scene_id": sid, "state": "queued",
-                "stage": "waiting_for_training" if waiting else "render", "mode": req.mode, "label": req.label,
-                "samples": req.samples, "preset": spec,
-                "frames": len(cp) if cp is not None else (None if spec["name"] == "replay" else spec["frames"]),
+                "stage": "waiting_for_training" if waiting else "render",
+                "frames": len(cp) if cp is not None else spec.frames(),
                 "webhook_url": str(req.webhook_url) if req.webhook_url else None,
                 "progress": {"fraction": 0.0, "eta_s": None, "message": "waiting for the scene's training" if waiting
                              else "queued: waiting for a free render worker"}}, slot=slot)

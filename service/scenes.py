@@ -8,10 +8,11 @@ from service.downloads import Stored
 from service.errors import ApiError
 from service.resources import check_webhook, creating, fingerprint, idempotent, mark_canceled, owned
 from service.resources import parse_cursor, public
-from service.schemas import PresetSpec, SceneOptions
+from service.schemas import SceneOptions
 from service.uploads import Upload
 from worker import queue
 from worker.records import ACTIVE, new_id
+from worker.specs import PresetSpec
 from worker.storage import prepared_key, upload_key
 
 
@@ -31,7 +32,7 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, train_config: dict,
            idem_key: str | None, slot: str | None) -> tuple[dict, bool]:
     """(record, created): a new scene with the upload kept as sent and its prepare stage queued, in the
     capacity slot `slot` (`resources.capacity_slot`); `train_config` is `check_options`'s."""
-    options = opts.model_dump(mode="json", exclude={"name", "webhook_url"})
+    options = opts.spec().model_dump(mode="json")
     fp = fingerprint("scene", options, opts.name, str(opts.webhook_url or ""), upload.sha256)
     try:
         earlier = idempotent(ctx, caller, idem_key, fp, "scene")
@@ -116,7 +117,7 @@ def transforms_file(ctx: Context, caller: Caller, sid: str) -> Stored:
 def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dict:
     """A preset camera path (nerfstudio JSON) from the scene's cameras, to edit and post back as a render."""
     from nsff_core.camera_paths import cameras_of
-    from nsff_core.shots import Shot, shot_path
+    from nsff_core.shots import shot_path
 
     transforms = transforms_file(ctx, caller, sid)
     try:
@@ -124,7 +125,7 @@ def preset_path(ctx: Context, caller: Caller, sid: str, spec: PresetSpec) -> dic
     except FileNotFoundError:
         raise transforms.missing() from None
     c2w, times, intr = cameras_of(data)
-    return shot_path(Shot(**spec.model_dump()), c2w, times, intr).to_json()
+    return shot_path(spec.shot(), c2w, times, intr).to_json()
 
 
 def points_file(ctx: Context, caller: Caller, sid: str) -> Stored:

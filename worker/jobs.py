@@ -23,6 +23,7 @@ from rq import get_current_job
 from worker import archives, queue
 from worker.records import ACTIVE, Records
 from worker.settings import Settings
+from worker.specs import RenderSpec, SceneSpec
 from worker.storage import prepared_key, render_key, run_key, scene_key, upload_key
 
 log = logging.getLogger("bullettime.jobs")
@@ -180,19 +181,15 @@ def prepare_job(scene_id: str) -> str:
         done = ctx.records.get("scene", scene_id)
         if done and done["state"] == "training" and not queue.is_pending(ctx.conn, "train", scene_id):
             # an earlier attempt prepared the scene but died before queuing its training
-            queue.enqueue_train(ctx.conn, ctx.settings, scene_id, _train_budget_s(ctx.settings, done["options"]))
+            queue.enqueue_train(ctx.conn, ctx.settings, scene_id, _train_budget_s(ctx.settings, done))
             return "prepared earlier; training queued"
         return "skipped: not queued"
     from nsff_core.prepare.errors import PrepareError
-    from nsff_core.prepare.options import FrameSelection, PrepareOptions
     from nsff_core.prepare.pipeline import prepare
 
-    opt, st = scene["options"], ctx.storage
+    st = ctx.storage
     report = Reporter(ctx, "scene", scene_id, "preparing", "prepare")
-    options = PrepareOptions(
-        selection=FrameSelection(fps=opt.get("fps"), start=opt.get("start"), end=opt.get("end"),
-                                 max_frames=opt.get("max_frames"), height=opt["height"] or None),  # 0: source size
-        camera_model=opt["camera_model"], force=True)  # force: a retried attempt's leftovers
+    options = SceneSpec.model_validate(scene["options"]).prepare_options()
     try:  # the prepared scene is pushed when the stage ends, failed or not (its report.json says why)
         with st.workdir(upload_key(scene_id), pull=True, push=False) as up, \
                 st.workdir(f"{scene_key(scene_id)}/capture", pull=False, push=False) as capture, \
@@ -212,7 +209,7 @@ def prepare_job(scene_id: str) -> str:
                "points": p.get("points", p.get("triangulated_points")),  # COLMAP's, or from known poses
                "flow": result["flow"]["method"], "depth_prior": result["depth_prior"]["source"],
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"]}
-    budget = _train_budget_s(ctx.settings, scene["options"])
+    budget = _train_budget_s(ctx.settings, scene)
     if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
                               prepare=summary,
                               progress=progress_info(0.0, "queued: waiting for a free training worker")):
@@ -222,10 +219,8 @@ def prepare_job(scene_id: str) -> str:
 
 # -- train ----------------------------------------------------------------------------------------------------
 
-def _train_budget_s(settings: Settings, opt: dict) -> float:
-    if opt.get("train_steps"):
-        return 3.0 * opt["train_steps"]  # a generous per-step bound for the stage timeout on a CPU
-    return 60.0 * (opt.get("train_minutes") or settings.train_minutes)
+def _train_budget_s(settings: Settings, scene: dict) -> float:
+    return SceneSpec.model_validate(scene["options"]).train_budget_s(settings.train_minutes)
 
 
 def train_job(scene_id: str) -> str:
@@ -240,7 +235,7 @@ def train_job(scene_id: str) -> str:
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import PREVIEW_LATEST, RunError, Trainer
 
-    opt, s, st = scene["options"], ctx.settings, ctx.storage
+    spec, s, st = SceneSpec.model_validate(scene["options"]), ctx.settings, ctx.storage
     run_prefix = run_key(scene_id)
     stored = st.keys(run_prefix)
     if stored and not any(is_checkpoint(k) for k in stored):
@@ -259,8 +254,7 @@ def train_job(scene_id: str) -> str:
                 else:
                     cfg = Config.from_json(scene["train_config"])
                     trainer = Trainer(prepared, run, cfg, device=s.device, progress=report)
-                    steps = opt.get("train_steps")
-                    minutes = None if steps else (opt.get("train_minutes") or s.train_minutes)
+                    steps, minutes = spec.training_length(s.train_minutes)
                     result = trainer.train(steps=steps, minutes=minutes)
             except (SceneError, RunError, ValueError) as e:
                 _fail(ctx, "scene", scene_id, "train_failed", str(e))
@@ -301,10 +295,10 @@ def render_job(render_id: str) -> str:
     if r is None:
         return "skipped: not queued"
     from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path
-    from nsff_core.shots import Shot, shot_path
     from nsff_core.novel_views import load_trained_model, render_path
+    from nsff_core.shots import shot_path
 
-    st = ctx.storage
+    spec, st = RenderSpec.model_validate(r), ctx.storage
     report = Reporter(ctx, "render", render_id, "rendering", "render")
     try:  # the result is pushed once it is whole; the render is ready only after that
         with st.workdir(run_key(r["scene_id"]), pull=True, push=False) as run, \
@@ -313,15 +307,15 @@ def render_job(render_id: str) -> str:
                 shutil.rmtree(old, ignore_errors=True)
             work = out / f"work-{int(time.time() * 1000)}"
             try:
-                model = load_trained_model(run, ctx.settings.device, render_samples=r.get("samples") or 0)
+                model = load_trained_model(run, ctx.settings.device, render_samples=spec.samples or 0)
                 path_file = out / "camera_path.json"
                 if path_file.exists():
                     cp = read_camera_path(path_file)
                 else:
                     meta = model.meta
-                    cp = shot_path(Shot.from_json(r["preset"]), meta.world_cameras(), meta.times, meta.intrinsics)
+                    cp = shot_path(spec.preset.shot(), meta.world_cameras(), meta.times, meta.intrinsics)
                     write_camera_path(path_file, cp)
-                result = render_path(model, cp, work, r["mode"], progress=report)
+                result = render_path(model, cp, work, spec.mode, progress=report)
                 tmp_zip = work / "frames.zip.tmp"
                 with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
                     for f in result.frames:

@@ -13,8 +13,9 @@ from service.downloads import stored_file
 from service.openapi import errors
 from service.resources import capacity_slot, is_replay
 from service.routers import ReadRouter
-from service.schemas import PresetSpec, SceneOptions, ScenePage, SceneView, ShotName
+from service.schemas import SceneOptions, ScenePage, SceneView
 from service.uploads import receive
+from worker.specs import PresetSpec, ShotName
 
 UPLOAD_PATH = "/v1/scenes"  # POST: the clip itself is the body
 router = ReadRouter(prefix=UPLOAD_PATH, tags=["scenes"])
