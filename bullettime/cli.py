@@ -66,14 +66,17 @@ def cmd_synthetic(a) -> int:
 
 
 def cmd_config(a) -> int:
-    from nsff_core.config import describe, preset
+    from nsff_core.config import describe, key_help, preset
 
-    rows = describe(preset(a.preset))
+    cfg = preset(a.preset)
+    rows, helps = describe(cfg), key_help(cfg)
     width = max(len(k) for k, _, _ in rows)
-    print(f"# preset {a.preset}: every key, its value, and what `--set KEY=VALUE` (the API's config=) may set")
+    print(f"# preset {a.preset}: every key, its value, what `--set KEY=VALUE` (the API's config=) may set, and "
+          "what it means")
     for key, value, allowed in rows:
         shown = str(value).lower() if isinstance(value, bool) else value
-        print(f"{key:<{width}} = {shown!s:<12} {allowed}")
+        what = f"  # {helps[key]}" if key in helps else ""
+        print(f"{key:<{width}} = {shown!s:<12} {allowed:<24}{what}".rstrip())
     return 0
 
 

@@ -28,38 +28,53 @@ class DeformConfig:
     """The motion MLP of a deformed dynamic field (`encoding="deform"`): PE(x) and PE(t) -> the offset to the
     canonical space, NSFF's scene flows and disocclusion weights."""
 
-    depth: int = 3
-    width: int = 64
-    pos_freqs: int = 4  # low: the deformation is smooth in space
-    time_freqs: int = 6
+    depth: int = 3  # hidden layers
+    width: int = 64  # units a layer
+    pos_freqs: int = 4  # frequencies of PE(x): low, the deformation is smooth in space
+    time_freqs: int = 6  # frequencies of PE(t)
     lr_scale: float = 1.0  # the motion MLP's learning rate: train.lr's schedule times this
 
 
 @dataclass
-class FieldConfig:
-    """One radiance field MLP (design note section 1)."""
+class HashConfig:
+    """A multi-resolution hash grid (Instant-NGP; `encoding="hash"`, 3D: the static field only)."""
 
-    depth: int = 8
-    width: int = 256
+    levels: int = 16  # resolutions, spaced geometrically from min_res to max_res
+    features: int = 2  # a level's features
+    log2_size: int = 16  # entries of a level's table, log2
+    min_res: int = 16  # the coarsest level's resolution
+    max_res: int = 512  # the finest level's resolution
+
+
+@dataclass
+class PlaneConfig:
+    """K-planes (`encoding="planes"`: tri-planes in 3D, + space-time planes in 4D; also the per-frame planes of
+    "frames" and the canonical space of "deform")."""
+
+    features: int = 16  # a plane's features
+    min_res: int = 32  # the coarsest scale's resolution, doubled at each further scale
+    scales: int = 3  # resolutions, each twice the one before; their features are concatenated
+    time_res: int = 0  # rows of the time planes (0: the number of frames)
+
+
+@dataclass
+class FieldConfig:
+    """One radiance field MLP (design note section 1), and its encoding's knobs in that encoding's section."""
+
+    depth: int = 8  # hidden layers of the MLP (with a grid encoding: of its head)
+    width: int = 256  # units a layer
     skip: int = 4  # the input is concatenated again after this layer
-    pos_freqs: int = 10
-    dir_freqs: int = 4
-    use_viewdirs: bool = True
+    pos_freqs: int = 10  # frequencies of the positional encoding of x (and t), "frequency" encoding
+    dir_freqs: int = 4  # frequencies of the view direction's encoding
+    use_viewdirs: bool = True  # colour depends on the view direction
     # how points are encoded: "frequency" (NeRF's, the paper's), "hash" (multi-resolution hash grid, 3D
     # only: the static field), "planes" (K-planes: tri-planes in 3D, + space-time planes in 4D), "deform"
     # (the dynamic field only: tri-planes of a canonical space, reached through the `deform` motion MLP) or
-    # "frames" (the dynamic field only: tri-planes of its own for each frame, `plane_time_res` of them)
+    # "frames" (the dynamic field only: tri-planes of its own for each frame, `planes.time_res` of them)
     encoding: str = "frequency"
-    hash_levels: int = 16
-    hash_features: int = 2
-    hash_log2_size: int = 16
-    hash_min_res: int = 16
-    hash_max_res: int = 512
-    plane_features: int = 16
-    plane_min_res: int = 32
-    plane_scales: int = 3
-    plane_time_res: int = 0  # rows of the time planes (0: the number of frames)
     lr_scale: float = 1.0  # this field's learning rate: train.lr's schedule times this (its own optimiser group)
+    hash: HashConfig = field(default_factory=HashConfig)
+    planes: PlaneConfig = field(default_factory=PlaneConfig)
     deform: DeformConfig = field(default_factory=DeformConfig)
 
 
@@ -67,11 +82,11 @@ class FieldConfig:
 class KernelConfig:
     """The deformable sparse blur kernel (DSK, design note section 4); training only."""
 
-    enabled: bool = False
-    points: int = 5
-    embed_dim: int = 32
-    width: int = 64
-    depth: int = 4
+    enabled: bool = False  # on: NSFF-RFCT's blurred pixels (the rfct presets)
+    points: int = 5  # N: rays a blurred pixel is composited from (the paper's 5)
+    embed_dim: int = 32  # each frame's learnt embedding (the blur differs per frame)
+    width: int = 64  # units a layer of the kernel's MLP
+    depth: int = 4  # hidden layers of the kernel's MLP
     max_offset_px: float = 10.0  # canonical points are tanh(.) * this
     start_step: int = 1200  # warm-up with plain pinhole rays before the kernel switches on
     # the kernel's own learning rate (Deblur-NeRF's 5e-4), decayed on the run's schedule: its optimiser group
@@ -85,11 +100,8 @@ class ProposalConfig:
     field of (x, t) is queried at one point in each of `bins` even bins a ray, and the model's samples are
     drawn from its compositing weights, so they gather where the scene is. 0 bins: stratified samples (NSFF)."""
 
-    bins: int = 0
-    plane_features: int = 4
-    plane_min_res: int = 32
-    plane_scales: int = 2
-    plane_time_res: int = 0  # rows of the time planes (0: the number of frames)
+    bins: int = 0  # histogram bins a ray (0: no proposal, stratified samples)
+    planes: PlaneConfig = field(default_factory=lambda: PlaneConfig(features=4, scales=2))
     width: int = 16  # the one hidden layer of its density head
     padding: float = 0.01  # the share of probability spread evenly, so empty space is still sampled a little
     importance: float = 1.0  # the share of a ray's samples drawn from the histogram; the rest stay stratified
@@ -132,11 +144,11 @@ class LossConfig:
     dy_flow_threshold: float = 0.01  # F_thr: max(|f_prev|, |f_post|) in NDC units
     ds: float = 0.0  # b4 on L_Ds (eq. 15-16)
     ds_window: float = 12 / 128  # eps in NDC depth, a share of the ray's range [0, 1] (paper: 12 of 128 samples)
-    disocclusion: float = 0.1
-    min_flow: float = 0.1
-    spatial_smooth: float = 0.1
-    temporal_smooth: float = 0.1
-    blend_entropy: float = 1e-3
+    disocclusion: float = 0.1  # NSFF's mean |p| of the disocclusion weights
+    min_flow: float = 0.1  # NSFF's minimal scene flow, L1
+    spatial_smooth: float = 0.1  # NSFF's scene-flow smoothness between neighbouring samples of a ray
+    temporal_smooth: float = 0.1  # NSFF's constant velocity over three frames, |f_fwd + f_bwd|^2
+    blend_entropy: float = 1e-3  # NSFF's entropy of the blend weight v (a point is static or dynamic)
     # K-planes' regularisers of the plane encodings (fast presets; no effect on frequency-encoded fields)
     plane_tv: float = 0.0  # eq. 6 on every space plane of both fields
     plane_time_smooth: float = 0.0  # eq. 7 on the dynamic field's space-time planes
@@ -146,9 +158,9 @@ class LossConfig:
 
 @dataclass
 class TrainConfig:
-    steps: int = 360_000
+    steps: int = 360_000  # training steps (a run may also stop at a wall time)
     rays: int = 1024  # rays per step, all from one random frame (official NSFF)
-    lr: float = 5e-4
+    lr: float = 5e-4  # Adam's learning rate at the first step
     lr_final: float = 8e-5  # exponential decay from lr to lr_final over `steps`
     mining_fraction: float = 0.25  # share of rays drawn from motion-mask pixels ...
     mining_steps: int = 30000  # ... during the first this many steps
@@ -157,16 +169,16 @@ class TrainConfig:
     # torch.compile the fields for training (inductor: Triton kernels on CUDA, C++ on CPU); off by default: on
     # the project's CPU it did not pay (docs/speed.md, stop 16), on a GPU it has not been measured
     compile: bool = False
-    seed: int = 0
+    seed: int = 0  # of the ray sampling and the fields' initialisation
     # the paper's 9:1 split: every holdout_every-th frame (inner frames only) is left out of training, on scenes
     # of at least holdout_min_frames, and scored when training ends (run.json "quality"); 0: train on all
     holdout_every: int = 10
-    holdout_min_frames: int = 20
-    log_every: int = 20
-    checkpoint_every: int = 1000
-    keep_checkpoints: int = 2
-    preview_every: int = 5000
-    preview_height: int = 72
+    holdout_min_frames: int = 20  # see holdout_every
+    log_every: int = 20  # steps between lines of log.jsonl
+    checkpoint_every: int = 1000  # steps between checkpoints (a run resumes from the latest)
+    keep_checkpoints: int = 2  # the newest this many are kept
+    preview_every: int = 5000  # steps between preview renders (previews/)
+    preview_height: int = 72  # pixels
 
 
 @dataclass
@@ -192,7 +204,24 @@ class Config:
         return Config.from_json(json.loads(Path(path).read_text()))
 
 
+# keys of earlier versions, where each encoding's knobs sat flat in their field's section: the old name -> the
+# section and key they moved to. Configs those versions saved (config.json, checkpoints) and overrides written
+# for them (docs/, bench/ scripts) still read.
+_MOVED = {**{f"hash_{k}": ("hash", k) for k in ("levels", "features", "log2_size", "min_res", "max_res")},
+          **{f"plane_{k}": ("planes", k) for k in ("features", "min_res", "scales", "time_res")}}
+
+
+def _moved(cls, name: str) -> tuple[str, str] | None:
+    """Where an earlier version's key `name` of a `cls` section lives now (None: it did not move)."""
+    to = _MOVED.get(name)
+    return to if to is not None and to[0] in {f.name for f in fields(cls)} else None
+
+
 def _from_dict(cls, d: dict):
+    d = dict(d)
+    for name in list(d):
+        if (to := _moved(cls, name)) is not None:
+            d.setdefault(to[0], {})[to[1]] = d.pop(name)
     known = {f.name: f for f in fields(cls)}
     unknown = set(d) - set(known)
     if unknown:
@@ -215,10 +244,9 @@ def resolve_schedule(cfg: Config, n_frames: int) -> Config:
         cfg.loss.data_decay_steps = 1000 * min(max(30, n_frames), 250)
     if cfg.loss.pho_share_step <= 0:
         cfg.loss.pho_share_step = cfg.loss.data_decay_steps
-    if cfg.model.dynamic.plane_time_res <= 0:  # one row per frame: each frame gets its own time features
-        cfg.model.dynamic.plane_time_res = max(n_frames, 2)
-    if cfg.model.proposal.plane_time_res <= 0:
-        cfg.model.proposal.plane_time_res = max(n_frames, 2)
+    for planes in (cfg.model.dynamic.planes, cfg.model.proposal.planes):
+        if planes.time_res <= 0:  # one row per frame: each frame gets its own time features
+            planes.time_res = max(n_frames, 2)
     return cfg
 
 
@@ -260,7 +288,7 @@ def _nsff_fast() -> Config:
     cfg.preset = "nsff-fast"
     head = {"depth": 2, "width": 64, "skip": 2, "use_viewdirs": False}  # skip >= depth - 1: no re-concat
     # tri-planes, not the hash grid (6x slower in pure PyTorch here), 8 features a plane
-    cfg.model.static = FieldConfig(**head, encoding="planes", plane_features=8, plane_min_res=32, plane_scales=3)
+    cfg.model.static = FieldConfig(**head, encoding="planes", planes=PlaneConfig(features=8, min_res=32, scales=3))
     # the dynamic field: the CPU presets' frequency-encoded MLP at their lr (5e-3 -> 5e-4), not K-planes
     cfg.model.dynamic = dataclasses.replace(cfg.model.dynamic, lr_scale=1 / 6)
     cfg.train.lr, cfg.train.lr_final = 3e-2, 3e-3  # grids want a high lr
@@ -307,11 +335,14 @@ def apply_overrides(cfg: Config, assignments: list[str]) -> Config:
         if "=" not in a:
             raise ValueError(f"--set expects key=value, got {a!r}")
         key, raw = a.split("=", 1)
-        obj, parts = cfg, key.strip().split(".")
+        parts = key.strip().split(".")
+        obj = cfg
         for p in parts[:-1]:
             if not hasattr(obj, p) or not dataclasses.is_dataclass(getattr(obj, p)):
                 raise ValueError(f"unknown config section {p!r} in {key!r}")
             obj = getattr(obj, p)
+        if (to := _moved(type(obj), parts[-1])) is not None:  # an earlier version's key
+            parts, obj = [*parts[:-1], *to], getattr(obj, to[0])
         name = parts[-1]
         if name not in {f.name for f in fields(obj)}:
             valid = ", ".join(f.name for f in fields(obj))
@@ -338,10 +369,10 @@ RANGES: dict[str, tuple[float, float]] = {
     "model.proposal.bins": (0, 256), "model.proposal.width": (1, 256), "model.proposal.padding": (0, 1),
     "model.proposal.importance": (0, 1), "model.proposal.start_step": (0, 10**7),
     "model.*.depth": (1, 16), "model.*.width": (4, 1024), "model.*.skip": (0, 16), "model.*.pos_freqs": (0, 16),
-    "model.*.dir_freqs": (0, 8), "model.*.hash_levels": (1, 32), "model.*.hash_features": (1, 8),
-    "model.*.hash_log2_size": (8, 24), "model.*.hash_min_res": (1, 4096), "model.*.hash_max_res": (1, 8192),
-    "model.*.plane_features": (1, 64), "model.*.plane_min_res": (2, 1024), "model.*.plane_scales": (1, 6),
-    "model.*.plane_time_res": (0, 10_000), "model.*.lr_scale": (0, 100),
+    "model.*.dir_freqs": (0, 8), "model.*.hash.levels": (1, 32), "model.*.hash.features": (1, 8),
+    "model.*.hash.log2_size": (8, 24), "model.*.hash.min_res": (1, 4096), "model.*.hash.max_res": (1, 8192),
+    "model.*.planes.features": (1, 64), "model.*.planes.min_res": (2, 1024), "model.*.planes.scales": (1, 6),
+    "model.*.planes.time_res": (0, 10_000), "model.*.lr_scale": (0, 100),
     "model.samples": (1, 512), "model.render_samples": (0, 512), "model.sigma_noise": (0, 10),
     "loss.*_steps": (0, 10**8), "loss.*_step": (0, 10**8), "loss.dy_flow_threshold": (0, 1),
     "loss.ds_window": (0, 1), "loss.*": (0, 10_000),  # the weights
@@ -402,6 +433,55 @@ def describe(cfg: Config) -> list[tuple[str, Any, str]]:
 
     walk(cfg, "")
     return rows
+
+
+def key_help(cfg: Config) -> dict[str, str]:
+    """What each key of `cfg` means, for `bullettime config`: the comment beside its field in this module, else
+    the comment lines just above it (the source comments are the one place it is written)."""
+    out = {}
+
+    def walk(obj, prefix: str) -> None:
+        helps = _field_comments(type(obj))
+        for f in fields(obj):
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                walk(value, f"{prefix}{f.name}.")
+            elif f.name in helps:
+                out[prefix + f.name] = helps[f.name]
+
+    walk(cfg, "")
+    return out
+
+
+def _field_comments(cls) -> dict[str, str]:
+    import ast
+    import inspect
+    import io
+    import textwrap
+    import tokenize
+
+    try:
+        src = textwrap.dedent(inspect.getsource(cls))
+    except OSError:  # installed without its sources: no help, the keys still work
+        return {}
+    comments = {t.start[0]: (t.start[1], t.string.lstrip("#").strip())
+                for t in tokenize.generate_tokens(io.StringIO(src).readline) if t.type == tokenize.COMMENT}
+    lines = src.splitlines()
+    helps = {}
+    for node in ast.parse(src).body[0].body:
+        if not isinstance(node, ast.AnnAssign):
+            continue
+        n = node.end_lineno
+        if n in comments and comments[n][0] > len(lines[n - 1]) - len(lines[n - 1].lstrip()):  # beside the code
+            helps[node.target.id] = comments[n][1]
+            continue
+        above, k = [], node.lineno - 1
+        while k in comments and not lines[k - 1][:comments[k][0]].strip():  # whole-line comments right above
+            above.insert(0, comments[k][1])
+            k -= 1
+        if above:
+            helps[node.target.id] = " ".join(above)
+    return helps
 
 
 def _coerce(t, raw: str, key: str) -> Any:

@@ -55,15 +55,15 @@ def activate_density(raw: torch.Tensor, activation: str, noise_std: float) -> to
 
 def make_encoder(cfg: FieldConfig, channels: int) -> nn.Module:
     """The point encoding a field config names; the module's `out_dim` is its width."""
+    g, p = cfg.hash, cfg.planes
     if cfg.encoding == "frequency":
         return FrequencyEncoding(channels, cfg.pos_freqs)
     if cfg.encoding == "hash" and channels == 3:
-        return HashEncoding(cfg.hash_levels, cfg.hash_features, cfg.hash_log2_size, cfg.hash_min_res,
-                            cfg.hash_max_res)
+        return HashEncoding(g.levels, g.features, g.log2_size, g.min_res, g.max_res)
     if cfg.encoding == "planes":
-        return PlaneEncoding(channels, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales, cfg.plane_time_res)
+        return PlaneEncoding(channels, p.features, p.min_res, p.scales, p.time_res)
     if cfg.encoding == "frames" and channels == 4:
-        return FramePlaneEncoding(cfg.plane_time_res, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales)
+        return FramePlaneEncoding(p.time_res, p.features, p.min_res, p.scales)
     raise ValueError(f"encoding {cfg.encoding!r} is not one of frequency, hash (static field only), planes, "
                      "frames (dynamic field only)")
 
@@ -163,7 +163,8 @@ class DeformedDynamicField(nn.Module):
             self.motion_out.weight[:3].mul_(0.01)  # their random start: zero flows would make L_dy call every
             self.motion_out.bias[:3].zero_()  # point static and remove the dynamic field before it learns
 
-        self.encoder = PlaneEncoding(3, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales)
+        p = cfg.planes
+        self.encoder = PlaneEncoding(3, p.features, p.min_res, p.scales)
         self.trunk = Trunk(self.encoder.out_dim, cfg.depth, cfg.width, cfg.skip)
         self.sigma_rgb = nn.Linear(cfg.width, 4)
 
@@ -199,7 +200,8 @@ class ProposalField(nn.Module):
 
     def __init__(self, cfg: ProposalConfig):
         super().__init__()
-        self.encoder = PlaneEncoding(4, cfg.plane_features, cfg.plane_min_res, cfg.plane_scales, cfg.plane_time_res)
+        p = cfg.planes
+        self.encoder = PlaneEncoding(4, p.features, p.min_res, p.scales, p.time_res)
         self.head = nn.Sequential(nn.Linear(self.encoder.out_dim, cfg.width), nn.ReLU(inplace=True),
                                   nn.Linear(cfg.width, 1))
 

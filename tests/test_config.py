@@ -84,7 +84,18 @@ def test_describe_lists_every_key_with_what_an_override_may_set():
     out = subprocess.run([sys.executable, "-m", "bullettime.cli", "config", "--preset", "nsff-paper"],
                          capture_output=True, text=True, check=True).stdout
     rays = next(line for line in out.splitlines() if line.startswith("train.rays "))
-    assert rays.split()[2] == str(preset("nsff-paper").train.rays) and rays.endswith("1 to 65536")
+    assert rays.split()[2] == str(preset("nsff-paper").train.rays) and "1 to 65536" in rays
+    assert rays.endswith("# rays per step, all from one random frame (official NSFF)")  # the field's comment
+
+
+def test_every_key_says_what_it_means_from_its_fields_comment():
+    from nsff_core.config import key_help
+
+    helps = key_help(preset("rfct-fast"))
+    assert set(helps) == {k for k, _ in _leaves(preset("rfct-fast"))} - {"preset"}
+    assert helps["model.kernel.lr"].startswith("the kernel's own learning rate (Deblur-NeRF's 5e-4)")  # lines above
+    assert helps["model.kernel.lr"].endswith("whatever rate the fields' grids take")
+    assert helps["loss.dy"] == "b3 on L_dy (eq. 14)"  # the comment beside it
 
 
 def _leaves(obj, prefix=""):
@@ -111,3 +122,28 @@ def test_schedule_follows_the_clip_length():
         assert cfg.loss.data_decay_steps == d and cfg.loss.pho_share_step == d
     cpu = resolve_schedule(preset("rfct-cpu"), 36)  # explicit values are kept
     assert cpu.loss.data_decay_steps == 1500 and cpu.loss.pho_share_step == 1500
+
+
+def test_configs_and_overrides_of_the_flat_encoding_keys_still_read():
+    """Each encoding's knobs moved into its own section (`model.static.planes.features`, was `plane_features`):
+    a config.json or checkpoint saved before, and an override written for it, mean what they meant."""
+    fast = preset("rfct-fast")
+    old = fast.to_json()
+    for section in ("static", "dynamic", "proposal"):
+        flat = old["model"][section]
+        for k, v in flat.pop("planes").items():
+            flat[f"plane_{k}"] = v
+        for k, v in flat.pop("hash", {}).items():
+            flat[f"hash_{k}"] = v
+    old["model"]["static"]["plane_features"] = 12
+    back = Config.from_json(old)
+    assert back.model.static.planes.features == 12
+    assert dataclasses.replace(back.model, static=fast.model.static) == fast.model
+    cfg = apply_overrides(preset("rfct-fast"), ["model.dynamic.plane_min_res=64", "model.proposal.plane_scales=3",
+                                                "model.static.hash_levels=8"])
+    assert (cfg.model.dynamic.planes.min_res, cfg.model.proposal.planes.scales, cfg.model.static.hash.levels) == \
+        (64, 3, 8)
+    with pytest.raises(ValueError, match="between 1 and 6"):  # bounds of the new key
+        apply_overrides(preset("rfct-fast"), ["model.static.plane_scales=9"])
+    with pytest.raises(ValueError, match="unknown config key"):  # the proposal never had a hash grid
+        apply_overrides(preset("rfct-fast"), ["model.proposal.hash_levels=8"])

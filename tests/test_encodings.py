@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nsff_core.config import FieldConfig
+from nsff_core.config import FieldConfig, HashConfig, PlaneConfig
 from nsff_core.encodings import FramePlaneEncoding, HashEncoding, PlaneEncoding, hash_level_resolutions
 from nsff_core.fields import DynamicField, StaticField
 
@@ -113,18 +113,18 @@ def test_frame_planes_are_each_frames_own_and_blend_linearly_between_frames():
 
 
 def test_fields_run_on_grid_encodings():
-    st = StaticField(FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="hash", hash_levels=4,
-                                 hash_log2_size=8, hash_min_res=4, hash_max_res=32))
+    st = StaticField(FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="hash",
+                                 hash=HashConfig(levels=4, log2_size=8, min_res=4, max_res=32)))
     out = st(torch.rand(5, 7, 3) * 2 - 1)
     assert out.rgb.shape == (5, 7, 3) and out.sigma.shape == (5, 7) and out.blend.shape == (5, 7)
     dy = DynamicField(FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="planes",
-                                  plane_features=4, plane_min_res=8, plane_scales=2, plane_time_res=5))
+                                  planes=PlaneConfig(features=4, min_res=8, scales=2, time_res=5)))
     out = dy(torch.rand(5, 7, 3) * 2 - 1, torch.zeros(5, 7))
     assert out.flow_fwd.shape == (5, 7, 3) and out.disocc_bwd.shape == (5, 7)
     with pytest.raises(ValueError, match="static field only"):
         DynamicField(FieldConfig(encoding="hash"))
     dy = DynamicField(FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="frames",
-                                  plane_features=4, plane_min_res=8, plane_scales=2, plane_time_res=4))
+                                  planes=PlaneConfig(features=4, min_res=8, scales=2, time_res=4)))
     assert dy(torch.rand(5, 7, 3) * 2 - 1, torch.rand(5, 7) * 2 - 1).rgb.shape == (5, 7, 3)
     with pytest.raises(ValueError, match="dynamic field only"):
         StaticField(FieldConfig(encoding="frames"))
@@ -133,8 +133,8 @@ def test_fields_run_on_grid_encodings():
 def test_deformed_dynamic_field_reads_its_canonical_space_at_the_offset():
     from nsff_core.fields import DeformedDynamicField, dynamic_field
 
-    cfg = FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="deform", plane_features=4,
-                      plane_min_res=8, plane_scales=2)
+    cfg = FieldConfig(depth=2, width=16, skip=2, use_viewdirs=False, encoding="deform",
+                      planes=PlaneConfig(features=4, min_res=8, scales=2))
     field = dynamic_field(cfg)
     assert isinstance(field, DeformedDynamicField)
     x, t = torch.rand(5, 7, 3) * 2 - 1, torch.full((5, 7), 0.3)

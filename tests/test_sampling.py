@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from nsff_core.config import ProposalConfig
+from nsff_core.config import PlaneConfig, ProposalConfig
 from nsff_core.fields import ProposalField
 from nsff_core.losses import proposal_loss
 from nsff_core.sampling import bin_points, bin_weights, outer_bound, sample_histogram, sample_intervals
@@ -107,7 +107,7 @@ def test_a_proposal_field_learns_to_bound_a_surface():
     """The proposal machinery alone: a ProposalField trained by L_prop against a surface at s = 0.6 (all the
     weight in one of 32 even intervals) comes to bound it, and its samples gather at the surface."""
     torch.manual_seed(0)
-    field = ProposalField(ProposalConfig(bins=16, plane_time_res=2))
+    field = ProposalField(ProposalConfig(bins=16, planes=PlaneConfig(features=4, scales=2, time_res=2)))
     opt = torch.optim.Adam(field.parameters(), lr=3e-2)
     R = 128
     o = torch.cat([torch.rand(R, 2) - 0.5, -torch.ones(R, 1)], -1)  # on the near plane, looking down +z
