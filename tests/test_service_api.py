@@ -17,6 +17,7 @@ from rq import Queue
 from rq.job import Job, JobStatus
 
 from tests.stack import ROOT, Stack, upload
+from worker.keyspace import PREFIX
 from worker.records import hash_key
 
 pytestmark = pytest.mark.service
@@ -62,7 +63,7 @@ def test_auth(stack, keys):
         assert "`" not in missing + wrong and "administrator" in missing and "administrator" in wrong
         assert c.get("/v1/scenes", headers={"Authorization": f"Bearer {keys['a']}"}).status_code == 200
     # keys are stored hashed: the secret itself is nowhere in Redis
-    dump = b"".join(stack.conn.dump(k) or b"" for k in stack.conn.keys("bt:key*"))
+    dump = b"".join(stack.conn.dump(k) or b"" for k in stack.conn.keys(PREFIX + "key*"))
     assert keys["a"].encode() not in dump and len(dump) > 0
     # a key never joins an existing tenant (and sees its scenes) unless told to
     r = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "a"], env=stack.env, cwd=ROOT,
@@ -101,12 +102,12 @@ def test_session_cookie_is_for_reads_only(stack, keys):
     with stack.client(None) as c:
         assert c.post("/v1/session", headers={"X-API-Key": key}).status_code == 200
         assert c.get("/v1/scenes").status_code == 200
-        sessions = stack.conn.smembers(f"bt:keysessions:{hash_key(key)}")
+        sessions = stack.conn.smembers(f"{PREFIX}keysessions:{hash_key(key)}")
         assert len(sessions) == 1
         subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "revoke", "session-revoked"], env=stack.env,
                        cwd=ROOT, check=True, capture_output=True)
         error(c.get("/v1/scenes"), 401, "session_expired")
-        assert not any(stack.conn.exists(b"bt:session:" + h) for h in sessions)  # gone from Redis too
+        assert not any(stack.conn.exists(PREFIX.encode() + b"session:" + h) for h in sessions)  # gone from Redis too
 
 
 def test_the_page_and_its_files_are_served(stack):
