@@ -33,6 +33,8 @@ class DeformConfig:
     pos_freqs: int = 4  # frequencies of PE(x): low, the deformation is smooth in space
     time_freqs: int = 6  # frequencies of PE(t)
     lr_scale: float = 1.0  # the motion MLP's learning rate: train.lr's schedule times this
+    # of its hidden layers: at a grid's lr (3e-2) ReLU units die and the deformation freezes (docs/subject.md)
+    activation: str = "relu"
 
 
 @dataclass
@@ -137,7 +139,9 @@ class LossConfig:
     depth_of: str = "dynamic"
     data_decay_steps: int = 0  # L_data / 10 every this many steps (0: official 1000 min(max(30, N), 250))
     cycle: float = 1.0  # L_cyc (eq. 3); the paper drops it when the kernel is on
-    canonical: float = 1.0  # deformed dynamic fields: the scene flow's ends meet in the canonical space (NDC L1)
+    # deformed dynamic fields: the scene flow's ends meet in the canonical space (NDC L1); it moves the
+    # deformation only, the flows learn from the data terms
+    canonical: float = 1.0
     kernel_align: float = 0.1  # b2 on L_ali (eq. 13)
     kernel_align_origin: float = 10.0  # lambda_o in eq. 13
     dy: float = 0.0  # b3 on L_dy (eq. 14)
@@ -385,7 +389,8 @@ RANGES: dict[str, tuple[float, float]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.static.encoding": ("frequency", "hash", "planes"),
     "model.dynamic.encoding": ("frequency", "planes", "deform", "frames"),
-    "model.density_activation": ("relu", "softplus"), "loss.depth_of": ("dynamic", "blended"),
+    "model.density_activation": ("relu", "softplus"),
+    **{f"model.{f}.deform.activation": ("relu", "silu") for f in ("static", "dynamic")}, "loss.depth_of": ("dynamic", "blended"),
 }
 
 

@@ -22,11 +22,13 @@ from nsff_core.encodings import (
 
 
 class Trunk(nn.Module):
-    """A ReLU MLP `depth` x `width` whose input is concatenated again after layer `skip`."""
+    """A ReLU (or SiLU) MLP `depth` x `width` whose input is concatenated again after layer `skip`."""
 
-    def __init__(self, in_dim: int, depth: int, width: int, skip: int):
+    def __init__(self, in_dim: int, depth: int, width: int, skip: int, activation: str = "relu"):
         super().__init__()
-        self.skip = skip
+        if activation not in ("relu", "silu"):
+            raise ValueError(f"an MLP's activation is relu or silu, not {activation!r}")
+        self.skip, self.silu = skip, activation == "silu"
         layers = []
         for i in range(depth):
             d_in = in_dim if i == 0 else width + (in_dim if i == skip + 1 else 0)
@@ -38,7 +40,8 @@ class Trunk(nn.Module):
         for i, layer in enumerate(self.layers):
             if i == self.skip + 1:
                 h = torch.cat([h, x], -1)
-            h = layer(h).relu_()  # in place: no second activation-sized buffer
+            # ReLU in place: no second activation-sized buffer (SiLU's backward needs its input)
+            h = nn.functional.silu(layer(h)) if self.silu else layer(h).relu_()
         return h
 
 
@@ -157,7 +160,8 @@ class DeformedDynamicField(nn.Module):
         self.cfg, self.activation = cfg, activation
         m = cfg.deform
         self.motion_in = encoded_size(3, m.pos_freqs) + encoded_size(1, m.time_freqs)
-        self.motion = Trunk(self.motion_in, m.depth, m.width, skip=m.depth)  # skip past the end: no re-concat
+        # skip past the end: no re-concat
+        self.motion = Trunk(self.motion_in, m.depth, m.width, skip=m.depth, activation=m.activation)
         self.motion_out = nn.Linear(m.width, 3 + 6 + 2)
         with torch.no_grad():  # Delta starts near 0: the canonical space is the scene at first. The flows keep
             self.motion_out.weight[:3].mul_(0.01)  # their random start: zero flows would make L_dy call every
@@ -172,13 +176,21 @@ class DeformedDynamicField(nn.Module):
         """The motion MLP's parameters (their own learning rate, `deform.lr_scale`)."""
         return [*self.motion.parameters(), *self.motion_out.parameters()]
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor | None = None,
-                noise_std: float = 0.0) -> DynamicOutput:
-        """x: [..., 3] NDC points; t: [...] field time in [-1, 1]; d: unused (colour is view independent)."""
+    def _motion(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The motion MLP's raw outputs [..., 11]: offset (3), flows (6), disocclusion (2)."""
         m = self.cfg.deform
         code = torch.cat([positional_encoding(x, m.pos_freqs),
                           positional_encoding(t[..., None].to(x.dtype), m.time_freqs)], -1)
-        out = self.motion_out(self.motion(code))
+        return self.motion_out(self.motion(code))
+
+    def canonical_of(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """x: [..., 3] NDC points; t: [...] field time -> their canonical points [..., 3] (the motion MLP only)."""
+        return x + self._motion(x, t)[..., 0:3]
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, d: torch.Tensor | None = None,
+                noise_std: float = 0.0) -> DynamicOutput:
+        """x: [..., 3] NDC points; t: [...] field time in [-1, 1]; d: unused (colour is view independent)."""
+        out = self._motion(x, t)
         canonical = x + out[..., 0:3]
         flow = torch.tanh(out[..., 3:9])
         disocc = torch.sigmoid(out[..., 9:11])

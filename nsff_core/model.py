@@ -223,7 +223,12 @@ class NSFFModel(nn.Module):
             warped.append(rgb_j)
             disocc_w.append(vr.disocclusion_weight(w_j, p_ij))
             back.append(getattr(wj, back_flow))  # f_{j->i} at the warped points
-            canon.append(wj.canonical)
+            if wj.canonical is not None:  # the tie to the canonical space moves the deformation, not the flow
+                # (differentiated into f_ij too, it pulled the flows to a deformation that had not learnt the
+                # motion yet, and the deformed field died: docs/subject.md)
+                tj = self.field_times[j].expand(xj.shape[:2])
+                with self._autocast(xj.device):
+                    canon.append(self.dynamic.canonical_of(rs.points + f_ij.detach(), tj).float())
             flows.append(f_ij)
             disocc.append(p_ij)
             cj, kj = self.c2w[j], cam[j]  # the neighbour's pose and its own camera (a rig's frames differ)

@@ -149,3 +149,16 @@ def test_deformed_dynamic_field_reads_its_canonical_space_at_the_offset():
     h = field.sigma_rgb(field.trunk(field.encoder(x + torch.tensor([0.2, -0.1, 0.0]))))
     assert torch.allclose(moved.rgb, torch.sigmoid(h[..., 1:4]), atol=1e-6)
     assert torch.allclose(moved.sigma, torch.relu(h[..., 0]), atol=1e-6)
+
+
+def test_trunk_activations():
+    from nsff_core.fields import Trunk
+
+    torch.manual_seed(0)
+    x = torch.randn(6, 5)
+    for name, act in (("relu", torch.relu), ("silu", torch.nn.functional.silu)):
+        trunk = Trunk(5, depth=2, width=8, skip=2, activation=name)
+        expect = act(trunk.layers[1](act(trunk.layers[0](x))))  # skip past the end: no re-concat
+        assert torch.allclose(trunk(x), expect, atol=1e-6)
+    with pytest.raises(ValueError, match="relu or silu"):
+        Trunk(5, 2, 8, 2, activation="gelu")

@@ -422,6 +422,32 @@ def test_warped_render_with_a_known_flow(tiny):
     assert (wrong["warped"][1][hit] - wrong["rgb_dynamic"][hit]).abs().max() > 0.05
 
 
+def test_the_canonical_tie_moves_the_deformation_and_leaves_the_flows_to_the_data(tiny):
+    """A deformed dynamic field: L_canonical's gradient reaches the motion MLP's offset outputs, never its scene
+    flow outputs (pulled towards a deformation that has not learnt the motion, the flows collapsed to it)."""
+    from nsff_core import losses as L
+    from nsff_core.model import NSFFModel
+    from nsff_core.scene_data import SceneData
+
+    _, scene = tiny
+    data = SceneData(scene)
+    cfg = resolve_schedule(apply_overrides(preset("rfct-fast"), [
+        "model.dynamic.encoding=deform", "model.dynamic.deform.activation=silu"]), len(data.meta.names))
+    torch.manual_seed(0)
+    model = NSFFModel(cfg.model, data.meta)
+    out = model.training_pass(data.batch_at(5, torch.arange(0, 96 * 54, 7)), step=0)
+    canon = L.canonical_consistency_loss(out["canonical"], out["canonical_warped"], out["w_dynamic_only"],
+                                         out["disocc"], torch.ones(2, out["canonical"].shape[0]))
+    assert canon.item() > 0
+    canon.backward()
+    g = model.dynamic.motion_out.weight.grad
+    assert g[0:3].abs().sum() > 0  # the offset to the canonical space learns from it
+    assert g[3:9].abs().sum() == 0  # the flows do not
+    # the same point queried through the field and through canonical_of lands at one canonical point
+    x, t = torch.rand(4, 3, 3) * 2 - 1, torch.full((4, 3), 0.25)
+    assert torch.allclose(model.dynamic(x, t).canonical, model.dynamic.canonical_of(x, t))
+
+
 @pytest.mark.parametrize("name, overrides", [("nsff-cpu", []), ("rfct-fast", ["model.proposal.start_step=0"]),
                                              ("rfct-fast", ["model.proposal.bins=0"])])  # a proposal, or not
 def test_early_ray_termination_matches_the_full_render(tiny, name, overrides):
