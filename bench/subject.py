@@ -155,7 +155,9 @@ def _true_flow_ndc(model, capture: Path, c2w, intr, uv, depth: np.ndarray, times
 
 def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, band: float = 0.02) -> dict:
     """At the movers' pixels of `frames` training views (their own times): mean |s_dyn - s_true| of the
-    dynamic-only render's depth (NDC), the dynamic-only render's and the full render's PSNR there, the
+    dynamic-only render's depth (NDC), the median spread of the blended weights along the ray about their mean
+    depth (NDC; a static surface's is about one sample interval), the dynamic-only render's and the full
+    render's PSNR there, the
     weighted mean blend v, the share of the dynamic weight within `band` of the true surface, the share of the
     samples within `band` of the true surface that L_dy's threshold calls static, and the proposal's mass
     within `band` of the surface."""
@@ -189,6 +191,9 @@ def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, 
             target = torch.from_numpy(read_rgb_float(scene / tf["frames"][i]["file_path"])[rr, cc])
             mag = torch.maximum(rs.dynamic.flow_fwd.norm(dim=-1), rs.dynamic.flow_bwd.norm(dim=-1))
             s_dyn = vr.expected_value(w_dyo, rs.s)
+            w_all = w_st + w_dy  # how far the blended weight spreads along the ray about its mean (a smear in depth)
+            s_mean = vr.expected_value(w_all, rs.s) / w_all.sum(-1).clamp_min(1e-6)
+            spread = ((w_all * (rs.s - s_mean[:, None]) ** 2).sum(-1) / w_all.sum(-1).clamp_min(1e-6)).sqrt()
             hist = rs.histogram if rs.histogram is not None else \
                 model.ray_depths(rays, t, model.render_samples, perturb=False)[1]
             prop_near = float("nan")
@@ -209,6 +214,7 @@ def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, 
                 "dyn_sigma_at_surface": float(at.sigma.mean()), "blend_v_at_surface": float(
                     model.query_static(x_true[:, None], rays.viewdirs, 0.0).blend.mean()),
                 "depth_err_ndc": float((s_dyn - s_true).abs().mean()),
+                "depth_spread_ndc": float(spread.median()),
                 "psnr_full": float(-10 * torch.log10(((rgb - target) ** 2).mean())),
                 "psnr_dynamic_only": float(-10 * torch.log10(((rgb_dy - target) ** 2).mean())),
                 "blend_v": float((w_dyo * rs.static.blend).sum() / w_dyo.sum().clamp_min(1e-9)),
