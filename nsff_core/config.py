@@ -390,7 +390,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.static.encoding": ("frequency", "hash", "planes"),
     "model.dynamic.encoding": ("frequency", "planes", "deform", "frames"),
     "model.density_activation": ("relu", "softplus"),
-    **{f"model.{f}.deform.activation": ("relu", "silu") for f in ("static", "dynamic")}, "loss.depth_of": ("dynamic", "blended"),
+    **{f"model.{f}.deform.activation": ("relu", "silu") for f in ("static", "dynamic")},
+    "loss.depth_of": ("dynamic", "blended"),
 }
 
 
