@@ -33,7 +33,8 @@ class DeformConfig:
     pos_freqs: int = 4  # frequencies of PE(x): low, the deformation is smooth in space
     time_freqs: int = 6  # frequencies of PE(t)
     lr_scale: float = 1.0  # the motion MLP's learning rate: train.lr's schedule times this
-    # of its hidden layers: at a grid's lr (3e-2) ReLU units die and the deformation freezes (docs/subject.md)
+    # its hidden layers' activation: at a grid's lr (3e-2) ReLU units die and the deformation freezes, SiLU
+    # keeps them alive (docs/subject.md)
     activation: str = "relu"
 
 
