@@ -131,6 +131,12 @@ class LossConfig:
 
     pho_dynamic: float = 1.0  # MSE of the dynamic-only render (official NSFF, part of L_pho)
     pho_warped: float = 1.0  # L_pho, warped neighbours (eq. 1-2)
+    # W_{j->i} in L_pho from the compositing weights of the warped render (official NSFF's compute_2d_prob) or,
+    # "reference", of the reference ray's dynamic-only render (this code before issue 19; kept for the ablation)
+    pho_weights: str = "warped"
+    # L_pho over the two neighbours: "sum" of each neighbour's weighted mean (official NSFF) or "mean", one
+    # weighted mean over both (this code before issue 19; kept for the ablation)
+    pho_neighbours: str = "sum"
     static_masked: float = 0.0  # static-only render vs observed colour outside the motion mask (not in eq. 17)
     pho_share_step: int = 0  # from this step on L_pho counts pixels by their dynamic share (0: the first decay)
     flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
@@ -144,11 +150,18 @@ class LossConfig:
     # deformation only, the flows learn from the data terms
     canonical: float = 1.0
     kernel_align: float = 0.1  # b2 on L_ali (eq. 13)
+    # with the blur kernel on, which renders are compared through it: "all" the terms that compare with input
+    # pixels (L_cb, the dynamic-only and the masked static term) or "color", L_cb only (this code before issue
+    # 19; kept for the ablation). L_pho's warped renders take the sharp central ray either way
+    blurred_terms: str = "all"
     kernel_align_origin: float = 10.0  # lambda_o in eq. 13
     dy: float = 0.0  # b3 on L_dy (eq. 14)
     dy_flow_threshold: float = 0.01  # F_thr: max(|f_prev|, |f_post|) in NDC units
     ds: float = 0.0  # b4 on L_Ds (eq. 15-16)
     ds_window: float = 12 / 128  # eps in NDC depth, a share of the ray's range [0, 1] (paper: 12 of 128 samples)
+    # what ds_window is a share of: "ndc", the ray's depth range, or "samples", the ray's count of samples (at
+    # least one: with 8 proposal samples the window is one sample; this code before issue 19, for the ablation)
+    ds_window_unit: str = "ndc"
     disocclusion: float = 0.1  # NSFF's mean |p| of the disocclusion weights
     min_flow: float = 0.1  # NSFF's minimal scene flow, L1
     spatial_smooth: float = 0.1  # NSFF's scene-flow smoothness between neighbouring samples of a ray
@@ -393,6 +406,10 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.density_activation": ("relu", "softplus"),
     **{f"model.{f}.deform.activation": ("relu", "silu") for f in ("static", "dynamic")},
     "loss.depth_of": ("dynamic", "blended"),
+    "loss.pho_weights": ("warped", "reference"),
+    "loss.pho_neighbours": ("sum", "mean"),
+    "loss.ds_window_unit": ("ndc", "samples"),
+    "loss.blurred_terms": ("all", "color"),
 }
 
 

@@ -40,15 +40,18 @@ def static_color_loss(pred: torch.Tensor, target: torch.Tensor, moving: torch.Te
 
 
 def photometric_consistency_loss(warped: torch.Tensor, target: torch.Tensor, disocc_weight: torch.Tensor,
-                                 valid: torch.Tensor) -> torch.Tensor:
+                                 valid: torch.Tensor, per_neighbour: bool = True) -> torch.Tensor:
     """L_pho (eq. 1-2): sum over neighbours j of W_{j->i} |C_{j->i} - C_i|^2, as official NSFF sums its two
-    terms: each neighbour's weighted mean over the rays, then the sum over neighbours.
+    terms: each neighbour's weighted mean over the rays, then the sum over neighbours (`per_neighbour` False:
+    one weighted mean over both, for the ablation).
 
     warped: [J, R, 3] colours rendered from neighbour j's warped samples; target: [R, 3];
     disocc_weight: [J, R] W_{j->i}; valid: [J, R] 1 where neighbour j exists (0 at the clip's ends).
     Each mean is normalised by its total weight, so occluded rays don't shrink the loss.
     """
     err = ((warped - target[None]) ** 2).mean(-1)  # [J, R]
+    if not per_neighbour:
+        return weighted_mean(err, disocc_weight * valid)
     return sum(weighted_mean(e, w) for e, w in zip(err, disocc_weight * valid))
 
 

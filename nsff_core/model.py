@@ -213,7 +213,7 @@ class NSFFModel(nn.Module):
                        proposal_bound=outer_bound(*rs.histogram, sample_intervals(rs.s)))
 
         # Neighbours j = i-1, i+1 (clamped at the clip's ends; the batch's validity masks those terms out).
-        warped, disocc_w, pred_px, back, flows, disocc, canon = [], [], [], [], [], [], []
+        warped, warped_w, pred_px, back, flows, disocc, canon = [], [], [], [], [], [], []
         neighbours = ((max(i - 1, 0), dy.flow_bwd, dy.disocc_bwd, "flow_fwd"),
                       (min(i + 1, N - 1), dy.flow_fwd, dy.disocc_fwd, "flow_bwd"))
         for j, f_ij, p_ij, back_flow in neighbours:
@@ -221,7 +221,7 @@ class NSFFModel(nn.Module):
             wj = self.query_dynamic(xj, self.field_times[j], rays.viewdirs, noise)
             rgb_j, w_j = vr.warped_composite(vr.alpha_from_density(wj.sigma, rs.delta), wj.rgb)
             warped.append(rgb_j)
-            disocc_w.append(vr.disocclusion_weight(w_j, p_ij))
+            warped_w.append(w_j)
             back.append(getattr(wj, back_flow))  # f_{j->i} at the warped points
             if wj.canonical is not None:  # the tie to the canonical space moves the deformation, not the flow
                 # (differentiated into f_ij too, it pulled the flows to a deformation that had not learnt the
@@ -234,10 +234,11 @@ class NSFFModel(nn.Module):
             cj, kj = self.c2w[j], cam[j]  # the neighbour's pose and its own camera (a rig's frames differ)
             pred_px.append(vr.ray_points_to_pixels(w_dyo, xj, lambda X, cj=cj, kj=kj: project(
                 ndc_to_world(X, self.meta.ndc), cj, kj.fx, kj.fy, kj.cx, kj.cy)[0]))
-        out.update(warped=torch.stack(warped), disocc_weight=torch.stack(disocc_w), pred_pixels=torch.stack(pred_px),
-                   flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc))
+        out.update(warped=torch.stack(warped), warped_weights=torch.stack(warped_w), pred_pixels=torch.stack(pred_px),
+                   flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc),
+                   w_dynamic_only=w_dyo)
         if dy.canonical is not None:
-            out.update(canonical=dy.canonical, canonical_warped=torch.stack(canon), w_dynamic_only=w_dyo)
+            out.update(canonical=dy.canonical, canonical_warped=torch.stack(canon))
 
         out.update(self._grid_planes())
         if self.kernel is not None and step >= self.cfg.kernel.start_step:

@@ -9,13 +9,31 @@ from __future__ import annotations
 import torch
 
 from nsff_core import losses as L
-from nsff_core.config import LossConfig
+from nsff_core import rendering as vr
+from nsff_core.config import CHOICES, LossConfig
 from nsff_core.scene_data import Batch
 
 
 def data_decay(step: int, decay_steps: int) -> float:
     """L_data's schedule: divided by 10 every `decay_steps` steps (official NSFF)."""
     return 0.1 ** (step // max(decay_steps, 1))
+
+
+def _choice(cfg: LossConfig, name: str) -> str:
+    """cfg.<name>, checked against its choices (a saved config is not read through the override checks)."""
+    value, allowed = getattr(cfg, name), CHOICES[f"loss.{name}"]
+    if value not in allowed:
+        raise ValueError(f"loss.{name} must be one of {', '.join(map(repr, allowed))}, not {value!r}")
+    return value
+
+
+def ds_window(s: torch.Tensor, cfg: LossConfig) -> tuple[torch.Tensor, float]:
+    """The positions and half-width L_Ds's window spans: the samples' NDC depths s [R, S] and `ds_window`, or
+    with `ds_window_unit` "samples" their indices and max(1, round(ds_window * S)) samples."""
+    if _choice(cfg, "ds_window_unit") == "ndc":
+        return s, cfg.ds_window
+    S = s.shape[-1]
+    return torch.arange(S, device=s.device, dtype=s.dtype).expand_as(s), float(max(1, round(cfg.ds_window * S)))
 
 
 def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step: int
@@ -29,18 +47,24 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     terms: dict[str, torch.Tensor] = {}
 
     # with the blur kernel on, each render is compared through it (`rgb_*_blur`): the input is blurred
-    terms["cb"] = L.color_loss(out.get("rgb_blur", out["rgb"]), target)
+    all_blurred = _choice(cfg, "blurred_terms") == "all"
+
+    def seen(key: str) -> torch.Tensor:  # the render a term compares with the input
+        return out.get(f"{key}_blur", out[key]) if all_blurred or key == "rgb" else out[key]
+
+    terms["cb"] = L.color_loss(seen("rgb"), target)
     # after `pho_share_step`, L_pho counts each pixel by its dynamic share sum_k W^d_k (official NSFF)
     share = out["w_dynamic"].detach().sum(-1) if step >= cfg.pho_share_step else None
     if cfg.pho_dynamic:
-        terms["pho_dynamic"] = cfg.pho_dynamic * L.dynamic_color_loss(out.get("rgb_dynamic_blur", out["rgb_dynamic"]),
-                                                                         target, share)
+        terms["pho_dynamic"] = cfg.pho_dynamic * L.dynamic_color_loss(seen("rgb_dynamic"), target, share)
     if cfg.static_masked:
-        terms["static"] = cfg.static_masked * L.static_color_loss(out.get("rgb_static_blur", out["rgb_static"]), target,
-                                                                        batch.moving.to(dev))
+        terms["static"] = cfg.static_masked * L.static_color_loss(seen("rgb_static"), target, batch.moving.to(dev))
     if cfg.pho_warped:
-        w = out["disocc_weight"] if share is None else out["disocc_weight"] * share[None]
-        terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(out["warped"], target, w, nb)
+        ref = out["warped_weights"] if _choice(cfg, "pho_weights") == "warped" else out["w_dynamic_only"][None]
+        w = vr.disocclusion_weight(ref, out["disocc"])  # W_{j->i}: [J, R]
+        w = w if share is None else w * share[None]
+        terms["pho"] = cfg.pho_warped * L.photometric_consistency_loss(
+            out["warped"], target, w, nb, per_neighbour=_choice(cfg, "pho_neighbours") == "sum")
 
     decay = data_decay(step, cfg.data_decay_steps)
     if cfg.flow:
@@ -48,9 +72,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
                                                       flow_valid)
     dv = batch.disparity_valid.to(dev)
     if cfg.depth and int(dv.sum()) > 8:
-        if cfg.depth_of not in ("dynamic", "blended"):
-            raise ValueError(f"loss.depth_of must be 'dynamic' or 'blended', not {cfg.depth_of!r}")
-        terms["z"] = cfg.depth * decay * L.depth_loss(out[f"depth_{cfg.depth_of}"][dv], batch.disparity.to(dev)[dv])
+        terms["z"] = cfg.depth * decay * L.depth_loss(out[f"depth_{_choice(cfg, 'depth_of')}"][dv],
+                                                      batch.disparity.to(dev)[dv])
     if cfg.cycle:
         terms["cyc"] = cfg.cycle * L.cycle_loss(out["flow_ij"], out["flow_ji"], out["disocc"], nb)
 
@@ -83,8 +106,8 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
         terms["dy"] = cfg.dy * L.dynamic_suppression_loss(out["alpha_dynamic"], out["flow_fwd"], out["flow_bwd"],
                                                           cfg.dy_flow_threshold)
     if cfg.ds:
-        terms["ds"] = cfg.ds * L.dynamic_static_cross_entropy(out["w_dynamic"], out["w_static"], out["s"],
-                                                              cfg.ds_window)
+        terms["ds"] = cfg.ds * L.dynamic_static_cross_entropy(out["w_dynamic"], out["w_static"],
+                                                              *ds_window(out["s"], cfg))
 
     if cfg.proposal and "proposal_bound" in out:
         terms["proposal"] = cfg.proposal * L.proposal_loss(out["proposal_target"], out["proposal_bound"])

@@ -110,7 +110,7 @@ def disocclusion_weight(weights_warped: torch.Tensor, disocc: torch.Tensor) -> t
     """W_{j->i} = sum_k sg(w~_k) (1 - p_{i->j}(x_k)): how much of the ray the warp from frame j can explain,
     with w~ the compositing weights of the warped render C_{j->i} (official NSFF's `compute_2d_prob`).
 
-    weights_warped: [R, S] (gradient stopped); disocc: [R, S] p_{i->j} -> [R].
+    weights_warped: [..., R, S] (gradient stopped); disocc: [..., R, S] p_{i->j} -> [..., R].
     """
     return (weights_warped.detach() * (1.0 - disocc)).sum(-1)
 

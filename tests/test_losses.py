@@ -25,6 +25,9 @@ def test_photometric_consistency_weights_and_validity():
     two = L.photometric_consistency_loss(torch.cat([warped, torch.zeros_like(warped)], 1), torch.zeros(2, 3),
                                          torch.tensor([[1.0, 3.0], [0.5, 0.5]]), torch.ones(2, 2))
     assert two.item() == pytest.approx(0.09 / 4 + 0.36 / 2)
+    # the ablation's form: one weighted mean over both neighbours, (1 * 0.09 + 0.5 * 0.36) / 1.5
+    assert L.photometric_consistency_loss(warped, target, w, torch.ones(2, 1), per_neighbour=False).item() == \
+        pytest.approx(0.18)
     # the previous frame does not exist: only the next one counts
     assert L.photometric_consistency_loss(warped, target, w, torch.tensor([[0.0], [1.0]])).item() == \
         pytest.approx(0.36)
@@ -112,6 +115,19 @@ def test_window_sum_spans_a_depth_not_a_count_of_samples():
     # samples crowded near 0.5: the same window takes in more of them there
     crowded = torch.tensor([[0.1, 0.45, 0.5, 0.52, 0.9]])
     assert torch.allclose(L.window_sum(w, crowded, 0.06), torch.tensor([[1.0, 5, 9, 7, 5]]))
+
+
+def test_the_ds_window_in_samples_is_a_count_of_samples():
+    from nsff_core.config import LossConfig
+    from nsff_core.objective import ds_window
+
+    s = torch.tensor([[0.1, 0.11, 0.5, 0.9]])
+    assert ds_window(s, LossConfig())[0] is s and ds_window(s, LossConfig())[1] == 12 / 128
+    idx, eps = ds_window(s, LossConfig(ds_window_unit="samples"))  # 12/128 of 4 samples rounds to 0: at least 1
+    assert idx.tolist() == [[0, 1, 2, 3]] and eps == 1.0
+    assert ds_window(torch.zeros(1, 32), LossConfig(ds_window_unit="samples"))[1] == 3.0  # round(3.0)
+    w = torch.tensor([[1.0, 2, 3, 4]])
+    assert torch.allclose(L.window_sum(w, idx, eps), torch.tensor([[3.0, 6, 9, 7]]))
 
 
 def test_dynamic_static_cross_entropy():

@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 import torch
 
+from nsff_core import losses as L
+from nsff_core import rendering as vr
 from nsff_core.checkpoints import is_checkpoint
 from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
 from nsff_core.evaluation import evaluate, mean_colour_baseline
@@ -410,7 +412,8 @@ def test_warped_render_with_a_known_flow(tiny):
     model.dynamic = MovingBox(v=0.6, dt=dt)
     with torch.no_grad():
         out = model.training_pass(batch, step=0)
-    hit = out["disocc_weight"][1] > 0.5  # rays that see the box (p = 0: W_{j->i} is the ray's dynamic opacity)
+    # rays that see the box (p = 0: W_{j->i} is the ray's dynamic opacity)
+    hit = vr.disocclusion_weight(out["warped_weights"], out["disocc"])[1] > 0.5
     assert hit.float().mean() > 0.05
     for j in (0, 1):  # warped from i-1 and from i+1
         assert torch.allclose(out["warped"][j], out["rgb_dynamic"], atol=1e-5)
@@ -420,6 +423,61 @@ def test_warped_render_with_a_known_flow(tiny):
     with torch.no_grad():
         wrong = model.training_pass(batch, step=0)
     assert (wrong["warped"][1][hit] - wrong["rgb_dynamic"][hit]).abs().max() > 0.05
+
+
+def test_the_ablation_switches_route_each_term(tiny):
+    """Issue 19's ablation keeps the dynamic path's earlier forms behind loss switches: each one changes its own
+    term, and only that one, to the form it names (the loss functions have their own hand-worked tests)."""
+    from dataclasses import replace
+
+    from nsff_core.model import NSFFModel
+    from nsff_core.objective import total_loss
+    from nsff_core.scene_data import SceneData
+
+    data = SceneData(tiny[1])
+    cfg = resolve_schedule(tiny_config("rfct-fast", "model.kernel.start_step=0"), data.n_frames)
+    torch.manual_seed(0)
+    model = NSFFModel(cfg.model, data.meta)
+    H, W = data.images.shape[1:3]
+    batch = data.batch_at(5, torch.arange(0, H * W, 5))
+    with torch.no_grad():
+        out = model.training_pass(batch, step=0)
+    target, nb = batch.rgb, batch.neighbour_valid[:, None].expand(2, len(batch.rgb))
+
+    def terms(**switch):
+        return total_loss(out, batch, replace(cfg.loss, **switch), step=0)[1]
+
+    base = terms()
+    assert base["pho_dynamic"] == pytest.approx(L.dynamic_color_loss(out["rgb_dynamic_blur"], target).item())
+    W_warped = (out["warped_weights"] * (1 - out["disocc"])).sum(-1)  # NSFF's compute_2d_prob
+    assert base["pho"] == pytest.approx(L.photometric_consistency_loss(out["warped"], target, W_warped, nb).item())
+
+    sharp = terms(blurred_terms="color")  # only L_cb through the kernel
+    assert sharp["cb"] == base["cb"]
+    assert sharp["pho_dynamic"] == pytest.approx(L.dynamic_color_loss(out["rgb_dynamic"], target).item())
+    moving = batch.moving
+    assert sharp["static"] == pytest.approx(L.static_color_loss(out["rgb_static"], target, moving).item())
+    assert sharp["static"] != pytest.approx(base["static"].item())
+
+    ref = terms(pho_weights="reference")  # W from the reference ray's dynamic-only weights
+    W_ref = (out["w_dynamic_only"][None] * (1 - out["disocc"])).sum(-1)
+    assert ref["pho"] == pytest.approx(L.photometric_consistency_loss(out["warped"], target, W_ref, nb).item())
+    assert ref["pho"] != pytest.approx(base["pho"].item())
+
+    mean = terms(pho_neighbours="mean")  # one weighted mean over both neighbours, not their sum
+    err = ((out["warped"] - target[None]) ** 2).mean(-1)
+    assert mean["pho"] == pytest.approx(((err * W_warped * nb).sum() / (W_warped * nb).sum()).item())
+
+    by_count = terms(ds_window_unit="samples")  # 12/128 of 8 samples: one sample either side
+    S = out["s"].shape[-1]
+    WD = L.window_sum(out["w_dynamic"], torch.arange(S, dtype=torch.float32).expand_as(out["s"]), 1.0)
+    ce = (-(WD * torch.log(1 - out["w_static"] + 1e-6)).sum(-1)).mean()
+    assert by_count["ds"] == pytest.approx(cfg.loss.ds * ce.item())
+    for switched in (sharp, ref, mean, by_count):  # each switch leaves the other terms as they were
+        changed = {k for k in base if switched[k] != base[k]}
+        assert len(changed) <= 2 and changed <= {"pho_dynamic", "static", "pho", "ds"}
+    with pytest.raises(ValueError, match="loss.pho_weights must be one of"):
+        terms(pho_weights="warpd")
 
 
 def test_the_canonical_tie_moves_the_deformation_and_leaves_the_flows_to_the_data(tiny):
