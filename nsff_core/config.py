@@ -413,6 +413,14 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+def checked_choice(key: str, value: str) -> str:
+    """value if it is one of `key`'s CHOICES, else a ValueError that names them (a config built in code or read
+    from a file is not checked as an override is, so the code that acts on a choice asks here)."""
+    if value not in CHOICES[key]:
+        raise ValueError(f"{key}={value!r}: choose one of {', '.join(CHOICES[key])}")
+    return value
+
+
 def _range(key: str) -> tuple[float, float] | None:
     return next((r for pattern, r in RANGES.items() if fnmatch.fnmatchcase(key, pattern)), None)
 
@@ -423,8 +431,7 @@ def _check_bounds(key: str, value) -> None:
     if isinstance(value, str):
         if key not in CHOICES:
             raise ValueError(f"{key!r} cannot be overridden")
-        if value not in CHOICES[key]:
-            raise ValueError(f"{key}={value!r}: choose one of {', '.join(CHOICES[key])}")
+        checked_choice(key, value)
         return
     lo_hi = _range(key)
     if lo_hi is None:

@@ -14,7 +14,7 @@ from torch import nn
 
 from nsff_core import rendering as vr
 from nsff_core.blur_kernel import DeformableSparseKernel, blur_composite
-from nsff_core.config import ModelConfig
+from nsff_core.config import ModelConfig, checked_choice
 from nsff_core.encodings import FramePlaneEncoding, PlaneEncoding
 from nsff_core.fields import DynamicOutput, ProposalField, StaticField, StaticOutput, dynamic_field
 from nsff_core.rays import NDCRays, camera_rays, ndc_to_world, project, stratified_depths, to_ndc
@@ -39,8 +39,7 @@ class RaySamples:
 class NSFFModel(nn.Module):
     def __init__(self, cfg: ModelConfig, meta: SceneMeta):
         super().__init__()
-        if cfg.density_activation not in ("relu", "softplus"):
-            raise ValueError(f"model.density_activation must be 'relu' or 'softplus', not {cfg.density_activation!r}")
+        checked_choice("model.density_activation", cfg.density_activation)
         if cfg.proposal.bins == 1 or cfg.proposal.bins < 0 or not 0 < cfg.proposal.importance <= 1:
             raise ValueError(f"model.proposal needs bins 0 (off) or at least 2, and importance in (0, 1]; got bins "
                              f"{cfg.proposal.bins}, importance {cfg.proposal.importance}")

@@ -10,7 +10,7 @@ import torch
 
 from nsff_core import losses as L
 from nsff_core import rendering as vr
-from nsff_core.config import CHOICES, LossConfig
+from nsff_core.config import LossConfig, checked_choice
 from nsff_core.scene_data import Batch
 
 
@@ -20,11 +20,7 @@ def data_decay(step: int, decay_steps: int) -> float:
 
 
 def _choice(cfg: LossConfig, name: str) -> str:
-    """cfg.<name>, checked against its choices (a saved config is not read through the override checks)."""
-    value, allowed = getattr(cfg, name), CHOICES[f"loss.{name}"]
-    if value not in allowed:
-        raise ValueError(f"loss.{name} must be one of {', '.join(map(repr, allowed))}, not {value!r}")
-    return value
+    return checked_choice(f"loss.{name}", getattr(cfg, name))
 
 
 def ds_window(s: torch.Tensor, cfg: LossConfig) -> tuple[torch.Tensor, float]:

@@ -476,7 +476,7 @@ def test_the_ablation_switches_route_each_term(tiny):
     for switched in (sharp, ref, mean, by_count):  # each switch leaves the other terms as they were
         changed = {k for k in base if switched[k] != base[k]}
         assert len(changed) <= 2 and changed <= {"pho_dynamic", "static", "pho", "ds"}
-    with pytest.raises(ValueError, match="loss.pho_weights must be one of"):
+    with pytest.raises(ValueError, match="loss.pho_weights='warpd': choose one of warped, reference"):
         terms(pho_weights="warpd")
 
 
