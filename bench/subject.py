@@ -5,6 +5,7 @@
     .venv/bin/python bench/subject.py probe RUN          # what each part of the model does at the movers' pixels
     .venv/bin/python bench/subject.py lowpass RUN [RUN ...]   # the movers' render: blurred in time or in space?
     .venv/bin/python bench/subject.py sheet RUN --out sheet.png [--time 0.5]   # a real clip's frozen moment
+    .venv/bin/python bench/subject.py ablate [--seeds 0,1,2] [--variants color,klr,...]  # issue 19's item 2
 
 `train` trains a preset on the sharp (or `--blur`) synthetic scene of bench/scenes.py (known poses) for
 `--minutes` of wall time or `--steps`, then evaluates it as `eval` does. `eval` prints, per run, PSNR on the
@@ -18,14 +19,21 @@ threshold calls static, and how much of the proposal's histogram lies on the tru
 `sheet` is for any run (a real clip has no ground truth): the moment `--time` frozen, seen from four captured
 cameras around it (within 8 frames), rows of the captured frame nearest that time | full | dynamic-only |
 static-only.
+`ablate` trains rfct-fast on the blurred set (3000 steps, one thread, `--jobs` at a time) with each of the
+dynamic path's faithful forms undone alone (`ABLATION`), over the seeds, and prints the movers' columns per
+variant; a run already under bench/out/subject/ with the same tag and step count is used again, not retrained
+(`--table`: train nothing, print what there is).
 Runs are kept under bench/out/subject/.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
+import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +45,17 @@ from scenes import OUT as BENCH_OUT  # noqa: E402
 from scenes import SYNTHETIC_RUN, masked_psnr, synthetic_scenes, view_set  # noqa: E402
 
 OUT = BENCH_OUT / "subject"
+
+# Issue 19, item 2: each change that made the dynamic path faithful to NSFF / Deblur-NeRF, undone alone (the
+# form this code had before it). "base" is the preset as it is.
+ABLATION = {
+    "base": [],
+    "color": ["loss.blurred_terms=color"],  # only L_cb through the blur kernel
+    "klr": ["model.kernel.lr=0.03"],  # the kernel at the grids' rate (rfct-fast's train.lr), not Deblur-NeRF's
+    "dssamp": ["loss.ds_window_unit=samples"],  # L_Ds's window a share of the samples (1 of 8), not of depth
+    "wref": ["loss.pho_weights=reference"],  # W_{j->i} from the reference ray's weights, not the warped render's
+    "phomean": ["loss.pho_neighbours=mean"],  # L_pho one mean over both neighbours, not the sum of the two
+}
 
 
 def subject_figures(model, capture: Path) -> dict:
@@ -302,6 +321,47 @@ def report(run: Path, sheet: bool) -> dict:
     return fig
 
 
+def ablate(a) -> None:
+    """Train what `ABLATION` x seeds lacks (subprocesses, `a.jobs` at a time), then print the table."""
+    def done(tag: str) -> Path | None:
+        for run in sorted(OUT.glob(f"{a.preset}_{tag}_2*"), reverse=True):
+            f = run / "subject.json"
+            if f.exists() and json.loads(f.read_text())["step"] == a.steps:
+                return run
+        return None
+
+    todo = [] if a.table else [(v, s) for s in a.seeds for v in a.variants if done(f"abl_{v}_s{s}") is None]
+
+    def one(job):
+        v, s = job
+        cmd = [sys.executable, __file__, "train", "--preset", a.preset, "--blur", "--steps", str(a.steps),
+               "--threads", "1", "--tag", f"abl_{v}_s{s}", "--set", f"train.seed={s}",
+               *[x for o in ABLATION[v] for x in ("--set", o)]]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        print(f"{v} seed {s}: rc {r.returncode}", flush=True)
+        if r.returncode:
+            print(r.stdout[-2000:], r.stderr[-2000:], flush=True)
+
+    with ThreadPoolExecutor(a.jobs) as ex:
+        list(ex.map(one, todo))
+    cols = (("held_out", "psnr"), ("held_out", "movers_px"), ("orbit", "movers_px"),
+            ("held_out", "static_only_static_px"))
+    print(f"{a.preset}, blurred set, {a.steps} steps, seeds {', '.join(map(str, a.seeds))}: each cell the seeds' "
+          "figures (mean)")
+    print("| variant | overrides | held-out | movers' px | orbit movers | static-only, static px |\n"
+          "|---|---|---|---|---|---|")
+    for v in a.variants:
+        runs = [done(f"abl_{v}_s{s}") for s in a.seeds]
+        figs = [json.loads((r / "subject.json").read_text()) if r else None for r in runs]  # None: not run
+
+        def cell(x: str, y: str) -> str:
+            got = [f[x][y] for f in figs if f]
+            return " / ".join(f"{f[x][y]:.2f}" if f else "-" for f in figs) + (
+                f" ({statistics.mean(got):.2f})" if got else "")
+        cells = [cell(x, y) for x, y in cols]
+        print(f"| {v} | {' '.join(ABLATION[v]) or 'the preset'} | " + " | ".join(cells) + " |", flush=True)
+
+
 HEAD = ("| run | step | held-out PSNR | static px | movers px | dynamic-only movers | orbit PSNR | orbit movers "
         "| orbit dynamic-only movers | static-only, static px |\n|---|---|---|---|---|---|---|---|---|---|")
 
@@ -331,7 +391,16 @@ def main() -> int:
     sh.add_argument("run", type=Path)
     sh.add_argument("--out", type=Path, required=True)
     sh.add_argument("--time", type=float, default=0.5)
+    ab = sub.add_parser("ablate")
+    ab.add_argument("--preset", default="rfct-fast")
+    ab.add_argument("--steps", type=int, default=3000)
+    ab.add_argument("--seeds", type=lambda x: [int(v) for v in x.split(",")], default=[0, 1, 2])
+    ab.add_argument("--variants", type=lambda x: x.split(","), default=list(ABLATION))
+    ab.add_argument("--jobs", type=int, default=2)
+    ab.add_argument("--table", action="store_true", help="print the table of the runs there are; train nothing")
     a = p.parse_args()
+    if a.cmd == "ablate" and set(a.variants) - set(ABLATION):
+        p.error(f"unknown variants {sorted(set(a.variants) - set(ABLATION))}; choose from {', '.join(ABLATION)}")
     if a.cmd == "train":
         if not (a.minutes or a.steps):
             p.error("train needs --minutes or --steps")
@@ -350,6 +419,8 @@ def main() -> int:
             print(run.name, json.dumps({k: np.round(v, 2).tolist() for k, v in r.items()}), flush=True)
     elif a.cmd == "sheet":
         print(frozen_sheet(a.run, a.out, a.time))
+    elif a.cmd == "ablate":
+        ablate(a)
     else:
         from nsff_core.config import Config
         from nsff_core.novel_views import load_trained_model
