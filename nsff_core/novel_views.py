@@ -3,7 +3,8 @@
 At a training frame's time a view is a plain render of the model. Between frames n and n+1 (t = n + r) it
 is NSFF's splatting: the samples of frames n and n+1 are rendered from the target camera, dynamic samples
 move by r times the forward flow (from n) and (1 - r) times the backward flow (from n+1), both sets are
-splatted into the target view and composited front to back, and the two images are mixed (1 - r) : r.
+splatted into the target view's depth layers, each layer is the two frames' mixed (1 - r) : r, and the layers
+are composited front to back with one transmittance (official NSFF's `render_slowmo_bt`).
 """
 from __future__ import annotations
 
@@ -99,8 +100,9 @@ def render_frame(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
 def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: int, r: float, mode: str,
                     chunk: int = 4096) -> torch.Tensor:
     """The view at time n + r (0 < r < 1) by scene-flow splatting; returns [H, W, 3] (mode full / dynamic /
-    depth). Samples are splatted into S depth layers (one per sample index for even samples) and composited
-    with the blended rule, so at r -> 0 (or 1) this is the plain render of frame n (or n + 1)."""
+    depth). Samples are splatted into S depth layers (one per sample index for even samples), the frames'
+    layers mixed and composited with the blended rule, so at r -> 0 (or 1) this is the plain render of frame n
+    (or n + 1)."""
     meta = model.meta
     t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
     uv = _pixel_grid(intr, c2w.device)
@@ -131,9 +133,8 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
                 keep = (a > _ALPHA_MIN) & (z > 0)  # moved samples behind the camera must not splat mirrored
                 c = depth_value if mode == "depth" else c
                 vr.splat_to_layers(buf, px[keep], index[keep], a[keep], c[keep], intr.width, is_static)
-    img0 = vr.composite_layers(layers[0], intr.width)[0]
-    img1 = vr.composite_layers(layers[1], intr.width)[0]
-    return (1 - r) * img0 + r * img1
+    # the two frames' layers mixed (1 - r) : r and composited with one transmittance (official NSFF)
+    return vr.composite_layers(torch.stack(layers), intr.width, torch.tensor([1 - r, r]))[0]
 
 
 def frame_interval(times: np.ndarray, t: float) -> tuple[int, float]:

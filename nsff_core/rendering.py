@@ -157,20 +157,28 @@ def splat_to_layers(buffer: torch.Tensor, pixels: torch.Tensor, layer: torch.Ten
         buffer.index_put_((layer[ok], cy[ok] * width + cx[ok]), row, accumulate=True)
 
 
-def composite_layers(buffer: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+def composite_layers(buffer: torch.Tensor, width: int, mix: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """Composite splatted layers front to back with NSFF's blended rule (design note §2):
     T_k = prod_{j<k} (1 - A^st_j)(1 - A^dy_j), out = sum_k T_k P_k, where P_k is layer k's premultiplied
     colour; with every sample on its own pixel this is exactly `blended_composite`.
-    buffer: [L, H*W, C + 2] from `splat_to_layers` -> (image [H, W, C], opacity [H, W])."""
-    L, HW, C2 = buffer.shape
+
+    buffer: [L, H*W, C + 2] from `splat_to_layers`, or [F, L, H*W, C + 2] the layers of F frames with `mix` [F]
+    (summing to 1): then each layer is the frames' mix, P_k = sum_f m_f P_fk and 1 - A_k = sum_f m_f (1 - A^st_fk)
+    (1 - A^dy_fk), composited with one transmittance (official NSFF's fractional time, `render_slowmo_bt`: what
+    is opaque in either frame occludes both, not two images cross-faded) -> (image [H, W, C], opacity [H, W])."""
+    if mix is None:
+        buffer, mix = buffer[None], buffer.new_ones(1)
+    F, L, HW, C2 = buffer.shape
     a_st, a_dy = buffer[..., -2], buffer[..., -1]
     total = a_st + a_dy
     # overlapping splats can add up past 1: scale the layer back to full opacity
     scale = torch.where(total > 1, 1 / total.clamp_min(1e-12), torch.ones_like(total))
     a_st, a_dy = a_st * scale, a_dy * scale
-    premult = buffer[..., :-2] * scale[..., None]
-    keep = (1 - a_st) * (1 - a_dy)
+    m = mix.to(buffer).view(F, 1, 1)
+    premult = (m[..., None] * buffer[..., :-2] * scale[..., None]).sum(0)
+    keep = (m * (1 - a_st) * (1 - a_dy)).sum(0)
     T = torch.cumprod(torch.cat([torch.ones_like(keep[:1]), keep[:-1] + 1e-10], 0), 0)
     image = (T[..., None] * premult).sum(0)
-    acc = (T * (a_st + a_dy)).sum(0)
+    acc = (T * (m * (a_st + a_dy)).sum(0)).sum(0)
     return image.reshape(HW // width, width, C2 - 2), acc.reshape(HW // width, width)

@@ -188,6 +188,25 @@ def test_splat_layers_composite_front_to_back():
     assert img[0, 1].abs().max() == 0
 
 
+def test_two_frames_mix_in_each_layer_under_one_transmittance():
+    # frame n: dynamic red at alpha 0.5 in the near layer; frame n+1: opaque static green in the far layer.
+    # r = 0.5, NSFF's rule by hand: layer 0 P = 0.5 * 0.5 red, 1 - A = 0.5 * 0.5 + 0.5 * 1 = 0.75; layer 1
+    # P = 0.5 green seen through 0.75: (0.25, 0.375, 0). Two images cross-faded would give (0.25, 0.5, 0).
+    bufs = torch.zeros(2, 2, 1, 5)
+    vr.splat_to_layers(bufs[0], torch.tensor([[0.5, 0.5]]), torch.tensor([0]), torch.tensor([0.5]), RED[None], 1,
+                       static=False)
+    vr.splat_to_layers(bufs[1], torch.tensor([[0.5, 0.5]]), torch.tensor([1]), torch.tensor([1.0]), GREEN[None], 1,
+                       static=True)
+    img, acc = vr.composite_layers(bufs, 1, torch.tensor([0.5, 0.5]))
+    assert torch.allclose(img[0, 0], torch.tensor([0.25, 0.375, 0.0]), atol=1e-5)
+    assert acc[0, 0] == pytest.approx(0.25 + 0.75 * 0.5, abs=1e-5)
+    # a mix of one frame is that frame's own composite
+    for f in (0, 1):
+        one = vr.composite_layers(bufs, 1, torch.tensor([1.0 - f, float(f)]))
+        own = vr.composite_layers(bufs[f], 1)
+        assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(one, own))
+
+
 def test_splat_between_pixels_is_bilinear():
     # u = 1.0 lies halfway between the centres of columns 0 (0.5) and 1 (1.5): half the opacity on each
     img, acc = _splat([([[1.0, 0.5]], [0], [0.8], RED[None], False)], 1, 3, 1)
