@@ -167,6 +167,9 @@ class LossConfig:
     spatial_smooth: float = 0.1  # NSFF's scene-flow smoothness between neighbouring samples of a ray
     temporal_smooth: float = 0.1  # NSFF's constant velocity over three frames, |f_fwd + f_bwd|^2
     blend_entropy: float = 1e-3  # NSFF's entropy of the blend weight v (a point is static or dynamic)
+    # inside the motion masks the dynamic-only render may not lie behind the static-only one (NDC hinge, not in
+    # eq. 17): a seen mover is in front of what it hides, which one moving camera cannot tell otherwise
+    depth_order: float = 0.0
     # K-planes' regularisers of the plane encodings (fast presets; no effect on frequency-encoded fields)
     plane_tv: float = 0.0  # eq. 6 on every space plane of both fields
     plane_time_smooth: float = 0.0  # eq. 7 on the dynamic field's space-time planes

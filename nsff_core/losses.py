@@ -105,6 +105,23 @@ def canonical_consistency_loss(canonical: torch.Tensor, canonical_warped: torch.
     return weighted_mean(err, weights.detach()[None] * (1.0 - disocc) * valid[..., None])
 
 
+def depth_order_loss(w_dynamic: torch.Tensor, w_static: torch.Tensor, s: torch.Tensor, moving: torch.Tensor
+                     ) -> torch.Tensor:
+    """Not in eq. 17: a mover that is seen occludes the static scene behind it, so at a motion-mask pixel the
+    dynamic-only render cannot lie behind the static-only one. One moving camera cannot tell a mover's depth
+    from its motion (a subject the camera follows looks like a far static point), and without a learnt depth
+    prior nothing else forbids the far answer, which other views then hide behind the background (the skate
+    clip, docs/subject.md). Hinge on the opacity-normalised NDC depths, the static one a stop-gradient target:
+        L = sum_r m_r max(0, s_dy,r - sg(s_st,r)) / sum_r m_r,   s_x,r = sum_k w_x,k s_k / sum_k w_x,k.
+
+    w_dynamic, w_static: [R, S] the dynamic-only and static-only compositing weights; s: [R, S] sample depths
+    (NDC); moving: [R] bool, the motion mask."""
+    def mean_depth(w):
+        return (w * s).sum(-1) / w.sum(-1).clamp_min(1e-6)
+    behind = (mean_depth(w_dynamic) - mean_depth(w_static.detach())).clamp_min(0)
+    return weighted_mean(behind, moving.to(behind.dtype))
+
+
 def disocclusion_reg(disocc: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """NSFF: mean |p| over neighbours, so occlusion is only claimed where the warp cannot explain a ray.
 

@@ -201,7 +201,7 @@ class NSFFModel(nn.Module):
                                                rs.static.blend)
         rgb_dy, w_dyo = vr.composite(rs.alpha_dynamic, dy.rgb)
         rgb_so, w_so = vr.composite(rs.alpha_static, rs.static.rgb)
-        out = {"rgb": rgb, "rgb_static": rgb_so, "w_static": w_st,
+        out = {"rgb": rgb, "rgb_static": rgb_so, "w_static": w_st, "w_static_only": w_so,
                "w_dynamic": w_dy, "s": rs.s, "alpha_dynamic": rs.alpha_dynamic, "rgb_dynamic": rgb_dy,
                "depth_dynamic": vr.expected_value(w_dyo, rs.s), "depth_blended": vr.expected_value(w_st + w_dy, rs.s),
                "flow_fwd": dy.flow_fwd, "flow_bwd": dy.flow_bwd, "blend": rs.static.blend}

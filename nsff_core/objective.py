@@ -76,6 +76,9 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     if cfg.canonical and "canonical" in out:
         terms["canonical"] = cfg.canonical * L.canonical_consistency_loss(
             out["canonical"], out["canonical_warped"], out["w_dynamic_only"], out["disocc"], nb)
+    if cfg.depth_order:
+        terms["order"] = cfg.depth_order * L.depth_order_loss(out["w_dynamic_only"], out["w_static_only"], out["s"],
+                                                              batch.moving.to(dev))
     if cfg.disocclusion:
         terms["disocc"] = cfg.disocclusion * L.disocclusion_reg(out["disocc"], nb)
     if cfg.min_flow:

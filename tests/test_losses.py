@@ -130,6 +130,23 @@ def test_the_ds_window_in_samples_is_a_count_of_samples():
     assert torch.allclose(L.window_sum(w, idx, eps), torch.tensor([[3.0, 6, 9, 7]]))
 
 
+def test_depth_order_loss_only_where_a_mover_lies_behind_the_background():
+    s = torch.tensor([[0.2, 0.4, 0.6]]).expand(3, 3)
+    static = torch.tensor([[0.0, 0.8, 0.0]]).expand(3, 3)  # the background at 0.4 on every ray
+    dynamic = torch.tensor([[0.0, 0.0, 0.5],  # behind it by 0.2 (half opaque: its own mean depth counts)
+                            [0.9, 0.0, 0.0],  # in front: no penalty
+                            [0.0, 0.0, 1.0]]).requires_grad_()  # behind, but outside the motion mask
+    moving = torch.tensor([True, True, False])
+    static = static.clone().requires_grad_()
+    loss = L.depth_order_loss(dynamic, static, s, moving)
+    assert loss.item() == pytest.approx(0.2 / 2)
+    loss.backward()
+    assert static.grad is None  # the background is the target: the mover moves, not the wall
+    assert dynamic.grad[1:].abs().max() == 0 and dynamic.grad[0].abs().max() > 0
+    # moving the behind ray's weight forward lowers it: d/dw_k of sum w s / sum w at w = (0, 0, 0.5)
+    assert torch.allclose(dynamic.grad[0], torch.tensor([0.2 - 0.6, 0.4 - 0.6, 0.0]) / 0.5 / 2, atol=1e-6)
+
+
 def test_dynamic_static_cross_entropy():
     w_dy = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
     s = torch.tensor([[0.1, 0.2, 0.3, 0.4]])
