@@ -3,6 +3,7 @@
     L = L_cb + L_pho + b1 L_data + b2 L_ali + b3 L_dy + b4 L_Ds   [+ NSFF regularisers]
                                                                   [+ the fast presets' static and grid terms]
                                                                   [+ the proposal sampler's L_prop]
+                                                                  [+ the movers' depth order]
 """
 from __future__ import annotations
 
