@@ -327,6 +327,9 @@ def _nsff_fast() -> Config:
     cfg.loss.plane_tv = 1e-3
     # L_z on the full render's depth: the dynamic field is empty on the static scene here
     cfg.loss.depth_of = "blended"
+    # a mover in front of what it hides: on the skate clip 22-66% of the skater's pixels lay behind the static
+    # scene without it, none with it (docs/subject.md, "The mover behind the wall")
+    cfg.loss.depth_order = 1.0
     return cfg
 
 

@@ -73,6 +73,7 @@ def test_rfct_runs_every_term(tiny, tmp_path, name):
     assert "ali" not in first and "ali" in last  # the kernel switches on after its warm-up
     assert "cyc" not in last  # NSFF-RFCT drops the cycle loss with the kernel
     assert ("proposal" in last) == (name == "rfct-fast")  # only the fast presets sample from a proposal
+    assert ("order" in last) == (name == "rfct-fast")  # the movers' depth order: the fast presets
     nsff = tiny_config("nsff-cpu", "train.steps=2", "train.log_every=1")
     Trainer(scene, tmp_path / "nsff", nsff).train()
     row = read_log(tmp_path / "nsff")[-1]
