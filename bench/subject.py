@@ -6,6 +6,7 @@
     .venv/bin/python bench/subject.py lowpass RUN [RUN ...]   # the movers' render: blurred in time or in space?
     .venv/bin/python bench/subject.py sheet RUN --out sheet.png [--time 0.5]   # a real clip's frozen moment
     .venv/bin/python bench/subject.py ablate [--seeds 0,1,2] [--variants color,klr,...]  # issue 19's item 2
+    .venv/bin/python bench/subject.py order RUN [RUN ...]   # any run: does its mover lie behind the static scene?
 
 `train` trains a preset on the sharp (or `--blur`) synthetic scene of bench/scenes.py (known poses) for
 `--minutes` of wall time or `--steps`, then evaluates it as `eval` does. `eval` prints, per run, PSNR on the
@@ -23,6 +24,9 @@ static-only.
 dynamic path's faithful forms undone alone (`ABLATION`), over the seeds, and prints the movers' columns per
 variant; a run already under bench/out/subject/ with the same tag and step count is used again, not retrained
 (`--table`: train nothing, print what there is).
+`order` works on any run, a real clip's too: at the motion-mask pixels of four training frames, the share of
+those where the dynamic-only render is opaque (> 0.5) whose depth lies more than 0.02 NDC behind the static-only
+render's (a mover hidden behind what it should occlude), with both renders' median depths.
 Runs are kept under bench/out/subject/.
 """
 from __future__ import annotations
@@ -282,6 +286,42 @@ def lowpass(model, capture: Path, scene: Path, frames=(10, 14, 21)) -> dict:
     return {"truth": m[0], "time_averaged_0.5_1_2": list(m[1:4]), "blurred_1_2_3px": list(m[4:7])}
 
 
+def depth_order(run: Path, frames: int = 4, pixels: int = 3000, margin: float = 0.02) -> list[dict]:
+    """Per training frame: the motion-mask pixels (up to `pixels`, a fixed random choice) where the dynamic-only
+    render is opaque, the share of them whose dynamic depth (opacity-normalised, NDC) lies more than `margin`
+    behind the static-only render's, and the two medians."""
+    import torch
+
+    from nsff_core import rendering as vr
+    from nsff_core.files import read_json
+    from nsff_core.images import read_mask
+    from nsff_core.novel_views import load_trained_model
+    from nsff_core.scene_data import SceneMeta
+
+    model = load_trained_model(run)
+    scene = Path(read_json(run / "run.json")["scene"])
+    tf = read_json(scene / "transforms.json")
+    intr, rows = model.meta.intrinsics, []
+    for i in np.linspace(0, len(tf["frames"]) - 1, frames + 2).round().astype(int)[1:-1]:
+        rr, cc = np.nonzero(read_mask(scene / "masks" / f"{Path(tf['frames'][i]['file_path']).stem}.png"))
+        pick = np.random.default_rng(0).choice(len(rr), min(pixels, len(rr)), replace=False)
+        uv = torch.from_numpy(np.stack([cc[pick], rr[pick]], -1)).float() + 0.5
+        with torch.no_grad():
+            rays = model.ndc_rays(model.c2w[i], uv, intr.fx, intr.fy, intr.cx, intr.cy)
+            rs = model.sample_rays(rays, SceneMeta.field_time(model.meta.times[i]), perturb=False,
+                                   samples=model.render_samples)
+            w_dy = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)[1]
+            w_st = vr.composite(rs.alpha_static, rs.static.rgb)[1]
+            s_dy, s_st = (vr.expected_value(w, rs.s) / w.sum(-1).clamp_min(1e-6) for w in (w_dy, w_st))
+            opaque = w_dy.sum(-1) > 0.5
+        rows.append({"frame": int(i), "opaque_px": int(opaque.sum()),
+                     "behind_static": round(float(((s_dy > s_st + margin) & opaque).sum()
+                                                  / opaque.sum().clamp_min(1)), 4),
+                     "median_s_dynamic": round(float(s_dy[opaque].median()), 3),
+                     "median_s_static": round(float(s_st[opaque].median()), 3)})
+    return rows
+
+
 def read_rgb_float(path: Path) -> np.ndarray:
     from nsff_core.images import read_rgb
     return read_rgb(path).astype(np.float32) / 255.0
@@ -391,6 +431,8 @@ def main() -> int:
     sh.add_argument("run", type=Path)
     sh.add_argument("--out", type=Path, required=True)
     sh.add_argument("--time", type=float, default=0.5)
+    od = sub.add_parser("order")
+    od.add_argument("runs", nargs="+", type=Path)
     ab = sub.add_parser("ablate")
     ab.add_argument("--preset", default="rfct-fast")
     ab.add_argument("--steps", type=int, default=3000)
@@ -421,6 +463,9 @@ def main() -> int:
         print(frozen_sheet(a.run, a.out, a.time))
     elif a.cmd == "ablate":
         ablate(a)
+    elif a.cmd == "order":
+        for run in a.runs:
+            print(run.name, json.dumps(depth_order(run)), flush=True)
     else:
         from nsff_core.config import Config
         from nsff_core.novel_views import load_trained_model
