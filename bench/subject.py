@@ -55,7 +55,7 @@ OUT = BENCH_OUT / "subject"
 ABLATION = {
     "base": [],
     "color": ["loss.blurred_terms=color"],  # only L_cb through the blur kernel
-    "klr": ["model.kernel.lr=0.03"],  # the kernel at the grids' rate (rfct-fast's train.lr), not Deblur-NeRF's
+    "klr": ["model.kernel.lr={train_lr}"],  # the kernel in the fields' group, at train.lr, not Deblur-NeRF's
     "dssamp": ["loss.ds_window_unit=samples"],  # L_Ds's window a share of the samples (1 of 8), not of depth
     "wref": ["loss.pho_weights=reference"],  # W_{j->i} from the reference ray's weights, not the warped render's
     "phomean": ["loss.pho_neighbours=mean"],  # L_pho one mean over both neighbours, not the sum of the two
@@ -370,13 +370,17 @@ def ablate(a) -> None:
                 return run
         return None
 
+    from nsff_core.config import preset
+
+    train_lr = preset(a.preset).train.lr
+    overrides = {v: [o.format(train_lr=train_lr) for o in ABLATION[v]] for v in a.variants}
     todo = [] if a.table else [(v, s) for s in a.seeds for v in a.variants if done(f"abl_{v}_s{s}") is None]
 
     def one(job):
         v, s = job
         cmd = [sys.executable, __file__, "train", "--preset", a.preset, "--blur", "--steps", str(a.steps),
                "--threads", "1", "--tag", f"abl_{v}_s{s}", "--set", f"train.seed={s}",
-               *[x for o in ABLATION[v] for x in ("--set", o)]]
+               *[x for o in overrides[v] for x in ("--set", o)]]
         r = subprocess.run(cmd, capture_output=True, text=True)
         print(f"{v} seed {s}: rc {r.returncode}", flush=True)
         if r.returncode:
@@ -399,7 +403,7 @@ def ablate(a) -> None:
             return " / ".join(f"{f[x][y]:.2f}" if f else "-" for f in figs) + (
                 f" ({statistics.mean(got):.2f})" if got else "")
         cells = [cell(x, y) for x, y in cols]
-        print(f"| {v} | {' '.join(ABLATION[v]) or 'the preset'} | " + " | ".join(cells) + " |", flush=True)
+        print(f"| {v} | {' '.join(overrides[v]) or 'the preset'} | " + " | ".join(cells) + " |", flush=True)
 
 
 HEAD = ("| run | step | held-out PSNR | static px | movers px | dynamic-only movers | orbit PSNR | orbit movers "
