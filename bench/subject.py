@@ -215,7 +215,7 @@ def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, 
             mag = torch.maximum(rs.dynamic.flow_fwd.norm(dim=-1), rs.dynamic.flow_bwd.norm(dim=-1))
             s_dyn = vr.expected_value(w_dyo, rs.s)
             w_all = w_st + w_dy  # how far the blended weight spreads along the ray about its mean (a smear in depth)
-            s_mean = vr.expected_value(w_all, rs.s) / w_all.sum(-1).clamp_min(1e-6)
+            s_mean = vr.opacity_normalised_depth(w_all, rs.s)
             spread = ((w_all * (rs.s - s_mean[:, None]) ** 2).sum(-1) / w_all.sum(-1).clamp_min(1e-6)).sqrt()
             hist = rs.histogram if rs.histogram is not None else \
                 model.ray_depths(rays, t, model.render_samples, perturb=False)[1]
@@ -312,7 +312,7 @@ def depth_order(run: Path, frames: int = 4, pixels: int = 3000, margin: float = 
                                    samples=model.render_samples)
             w_dy = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)[1]
             w_st = vr.composite(rs.alpha_static, rs.static.rgb)[1]
-            s_dy, s_st = (vr.expected_value(w, rs.s) / w.sum(-1).clamp_min(1e-6) for w in (w_dy, w_st))
+            s_dy, s_st = (vr.opacity_normalised_depth(w, rs.s) for w in (w_dy, w_st))
             opaque = w_dy.sum(-1) > 0.5
         rows.append({"frame": int(i), "opaque_px": int(opaque.sum()),
                      "behind_static": round(float(((s_dy > s_st + margin) & opaque).sum()

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from nsff_core import rendering as vr
+
 
 def weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """sum(w x) / max(sum(w), 1e-8) with w broadcast to x."""
@@ -116,9 +118,8 @@ def depth_order_loss(w_dynamic: torch.Tensor, w_static: torch.Tensor, s: torch.T
 
     w_dynamic, w_static: [R, S] the dynamic-only and static-only compositing weights; s: [R, S] sample depths
     (NDC); moving: [R] bool, the motion mask."""
-    def mean_depth(w):
-        return (w * s).sum(-1) / w.sum(-1).clamp_min(1e-6)
-    behind = (mean_depth(w_dynamic) - mean_depth(w_static.detach())).clamp_min(0)
+    depth = vr.opacity_normalised_depth
+    behind = (depth(w_dynamic, s) - depth(w_static.detach(), s)).clamp_min(0)
     return weighted_mean(behind, moving.to(behind.dtype))
 
 

@@ -106,6 +106,12 @@ def expected_value(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     return (weights[..., None] * values).sum(-2)
 
 
+def opacity_normalised_depth(weights: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """sum_k w_k s_k / sum_k w_k: where along the ray a render's weight lies, whatever its opacity.
+    weights, s: [R, S] -> [R] (a ray without weight gives 0)."""
+    return expected_value(weights, s) / weights.sum(-1).clamp_min(1e-6)
+
+
 def disocclusion_weight(weights_warped: torch.Tensor, disocc: torch.Tensor) -> torch.Tensor:
     """W_{j->i} = sum_k sg(w~_k) (1 - p_{i->j}(x_k)): how much of the ray the warp from frame j can explain,
     with w~ the compositing weights of the warped render C_{j->i} (official NSFF's `compute_2d_prob`).

@@ -236,3 +236,9 @@ def test_overlapping_splats_saturate_at_full_opacity():
                       1, 1, 1)
     assert acc[0, 0] == pytest.approx(1.0, abs=1e-5)
     assert torch.allclose(img[0, 0], torch.tensor([0.5, 0.5, 0.0]), atol=1e-5)
+
+
+def test_opacity_normalised_depth():
+    s = torch.tensor([[0.2, 0.4, 0.6], [0.2, 0.4, 0.6]])
+    w = torch.tensor([[0.0, 0.25, 0.25], [0.0, 0.0, 0.0]])  # half opaque, its weight at 0.4 and 0.6
+    assert torch.allclose(vr.opacity_normalised_depth(w, s), torch.tensor([0.5, 0.0]))
