@@ -7,6 +7,7 @@
     .venv/bin/python bench/subject.py sheet RUN --out sheet.png [--time 0.5]   # a real clip's frozen moment
     .venv/bin/python bench/subject.py ablate [--seeds 0,1,2] [--variants color,klr,...]  # issue 19's item 2
     .venv/bin/python bench/subject.py order RUN [RUN ...]   # any run: does its mover lie behind the static scene?
+    .venv/bin/python bench/subject.py tracking RUN [RUN ...]   # a deformed field: is each mover one canonical place?
 
 `train` trains a preset on the sharp (or `--blur`) synthetic scene of bench/scenes.py (known poses) for
 `--minutes` of wall time or `--steps`, then evaluates it as `eval` does. `eval` prints, per run, PSNR on the
@@ -322,6 +323,37 @@ def depth_order(run: Path, frames: int = 4, pixels: int = 3000, margin: float = 
     return rows
 
 
+def tracking(model, capture: Path) -> list[float]:
+    """A deformed field's grip on the motion, per mover: 1 - spread of its surface points' canonical points over
+    the training times / spread of those points themselves (mean distance to their mean over time, NDC; 48
+    points of the hemisphere that faces the cameras, moving with the centre as the texture does). 1: the
+    deformation brings each point of the mover to one canonical place at every time; 0: the canonical space moves
+    as much as the mover; below 0: it scatters them."""
+    import torch
+
+    from nsff_core.files import read_json
+    from nsff_core.rays import world_to_ndc
+    from nsff_core.synthetic.scene import default_set
+
+    cfg = read_json(capture / "meta.json")["config"]
+    norm = model.meta.normalization
+    A_inv, scale = np.linalg.inv(np.asarray(norm["average_pose"])), norm["scale"]
+    times = np.asarray(model.meta.times)
+    shares = []
+    u = np.random.default_rng(0).normal(size=(48, 3))
+    u[:, 2] = np.abs(u[:, 2]) + 0.3  # the cameras look down -z from z ~ 0: the side facing +z is the one seen
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    for sp in (s for s in default_set(cfg["texture_detail"]).spheres if s.dynamic):
+        xw = (np.stack([sp.center_at(t) for t in times])[:, None] + sp.radius * u[None]).reshape(-1, 3)  # [T*P, 3]
+        x = world_to_ndc(torch.from_numpy((A_inv @ np.c_[xw, np.ones(len(xw))].T).T[:, :3] * scale).float(),
+                         model.meta.ndc).reshape(len(times), len(u), 3)
+        with torch.no_grad():
+            c = model.dynamic.canonical_of(x, model.field_times[:, None].expand(len(times), len(u)))
+        spread = lambda p: (p - p.mean(0)).norm(dim=-1).mean().item()  # noqa: E731  [T, P, 3] over T
+        shares.append(1.0 - spread(c) / spread(x))
+    return shares
+
+
 def read_rgb_float(path: Path) -> np.ndarray:
     from nsff_core.images import read_rgb
     return read_rgb(path).astype(np.float32) / 255.0
@@ -437,6 +469,8 @@ def main() -> int:
     sh.add_argument("--time", type=float, default=0.5)
     od = sub.add_parser("order")
     od.add_argument("runs", nargs="+", type=Path)
+    tk = sub.add_parser("tracking", help="a deformed field: does it bring each mover to one canonical place?")
+    tk.add_argument("runs", nargs="+", type=Path)
     ab = sub.add_parser("ablate")
     ab.add_argument("--preset", default="rfct-fast")
     ab.add_argument("--steps", type=int, default=3000)
@@ -467,6 +501,10 @@ def main() -> int:
         print(frozen_sheet(a.run, a.out, a.time))
     elif a.cmd == "ablate":
         ablate(a)
+    elif a.cmd == "tracking":
+        from nsff_core.novel_views import load_trained_model
+        for run in a.runs:
+            print(run.name, [round(v, 3) for v in tracking(load_trained_model(run), synthetic_scenes()["capture"])])
     elif a.cmd == "order":
         for run in a.runs:
             print(run.name, json.dumps(depth_order(run)), flush=True)

@@ -140,6 +140,11 @@ class LossConfig:
     static_masked: float = 0.0  # static-only render vs observed colour outside the motion mask (not in eq. 17)
     pho_share_step: int = 0  # from this step on L_pho counts pixels by their dynamic share (0: the first decay)
     flow: float = 0.02  # b1 on L_geo (eq. 4-5), flow error in pixels
+    # L_geo over longer tracks, at the motion masks' rays: the dynamic-only render's point carried by the field's
+    # own scene flows, frame by frame, to frames i -+ 2..chain_frames, against the measured flows chained as far
+    # (`flow_chains`); decays as L_data does
+    flow_chain: float = 0.0
+    chain_frames: int = 4  # the tracks of the multi-frame L_geo reach frames i -+ 2..this
     depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
     # whose depth L_z compares with the prior: "dynamic" (official NSFF: the dynamic-only render) or "blended"
     # (the full render, what is seen: the static field's surfaces where the dynamic field is empty)
@@ -399,7 +404,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "model.*.planes.time_res": (0, 10_000), "model.*.lr_scale": (0, 100),
     "model.samples": (1, 512), "model.render_samples": (0, 512), "model.sigma_noise": (0, 10),
     "loss.*_steps": (0, 10**8), "loss.*_step": (0, 10**8), "loss.dy_flow_threshold": (0, 1),
-    "loss.ds_window": (0, 1), "loss.*": (0, 10_000),  # the weights
+    "loss.ds_window": (0, 1), "loss.chain_frames": (2, 32), "loss.*": (0, 10_000),  # the weights
     "train.steps": (1, 10**8), "train.rays": (1, 65_536), "train.lr": (1e-8, 1), "train.lr_final": (0, 1),
     "train.mining_fraction": (0, 1), "train.mining_steps": (0, 10**8), "train.chunk": (1, 2**20),
     "train.seed": (0, 2**32 - 1), "train.holdout_every": (0, 10_000), "train.holdout_min_frames": (0, 10**6),

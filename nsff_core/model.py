@@ -186,6 +186,25 @@ class NSFFModel(nn.Module):
 
     # -- training ------------------------------------------------------------------------------------------
 
+    def _chain_pixels(self, i: int, X: torch.Tensor, viewdirs: torch.Tensor, noise: float, K: int) -> torch.Tensor:
+        """Frame i's ray points X [R, 3] (NDC, where the dynamic-only render lies) carried by the dynamic field's scene
+        flows, one frame at a time, to frames i -+ k, and projected there: [2, K-1, R, 2] pixels for k = 2..K (the
+        backward track first). Frames past the clip's ends are clamped; the chained flows' validity masks them."""
+        N, cam, R = len(self.meta.names), self.meta.frame_intrinsics, X.shape[0]
+        clamp = lambda f: min(max(f, 0), N - 1)  # noqa: E731
+        x, px = torch.cat([X, X]), []  # [2R, 3]: the backward track's points, then the forward one's
+        for k in range(1, K + 1):
+            t = torch.cat([self.field_times[clamp(i - k + 1)].expand(R), self.field_times[clamp(i + k - 1)].expand(R)])
+            # each flow read at the track's point with its gradient stopped: through a 4D MLP's high frequencies
+            # the Jacobians' product along the track blows up, and the flows everywhere with it
+            out = self.query_dynamic(x.detach()[:, None], t, torch.cat([viewdirs, viewdirs]), noise)
+            x = x + torch.cat([out.flow_bwd[:R, 0], out.flow_fwd[R:, 0]])
+            if k >= 2:
+                px.append(torch.stack([project(ndc_to_world(x[h * R:(h + 1) * R], self.meta.ndc), self.c2w[j],
+                                               cam[j].fx, cam[j].fy, cam[j].cx, cam[j].cy)[0]
+                                       for h, j in enumerate((clamp(i - k), clamp(i + k)))]))
+        return torch.stack(px, 1)  # [2, K-1, R, 2]
+
     def training_pass(self, batch: Batch, step: int) -> dict[str, torch.Tensor]:
         """Everything eq. 17's terms need for one batch of rays from frame i (see `objective.total_loss`)."""
         self.step = step
@@ -238,6 +257,11 @@ class NSFFModel(nn.Module):
                    w_dynamic_only=w_dyo)
         if dy.canonical is not None:
             out.update(canonical=dy.canonical, canonical_warped=torch.stack(canon))
+        if batch.chain_flow is not None:  # the movers' rays only: elsewhere the dynamic field is empty
+            on = torch.nonzero(batch.moving.to(dev)).squeeze(1)
+            X = vr.expected_value(w_dyo[on], rs.points[on]) / w_dyo[on].sum(-1, keepdim=True).clamp_min(1e-6)
+            out.update(chain_rays=on, chain_pixels=self._chain_pixels(i, X, rays.viewdirs[on], noise,
+                                                                      batch.chain_flow.shape[1] + 1))
 
         out.update(self._grid_planes())
         if self.kernel is not None and step >= self.cfg.kernel.start_step:

@@ -4,6 +4,7 @@
                                                                   [+ the fast presets' static and grid terms]
                                                                   [+ the proposal sampler's L_prop]
                                                                   [+ the movers' depth order]
+                                                                  [+ L_geo over chained flows]
 """
 from __future__ import annotations
 
@@ -67,6 +68,11 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     if cfg.flow:
         terms["geo"] = cfg.flow * decay * L.flow_loss(out["pred_pixels"], batch.uv.to(dev), batch.flow.to(dev),
                                                       flow_valid)
+    if cfg.flow_chain and "chain_pixels" in out and len(out["chain_rays"]):
+        on = out["chain_rays"]
+        terms["geo_chain"] = cfg.flow_chain * decay * L.flow_loss(
+            out["chain_pixels"].flatten(0, 1), batch.uv.to(dev)[on], batch.chain_flow.to(dev)[:, :, on].flatten(0, 1),
+            batch.chain_valid.to(dev)[:, :, on].flatten(0, 1))
     dv = batch.disparity_valid.to(dev)
     if cfg.depth and int(dv.sum()) > 8:
         terms["z"] = cfg.depth * decay * L.depth_loss(out[f"depth_{_choice(cfg, 'depth_of')}"][dv],

@@ -9,6 +9,7 @@ import torch
 
 from nsff_core.cameras import Intrinsics, view_camera
 from nsff_core.files import read_json
+from nsff_core.flow_chains import chain_flows
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.prepare.bounds import normalize_poses
 from nsff_core.rays import NDC
@@ -77,12 +78,16 @@ class Batch:
     disparity: torch.Tensor  # [R] depth prior as 1 / depth
     disparity_valid: torch.Tensor  # [R] bool
     moving: torch.Tensor  # [R] bool, in the frame's motion mask
+    # the flows chained to i -+ k, k = 2..K (`SceneData(chain_frames=K)`; None without): pixels, and their validity
+    chain_flow: torch.Tensor | None = None  # [2, K-1, R, 2]
+    chain_valid: torch.Tensor | None = None  # [2, K-1, R]
 
 
 class SceneData:
     """All frames of a prepared scene in memory (float32 tensors on the CPU)."""
 
-    def __init__(self, scene_dir: str | Path):
+    def __init__(self, scene_dir: str | Path, chain_frames: int = 0):
+        """chain_frames: K >= 2 also chains the measured flows of every batch's rays to frames i -+ 2..K."""
         scene_dir = Path(scene_dir)
         tp = scene_dir / "transforms.json"
         if not tp.exists():
@@ -141,6 +146,7 @@ class SceneData:
         self.masks = t(masks, torch.bool)
         self.disparity = t(disp)
         self._mask_pixels = [torch.nonzero(m.reshape(-1)).squeeze(1) for m in self.masks]
+        self.chain_frames = chain_frames
 
         self.train_frames = list(range(self.n_frames))
 
@@ -185,4 +191,10 @@ class SceneData:
         flow = torch.stack([self.flow_bwd[i, rows, cols], self.flow_fwd[i, rows, cols]])
         valid = torch.stack([self.bwd_valid[i, rows, cols], self.fwd_valid[i, rows, cols]]).float() * has[:, None]
         disp = self.disparity[i, rows, cols]
-        return Batch(i, uv, self.images[i, rows, cols], flow, valid, has, disp, disp > 0, self.masks[i, rows, cols])
+        chain = chain_valid = None
+        if self.chain_frames >= 2:
+            tracks = [chain_flows(f, v, i, uv, step, self.chain_frames)
+                      for f, v, step in ((self.flow_bwd, self.bwd_valid, -1), (self.flow_fwd, self.fwd_valid, 1))]
+            chain, chain_valid = torch.stack([c for c, _ in tracks]), torch.stack([v for _, v in tracks]).float()
+        return Batch(i, uv, self.images[i, rows, cols], flow, valid, has, disp, disp > 0, self.masks[i, rows, cols],
+                     chain, chain_valid)

@@ -128,7 +128,7 @@ class Trainer:
                 raise RunError("a new run needs a config (a preset)")
             self.cfg = cfg
         self.scene_dir = Path(scene_dir)
-        self.data = SceneData(self.scene_dir)
+        self.data = SceneData(self.scene_dir, self.cfg.loss.chain_frames if self.cfg.loss.flow_chain else 0)
         if self.device.type == "cuda":  # the frames and priors live on the GPU: no host copy a step
             self.data.to(self.device)
         self.held_out = self.data.hold_out(self.cfg.train.holdout_every, self.cfg.train.holdout_min_frames)

@@ -581,3 +581,53 @@ def test_training_with_the_proposal_sampler(tiny, tmp_path):
     model.step = 49  # weights from before the warm-up ended render as they were trained: on even samples
     s, _ = model.ray_depths(rays, float(model.field_times[n]), 8, perturb=False)
     assert torch.allclose(s, (torch.arange(8) + 0.5).expand_as(s) / 8)
+
+
+class _ConstantFlowField(torch.nn.Module):
+    """A dynamic field whose scene flow is the same everywhere: +0.01 NDC in x a frame forward, -0.02 backward."""
+
+    def forward(self, x, t, d=None, noise_std=0.0):
+        from nsff_core.fields import DynamicOutput
+        one = torch.ones_like(x[..., 0])
+        step = lambda v: torch.stack([v * one, 0 * one, 0 * one], -1)  # noqa: E731
+        return DynamicOutput(0.5 * torch.ones_like(x), one, step(0.01), step(-0.02), one, one)
+
+
+def test_the_chained_track_carries_the_point_frame_by_frame_and_projects_it_where_it_got_to(tiny):
+    """NSFFModel._chain_pixels against the track worked out by hand: with a constant scene flow the point of frame
+    i is at X + k f after k frames, projected by frame i -+ k's camera; the multi-frame L_geo is logged and its
+    gradient reaches the real field's flow outputs."""
+    from nsff_core import losses as L
+    from nsff_core.model import NSFFModel
+    from nsff_core.objective import total_loss
+    from nsff_core.rays import ndc_to_world, project
+    from nsff_core.scene_data import SceneData
+
+    _, scene = tiny
+    data = SceneData(scene, chain_frames=3)
+    cfg = resolve_schedule(apply_overrides(preset("rfct-fast"), ["loss.flow_chain=0.02", "loss.chain_frames=3"]),
+                           len(data.meta.names))
+    torch.manual_seed(0)
+    model = NSFFModel(cfg.model, data.meta)
+    field, model.dynamic = model.dynamic, _ConstantFlowField()
+    X = torch.tensor([[0.1, -0.2, 0.3], [-0.3, 0.1, 0.6]])
+    px = model._chain_pixels(5, X, torch.zeros(2, 3), 0.0, 3)
+    assert px.shape == (2, 2, 2, 2)
+    cam = data.meta.frame_intrinsics
+    for d, (step, f) in enumerate(((-1, -0.02), (1, 0.01))):
+        for k in (2, 3):
+            j = 5 + step * k
+            want = project(ndc_to_world(X + torch.tensor([k * f, 0.0, 0.0]), data.meta.ndc), model.c2w[j],
+                           cam[j].fx, cam[j].fy, cam[j].cx, cam[j].cy)[0]
+            assert torch.allclose(px[d, k - 2], want, atol=1e-4)
+
+    model.dynamic = field
+    batch = data.batch_at(5, torch.arange(0, 96 * 54, 7))
+    assert batch.chain_flow.shape == (2, 2, len(batch.uv), 2) and batch.chain_valid.any()
+    out = model.training_pass(batch, step=0)
+    assert total_loss(out, batch, cfg.loss, step=0)[1]["geo_chain"].item() > 0
+    on = out["chain_rays"]
+    assert torch.equal(on, torch.nonzero(batch.moving).squeeze(1)) and len(on) > 0  # the movers' rays only
+    L.flow_loss(out["chain_pixels"].flatten(0, 1), batch.uv[on], batch.chain_flow[:, :, on].flatten(0, 1),
+                batch.chain_valid[:, :, on].flatten(0, 1)).backward()
+    assert model.dynamic.sigma_extra.weight.grad[1:7].abs().sum() > 0  # the scene flow outputs learn from it
