@@ -8,6 +8,7 @@
     .venv/bin/python bench/subject.py ablate [--seeds 0,1,2] [--variants color,klr,...]  # issue 19's item 2
     .venv/bin/python bench/subject.py order RUN [RUN ...]   # any run: does its mover lie behind the static scene?
     .venv/bin/python bench/subject.py tracking RUN [RUN ...]   # a deformed field: is each mover one canonical place?
+    .venv/bin/python bench/subject.py slowmo RUN [RUN ...]   # slowed time: half-way between frames, splatted
 
 `train` trains a preset on the sharp (or `--blur`) synthetic scene of bench/scenes.py (known poses) for
 `--minutes` of wall time or `--steps`, then evaluates it as `eval` does. `eval` prints, per run, PSNR on the
@@ -354,6 +355,29 @@ def tracking(model, capture: Path) -> list[float]:
     return shares
 
 
+def slowmo(model, capture: Path, frames=(7, 14, 21, 28), r: float = 0.5) -> dict:
+    """Slowed time: each training frame n's view at time n + r from the camera the arc has reached by then (what
+    fractional-time splatting renders with the field's scene flows), against the generator's truth at that
+    instant: PSNR of the whole frame and of its movers' pixels, per frame."""
+    from nsff_core.files import read_json
+    from nsff_core.novel_views import render_view
+    from nsff_core.synthetic.generate import SyntheticConfig, _view, arc_pose, frame_theta, frame_time, intrinsics
+    from nsff_core.synthetic.scene import default_set
+
+    cfg = SyntheticConfig(**{k: v for k, v in read_json(capture / "meta.json")["config"].items()
+                             if k in SyntheticConfig.__dataclass_fields__})
+    intr, scene = intrinsics(cfg), default_set(cfg.texture_detail)
+    out = {"frame": [], "psnr": [], "movers_px": []}
+    for n in frames:
+        c2w, t = arc_pose(cfg, frame_theta(cfg, n + r)), frame_time(cfg, n + r)
+        truth = _view(scene, intr, c2w, t, truth=True)
+        img = render_view(model, c2w, intr, t, "full")
+        out["frame"].append(n + r)
+        out["psnr"].append(masked_psnr(img, truth["image"], np.ones_like(truth["dynamic"])))
+        out["movers_px"].append(masked_psnr(img, truth["image"], truth["dynamic"]))
+    return out
+
+
 def read_rgb_float(path: Path) -> np.ndarray:
     from nsff_core.images import read_rgb
     return read_rgb(path).astype(np.float32) / 255.0
@@ -469,6 +493,8 @@ def main() -> int:
     sh.add_argument("--time", type=float, default=0.5)
     od = sub.add_parser("order")
     od.add_argument("runs", nargs="+", type=Path)
+    sm = sub.add_parser("slowmo", help="slowed time: views half-way between training frames, splatted")
+    sm.add_argument("runs", nargs="+", type=Path)
     tk = sub.add_parser("tracking", help="a deformed field: does it bring each mover to one canonical place?")
     tk.add_argument("runs", nargs="+", type=Path)
     ab = sub.add_parser("ablate")
@@ -501,6 +527,12 @@ def main() -> int:
         print(frozen_sheet(a.run, a.out, a.time))
     elif a.cmd == "ablate":
         ablate(a)
+    elif a.cmd == "slowmo":
+        from nsff_core.novel_views import load_trained_model
+        for run in a.runs:
+            r = slowmo(load_trained_model(run), synthetic_scenes()["capture"])
+            print(run.name, json.dumps({k: np.round(v, 2).tolist() for k, v in r.items()}),
+                  f"mean movers {np.mean(r['movers_px']):.2f}", flush=True)
     elif a.cmd == "tracking":
         from nsff_core.novel_views import load_trained_model
         for run in a.runs:

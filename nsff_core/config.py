@@ -173,7 +173,9 @@ class LossConfig:
     temporal_smooth: float = 0.1  # NSFF's constant velocity over three frames, |f_fwd + f_bwd|^2
     blend_entropy: float = 1e-3  # NSFF's entropy of the blend weight v (a point is static or dynamic)
     # inside the motion masks the dynamic-only render may not lie behind the static-only one (NDC hinge, not in
-    # eq. 17): a seen mover is in front of what it hides, which one moving camera cannot tell otherwise
+    # eq. 17): a seen mover is in front of what it hides, which one moving camera cannot tell otherwise. Off in
+    # the presets: on the synthetic set it cost 0.3-0.9 dB in slowed time (docs/subject.md); for a clip whose
+    # subject lies behind the background (`bench/subject.py order`), 1.0
     depth_order: float = 0.0
     # K-planes' regularisers of the plane encodings (fast presets; no effect on frequency-encoded fields)
     plane_tv: float = 0.0  # eq. 6 on every space plane of both fields
@@ -332,9 +334,6 @@ def _nsff_fast() -> Config:
     cfg.loss.plane_tv = 1e-3
     # L_z on the full render's depth: the dynamic field is empty on the static scene here
     cfg.loss.depth_of = "blended"
-    # a mover in front of what it hides: on the skate clip 22-66% of the skater's pixels lay behind the static
-    # scene without it, none with it (docs/subject.md, "The mover behind the wall")
-    cfg.loss.depth_order = 1.0
     return cfg
 
 

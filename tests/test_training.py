@@ -60,10 +60,11 @@ def test_training_beats_the_mean_colour_baseline(tiny, tmp_path):
     assert (tmp_path / "run" / "config.json").exists() and Config.load(tmp_path / "run" / "config.json") == cfg
 
 
-@pytest.mark.parametrize("name", ["rfct-cpu", "rfct-fast"])
-def test_rfct_runs_every_term(tiny, tmp_path, name):
+@pytest.mark.parametrize("name, extra", [("rfct-cpu", []), ("rfct-fast", []),
+                                         ("rfct-fast", ["loss.depth_order=1", "loss.flow_chain=0.02"])])
+def test_rfct_runs_every_term(tiny, tmp_path, name, extra):
     _, scene = tiny
-    cfg = tiny_config(name, "model.kernel.start_step=3", "train.steps=6", "train.log_every=1")
+    cfg = tiny_config(name, "model.kernel.start_step=3", "train.steps=6", "train.log_every=1", *extra)
     Trainer(scene, tmp_path / "run", cfg).train()
     log = read_log(tmp_path / "run")
     first, last = log[0], log[-1]
@@ -73,7 +74,8 @@ def test_rfct_runs_every_term(tiny, tmp_path, name):
     assert "ali" not in first and "ali" in last  # the kernel switches on after its warm-up
     assert "cyc" not in last  # NSFF-RFCT drops the cycle loss with the kernel
     assert ("proposal" in last) == (name == "rfct-fast")  # only the fast presets sample from a proposal
-    assert ("order" in last) == (name == "rfct-fast")  # the movers' depth order: the fast presets
+    # the movers' depth order and the multi-frame L_geo: off in every preset (docs/subject.md), on when asked
+    assert ("order" in last) == ("geo_chain" in last) == bool(extra)
     nsff = tiny_config("nsff-cpu", "train.steps=2", "train.log_every=1")
     Trainer(scene, tmp_path / "nsff", nsff).train()
     row = read_log(tmp_path / "nsff")[-1]
