@@ -149,6 +149,18 @@ def _true_ndc_depth(model, c2w: "torch.Tensor", intr, uv: "torch.Tensor", depth:
     return (world_to_ndc(x, model.meta.ndc)[:, 2] - o_ndc[:, 2]) / d_ndc[:, 2].clamp_min(1e-9)
 
 
+def _world_to_model_ndc(model, xw: np.ndarray) -> "torch.Tensor":
+    """Points [..., 3] in the capture's world (transforms.json) -> the model's NDC [..., 3] (its normalisation)."""
+    import torch
+
+    from nsff_core.rays import world_to_ndc
+
+    norm = model.meta.normalization
+    A_inv = np.linalg.inv(np.asarray(norm["average_pose"]))
+    x = xw @ A_inv[:3, :3].T + A_inv[:3, 3]
+    return world_to_ndc(torch.from_numpy(x * norm["scale"]).float(), model.meta.ndc)
+
+
 def _true_flow_ndc(model, capture: Path, c2w, intr, uv, depth: np.ndarray, times: np.ndarray, i: int
                    ) -> np.ndarray:
     """max(|f_prev|, |f_post|) [R] of the true surface points of frame i's pixels uv, in the model's NDC: each
@@ -156,7 +168,7 @@ def _true_flow_ndc(model, capture: Path, c2w, intr, uv, depth: np.ndarray, times
     import torch
 
     from nsff_core.files import read_json
-    from nsff_core.rays import camera_rays, world_to_ndc
+    from nsff_core.rays import camera_rays
     from nsff_core.synthetic.scene import default_set
 
     cfg = read_json(capture / "meta.json")["config"]
@@ -168,13 +180,11 @@ def _true_flow_ndc(model, capture: Path, c2w, intr, uv, depth: np.ndarray, times
     xw = (A[:3, :3] @ (x / scale).T).T + A[:3, 3]  # the normalised frame -> the capture's world
     centres = np.stack([sp.center_at(times[i]) for sp in movers])
     k = np.argmin(np.linalg.norm(xw[:, None] - centres[None], axis=-1), 1)
-    to_ndc = lambda p: world_to_ndc(torch.from_numpy(((np.linalg.inv(A) @ np.c_[p, np.ones(len(p))].T).T[:, :3]  # noqa: E731
-                                                      * scale)).float(), model.meta.ndc)
-    ref = to_ndc(xw)
+    ref = _world_to_model_ndc(model, xw)
     mags = []
     for j in (max(i - 1, 0), min(i + 1, len(times) - 1)):
         moved = xw + np.stack([sp.center_at(times[j]) for sp in movers])[k] - centres[k]
-        mags.append((to_ndc(moved) - ref).norm(dim=-1).numpy())
+        mags.append((_world_to_model_ndc(model, moved) - ref).norm(dim=-1).numpy())
     return np.maximum(*mags)
 
 
@@ -217,8 +227,8 @@ def probe(model, capture: Path, scene: Path, threshold: float, frames: int = 4, 
             mag = torch.maximum(rs.dynamic.flow_fwd.norm(dim=-1), rs.dynamic.flow_bwd.norm(dim=-1))
             s_dyn = vr.expected_value(w_dyo, rs.s)
             w_all = w_st + w_dy  # how far the blended weight spreads along the ray about its mean (a smear in depth)
-            s_mean = vr.opacity_normalised_depth(w_all, rs.s)
-            spread = ((w_all * (rs.s - s_mean[:, None]) ** 2).sum(-1) / w_all.sum(-1).clamp_min(1e-6)).sqrt()
+            s_mean = vr.opacity_normalised(w_all, rs.s)
+            spread = vr.opacity_normalised(w_all, (rs.s - s_mean[:, None]) ** 2).sqrt()
             hist = rs.histogram if rs.histogram is not None else \
                 model.ray_depths(rays, t, model.render_samples, perturb=False)[1]
             prop_near = float("nan")
@@ -314,7 +324,7 @@ def depth_order(run: Path, frames: int = 4, pixels: int = 3000, margin: float = 
                                    samples=model.render_samples)
             w_dy = vr.composite(rs.alpha_dynamic, rs.dynamic.rgb)[1]
             w_st = vr.composite(rs.alpha_static, rs.static.rgb)[1]
-            s_dy, s_st = (vr.opacity_normalised_depth(w, rs.s) for w in (w_dy, w_st))
+            s_dy, s_st = (vr.opacity_normalised(w, rs.s) for w in (w_dy, w_st))
             opaque = w_dy.sum(-1) > 0.5
         rows.append({"frame": int(i), "opaque_px": int(opaque.sum()),
                      "behind_static": round(float(((s_dy > s_st + margin) & opaque).sum()
@@ -333,12 +343,9 @@ def tracking(model, capture: Path) -> list[float]:
     import torch
 
     from nsff_core.files import read_json
-    from nsff_core.rays import world_to_ndc
     from nsff_core.synthetic.scene import default_set
 
     cfg = read_json(capture / "meta.json")["config"]
-    norm = model.meta.normalization
-    A_inv, scale = np.linalg.inv(np.asarray(norm["average_pose"])), norm["scale"]
     times = np.asarray(model.meta.times)
     shares = []
     u = np.random.default_rng(0).normal(size=(48, 3))
@@ -346,8 +353,7 @@ def tracking(model, capture: Path) -> list[float]:
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     for sp in (s for s in default_set(cfg["texture_detail"]).spheres if s.dynamic):
         xw = (np.stack([sp.center_at(t) for t in times])[:, None] + sp.radius * u[None]).reshape(-1, 3)  # [T*P, 3]
-        x = world_to_ndc(torch.from_numpy((A_inv @ np.c_[xw, np.ones(len(xw))].T).T[:, :3] * scale).float(),
-                         model.meta.ndc).reshape(len(times), len(u), 3)
+        x = _world_to_model_ndc(model, xw).reshape(len(times), len(u), 3)
         with torch.no_grad():
             c = model.dynamic.canonical_of(x, model.field_times[:, None].expand(len(times), len(u)))
         spread = lambda p: (p - p.mean(0)).norm(dim=-1).mean().item()  # noqa: E731  [T, P, 3] over T

@@ -118,7 +118,7 @@ def depth_order_loss(w_dynamic: torch.Tensor, w_static: torch.Tensor, s: torch.T
 
     w_dynamic, w_static: [R, S] the dynamic-only and static-only compositing weights; s: [R, S] sample depths
     (NDC); moving: [R] bool, the motion mask."""
-    depth = vr.opacity_normalised_depth
+    depth = vr.opacity_normalised
     behind = (depth(w_dynamic, s) - depth(w_static.detach(), s)).clamp_min(0)
     return weighted_mean(behind, moving.to(behind.dtype))
 

@@ -186,11 +186,16 @@ class NSFFModel(nn.Module):
 
     # -- training ------------------------------------------------------------------------------------------
 
+    def _pixels_in_frame(self, x: torch.Tensor, j: int) -> torch.Tensor:
+        """NDC points [R, 3] -> where frame j's pose and its own camera (a rig's frames differ) see them, [R, 2]."""
+        k = self.meta.frame_intrinsics[j]
+        return project(ndc_to_world(x, self.meta.ndc), self.c2w[j], k.fx, k.fy, k.cx, k.cy)[0]
+
     def _chain_pixels(self, i: int, X: torch.Tensor, viewdirs: torch.Tensor, noise: float, K: int) -> torch.Tensor:
         """Frame i's ray points X [R, 3] (NDC, where the dynamic-only render lies) carried by the dynamic field's scene
         flows, one frame at a time, to frames i -+ k, and projected there: [2, K-1, R, 2] pixels for k = 2..K (the
         backward track first). Frames past the clip's ends are clamped; the chained flows' validity masks them."""
-        N, cam, R = len(self.meta.names), self.meta.frame_intrinsics, X.shape[0]
+        N, R = len(self.meta.names), X.shape[0]
         clamp = lambda f: min(max(f, 0), N - 1)  # noqa: E731
         x, px = torch.cat([X, X]), []  # [2R, 3]: the backward track's points, then the forward one's
         for k in range(1, K + 1):
@@ -200,8 +205,7 @@ class NSFFModel(nn.Module):
             out = self.query_dynamic(x.detach()[:, None], t, torch.cat([viewdirs, viewdirs]), noise)
             x = x + torch.cat([out.flow_bwd[:R, 0], out.flow_fwd[R:, 0]])
             if k >= 2:
-                px.append(torch.stack([project(ndc_to_world(x[h * R:(h + 1) * R], self.meta.ndc), self.c2w[j],
-                                               cam[j].fx, cam[j].fy, cam[j].cx, cam[j].cy)[0]
+                px.append(torch.stack([self._pixels_in_frame(x[h * R:(h + 1) * R], j)
                                        for h, j in enumerate((clamp(i - k), clamp(i + k)))]))
         return torch.stack(px, 1)  # [2, K-1, R, 2]
 
@@ -249,9 +253,7 @@ class NSFFModel(nn.Module):
                     canon.append(self.dynamic.canonical_of(rs.points + f_ij.detach(), tj).float())
             flows.append(f_ij)
             disocc.append(p_ij)
-            cj, kj = self.c2w[j], cam[j]  # the neighbour's pose and its own camera (a rig's frames differ)
-            pred_px.append(vr.ray_points_to_pixels(w_dyo, xj, lambda X, cj=cj, kj=kj: project(
-                ndc_to_world(X, self.meta.ndc), cj, kj.fx, kj.fy, kj.cx, kj.cy)[0]))
+            pred_px.append(vr.ray_points_to_pixels(w_dyo, xj, lambda X, j=j: self._pixels_in_frame(X, j)))
         out.update(warped=torch.stack(warped), warped_weights=torch.stack(warped_w), pred_pixels=torch.stack(pred_px),
                    flow_ij=torch.stack(flows), flow_ji=torch.stack(back), disocc=torch.stack(disocc),
                    w_dynamic_only=w_dyo)
@@ -259,7 +261,7 @@ class NSFFModel(nn.Module):
             out.update(canonical=dy.canonical, canonical_warped=torch.stack(canon))
         if batch.chain_flow is not None:  # the movers' rays only: elsewhere the dynamic field is empty
             on = torch.nonzero(batch.moving.to(dev)).squeeze(1)
-            X = vr.expected_value(w_dyo[on], rs.points[on]) / w_dyo[on].sum(-1, keepdim=True).clamp_min(1e-6)
+            X = vr.opacity_normalised(w_dyo[on], rs.points[on])
             out.update(chain_rays=on, chain_pixels=self._chain_pixels(i, X, rays.viewdirs[on], noise,
                                                                       batch.chain_flow.shape[1] + 1))
 

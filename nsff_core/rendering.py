@@ -106,10 +106,12 @@ def expected_value(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     return (weights[..., None] * values).sum(-2)
 
 
-def opacity_normalised_depth(weights: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """sum_k w_k s_k / sum_k w_k: where along the ray a render's weight lies, whatever its opacity.
-    weights, s: [R, S] -> [R] (a ray without weight gives 0)."""
-    return expected_value(weights, s) / weights.sum(-1).clamp_min(1e-6)
+def opacity_normalised(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """sum_k w_k values_k / sum_k w_k: where along the ray a render's weight lies (depth, point), whatever its
+    opacity. weights [R, S], values [R, S] or [R, S, C] -> [R] or [R, C] (a ray without weight gives 0)."""
+    opacity = weights.sum(-1)
+    return expected_value(weights, values) / (opacity if values.dim() == weights.dim() else opacity[..., None]
+                                              ).clamp_min(1e-6)
 
 
 def disocclusion_weight(weights_warped: torch.Tensor, disocc: torch.Tensor) -> torch.Tensor:

@@ -238,7 +238,10 @@ def test_overlapping_splats_saturate_at_full_opacity():
     assert torch.allclose(img[0, 0], torch.tensor([0.5, 0.5, 0.0]), atol=1e-5)
 
 
-def test_opacity_normalised_depth():
+def test_opacity_normalised():
     s = torch.tensor([[0.2, 0.4, 0.6], [0.2, 0.4, 0.6]])
     w = torch.tensor([[0.0, 0.25, 0.25], [0.0, 0.0, 0.0]])  # half opaque, its weight at 0.4 and 0.6
-    assert torch.allclose(vr.opacity_normalised_depth(w, s), torch.tensor([0.5, 0.0]))
+    assert torch.allclose(vr.opacity_normalised(w, s), torch.tensor([0.5, 0.0]))
+    # points [R, S, 3]: the first ray's mean of its last two points, the empty ray at 0
+    x = torch.stack([s, 2 * s, -s], -1)
+    assert torch.allclose(vr.opacity_normalised(w, x), torch.tensor([[0.5, 1.0, -0.5], [0.0, 0.0, 0.0]]))
