@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -117,15 +118,25 @@ def quality_line(q: dict) -> str:
     return f"PSNR {q['psnr']:.2f} dB ({moving}), SSIM {q['ssim']:.3f}, LPIPS {lp}"
 
 
-def _load_path(a, model):
-    """The camera path to render: a studio's JSON, or a preset built from the run's own cameras."""
+def _load_path(a, model, sources=None):
+    """The camera path to render: a studio's JSON, or a preset built from the run's own cameras; at the size --size
+    asks for (the clip's own where the run's sources hold its frames at that size)."""
     from nsff_core.camera_paths import read_camera_path
-    from nsff_core.shots import shot_path
+    from nsff_core.shots import output_size, shot_path
 
-    if a.path:
-        return read_camera_path(a.path)
     meta = model.meta
-    return shot_path(_shot(a), meta.world_cameras(), meta.times, meta.intrinsics)
+    cp = read_camera_path(a.path) if a.path else shot_path(_shot(a), meta.world_cameras(), meta.times, meta.intrinsics)
+    if a.size:
+        source = sources.full_size if sources is not None else None
+        w, h = output_size(a.size, (cp.width, cp.height), (meta.intrinsics.width, meta.intrinsics.height), source)
+        cp = dataclasses.replace(cp, width=w, height=h)
+    return cp
+
+
+def _texture_option(p) -> None:
+    p.add_argument("--field-only", action="store_true",
+                   help="colours from the trained fields only, not drawn from the clip's frames (softer; the default "
+                        "textures every surface the frames see)")
 
 
 def _samples_option(p) -> None:
@@ -145,9 +156,18 @@ def cmd_path(a) -> int:
     return 0
 
 
+def _sources(a, model, bar):
+    """The run's source frames for a textured render (written first for a run that lacks them), or None with
+    --field-only."""
+    from nsff_core.sources import ensure_sources
+
+    return None if a.field_only else ensure_sources(a.run, model, bar)
+
+
 def cmd_render(a) -> int:
     from nsff_core.camera_paths import CameraPathError, write_camera_path
     from nsff_core.novel_views import load_trained_model, render_path
+    from nsff_core.sources import SourcesError
 
     out = Path(a.out)
     if out.exists() and any(out.iterdir()) and not a.force:
@@ -156,17 +176,21 @@ def cmd_render(a) -> int:
     if not a.path and not a.preset:
         print("error: give --path PATH.json (a nerfstudio camera path) or --preset NAME", file=sys.stderr)
         return 2
+    bar = Bar("render")
     try:
         model = load_trained_model(a.run, a.device, render_samples=a.samples)
-        cp = _load_path(a, model)
-    except (FileNotFoundError, CameraPathError, ValueError) as e:
+        sources = _sources(a, model, bar)
+        cp = _load_path(a, model, sources)
+    except (FileNotFoundError, CameraPathError, ValueError, SourcesError) as e:
+        bar.close()
         print(f"error: {e}", file=sys.stderr)
         return 2
     write_camera_path(out / "camera_path.json", cp)
-    bar = Bar("render")
-    result = render_path(model, cp, out, a.mode, progress=bar)
+    result = render_path(model, cp, out, a.mode, progress=bar, sources=sources)
     bar.close()
-    print(f"rendered {len(result.frames)} frames ({a.mode}) to {out / 'frames'}; video {result.video}")
+    how = "the fields' colours only" if sources is None else "textured from the clip's frames"
+    print(f"rendered {len(result.frames)} frames ({a.mode}, {cp.width}x{cp.height}, {how}) to {out / 'frames'}; "
+          f"video {result.video}")
     return 0
 
 
@@ -174,19 +198,28 @@ def cmd_eval(a) -> int:
     from nsff_core.evaluation import evaluate
     from nsff_core.files import write_json
     from nsff_core.novel_views import load_trained_model
+    from nsff_core.sources import SourcesError
 
+    bar = Bar("eval")
     try:
         model = load_trained_model(a.run, a.device, render_samples=a.samples)
-        bar = Bar("eval")
-        metrics = evaluate(model, a.views, a.mode, a.render_dir, bar)
-    except (FileNotFoundError, ValueError) as e:
+        metrics = evaluate(model, a.views, a.mode, a.render_dir, bar, sources=_sources(a, model, bar))
+    except (FileNotFoundError, ValueError, SourcesError) as e:
+        bar.close()
         print(f"error: {e}", file=sys.stderr)
         return 2
     bar.close()
     write_json(a.out, metrics)
-    m = metrics["mean"]
-    lp = m["lpips"] if isinstance(m["lpips"], str) else f"{m['lpips']:.4f}"
-    print(f"{len(metrics['views'])} views: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f}, LPIPS {lp}; {a.out}")
+
+    def line(m: dict) -> str:
+        lp = m["lpips"] if isinstance(m["lpips"], str) else f"{m['lpips']:.4f}"
+        return f"PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f}, LPIPS {lp}"
+    n = len(metrics["views"])
+    if metrics["textured"]:
+        print(f"{n} views, textured: {line(metrics['mean'])}; the fields' colours only: "
+              f"{line(metrics['field_only']['mean'])}; {a.out}")
+    else:
+        print(f"{n} views, the fields' colours only: {line(metrics['mean'])}; {a.out}")
     return 0
 
 
@@ -338,6 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--out", required=True, help="folder for frames/ and video.mp4")
     _path_options(re_, required=False)
     re_.add_argument("--mode", default=RENDER_MODES[0], choices=RENDER_MODES)
+    re_.add_argument("--size", help="working (the scene's working size, the default for a preset), source (the clip's "
+                     "own size, textured from its full-size frames: the render time grows with the pixels, e.g. 2.8x "
+                     "for 368x480 against 220x288), or WxH (even numbers)")
+    _texture_option(re_)
     _samples_option(re_)
     re_.add_argument("--device", default="auto")
     re_.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
@@ -349,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", required=True, help="metrics JSON to write")
     ev.add_argument("--mode", default=RENDER_MODES[0], choices=[m for m in RENDER_MODES if m != "depth"])
     ev.add_argument("--render-dir", help="also write the rendered views here")
+    _texture_option(ev)
     _samples_option(ev)
     ev.add_argument("--device", default="auto")
     ev.set_defaults(func=cmd_eval)

@@ -210,11 +210,41 @@ class TrainConfig:
 
 
 @dataclass
+class TextureConfig:
+    """The textured render (`texturing`, `sources`): each output pixel's static and dynamic layer, placed by the
+    trained fields, takes its colour from the source frames that see it (unstructured lumigraph weights), the
+    fields' colour where none does."""
+
+    candidates: int = 8  # source frames a view's static content may come from: the nearest in viewing direction
+    blend: int = 4  # of those, the best this many at each pixel blend (ULR's k; the next one's penalty weighs 0)
+    # a source sees a point where the point's NDC disparity (2 near / depth) in that camera is within this of the
+    # source's own rendered depth's there (a linear ramp to 0 at the tolerance: a soft edge, no seams)
+    depth_tolerance: float = 0.1
+    surface_band: float = 0.05  # NDC: the samples this close to a layer's median depth make its surface point
+    mask_dilate_px: int = 3  # static content never comes from a source's motion mask grown by this many pixels
+    # dynamic content at frame n also from frames n -+ 1, its points carried there by the run's scene flow
+    dynamic_neighbours: bool = False
+    # a dynamic-layer texture from frame n weighs exp(-(t / this)^2), t the layer's thickness along the ray (NDC,
+    # `rendering.weight_spread`): a mover smeared in depth along the rays that saw it has no one surface to
+    # texture, and read off at its median its texture lands in fragments
+    dynamic_thickness: float = 0.05
+    # what frame n does not confirm of the dynamic layer (it holds static content too, and ghosts of the movers
+    # at wrong depths) takes the static sources' colour where their own depth surfaces cross the ray within this
+    # NDC band of it, outside frame n's motion mask
+    background_band: float = 0.3
+    background_steps: int = 9  # depths a ray is sampled at over that band to find the crossings
+    resolution_weight: float = 0.5  # ULR's resolution penalty, max(0, source distance / view distance - 1), in radians
+    # a source pixel the blur kernel spreads over b pixels weighs 1 / (1 + (b / blur_px)^2) against sharper ones
+    blur_px: float = 1.0
+
+
+@dataclass
 class Config:
     preset: str = "nsff-paper"
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -409,6 +439,10 @@ RANGES: dict[str, tuple[float, float]] = {
     "train.seed": (0, 2**32 - 1), "train.holdout_every": (0, 10_000), "train.holdout_min_frames": (0, 10**6),
     "train.log_every": (1, 10**9), "train.checkpoint_every": (1, 10**9), "train.keep_checkpoints": (1, 100),
     "train.preview_every": (1, 10**9), "train.preview_height": (8, 4320),
+    "texture.candidates": (1, 64), "texture.blend": (1, 64), "texture.depth_tolerance": (1e-4, 1),
+    "texture.surface_band": (0, 1), "texture.mask_dilate_px": (0, 64), "texture.resolution_weight": (0, 100),
+    "texture.blur_px": (1e-3, 100), "texture.dynamic_thickness": (1e-4, 10), "texture.background_band": (0, 1),
+    "texture.background_steps": (2, 64),
 }
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.static.encoding": ("frequency", "hash", "planes"),

@@ -14,6 +14,7 @@ from nsff_core.model import NSFFModel
 from nsff_core.novel_views import render_frame, render_view
 from nsff_core.progress import Progress, silent
 from nsff_core.scene_data import SceneData, SceneMeta
+from nsff_core.sources import SourceFrames, ViewTexture
 
 
 def read_views(transforms: str | Path) -> list[dict]:
@@ -35,47 +36,77 @@ def read_views(transforms: str | Path) -> list[dict]:
     return views
 
 
+def _means(rows: list[dict], lpips) -> dict:
+    return {key: (float(np.mean([r[key] for r in rows])) if lpips is not None or key != "lpips" else "unavailable")
+            for key in ("psnr", "ssim", "lpips")}
+
+
 def evaluate(model: NSFFModel, transforms: str | Path, mode: str = "full", render_dir: str | Path | None = None,
-             progress: Progress = silent, every: int = 1) -> dict:
+             progress: Progress = silent, every: int = 1, sources: SourceFrames | None = None) -> dict:
     """Per-view and mean PSNR / SSIM / LPIPS ("unavailable" without local AlexNet weights) over every
-    `every`-th view."""
+    `every`-th view: of the textured render where `sources` are given, with the fields' own render's figures
+    beside them under "field_only" (the comparison in one command); of the fields' render without."""
     lpips = load_lpips(model.c2w.device)
     views = read_views(transforms)[::every]
-    rows = []
+    dev = model.c2w.device
+    rows, field_rows = [], []
     for k, v in enumerate(views):
-        img = render_view(model, v["c2w"], v["intrinsics"], v["time"], mode)
+        gt = torch.from_numpy(v["image"]).to(dev)
+        field = render_view(model, v["c2w"], v["intrinsics"], v["time"], mode)
+        field_m = image_metrics(torch.from_numpy(field).to(dev), gt, lpips)
+        img, m = field, field_m
+        if sources is not None:
+            img = render_view(model, v["c2w"], v["intrinsics"], v["time"], mode, sources=sources)
+            m = image_metrics(torch.from_numpy(img).to(dev), gt, lpips)
+            field_rows.append(field_m)
         if render_dir is not None:
             write_rgb(Path(render_dir) / f"{v['name']}.png", img)
-        dev = model.c2w.device
-        m = image_metrics(torch.from_numpy(img).to(dev), torch.from_numpy(v["image"]).to(dev), lpips)
-        rows.append({"view": v["name"], "time": v["time"], **m})
+        rows.append({"view": v["name"], "time": v["time"], **m,
+                     **({"field_only": field_m} if sources is not None else {})})
         progress("eval", (k + 1) / len(views), f"view {k + 1}/{len(views)} psnr {m['psnr']:.2f}")
-    mean = {key: (float(np.mean([r[key] for r in rows])) if lpips is not None or key != "lpips" else "unavailable")
-            for key in ("psnr", "ssim", "lpips")}
-    return {"views": rows, "mean": mean, "mode": mode, "step": getattr(model, "step", None),
-            "lpips_net": "alexnet-v0.1" if lpips is not None else "unavailable", "transforms": str(transforms)}
+    out = {"views": rows, "mean": _means(rows, lpips), "mode": mode, "textured": sources is not None,
+           "step": getattr(model, "step", None), "lpips_net": "alexnet-v0.1" if lpips is not None else "unavailable",
+           "transforms": str(transforms)}
+    if sources is not None:
+        out["field_only"] = {"mean": _means(field_rows, lpips)}
+    return out
 
 
-def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progress: Progress = silent) -> dict:
+def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progress: Progress = silent,
+                   sources: SourceFrames | None = None) -> dict:
     """A scene's quality on its own held-out frames (`SceneData.hold_out`): each rendered at its camera and time
     and scored against the frame. Returns the means of PSNR, SSIM, LPIPS ("unavailable" without local AlexNet
     weights) and of the PSNR inside the frames' motion masks (`psnr_moving`: the subject's pixels; None where
-    no frame has moving pixels), with the frames' indices and names."""
+    no frame has moving pixels), with the frames' indices and names: of the textured render where `sources` are
+    given (they must leave `frames` out: a frame is never its own source), with the fields' own figures under
+    "field_only"; of the fields' render without."""
     lpips = load_lpips(model.c2w.device)
-    rows, moving = [], []
+    if sources is not None and set(frames) & set(sources.usable):
+        raise ValueError("the held-out frames must not be sources of their own score: load the sources with "
+                         "exclude=the held-out frames")
+    shown: dict[str, list] = {"textured": [], "field": []}
     for n, k in enumerate(frames):
-        img = render_frame(model, model.c2w[k], model.meta.frame_intrinsics[k],
-                           SceneMeta.field_time(model.meta.times[k]))["rgb"].clamp(0, 1)
-        gt = data.images[k].to(img.device)
-        rows.append(image_metrics(img, gt, lpips))
-        mask = data.masks[k].to(img.device)
-        if mask.any():
-            moving.append(float(-10 * torch.log10(((img - gt) ** 2)[mask].mean().clamp_min(1e-10))))
+        c2w, intr, t = model.c2w[k], model.meta.frame_intrinsics[k], SceneMeta.field_time(model.meta.times[k])
+        gt, mask = data.images[k].to(c2w.device), data.masks[k].to(c2w.device)
+        renders = {"field": render_frame(model, c2w, intr, t)["rgb"]}
+        if sources is not None:
+            renders["textured"] = render_frame(model, c2w, intr, t, texture=ViewTexture(sources, c2w, intr.height, k))[
+                "rgb"]
+        for name, img in renders.items():
+            img = img.clamp(0, 1)
+            moving = float(-10 * torch.log10(((img - gt) ** 2)[mask].mean().clamp_min(1e-10))) if mask.any() else None
+            shown[name].append({**image_metrics(img, gt, lpips), "psnr_moving": moving})
         progress("eval", (n + 1) / len(frames), f"held-out frame {n + 1}/{len(frames)}")
-    mean = {key: (round(float(np.mean([r[key] for r in rows])), 4) if lpips is not None or key != "lpips"
-                  else "unavailable") for key in ("psnr", "ssim", "lpips")}
-    return {**mean, "psnr_moving": round(float(np.mean(moving)), 4) if moving else None,
-            "frames": list(frames), "names": [model.meta.names[k] for k in frames]}
+
+    def summary(rows: list[dict]) -> dict:
+        mean = {key: round(v, 4) if isinstance(v, float) else v for key, v in _means(rows, lpips).items()}
+        moving = [r["psnr_moving"] for r in rows if r["psnr_moving"] is not None]
+        return {**mean, "psnr_moving": round(float(np.mean(moving)), 4) if moving else None}
+
+    names = {"frames": list(frames), "names": [model.meta.names[k] for k in frames]}
+    if sources is None:
+        return {**summary(shown["field"]), **names}
+    return {**summary(shown["textured"]), "textured": True, "field_only": summary(shown["field"]), **names}
 
 
 def mean_colour_baseline(train_transforms: str | Path, views_transforms: str | Path) -> float:

@@ -145,13 +145,19 @@ class NSFFModel(nn.Module):
                 "depth": vr.expected_value(w_st + w_dy, rs.s), "depth_static": vr.expected_value(w_so, rs.s)}
 
     @torch.no_grad()
-    def render_mode(self, rays: NDCRays, t: float, mode: str = "full", t_min: float = 1e-4) -> dict[str, torch.Tensor]:
+    def render_mode(self, rays: NDCRays, t: float, mode: str = "full", t_min: float = 1e-4,
+                    layers: float | None = None) -> dict[str, torch.Tensor]:
         """Render R rays at field time t for one output: rgb [R, 3] and depth [R] (expected NDC ray parameter)
         of the blended render (full) or of the static or dynamic field alone, querying only the fields it shows.
 
         Early ray termination: samples are evaluated front to back in pieces of 4, 4, 8, 16, ... and a ray
         leaves once its transmittance is below t_min, so what is left out weighs less than t_min: the result
         is render_rays' to within t_min (most rays of a trained scene are opaque after a few samples).
+
+        layers: a surface band (NDC) to also return each layer the render composites (full: the static and the
+        dynamic one; static / dynamic: that one) as `{layer}_rgb` [R, 3] (its premultiplied colour, the two
+        summing to rgb), `{layer}_opacity` [R] and `{layer}_s` [R] (its surface, `rendering.surface_depth`): what
+        a textured render recolours (`sources.ViewTexture`), and `s` [R], the surface of the whole render.
         """
         if mode not in ("full", "static", "dynamic"):
             raise ValueError(f"render_mode draws full, static or dynamic, not {mode!r}")
@@ -159,6 +165,9 @@ class NSFFModel(nn.Module):
         s, _ = self.ray_depths(rays, t, S, perturb=False)
         delta = vr.sample_deltas(s, rays.directions)
         rgb, depth = torch.zeros(R, 3, device=dev), torch.zeros(R, device=dev)
+        names = () if layers is None else {"full": ("static", "dynamic")}.get(mode, (mode,))
+        weights = {n: torch.zeros(R, S, device=dev) for n in names}
+        colours = {n: torch.zeros(R, 3, device=dev) for n in names}
         T = torch.ones(R, device=dev)
         alive = torch.arange(R, device=dev)
         lo, size = 0, 4
@@ -175,14 +184,29 @@ class NSFFModel(nn.Module):
             if mode != "static":
                 dy = self.query_dynamic(x, t, vd, 0.0)
                 terms.update(alpha_dynamic=vr.alpha_from_density(dy.sigma, dk), rgb_dynamic=dy.rgb)
-            c, z, T_out = vr.composite_piece(T[alive], *vr.sample_terms(mode, **terms), sk)
-            rgb[alive] += c
-            depth[alive] += z
+            opacity, emission, depth_weight = vr.sample_terms(mode, **terms)
+            Tk, T_out = vr.piece_transmittance(T[alive], opacity)
+            rgb[alive] += (Tk[..., None] * emission).sum(-2)
+            depth[alive] += (Tk * depth_weight * sk).sum(-1)
+            if names:
+                parts = (vr.blended_alphas(terms["alpha_static"], terms["alpha_dynamic"], terms["blend"])
+                         if mode == "full" else (terms[f"alpha_{mode}"],))
+                for n, a in zip(names, parts):
+                    w = Tk * a
+                    weights[n][alive, lo:hi] = w
+                    colours[n][alive] += (w[..., None] * terms[f"rgb_{n}"]).sum(-2)
             T[alive] = T_out
             alive = alive[T_out > t_min]
             lo = hi
             size = max(4, lo)  # pieces of 4, 4, 8, 16, ...: most rays end in the first
-        return {"rgb": rgb, "depth": depth}
+        out = {"rgb": rgb, "depth": depth}
+        if names:
+            out["s"] = vr.surface_depth(sum(weights.values()), s, layers)
+        for n in names:
+            out.update({f"{n}_rgb": colours[n], f"{n}_opacity": weights[n].sum(-1),
+                        f"{n}_s": vr.surface_depth(weights[n], s, layers),
+                        f"{n}_spread": vr.weight_spread(weights[n], s)})
+        return out
 
     # -- training ------------------------------------------------------------------------------------------
 

@@ -23,6 +23,7 @@ from nsff_core.model import NSFFModel
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import ndc_to_world, project
 from nsff_core.scene_data import SceneMeta
+from nsff_core.sources import SourceFrames, ViewTexture
 
 _ALPHA_MIN = 1e-4  # samples more transparent than this are not splatted (they add nothing visible)
 
@@ -90,24 +91,33 @@ def render_image(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
 
 @torch.no_grad()
 def render_frame(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t: float, mode: str = "full",
-                 chunk: int = 8192) -> dict[str, torch.Tensor]:
+                 chunk: int = 8192, texture: ViewTexture | None = None) -> dict[str, torch.Tensor]:
     """One output of a plain render at one field time, with early ray termination (NSFFModel.render_mode):
-    rgb [H, W, 3] and depth [H, W] of the blended render (full) or of the static or dynamic field alone."""
-    return _by_chunks(model, c2w, intr, chunk, lambda rays: model.render_mode(rays, field_t, mode))
+    rgb [H, W, 3] and depth [H, W] of the blended render (full) or of the static or dynamic field alone; with
+    `texture` (the view's, at this frame's time) each layer's colour is drawn from the source frames."""
+    if texture is None:
+        return _by_chunks(model, c2w, intr, chunk, lambda rays: model.render_mode(rays, field_t, mode))
+
+    def textured(rays):
+        out = model.render_mode(rays, field_t, mode, layers=texture.cfg.surface_band)
+        return {"rgb": texture.shade(rays, out), "depth": out["depth"]}
+    return _by_chunks(model, c2w, intr, chunk, textured)
 
 
 @torch.no_grad()
 def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: int, r: float, mode: str,
-                    chunk: int = 4096) -> torch.Tensor:
+                    chunk: int = 4096, texture: ViewTexture | None = None) -> torch.Tensor:
     """The view at time n + r (0 < r < 1) by scene-flow splatting; returns [H, W, 3] (mode full / dynamic /
     depth). Samples are splatted into S depth layers (one per sample index for even samples), the frames'
     layers mixed and composited with the blended rule, so at r -> 0 (or 1) this is the plain render of frame n
-    (or n + 1)."""
+    (or n + 1). With `texture` (mode full / dynamic) each frame's static and dynamic layer along a ray takes its
+    colour from the source frames before it moves, as `render_frame` colours it at a frame's time."""
     meta = model.meta
     t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
     uv = _pixel_grid(intr, c2w.device)
     S, HW = model.render_samples, intr.width * intr.height
     layers = [torch.zeros(S, HW, 5, device=c2w.device) for _ in range(2)]  # the images at frames n and n + 1
+    texture = texture if mode != "depth" else None
 
     def to_pixels(x_ndc):
         return project(ndc_to_world(x_ndc, meta.ndc), c2w, intr.fx, intr.fy, intr.cx, intr.cy)
@@ -122,12 +132,20 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
         index = (rs.s * S).long().clamp(0, S - 1)
         depth_value = (1.0 - rs.s)[..., None].expand(*rs.s.shape, 3)  # disparity-like, for mode "depth"
         share = v if mode != "dynamic" else torch.ones_like(v)  # the dynamic-only render ignores the blend
-        moved = ((rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic * share, rs.dynamic.rgb),
-                 (rs.points + (1 - r) * dy1.flow_bwd, vr.alpha_from_density(dy1.sigma, rs.delta) * share, dy1.rgb))
-        for buf, (pts, alpha, rgb) in zip(layers, moved):
-            sets = [(pts, alpha, rgb, False)]
+        frames = ((n, rs.points + r * rs.dynamic.flow_fwd, rs.alpha_dynamic, rs.dynamic.rgb),
+                  (n + 1, rs.points + (1 - r) * dy1.flow_bwd, vr.alpha_from_density(dy1.sigma, rs.delta), dy1.rgb))
+        for buf, (f, pts, alpha_dy, rgb) in zip(layers, frames):
+            a_st, a_dy = rs.alpha_static * (1 - v), alpha_dy * share
+            rgb_st = rs.static.rgb
+            if texture is not None:  # each layer's colour as this frame's plain render would texture it
+                w_st, w_dy = vr.blended_weights(rs.alpha_static, alpha_dy, v) if mode != "dynamic" else \
+                    (None, vr.composite(a_dy, rgb)[1])
+                rgb = texture.layer_colours(rays, rs.s, w_dy, rgb, f)
+                if mode != "dynamic":
+                    rgb_st = texture.layer_colours(rays, rs.s, w_st, rgb_st, None)
+            sets = [(pts, a_dy, rgb, False)]
             if mode != "dynamic":
-                sets.append((rs.points, rs.alpha_static * (1 - v), rs.static.rgb, True))
+                sets.append((rs.points, a_st, rgb_st, True))
             for p, a, c, is_static in sets:
                 px, z = to_pixels(p)
                 keep = (a > _ALPHA_MIN) & (z > 0)  # moved samples behind the camera must not splat mirrored
@@ -149,22 +167,27 @@ def frame_interval(times: np.ndarray, t: float) -> tuple[int, float]:
 
 @torch.no_grad()
 def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time: float, mode: str = "full",
-                chunk: int = 4096) -> np.ndarray:
+                chunk: int = 4096, sources: SourceFrames | None = None) -> np.ndarray:
     """One view: c2w_world [4, 4] in the frame of the scene's transforms.json, time in [0, 1].
 
     Returns [H, W, 3] float in [0, 1]: the blended render (full), the static field alone (static: dynamic
-    objects removed), the dynamic field alone (dynamic), or disparity 1 - s (depth: near bright)."""
+    objects removed), the dynamic field alone (dynamic), or disparity 1 - s (depth: near bright). With `sources`
+    (the run's `SourceFrames`) the colours of full, static and dynamic are drawn from the source frames where
+    they see the surface (a textured render), the fields' elsewhere."""
     if mode not in RENDER_MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(RENDER_MODES)}")
     dev = model.c2w.device
     c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=dev)
     n, r = frame_interval(model.meta.times, time)
-    if mode == "static" or r == 0.0:
+    if mode == "static":
+        r = 0.0  # the static field does not change with time
+    texture = ViewTexture(sources, c2w, intr.height, n, r) if sources is not None and mode != "depth" else None
+    if r == 0.0:
         out = render_frame(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]),
-                           "full" if mode == "depth" else mode, chunk)
+                           "full" if mode == "depth" else mode, chunk, texture)
         img = (1 - out["depth"])[..., None].expand(-1, -1, 3) if mode == "depth" else out["rgb"]
     else:
-        img = render_splatted(model, c2w, intr, n, r, mode, chunk)
+        img = render_splatted(model, c2w, intr, n, r, mode, chunk, texture)
     return img.clamp(0, 1).cpu().numpy()
 
 
@@ -175,12 +198,13 @@ class PathRender:
 
 
 def render_path(model: NSFFModel, path, out_dir: str | Path, mode: str = "full", chunk: int = 4096,
-                progress: Progress = silent) -> PathRender:
-    """Render a `camera_paths.CameraPath` into out_dir/frames/NNNNN.png and out_dir/video.mp4 (H.264)."""
+                progress: Progress = silent, sources: SourceFrames | None = None) -> PathRender:
+    """Render a `camera_paths.CameraPath` into out_dir/frames/NNNNN.png and out_dir/video.mp4 (H.264), textured
+    from `sources` when given (`render_view`)."""
     out_dir = Path(out_dir)
     frames = []
     for i in range(len(path)):
-        img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk)
+        img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk, sources)
         p = out_dir / "frames" / f"{i:05d}.png"
         write_rgb(p, img)
         frames.append(p)

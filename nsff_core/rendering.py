@@ -93,10 +93,38 @@ def composite_piece(T_in: torch.Tensor, opacity: torch.Tensor, emission: torch.T
     pieces of a ray (each starting from the last one's T) this is the one-pass composite, the same 1e-10 guard
     against a zero transmittance included.
     """
-    T = T_in[:, None] * transmittance(opacity)
+    T, T_out = piece_transmittance(T_in, opacity)
     rgb = (T[..., None] * emission).sum(-2)
     depth = (T * depth_weight * s).sum(-1)
-    return rgb, depth, T[:, -1] * (1.0 - opacity[:, -1] + 1e-10)
+    return rgb, depth, T_out
+
+
+def piece_transmittance(T_in: torch.Tensor, opacity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """T_k = T_in prod_{j<k} (1 - opacity_j) of consecutive samples of rays reached with T_in: [R]; opacity
+    [R, G] -> (T_k [R, G], the transmittance after the piece [R], with `transmittance`'s 1e-10 guard)."""
+    T = T_in[:, None] * transmittance(opacity)
+    return T, T[:, -1] * (1.0 - opacity[:, -1] + 1e-10)
+
+
+def weight_spread(weights: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """How thick a render's weight lies along each ray: sqrt(sum w (s - s_mean)^2 / sum w), s_mean its
+    opacity-normalised depth. weights, s: [R, S] -> [R] (0 for a ray without weight)."""
+    mean = opacity_normalised(weights, s)
+    return opacity_normalised(weights, (s - mean[:, None]) ** 2).clamp_min(0).sqrt()
+
+
+def surface_depth(weights: torch.Tensor, s: torch.Tensor, band: float) -> torch.Tensor:
+    """Where a render's surface lies along each ray: the weighted mean of s over the samples within `band` of
+    the weighted median sample (the first whose cumulative weight reaches half the ray's). Where a ray's weight
+    splits between two surfaces (a depth edge) this is one of them, not the expected depth in the air between.
+
+    weights, s: [R, S] -> [R] (a ray without weight gives its first sample's s)."""
+    c = weights.cumsum(-1)
+    k = (c < 0.5 * c[:, -1:]).sum(-1, keepdim=True).clamp(max=s.shape[-1] - 1)
+    s_median = s.gather(-1, k)
+    w = weights * ((s - s_median).abs() <= band)
+    total = w.sum(-1)
+    return torch.where(total > 0, (w * s).sum(-1) / total.clamp_min(1e-12), s_median[:, 0])
 
 
 def expected_value(weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,27 @@ class Shot:
     height: int | None = None
 
 
+OUTPUT_SIZES = ("working", "source")  # named sizes a render may ask for, beside an explicit WxH
+
+
+def output_size(spec: str, asked: tuple[int, int], working: tuple[int, int], source: tuple[int, int] | None
+                ) -> tuple[int, int]:
+    """The (width, height) a render is asked for by `spec`: "working" (the scene's working size), "source" (the
+    clip's own, `source`, where the run keeps its frames at that size; else the working size, which is then the
+    clip's own), "WxH" (even numbers: H.264 needs them), or "" (the path's own, `asked`)."""
+    if not spec:
+        return asked
+    if spec in OUTPUT_SIZES:
+        return tuple(source) if spec == "source" and source else tuple(working)
+    try:
+        w, h = (int(x) for x in spec.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"size {spec!r}: give {' or '.join(OUTPUT_SIZES)} or WIDTHxHEIGHT, e.g. 640x360") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192) or w % 2 or h % 2:
+        raise ValueError(f"size {w}x{h}: width and height must be even numbers from 16 to 8192 (H.264 needs even)")
+    return w, h
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 

@@ -7,6 +7,8 @@ Run folder:
     log.jsonl                one line per `log_every` steps: step, loss, each weighted term, PSNR, lr, time
     previews/step_NNNNNNN.png, previews/latest.png   small renders of a training view
     checkpoints/step_NNNNNNN.pt                       the newest `keep_checkpoints` checkpoints
+    sources/                 once training ends: the frames, their rendered depth and blur, that textured renders
+                             draw their colour from (`sources`)
 A run resumes from its newest checkpoint with the same step, optimiser and random state, so it continues
 as if it had never stopped. SIGTERM (and SIGINT) write a checkpoint before the process exits.
 """
@@ -274,20 +276,38 @@ class Trainer:
             self._restore_signals(handlers)
         path = self.checkpoint()
         quality = None
+        self.model.step = self.step  # the step the weights are at, as `load_trained_model` sets it
         if stopped != "signal":  # a signalled process should exit promptly
             self.preview()
+            self.write_sources()
             quality = self.score()
         return TrainResult(self.run_dir, self.step, stopped, path, quality)
 
+    def write_sources(self) -> Path:
+        """The run's source frames at the current step (`sources.write_sources`): what its textured renders read."""
+        from nsff_core.sources import write_sources
+
+        self.model.eval()
+        try:
+            return write_sources(self.model, self.scene_dir, self.run_dir, self.cfg.texture, self.held_out,
+                                 self.progress)
+        finally:
+            self.model.train()
+
     def score(self) -> dict | None:
-        """Score the held-out frames at the current step into run.json ("quality"); None when none are held out."""
+        """Score the held-out frames at the current step into run.json ("quality"): the textured render, and the
+        fields' own under "field_only" (`evaluation.score_held_out`); None when none are held out."""
         if not self.held_out:
             return None
         from nsff_core.evaluation import score_held_out
+        from nsff_core.sources import SourceFrames, sources_state
 
         self.model.eval()
+        sources = (SourceFrames(self.run_dir, self.model, self.cfg.texture, exclude=self.held_out)
+                   if sources_state(self.run_dir, self.model) == "ready" else None)
         with torch.no_grad():
-            quality = {"step": self.step, **score_held_out(self.model, self.data, self.held_out, self.progress)}
+            quality = {"step": self.step, **score_held_out(self.model, self.data, self.held_out, self.progress,
+                                                           sources)}
         self.model.train()
         write_json(self.run_dir / "run.json", {**read_json(self.run_dir / "run.json"), "quality": quality})
         return quality

@@ -79,6 +79,11 @@ def create(ctx: Context, caller: Caller, sid: str, req: RenderRequest, idem_key:
         if shot and (shot.width or 1) * (shot.height or 1) > ctx.settings.max_render_pixels:
             raise ApiError(422, "invalid_request", f"preset.width: {shot.width}x{shot.height} is over this "
                            f"server's limit of {ctx.settings.max_render_pixels} pixels a frame", field="preset.width")
+        source = (scene.get("prepare") or {}).get("source_size")
+        if spec.size == "source" and source and source[0] * source[1] > ctx.settings.max_render_pixels:
+            raise ApiError(422, "invalid_request", f"size: the clip's own size {source[0]}x{source[1]} is over this "
+                           f"server's limit of {ctx.settings.max_render_pixels} pixels a frame; ask for width and "
+                           "height within it", field="size")
         with capacity_slot(ctx, caller) as slot:
             if cp is not None:
                 ctx.storage.put_bytes(f"{render_key(rid)}/camera_path.json", json.dumps(cp.to_json()).encode())

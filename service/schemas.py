@@ -86,6 +86,9 @@ class Quality(BaseModel):
     psnr_moving: float | None = Field(description="PSNR inside the motion masks: the subject's pixels")
     frames: list[int] = Field(description="the held-out frames, as indices into the prepared scene's frames")
     names: list[str]
+    textured: bool = Field(False, description="the figures are the textured render's (colours drawn from the "
+                           "clip's other frames), as every render is by default")
+    field_only: dict[str, Any] | None = Field(None, description="the same figures for the fields' own colours")
 
 
 class SceneView(_ResourceView):
@@ -104,6 +107,8 @@ class RenderView(_ResourceView):
     mode: str
     label: str | None = None
     samples: int | None = Field(None, description="samples a ray, when the request chose them")
+    textured: bool = Field(True, description="colours drawn from the clip's frames (false: the fields' own)")
+    size: str | None = Field(None, description="working or source, when the request chose a named size")
     preset: dict[str, Any] | None = None
     frames: int | None = None
     result: dict[str, Any] | None = None

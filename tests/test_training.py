@@ -18,12 +18,13 @@ from nsff_core import losses as L
 from nsff_core import rendering as vr
 from nsff_core.checkpoints import is_checkpoint
 from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
-from nsff_core.evaluation import evaluate, mean_colour_baseline
+from nsff_core.evaluation import evaluate, mean_colour_baseline, score_held_out
 from nsff_core.metrics import psnr
-from nsff_core.novel_views import load_trained_model, render_image, render_splatted
+from nsff_core.novel_views import load_trained_model, render_frame, render_image, render_splatted
 from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.scene_data import SceneMeta
+from nsff_core.sources import SourceFrames, ViewTexture, sources_state
 from nsff_core.synthetic import SyntheticConfig, generate
 from nsff_core.trainer import RunError, Trainer, read_log
 
@@ -149,11 +150,22 @@ def test_held_out_frames_are_never_trained_on_and_are_scored(tiny, tmp_path):
     result = trainer.train()
     q = json.loads((tmp_path / "run" / "run.json").read_text())["quality"]
     assert result.quality == q and q["frames"] == [5] and q["names"] == ["00005"] and q["step"] == 40
-    # the score is the held-out frame's own: recompute its PSNR from a render at its camera and time
+    # the score is the held-out frame's own: recompute its PSNR from a render at its camera and time, the fields'
+    # own and the textured one, which never takes colour from the frame itself
     model = load_trained_model(tmp_path / "run")
-    img = render_image(model, model.c2w[5], model.meta.intrinsics, SceneMeta.field_time(model.meta.times[5]))["rgb"]
-    assert q["psnr"] == pytest.approx(psnr(img.clamp(0, 1), trainer.data.images[5]), abs=0.05)
-    assert q["psnr_moving"] is not None and q["psnr_moving"] != pytest.approx(q["psnr"], abs=1e-3)
+    t5 = SceneMeta.field_time(model.meta.times[5])
+    img = render_image(model, model.c2w[5], model.meta.intrinsics, t5)["rgb"]
+    field = q["field_only"]
+    assert field["psnr"] == pytest.approx(psnr(img.clamp(0, 1), trainer.data.images[5]), abs=0.05)
+    assert field["psnr_moving"] is not None and field["psnr_moving"] != pytest.approx(field["psnr"], abs=1e-3)
+    sources = SourceFrames(tmp_path / "run", model, exclude=[5])
+    assert 5 not in sources.usable and q["textured"] is True
+    textured = render_frame(model, model.c2w[5], model.meta.intrinsics, t5,
+                            texture=ViewTexture(sources, model.c2w[5], model.meta.intrinsics.height, 5))["rgb"]
+    assert q["psnr"] == pytest.approx(psnr(textured.clamp(0, 1), trainer.data.images[5]), abs=0.05)
+    assert q["psnr"] != pytest.approx(field["psnr"], abs=1e-3)
+    with pytest.raises(ValueError, match="must not be sources"):
+        score_held_out(model, trainer.data, [5], sources=SourceFrames(tmp_path / "run", model))
     # below holdout_min_frames (20 by default) every frame trains
     assert Trainer(scene, tmp_path / "all", tiny_config("rfct-fast")).held_out == []
 
@@ -277,6 +289,34 @@ def test_splatting_meets_the_frame_renders_at_its_ends(trained):
         assert psnr(s0.clamp(0, 1), plain0.clamp(0, 1)) > 30, samples
         assert psnr(s1.clamp(0, 1), plain1.clamp(0, 1)) > 30, samples
         assert psnr(mid.clamp(0, 1), plain0.clamp(0, 1)) > 20 and not torch.allclose(mid, s0, atol=1e-4)
+
+
+def test_textured_renders_draw_the_frames_colours(tiny, trained):
+    """Training ended by writing the run's source frames; a textured render at a training camera and time is far
+    nearer that frame than the fields' own, its layers are the plain render's, and fractional-time splatting meets
+    it at r -> 0."""
+    from nsff_core.images import read_rgb
+    from nsff_core.novel_views import render_view
+
+    model = load_trained_model(trained)
+    assert sources_state(trained, model) == "ready"
+    src = SourceFrames(trained, model)
+    meta, n = model.meta, 5
+    intr, c2w, t = meta.intrinsics, model.c2w[n], SceneMeta.field_time(meta.times[n])
+    truth = torch.from_numpy(read_rgb(tiny[1] / "images" / f"{meta.names[n]}.png") / 255.0).float()
+    field = torch.from_numpy(render_view(model, meta.world_cameras()[n], intr, float(meta.times[n])))
+    textured = torch.from_numpy(render_view(model, meta.world_cameras()[n], intr, float(meta.times[n]), sources=src))
+    assert psnr(textured, truth) > psnr(field, truth) + 1, (psnr(textured, truth), psnr(field, truth))
+    rays = model.ndc_rays(c2w, torch.tensor([[10.5, 20.5], [50.5, 30.5], [90.5, 5.5]]), intr.fx, intr.fy, intr.cx,
+                          intr.cy)
+    plain, layered = model.render_mode(rays, t), model.render_mode(rays, t, layers=0.05)
+    assert torch.allclose(layered["rgb"], plain["rgb"]) and torch.allclose(layered["depth"], plain["depth"])
+    assert torch.allclose(layered["static_rgb"] + layered["dynamic_rgb"], plain["rgb"], atol=1e-6)
+    assert ((layered["static_opacity"] + layered["dynamic_opacity"]) <= 1 + 1e-6).all()
+    with torch.no_grad():
+        at_n = render_frame(model, c2w, intr, t, texture=ViewTexture(src, c2w, intr.height, n))["rgb"]
+        s0 = render_splatted(model, c2w, intr, n, 1e-4, "full", texture=ViewTexture(src, c2w, intr.height, n, 1e-4))
+    assert psnr(s0.clamp(0, 1), at_n.clamp(0, 1)) > 30
 
 
 def test_render_modes(trained):

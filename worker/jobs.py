@@ -9,6 +9,7 @@ inside the jobs only, in the work horse, never in the worker's parent process.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import logging
 import os
 import shutil
@@ -69,7 +70,7 @@ def progress_info(fraction: float, message: str, eta_s: float | None = None) -> 
 # nsff_core's stage names in a studio's words, for the progress line
 STAGE_WORDS = {"frames": "reading the frames", "initial_masks": "first motion masks", "poses": "camera poses",
                "undistort": "undistorting the frames", "triangulate": "placing the scene's points",
-               "flow": "optical flow", "depth": "depth prior", "motion_masks": "motion masks",
+               "flow": "optical flow", "depth": "depth prior", "motion_masks": "motion masks", "sources": "textures",
                "bounds": "scene bounds", "write": "writing the scene", "train": "training", "eval": "scoring",
                "render": "rendering"}
 
@@ -208,7 +209,8 @@ def prepare_job(scene_id: str) -> str:
                "clip_frames": result["frames"]["in_range"], "stride": result["frames"]["stride"],
                "points": p.get("points", p.get("triangulated_points")),  # COLMAP's, or from known poses
                "flow": result["flow"]["method"], "depth_prior": result["depth_prior"]["source"],
-               "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"]}
+               "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"],
+               "working_size": result["source"]["working_size"], "source_size": result["source"]["source_size"]}
     budget = _train_budget_s(ctx.settings, scene)
     if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
                               prepare=summary,
@@ -296,7 +298,8 @@ def render_job(render_id: str) -> str:
         return "skipped: not queued"
     from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path
     from nsff_core.novel_views import load_trained_model, render_path
-    from nsff_core.shots import shot_path
+    from nsff_core.shots import output_size, shot_path
+    from nsff_core.sources import SourceFrames, sources_state
 
     spec, st = RenderSpec.model_validate(r), ctx.storage
     report = Reporter(ctx, "render", render_id, "rendering", "render")
@@ -308,14 +311,21 @@ def render_job(render_id: str) -> str:
             work = out / f"work-{int(time.time() * 1000)}"
             try:
                 model = load_trained_model(run, ctx.settings.device, render_samples=spec.samples or 0)
+                # a run trained before textured renders has no source frames: it renders with the fields' colours
+                sources = (SourceFrames(run, model) if spec.textured and sources_state(run, model) == "ready"
+                           else None)
+                meta = model.meta
                 path_file = out / "camera_path.json"
-                if path_file.exists():
-                    cp = read_camera_path(path_file)
-                else:
-                    meta = model.meta
-                    cp = shot_path(spec.preset.shot(), meta.world_cameras(), meta.times, meta.intrinsics)
+                posted = path_file.exists()  # a studio's own path, kept as it was sent
+                cp = read_camera_path(path_file) if posted else \
+                    shot_path(spec.preset.shot(), meta.world_cameras(), meta.times, meta.intrinsics)
+                if spec.size:
+                    w, h = output_size(spec.size, (cp.width, cp.height), (meta.intrinsics.width,
+                                       meta.intrinsics.height), sources.full_size if sources else None)
+                    cp = dataclasses.replace(cp, width=w, height=h)
+                if not posted:
                     write_camera_path(path_file, cp)
-                result = render_path(model, cp, work, spec.mode, progress=report)
+                result = render_path(model, cp, work, spec.mode, progress=report, sources=sources)
                 tmp_zip = work / "frames.zip.tmp"
                 with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
                     for f in result.frames:
@@ -338,7 +348,7 @@ def render_job(render_id: str) -> str:
         return "canceled"
     ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
         "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
-        "video_bytes": video_bytes},
+        "video_bytes": video_bytes, "textured": sources is not None},
         progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0))
     return f"rendered {len(result.frames)} frames"
 

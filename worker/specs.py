@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from nsff_core.config import RENDER_MODES, TRAINING_PRESETS
 from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions
-from nsff_core.shots import SHOT_PRESETS, Shot
+from nsff_core.shots import OUTPUT_SIZES, SHOT_PRESETS, Shot
 
 # the choices are nsff_core's own lists
 ShotName = Literal[SHOT_PRESETS]
@@ -103,6 +103,12 @@ class RenderSpec(BaseModel):
     label: str | None = Field(None, max_length=100, description="a label for your own use, e.g. preview")
     samples: int | None = Field(None, ge=4, le=256, description="samples a ray (default: the trained run's own, "
                                 "8 for rfct-fast): fewer renders a quicker preview, more a cleaner final shot")
+    textured: bool = Field(True, description="draw each surface's colour from the clip's frames where they see it "
+                           "(sharp); false: the trained fields' colours only (softer)")
+    size: Literal[OUTPUT_SIZES] | None = Field(
+        None, description="working: the scene's working size; source: the clip's own size, textured from its "
+        "full-size frames (the render time grows with the pixels); default: the preset's width and height, or the "
+        "camera path's")
 
     def frames(self) -> int | None:
         """How many frames the preset makes (None: a replay has as many as the scene, unknown here)."""

@@ -17,14 +17,44 @@ VIDEO_EXTENSIONS = {".mp4", ".mov", ".avi", ".webm", ".mkv", ".m4v"}
 IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
+# the frames at the clip's own size are kept (for textured renders above the working size) while they take at
+# most this much memory together; a longer or larger clip keeps the working size only, and the report says so
+FULL_SIZE_BUDGET_BYTES = 2 * 1024**3
+
+
 @dataclass
 class Frame:
-    """One input frame: its index in the source, its time in seconds, and the RGB image [H, W, 3] uint8."""
+    """One input frame: its index in the source, its time in seconds, the RGB image [H, W, 3] uint8 at the working
+    size, and `full`, the same frame at the source's size where that is larger (None where it is not, or where
+    the clip's frames at its size would not fit `FULL_SIZE_BUDGET_BYTES`)."""
 
     source_index: int
     timestamp: float
     image: np.ndarray
     source_name: str = ""
+    full: np.ndarray | None = None
+
+
+class _FullSize:
+    """Keeps each frame at the source size while the total stays within the budget; past it, none."""
+
+    def __init__(self, source: tuple[int, int], working: tuple[int, int]):
+        self.on = source[0] * source[1] > working[0] * working[1]
+        self.used = 0
+
+    def keep(self, img: np.ndarray, frames: list[Frame]) -> np.ndarray | None:
+        if not self.on:
+            return None
+        self.used += img.nbytes
+        if self.used > FULL_SIZE_BUDGET_BYTES:
+            self.on = False
+            for f in frames:
+                f.full = None
+            return None
+        return img
+
+    def info(self) -> dict:
+        return {"full_size_kept": self.on}
 
 
 def working_size(width: int, height: int, target_height: int | None) -> tuple[int, int]:
@@ -90,6 +120,7 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
     src_w, src_h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
     size = working_size(src_w, src_h, sel.height)
     stride = _stride(sel, declared, fps)
+    full = _FullSize((src_w, src_h), size)
     frames: list[Frame] = []
     decoded, in_range, last_kept = 0, 0, None
     while True:
@@ -100,7 +131,8 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
         ts = ms / 1000.0 if ms > 0 or decoded == 0 else decoded / fps if fps else float(decoded)
         if _keep(ts, sel, last_kept):
             if in_range % stride == 0:
-                frames.append(Frame(decoded, ts, resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size)))
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                frames.append(Frame(decoded, ts, resize(rgb, size), full=full.keep(rgb, frames)))
                 last_kept = ts
                 if sel.max_frames is not None and len(frames) >= sel.max_frames:
                     break
@@ -116,7 +148,7 @@ def read_video(path: str | Path, sel: FrameSelection = FrameSelection()) -> tupl
                            "could be decoded: the file is truncated", "upload the complete file")
     info = {"kind": "video", "path": str(path), "fps": fps, "declared_frames": declared, "decoded_frames": decoded,
             "in_range": in_range, "stride": stride,
-            "source_size": [src_w, src_h], "working_size": list(size)}
+            "source_size": [src_w, src_h], "working_size": list(size), **full.info()}
     return frames, info
 
 
@@ -155,14 +187,17 @@ def read_image_folder(folder: str | Path, sel: FrameSelection = FrameSelection()
         if size is None:
             src_h, src_w = img.shape[:2]
             size = working_size(src_w, src_h, sel.height)
+            full = _FullSize((src_w, src_h), size)
         elif (img.shape[1], img.shape[0]) != (src_w, src_h):
             raise PrepareError(STAGE, "mixed_sizes", f"{f.name} is {img.shape[1]}x{img.shape[0]}, the first image "
                                f"is {src_w}x{src_h}", "all frames of one capture must have the same size")
-        frames.append(Frame(i, ts, resize(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), size), f.name))
+        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        frames.append(Frame(i, ts, resize(rgb, size), f.name, full.keep(rgb, frames)))
         if sel.max_frames is not None and len(frames) >= sel.max_frames:
             break
     if not frames:
         raise PrepareError(STAGE, "too_few_frames", "no image falls inside --start/--end", "widen the time range")
     info = {"kind": "images", "path": str(folder), "fps": rate, "timestamps_assumed": sel.fps is None,
-            "source_size": [src_w, src_h], "working_size": list(size), "in_range": in_range, "stride": stride}
+            "source_size": [src_w, src_h], "working_size": list(size), "in_range": in_range, "stride": stride,
+            **full.info()}
     return frames, info

@@ -5,6 +5,8 @@ Scene folder written:
                            timestamp, near/far and paths of the per-frame priors; scene bounds and the
                            normalisation for NDC
     images/NNNNN.png       undistorted frames at the working size
+    images_full/NNNNN.png  the same frames at the clip's own size, where it is larger (`full_file_path`, and the
+                           top-level `full_size`): what textured renders above the working size draw from
     flow/NNNNN.npz         flow_fwd (to the next frame), flow_bwd (to the previous), float16 [H, W, 2], with
                            fwd_valid / bwd_valid consistency masks (False where there is no neighbour)
     masks/NNNNN.png        motion masks (255 = moving)
@@ -132,9 +134,10 @@ def _input_kind(inp: Path) -> str:
 BYTES_PER_FRAME_PIXEL = 32
 
 
-def _check_disk(out: Path, frames: int, width: int, height: int) -> None:
-    """Refuse before writing anything when the scene cannot fit on the disk under `out`."""
-    need = frames * width * height * BYTES_PER_FRAME_PIXEL
+def _check_disk(out: Path, frames: int, width: int, height: int, full: list[int] | None = None) -> None:
+    """Refuse before writing anything when the scene cannot fit on the disk under `out` (with the frames at the
+    source size `full` too, a PNG of at most 3 bytes a pixel each, where they are kept)."""
+    need = frames * (width * height * BYTES_PER_FRAME_PIXEL + (3 * full[0] * full[1] if full else 0))
     where = next(p for p in (out, *out.parents) if p.exists())
     free = shutil.disk_usage(where).free
     if free < need:
@@ -159,11 +162,18 @@ def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
             posed = read_transforms(inp, opt.selection) if kind == "transforms" else read_llff(inp, opt.selection)
             frames, info = posed.frames, posed.info
         run.report["source"] = info
+        larger = info["source_size"][0] * info["source_size"][1] > info["working_size"][0] * info["working_size"][1]
+        if larger and not info.get("full_size_kept"):
+            run.report["warnings"].append(
+                f"the frames at the clip's own size ({info['source_size'][0]}x{info['source_size'][1]}) were not "
+                "kept: together they exceed the memory budget; renders above the working size are textured from "
+                "the working-size frames (prepare fewer frames with --max-frames to keep them)")
         if len(frames) < opt.min_frames:
             raise PrepareError(FRAMES_STAGE, "too_few_frames", f"only {len(frames)} frames were read "
                                f"(at least {opt.min_frames} are needed)",
                                "give a longer clip, a wider --start/--end, a higher --fps or a larger --max-frames")
-        _check_disk(out, len(frames), *info["working_size"])
+        _check_disk(out, len(frames), *info["working_size"],
+                    full=info["source_size"] if info.get("full_size_kept") else None)
         run.report["frames"] = {"read": len(frames), "source_indices": [f.source_index for f in frames],
                                 "in_range": info.get("in_range", len(frames)), "stride": info.get("stride", 1)}
         every = f" (every {_ordinal(info['stride'])})" if info.get("stride", 1) > 1 else ""
@@ -268,6 +278,10 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
         maps = undistort_maps(sfm.intrinsics, sfm.k1) if sfm.k1 != 0 else None
         pinhole = [img if maps is None else cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR,
                                                       borderMode=cv2.BORDER_REFLECT) for img in images]
+        full_maps = None  # the same undistortion at the source size, for the frames kept at it
+        if maps is not None and frames[0].full is not None:
+            fh, fw = frames[0].full.shape[:2]
+            full_maps = undistort_maps(sfm.intrinsics.scaled(fw, fh), sfm.k1)
         by_name = {n: k for k, n in enumerate(names)}
         reg = Registration({by_name[n]: c2w for n, c2w in sfm.c2w.items()}, sfm.points, sfm.colors,
                            {by_name[n]: (undistort_points(uv, sfm.intrinsics, sfm.k1), idx)
@@ -306,7 +320,10 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
         keep = sorted(reg.c2w)
         kept_frames, sparse = [], []
         for k in keep:
-            kept_frames.append(replace(frames[k], image=pinhole[k]))
+            full = frames[k].full
+            if full is not None and full_maps is not None:
+                full = cv2.remap(full, full_maps[0], full_maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            kept_frames.append(replace(frames[k], image=pinhole[k], full=full))
             uv, idx = reg.observations[k]
             _, z = project(reg.points[idx].reshape(-1, 3), reg.c2w[k], sfm.intrinsics.matrix())
             sparse.append((uv, z))
@@ -332,11 +349,14 @@ def _known_poses(posed: PosedCapture, out: Path, est: FlowEstimator, run: _Run) 
                                "bullet time needs cameras at different positions around the subject")
         frames = []
         for f, intr, dist in zip(posed.frames, posed.intrinsics, posed.distortion):
-            img = f.image
+            img, full = f.image, f.full
             if dist is not None:
                 K = intr.matrix()
                 img = cv2.undistort(img, K, dist, None, K)
-            frames.append(replace(f, image=img))
+                if full is not None:
+                    K = intr.scaled(full.shape[1], full.shape[0]).matrix()
+                    full = cv2.undistort(full, K, dist, None, K)
+            frames.append(replace(f, image=img, full=full))
         run.report["poses"] = {"source": posed.info["kind"], "registered": len(frames), "total": len(frames),
                                "registered_fraction": 1.0, "failed_frames": [],
                                "undistorted": any(d is not None for d in posed.distortion)}
@@ -433,6 +453,7 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
     with run.stage("write"):
         write_ply(out / "sparse" / "points3D.ply", cap.points, cap.colors)
         shared = all(i == cap.intrinsics[0] for i in cap.intrinsics)
+        full_size = next(([f.full.shape[1], f.full.shape[0]] for f in cap.frames if f.full is not None), None)
         frames_json = []
         for k, f in enumerate(cap.frames):
             entry = {"file_path": f"images/{names[k]}.png", "transform_matrix": np.asarray(cap.c2w[k]).tolist(),
@@ -442,12 +463,17 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
                      "depth_file_path": f"depth/{names[k]}.npy"}
             if f.source_name:
                 entry["source_name"] = f.source_name
+            if f.full is not None:  # the frame at the clip's own size: what textured renders above the working
+                # size draw from
+                write_rgb(out / "images_full" / f"{names[k]}.png", f.full)
+                entry["full_file_path"] = f"images_full/{names[k]}.png"
             if not shared:
                 entry.update(cap.intrinsics[k].to_json())
             frames_json.append(entry)
         transforms = {"camera_model": "PINHOLE", **(cap.intrinsics[0].to_json() if shared else {}),
                       "frames": frames_json, "near": near, "far": far, "normalization": norm,
                       "ply_file_path": "sparse/points3D.ply", "input_kind": kind,
-                      "depth_prior": run.report["depth_prior"]["source"], "flow_method": est.name}
+                      "depth_prior": run.report["depth_prior"]["source"], "flow_method": est.name,
+                      **({"full_size": full_size} if full_size else {})}
         write_json(out / "transforms.json", transforms)
     return {"frames": n, "width": w, "height": h, "transforms": "transforms.json"}

@@ -192,11 +192,22 @@ export function shotDesigner(slot, scene, submit) {
       'end, where the scene was never seen and renders streak'),
     field('Frames', frames), field('Frames per second', fps), field('Width (px)', width), field('Height (px)', height));
 
+  // how the frames are coloured and how large: the clip's own frames textured onto the trained geometry (the
+  // default), or the fields' colours alone; the working size, or the clip's own (offered once the cameras say it)
+  const textured = h('input', { type: 'checkbox', name: 'textured', id: 'render-textured', checked: true });
+  const size = h('select', { name: 'size', id: 'render-size' },
+    h('option', { value: '' }, 'the width and height above (default: the scene\'s working size)'));
+  const sizeHint = h('small', { id: 'render-size-hint' }, '');
+  const renderOptions = h('fieldset', { class: 'grid' }, h('legend', {}, 'Render'),
+    h('div', { class: 'field' }, h('label', { for: 'render-textured' }, textured,
+      ' Colours from your clip\'s frames (sharp; untick for the trained fields\' colours alone, softer)')),
+    h('div', { class: 'field' }, h('label', { for: 'render-size' }, 'Size'), size, sizeHint));
+
   const uploadInput = h('input', { type: 'file', accept: '.json,application/json', id: 'path-upload', hidden: true });
   const custom = h('p', { class: 'notice', hidden: true });
   const previewButton = h('button', { type: 'button', id: 'preview-render' }, 'Quick preview (low resolution)');
   const renderButton = h('button', { type: 'button', id: 'full-render', class: 'primary' }, 'Render');
-  const controls = h('div', { class: 'designer-controls' }, presetControls, custom,
+  const controls = h('div', { class: 'designer-controls' }, presetControls, custom, renderOptions,
     h('div', { class: 'actions' },
       h('button', { type: 'button', id: 'path-download', onclick: download }, 'Download path JSON'),
       h('button', { type: 'button', onclick: () => uploadInput.click() }, 'Upload path JSON'), uploadInput),
@@ -301,8 +312,14 @@ export function shotDesigner(slot, scene, submit) {
       samples: PREVIEW_SAMPLES };
   }
 
-  previewButton.addEventListener('click', () => submit(previewRequest()));
-  renderButton.addEventListener('click', () => submit(uploaded ? { camera_path: uploaded } : { preset: spec() }));
+  function look(req) { // the render options every request carries (a preview keeps its own quarter size)
+    if (!textured.checked) req.textured = false;
+    if (size.value && req.label !== 'preview') req.size = size.value;
+    return req;
+  }
+
+  previewButton.addEventListener('click', () => submit(look(previewRequest())));
+  renderButton.addEventListener('click', () => submit(look(uploaded ? { camera_path: uploaded } : { preset: spec() })));
 
   let scene_w = 0, scene_h = 0;
   (async () => {
@@ -310,6 +327,13 @@ export function shotDesigner(slot, scene, submit) {
       const t = await get(`/v1/scenes/${scene.id}/cameras`);
       scene_w = t.w ?? t.frames[0].w;
       scene_h = t.h ?? t.frames[0].h;
+      if (t.full_size) { // prepare kept the clip's frames at its own, larger size
+        const [fw, fh] = t.full_size;
+        const cost = (fw * fh) / (scene_w * scene_h);
+        size.append(h('option', { value: 'source' }, `the clip's own size, ${fw}×${fh}`));
+        sizeHint.textContent = `The clip's own size is sharper and takes about ${cost.toFixed(1)}× the render time ` +
+          `of the working size (${scene_w}×${scene_h}): the time grows with the pixels.`;
+      }
       const cams = capturedCameras(t);
       const points = scene.links.points ? await loadPoints(scene.links.points) : null;
       view?.setCapture(cams, points);

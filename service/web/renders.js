@@ -7,7 +7,9 @@ const STRIP = 10; // thumbnails in a frame strip
 
 function describe(r) {
   const samples = r.samples ? ` · ${r.samples} samples a ray` : '';
-  return shot(r) + samples;
+  const size = r.size === 'source' ? " · the clip's own size" : '';
+  const look = r.textured === false || r.result?.textured === false ? " · the fields' colours only" : '';
+  return shot(r) + samples + size + look;
 }
 
 function shot(r) {

@@ -36,15 +36,21 @@ function trainReport(t) {
   return parts.length ? h('p', { class: 'train-report' }, `Training: ${parts.join(' · ')}`) : null;
 }
 
-function qualityReport(q) {
-  if (!q) return null;
+function figures(q) {
   const parts = [`PSNR ${q.psnr.toFixed(2)} dB`];
   if (q.psnr_moving !== null && q.psnr_moving !== undefined) parts.push(`the subject (moving pixels) ${q.psnr_moving.toFixed(2)} dB`);
   parts.push(`SSIM ${q.ssim.toFixed(3)}`);
   if (typeof q.lpips === 'number') parts.push(`LPIPS ${q.lpips.toFixed(3)}`);
+  return parts.join(' · ');
+}
+
+function qualityReport(q) {
+  if (!q) return null;
   const frames = q.names.length === 1 ? 'frame' : 'frames';
+  const field = q.textured && q.field_only ? ` (the trained fields' own colours: ${figures(q.field_only)})` : '';
   return h('p', { class: 'quality', id: 'quality' },
-    `Quality on ${q.names.length} ${frames} of your clip left out of training: ${parts.join(' · ')}`);
+    `Quality on ${q.names.length} ${frames} of your clip left out of training` +
+    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}`);
 }
 
 export function sceneView(main, sceneId, authLost) {

@@ -1,0 +1,415 @@
+"""A run's source frames, which its textured renders draw their colour from, and the texturing of one view.
+
+Written once when training ends (`write_sources`; `ensure_sources` writes them for an older run):
+    run/sources/sources.json       the training step the maps were rendered at, the frames, their sizes and the
+                                   scene's typical depth
+    run/sources/images/NAME.png    each frame at the working size (the scene's images/)
+    run/sources/images_full/NAME.png  each frame at the clip's own size, where prepare kept one larger than that
+    run/sources/masks/NAME.png     its motion mask
+    run/sources/maps/NAME.npz      depth [H, W] float16: the view-axis depth (normalised world units) of the run's
+                                   own render of the frame at its camera and time (the surface,
+                                   `rendering.surface_depth`): what every later render tests visibility against;
+                                   blur [H, W] float16: the blur kernel's spread at each pixel (pixels; absent
+                                   without a kernel)
+The images and masks are hard links to the scene's where the filesystem allows (else copies), so a run renders
+from its own folder on any host, as its checkpoints do.
+
+`ViewTexture` textures one output view with the functions of `texturing`: static content from the source
+frames nearest in viewing direction (never from inside their motion masks), dynamic content at time n from
+frame n (and, with `texture.dynamic_neighbours`, frames n -+ 1, its points carried there by the scene flow).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from nsff_core import rendering as vr
+from nsff_core import texturing as tx
+from nsff_core.config import Config, TextureConfig
+from nsff_core.files import read_json, write_json
+from nsff_core.images import read_mask, read_rgb
+from nsff_core.model import NSFFModel
+from nsff_core.progress import Progress, silent
+from nsff_core.rays import NDCRays, ndc_to_world
+from nsff_core.scene_data import SceneMeta
+
+SOURCES = "sources"  # the folder in a run
+# a neighbour frame's view of a moving point weighs as a view this much further off in angle (radians): its
+# point is carried there by a learnt scene flow, frame n's is where the field put it
+_NEIGHBOUR_PENALTY = 0.05
+
+
+class SourcesError(RuntimeError):
+    """A run whose source frames cannot be read or made; the message says what to do."""
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:  # another filesystem (a bucket's scratch copy), or links not allowed
+        shutil.copyfile(src, dst)
+
+
+def _pixel_grid(width: int, height: int, device) -> torch.Tensor:
+    v, u = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
+    return torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
+
+
+@torch.no_grad()
+def frame_depth(model: NSFFModel, j: int, band: float, chunk: int = 8192) -> np.ndarray:
+    """The view-axis depth [H, W] (normalised world units) of the run's render of frame j at its own camera and
+    time: the surface of its blended weights (`rendering.surface_depth`)."""
+    intr, c2w = model.meta.frame_intrinsics[j], model.c2w[j]
+    uv = _pixel_grid(intr.width, intr.height, c2w.device)
+    t = SceneMeta.field_time(model.meta.times[j])
+    out = []
+    for k in range(0, uv.shape[0], chunk):
+        rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
+        s = model.render_mode(rays, t, "full", layers=band)["s"]
+        X = ndc_to_world(rays.origins + s[:, None] * rays.directions, model.meta.ndc)
+        out.append(-((X - c2w[:3, 3]) @ c2w[:3, :3])[:, 2])  # along the camera's -z axis
+    return torch.cat(out).reshape(intr.height, intr.width).cpu().numpy()
+
+
+@torch.no_grad()
+def frame_blur(model: NSFFModel, j: int, chunk: int = 16384) -> np.ndarray | None:
+    """The blur kernel's spread [H, W] (pixels) over frame j: sqrt(sum_q w_q |p_q - p_mean|^2) of its kernel
+    points p_q with weights w_q (Deblur-NeRF's kernel, design note section 4). None for a run without a kernel."""
+    if model.kernel is None:
+        return None
+    intr = model.meta.frame_intrinsics[j]
+    uv = _pixel_grid(intr.width, intr.height, model.c2w.device)
+    out = []
+    for k in range(0, uv.shape[0], chunk):
+        part = uv[k:k + chunk]
+        kr = model.kernel(torch.full((part.shape[0],), j, device=part.device), part, intr.width, intr.height)
+        mean = (kr.weights[..., None] * kr.pixel_offsets).sum(1, keepdim=True)
+        out.append((kr.weights * ((kr.pixel_offsets - mean) ** 2).sum(-1)).sum(-1).sqrt())
+    return torch.cat(out).reshape(intr.height, intr.width).cpu().numpy()
+
+
+def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, cfg: TextureConfig,
+                  untrained: list[int] = (), progress: Progress = silent) -> Path:
+    """Render every frame's depth (and blur) map at the model's step and gather the frames' images and masks into
+    run_dir/sources (replacing an older set whole, never leaving half of one). `untrained`: frames held out of
+    training, whose blur embedding was never fitted: they get the trained frames' median blur."""
+    scene_dir, run_dir = Path(scene_dir), Path(run_dir)
+    tf = read_json(scene_dir / "transforms.json")
+    frames, names = tf["frames"], model.meta.names
+    if [Path(f["file_path"]).stem for f in frames] != names:
+        raise SourcesError(f"{scene_dir} does not hold the frames the run was trained on: render from the scene it "
+                           "was trained on")
+    tmp = run_dir / f".{SOURCES}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    depths, blurs = [], []
+    for j, f in enumerate(frames):
+        progress("sources", j / len(frames), f"depth of source frame {j + 1}/{len(frames)}, for the textured renders")
+        _link(scene_dir / f["file_path"], tmp / "images" / f"{names[j]}.png")
+        if f.get("full_file_path"):
+            _link(scene_dir / f["full_file_path"], tmp / "images_full" / f"{names[j]}.png")
+        _link(scene_dir / f["mask_path"], tmp / "masks" / f"{names[j]}.png")
+        depths.append(frame_depth(model, j, cfg.surface_band))
+        blurs.append(frame_blur(model, j))
+    trained_blur = [float(np.median(b)) for j, b in enumerate(blurs) if b is not None and j not in untrained]
+    (tmp / "maps").mkdir(parents=True)
+    for j, (d, b) in enumerate(zip(depths, blurs)):
+        maps = {"depth": d.astype(np.float16)}
+        if b is not None:
+            maps["blur"] = (np.full_like(b, np.median(trained_blur)) if j in untrained and trained_blur
+                            else b).astype(np.float16)
+        np.savez(tmp / "maps" / f"{names[j]}.npz", **maps)
+    valid = np.concatenate([d[d > 0].ravel() for d in depths])
+    full = tf.get("full_size")
+    write_json(tmp / "sources.json", {
+        "step": int(model.step), "written": time.time(), "names": names,
+        "times": [float(t) for t in model.meta.times],
+        "size": [model.meta.frame_intrinsics[0].width, model.meta.frame_intrinsics[0].height],
+        "full_size": full if full and any(f.get("full_file_path") for f in frames) else None,
+        "typical_depth": float(np.median(valid)) if valid.size else 1.0})
+    final = run_dir / SOURCES
+    old = run_dir / f".{SOURCES}.old-{os.getpid()}"
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+    progress("sources", 1.0, f"{len(frames)} source frames ready for textured renders")
+    return final
+
+
+def sources_state(run_dir: str | Path, model: NSFFModel) -> str:
+    """"ready", "missing" or "stale" (rendered at another step than the model's, or for other frames)."""
+    p = Path(run_dir) / SOURCES / "sources.json"
+    if not p.is_file():
+        return "missing"
+    info = read_json(p)
+    return "ready" if info.get("step") == model.step and info.get("names") == model.meta.names else "stale"
+
+
+def ensure_sources(run_dir: str | Path, model: NSFFModel, progress: Progress = silent,
+                   exclude: list[int] = ()) -> "SourceFrames":
+    """The run's source frames, written first from the scene it was trained on (run.json) when they are missing or
+    older than the model (a run trained before textured renders existed, or resumed since)."""
+    run_dir = Path(run_dir)
+    cfg = texture_config(run_dir)
+    if sources_state(run_dir, model) != "ready":
+        scene = Path(read_json(run_dir / "run.json")["scene"])
+        if not (scene / "transforms.json").is_file():
+            raise SourcesError(f"{run_dir} has no source frames for its step {model.step} and its scene {scene} is "
+                               "not here to make them from: render with the fields' colours only (--field-only), or "
+                               "give the run its scene back")
+        write_sources(model, scene, run_dir, cfg, _held_out(run_dir, model), progress)
+    return SourceFrames(run_dir, model, cfg, exclude)
+
+
+def texture_config(run_dir: str | Path) -> TextureConfig:
+    p = Path(run_dir) / "config.json"
+    return Config.load(p).texture if p.is_file() else TextureConfig()
+
+
+def _held_out(run_dir: Path, model: NSFFModel) -> list[int]:
+    names = read_json(run_dir / "run.json").get("held_out_frames") or []
+    return [model.meta.names.index(n) for n in names if n in model.meta.names]
+
+
+class _Cache(OrderedDict):
+    """The most recently used `size` entries."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def get_or(self, key, make):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = self[key] = make()
+        while len(self) > self.size:
+            self.popitem(last=False)
+        return value
+
+
+@dataclass
+class Gathered:
+    """K source frames' tensors for one view: frames [K] indices, c2w [K, 4, 4] (normalised), intr [K, 4] (fx, fy,
+    cx, cy at the working size), depth [K, 1, H, W] (their rendered depth), aux [K, 3, H, W] (the weight a
+    static point there may take: 1 outside the grown motion mask, softly; sharpness; the motion mask itself),
+    images [K, 3, H', W']."""
+
+    frames: list[int]
+    c2w: torch.Tensor
+    intr: torch.Tensor
+    depth: torch.Tensor
+    aux: torch.Tensor
+    images: torch.Tensor
+
+
+class SourceFrames:
+    """A run's source frames (run/sources), read lazily and kept in a small cache: a long shot over a long clip
+    touches each frame a few views in a row. `exclude`: frames never to take colour from (a frame's own
+    held-out score must not see the frame)."""
+
+    def __init__(self, run_dir: str | Path, model: NSFFModel, cfg: TextureConfig | None = None,
+                 exclude: list[int] = ()):
+        self.folder = Path(run_dir) / SOURCES
+        if sources_state(run_dir, model) != "ready":
+            raise SourcesError(f"{run_dir} has no source frames for step {model.step}: `ensure_sources` makes them")
+        self.info = read_json(self.folder / "sources.json")
+        self.model, self.meta = model, model.meta
+        self.cfg = cfg or texture_config(run_dir)
+        self.device = model.c2w.device
+        self.width, self.height = self.info["size"]
+        self.full_size = self.info.get("full_size")
+        self.usable = [j for j in range(len(self.meta.names)) if j not in set(exclude)]
+        self._maps, self._images = _Cache(64), _Cache(16)
+
+    def _frame_maps(self, j: int) -> tuple[torch.Tensor, torch.Tensor]:
+        name = self.meta.names[j]
+        maps = np.load(self.folder / "maps" / f"{name}.npz")
+        depth = maps["depth"].astype(np.float32)
+        mask = read_mask(self.folder / "masks" / f"{name}.png").astype(np.uint8)
+        d = self.cfg.mask_dilate_px
+        if d:
+            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1)))
+        # a soft edge (3 px box) so a static point's weight fades in as it leaves the mask: no seam
+        static_ok = 1.0 - cv2.blur(mask.astype(np.float32), (3, 3))
+        blur = maps["blur"].astype(np.float32) if "blur" in maps else np.zeros_like(depth)
+        sharp = tx.sharpness(torch.from_numpy(blur), self.cfg.blur_px).numpy()
+        moving = read_mask(self.folder / "masks" / f"{name}.png").astype(np.float32)
+        t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(self.device)  # noqa: E731
+        return t(depth)[None], torch.stack([t(static_ok), t(sharp), t(moving)])
+
+    def _frame_image(self, j: int, full: bool) -> torch.Tensor:
+        folder = "images_full" if full else "images"
+        img = read_rgb(self.folder / folder / f"{self.meta.names[j]}.png")
+        return torch.from_numpy(img).to(self.device).permute(2, 0, 1).float() / 255.0
+
+    def gather(self, frames: list[int], full: bool = False) -> Gathered | None:
+        """The tensors of `frames` (images at the clip's own size with `full`, where the sources have it); None for
+        no frames."""
+        if not frames:
+            return None
+        full = full and self.full_size is not None
+        maps = [self._maps.get_or(j, lambda j=j: self._frame_maps(j)) for j in frames]
+        images = [self._images.get_or((j, full), lambda j=j: self._frame_image(j, full)) for j in frames]
+        cams = [self.meta.frame_intrinsics[j] for j in frames]
+        return Gathered(list(frames), self.model.c2w[frames],
+                        torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in cams], device=self.device),
+                        torch.stack([m[0] for m in maps]), torch.stack([m[1] for m in maps]), torch.stack(images))
+
+    def nearest(self, c2w: torch.Tensor, k: int) -> list[int]:
+        """The k usable frames whose cameras see the point the view c2w [4, 4] (normalised) looks at, at the scene's
+        typical depth, from the directions nearest the view's."""
+        eye, forward = c2w[:3, 3], -c2w[:3, 2]
+        target = eye + self.info["typical_depth"] * forward / forward.norm()
+        centres = self.model.c2w[self.usable, :3, 3]
+        angle = tx.ray_angles(target.expand(len(self.usable), 1, 3), eye, centres)[:, 0]
+        return [self.usable[i] for i in torch.argsort(angle)[:k].tolist()]
+
+    def has_full_for(self, height: int) -> bool:
+        """Whether an output `height` pixels high is sharper drawn from the clip's own frames than the working ones."""
+        return self.full_size is not None and height > self.height
+
+
+class ViewTexture:
+    """The texturing of one output view c2w [4, 4] (normalised) at the time of frame n + r (0 <= r < 1): the
+    frames it draws from are gathered once, then `shade` (a plain render's layers, r = 0) and `layer_colours`
+    (splatting's per-ray layers) recolour any batch of its rays.
+
+    A static layer takes the colour of the nearest sources that see its surface point. A dynamic layer at frame
+    f's time takes frame f's colour where f sees its point and the layer is one thin surface
+    (`texturing.thickness_weight`); what f does not confirm (static content the dynamic field holds, ghosts of a
+    mover smeared along the rays that saw it) takes the static sources' colour where their depth surfaces cross
+    the ray near it, outside f's motion mask."""
+
+    def __init__(self, sources: SourceFrames, c2w: torch.Tensor, height: int, n: int, r: float = 0.0):
+        self.src, self.cfg, self.n = sources, sources.cfg, n
+        self.eye = c2w[:3, 3]
+        full = sources.has_full_for(height)
+        self.static = sources.gather(sources.nearest(c2w, self.cfg.candidates), full)
+        N, ok = len(sources.meta.names), set(sources.usable)
+        self.dynamic, self.gate = {}, {}
+        for f in (n, n + 1) if r > 0 else (n,):
+            near = [f - 1, f + 1] if self.cfg.dynamic_neighbours else []
+            self.dynamic[f] = sources.gather([j for j in [f, *near] if 0 <= j < N and j in ok], full)
+            # whose motion mask says where frame f's time has movers: f's own, else its neighbours' (a held-out f)
+            self.gate[f] = sources.gather([f] if f in ok else [j for j in (f - 1, f + 1) if 0 <= j < N and j in ok])
+
+    def _lookup(self, g: Gathered, X: torch.Tensor, in_mask_ok: bool
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each of g's sources' view of its own point X [K, R, 3] (world): colours [K, R, 3], how surely it sees the
+        point [K, R], its sharpness there [K, R]."""
+        W, H = self.src.width, self.src.height
+        uv, z = tx.project_into(X, g.c2w, g.intr)
+        seen = tx.sample_maps(g.depth, uv, W, H, "nearest")[..., 0]  # nearest: no depth between two surfaces
+        aux = tx.sample_maps(g.aux, uv, W, H)
+        sees = tx.depth_agreement(z, seen, self.cfg.depth_tolerance, self.src.meta.ndc.near) * \
+            tx.inside_weight(uv, W, H)
+        if not in_mask_ok:
+            sees = sees * aux[..., 0]
+        return tx.sample_maps(g.images, uv, W, H), sees, aux[..., 1]
+
+    def _blend(self, g: Gathered, X: torch.Tensor, colours, sees, sharp, k: int, extra: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """ULR blend of g's views colours [K, R, 3] of points X [K, R, 3]; `extra` [K, 1] adds to the penalties."""
+        centres = g.c2w[:, :3, 3]
+        penalty = tx.ray_angles(X, self.eye, centres) + \
+            self.cfg.resolution_weight * tx.resolution_penalty(X, self.eye, centres)
+        if extra is not None:
+            penalty = penalty + extra
+        return tx.blend_sources(colours, tx.ulr_weights(penalty, sees, k) * sharp, sees)
+
+    def colour_static(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Static surface points X [R, 3] (world) -> (texture [R, 3], confidence [R])."""
+        g = self.static
+        if g is None:
+            return torch.zeros_like(X), X.new_zeros(X.shape[0])
+        Xk = X.expand(len(g.frames), *X.shape)
+        colours, sees, sharp = self._lookup(g, Xk, in_mask_ok=False)
+        return self._blend(g, Xk, colours, sees, sharp, self.cfg.blend)
+
+    def colour_dynamic(self, f: int, x_ndc: torch.Tensor, viewdirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Points x_ndc [R, 3] (NDC) where the dynamic content of frame f's time lies along the rays -> (texture
+        [R, 3], confidence [R]) from frame f, and its neighbours with the points carried by the scene flow."""
+        g, meta = self.dynamic[f], self.src.meta
+        if g is None:
+            return torch.zeros_like(x_ndc), x_ndc.new_zeros(x_ndc.shape[0])
+        points = {f: x_ndc}
+        if len(g.frames) > 1 or g.frames[0] != f:
+            out = self.src.model.query_dynamic(x_ndc[:, None], SceneMeta.field_time(meta.times[f]), viewdirs, 0.0)
+            points.update({f - 1: x_ndc + out.flow_bwd[:, 0], f + 1: x_ndc + out.flow_fwd[:, 0]})
+        X = torch.stack([ndc_to_world(points[j], meta.ndc) for j in g.frames])
+        colours, sees, sharp = self._lookup(g, X, in_mask_ok=True)
+        extra = torch.tensor([[0.0 if j == f else _NEIGHBOUR_PENALTY] for j in g.frames], device=X.device)
+        return self._blend(g, X, colours, sees, sharp, len(g.frames), extra)
+
+    def colour_background(self, rays: NDCRays, s: torch.Tensor, f: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The static sources' colour where their own depth surfaces cross the rays within `background_band` of s
+        [R] (NDC), outside their motion masks and where frame f's mask sees no mover at the rays' points -> (texture
+        [R, 3], confidence [R])."""
+        g, gate, meta = self.static, self.gate[f], self.src.meta
+        R = s.shape[0]
+        if g is None or gate is None:
+            return rays.origins.new_zeros(R, 3), s.new_zeros(R)
+        W, H, K, band = self.src.width, self.src.height, len(g.frames), self.cfg.background_band
+        ss = (s[:, None] + torch.linspace(-band, band, self.cfg.background_steps, device=s.device)).clamp(0, 1 - 1e-4)
+        X = ndc_to_world(rays.origins[:, None] + ss[..., None] * rays.directions[:, None], meta.ndc)  # [R, M, 3]
+        uv, z = tx.project_into(X.reshape(1, -1, 3).expand(K, -1, -1), g.c2w, g.intr)
+        seen = tx.sample_maps(g.depth, uv, W, H)[..., 0]
+        valid = ((z > 0) & (seen > 0) & (tx.inside_weight(uv, W, H) > 0)).reshape(K, R, -1)
+        gap = tx.disparity_gap(z, seen, meta.ndc.near).reshape(K, R, -1)
+        s_cross, found = tx.surface_crossings(gap, valid, ss)
+        Xc = ndc_to_world(rays.origins + s_cross[..., None] * rays.directions, meta.ndc)  # [K, R, 3]
+        uv, _ = tx.project_into(Xc, g.c2w, g.intr)
+        aux = tx.sample_maps(g.aux, uv, W, H)
+        sees = found * (1 - (s_cross - s).abs() / max(band, 1e-6)).clamp(0, 1) * tx.inside_weight(uv, W, H) * aux[..., 0]
+        colour, conf = self._blend(g, Xc, tx.sample_maps(g.images, uv, W, H), sees, aux[..., 1], self.cfg.blend)
+        x = ndc_to_world(rays.origins + s[:, None] * rays.directions, meta.ndc)
+        uv_f, _ = tx.project_into(x.expand(len(gate.frames), R, 3), gate.c2w, gate.intr)
+        moving = tx.sample_maps(gate.aux[:, 2:3], uv_f, W, H)[..., 0].max(0).values
+        return colour, conf * (1 - moving)
+
+    def static_layer(self, rays: NDCRays, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(texture [R, 3], confidence [R]) of the static layer whose surface lies at s [R] along the rays."""
+        return self.colour_static(ndc_to_world(rays.origins + s[:, None] * rays.directions, self.src.meta.ndc))
+
+    def dynamic_layer(self, rays: NDCRays, s: torch.Tensor, thickness: torch.Tensor, f: int
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(texture [R, 3], confidence [R]) of frame f's dynamic layer at s [R] along the rays, `thickness` [R]
+        deep: frame f's where it sees the layer as one surface, the static background's in what is left."""
+        tex, conf = self.colour_dynamic(f, rays.origins + s[:, None] * rays.directions, rays.viewdirs)
+        conf = conf * tx.thickness_weight(thickness, self.cfg.dynamic_thickness)
+        back, conf_back = self.colour_background(rays, s, f)
+        return tx.first_then(tex, conf, back, conf_back)
+
+    def shade(self, rays: NDCRays, out: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The textured colour [R, 3] of rays from `NSFFModel.render_mode(..., layers=band)` at frame n's time:
+        each layer it returned recoloured (`texturing.recolour_layer`)."""
+        rgb = torch.zeros_like(out["rgb"])
+        for layer in ("static", "dynamic"):
+            if f"{layer}_rgb" not in out:
+                continue
+            premult, opacity, s = out[f"{layer}_rgb"], out[f"{layer}_opacity"], out[f"{layer}_s"]
+            tex, conf = (self.static_layer(rays, s) if layer == "static" else
+                         self.dynamic_layer(rays, s, out[f"{layer}_spread"], self.n))
+            rgb += tx.recolour_layer(premult, opacity, tex, conf)
+        return rgb
+
+    def layer_colours(self, rays: NDCRays, s: torch.Tensor, weights: torch.Tensor, rgb: torch.Tensor,
+                      frame: int | None) -> torch.Tensor:
+        """Every sample's colour rgb [R, S, 3] along rays sampled at s [R, S] recoloured as its layer's (compositing
+        weights [R, S]) surface is textured: static content (frame None) or frame `frame`'s dynamic content.
+        What splatting moves and composites, so each layer gets one textured colour a ray, as `shade` gives it."""
+        surface = vr.surface_depth(weights, s, self.cfg.surface_band)
+        tex, conf = (self.static_layer(rays, surface) if frame is None else
+                     self.dynamic_layer(rays, surface, vr.weight_spread(weights, s), frame))
+        c = conf[:, None, None]
+        return c * tex[:, None] + (1.0 - c) * rgb
