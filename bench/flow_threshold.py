@@ -26,12 +26,13 @@ def main() -> int:
     import torch
 
     from nsff_core import rendering as vr
-    from nsff_core.novel_views import _pixel_grid, load_trained_model
+    from nsff_core.novel_views import load_trained_model
+    from nsff_core.rays import pixel_centres
 
     model = load_trained_model(a.run)
     meta, intr = model.meta, model.meta.intrinsics
     static, moving = [], []
-    uv = _pixel_grid(intr, "cpu")
+    uv = pixel_centres(intr.width, intr.height, "cpu")
     for i in range(len(meta.names)):
         gt = np.load(Path(a.capture) / "train" / "gt" / f"{i:05d}.npz")["dynamic"].reshape(-1)
         mags = []

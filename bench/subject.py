@@ -93,8 +93,6 @@ def subject_figures(model, capture: Path) -> dict:
 def contact_sheet(model, capture: Path, path: Path, views: int = 4) -> Path:
     """A PNG grid: rows are `views` orbit views, columns ground truth | full | dynamic-only | static-only; the
     movers' true outline is drawn in magenta on every cell."""
-    import cv2
-
     from nsff_core.images import write_rgb
     from nsff_core.novel_views import render_view
 
@@ -105,23 +103,35 @@ def contact_sheet(model, capture: Path, path: Path, views: int = 4) -> Path:
         v = orbit[k]
         cells = [v["image"]] + [render_view(model, v["c2w"], v["intrinsics"], v["time"], m)
                                 for m in ("full", "dynamic", "static")]
-        edge = cv2.morphologyEx(v["dynamic"].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-        for c in cells:
-            c[edge] = (1.0, 0.0, 1.0)
-        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
+        rows.append(outlined_row(cells, v["dynamic"]))
     write_rgb(path, np.concatenate(rows, 0))
     return path
 
 
-def frozen_sheet(run: Path, path: Path, time: float, views: int = 4, spread: int = 8) -> Path:
+def outlined_row(cells: list, movers) -> "np.ndarray":
+    """Images [H, W, 3] side by side, each with the movers' outline (mask [H, W]) drawn in magenta on a copy."""
+    import cv2
+
+    edge = cv2.morphologyEx(movers.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    out = []
+    for c in cells:
+        c = c.copy()
+        c[edge] = (1.0, 0.0, 1.0)
+        out.append(np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0))
+    return np.concatenate(out, 1)
+
+
+def frozen_sheet(run: Path, path: Path, time: float, views: int = 4, spread: int = 8, cells=None) -> Path:
     """A run's frozen moment at `time`, seen from `views` captured cameras within `spread` frames of it (inside
     what was seen: the bullet preset's sweep can leave the capture, issue 20); each a row of the captured frame
-    nearest `time` | full | dynamic-only | static-only."""
+    nearest `time` | full | dynamic-only | static-only, or | what `cells(model, c2w, intr, time)` returns."""
     from nsff_core.files import read_json
     from nsff_core.images import read_rgb, write_rgb
     from nsff_core.novel_views import load_trained_model, render_view
 
     model = load_trained_model(run)
+    cells = cells or (lambda model, c2w, intr, t: [render_view(model, c2w, intr, t, m)
+                                                   for m in ("full", "dynamic", "static")])
     meta = model.meta
     k = int(np.argmin(np.abs(meta.times - time)))
     picks = np.clip(np.linspace(k - spread, k + spread, views).round().astype(int), 0, len(meta.times) - 1)
@@ -130,9 +140,8 @@ def frozen_sheet(run: Path, path: Path, time: float, views: int = 4, spread: int
     cams = meta.world_cameras()
     rows = []
     for i in picks:
-        cells = [captured] + [render_view(model, cams[i], meta.intrinsics, float(meta.times[k]), m)
-                              for m in ("full", "dynamic", "static")]
-        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
+        row = [captured] + cells(model, cams[i], meta.intrinsics, float(meta.times[k]))
+        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in row], 1))
     write_rgb(path, np.concatenate(rows, 0))
     return path
 

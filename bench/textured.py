@@ -68,7 +68,8 @@ def render_true_geometry(model, truth_sources, v: dict) -> np.ndarray:
     the movers' pixels and in the static one elsewhere; the fields' full render where no source sees it."""
     import torch
 
-    from nsff_core.novel_views import _pixel_grid, frame_interval
+    from nsff_core.novel_views import frame_interval
+    from nsff_core.rays import pixel_centres
     from nsff_core.scene_data import SceneMeta
     from nsff_core.sources import ViewTexture
     from subject import _true_ndc_depth
@@ -77,7 +78,7 @@ def render_true_geometry(model, truth_sources, v: dict) -> np.ndarray:
     c2w = torch.tensor(model.meta.normalize(v["c2w"]), dtype=torch.float32)
     n, r = frame_interval(model.meta.times, v["time"])
     assert r == 0.0, "the synthetic views are at frame times"
-    uv = _pixel_grid(intr, c2w.device)
+    uv = pixel_centres(intr.width, intr.height, c2w.device)
     rays = model.ndc_rays(c2w, uv, intr.fx, intr.fy, intr.cx, intr.cy)
     with torch.no_grad():
         rgb = model.render_mode(rays, SceneMeta.field_time(model.meta.times[n]), "full")["rgb"]
@@ -116,20 +117,14 @@ def figures(run: Path, capture: Path, scene: Path) -> tuple[dict, dict]:
 
 
 def sheet(images: dict, path: Path) -> Path:
-    import cv2
-
     from nsff_core.images import write_rgb
+    from subject import outlined_row
 
     orbit, held = images["orbit"], images["held_out"]
     picks = [orbit[k] for k in np.linspace(0, len(orbit) - 1, 4).round().astype(int)] + \
         [held[k] for k in (0, len(held) // 2)]
-    rows = []
-    for v, imgs in picks:
-        cells = [v["image"].copy()] + [imgs[k].copy() for k in ("field", "textured", "true geometry")]
-        edge = cv2.morphologyEx(v["dynamic"].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-        for c in cells:
-            c[edge] = (1.0, 0.0, 1.0)
-        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
+    rows = [outlined_row([v["image"]] + [imgs[k] for k in ("field", "textured", "true geometry")], v["dynamic"])
+            for v, imgs in picks]
     write_rgb(path, np.concatenate(rows, 0))
     return path
 
@@ -154,26 +149,16 @@ def timing(run: Path, repeats: int, size=(512, 288)) -> dict:
     return out
 
 
-def frozen(run: Path, path: Path, at: float, views: int = 4, spread: int = 8) -> Path:
-    """`bench/subject.py sheet`'s rows (captured frame nearest the time | ...), field-only against textured."""
-    from nsff_core.files import read_json
-    from nsff_core.images import read_rgb, write_rgb
+def frozen(run: Path, path: Path, at: float) -> Path:
+    """`bench/subject.py sheet`'s rows (the captured frame nearest the time | ...): field-only | textured."""
     from nsff_core.novel_views import render_view
+    from nsff_core.sources import ensure_sources
+    from subject import frozen_sheet
 
-    model, sources = _load(run)
-    meta = model.meta
-    k = int(np.argmin(np.abs(meta.times - at)))
-    picks = np.clip(np.linspace(k - spread, k + spread, views).round().astype(int), 0, len(meta.times) - 1)
-    scene = Path(read_json(run / "run.json")["scene"])
-    captured = read_rgb(scene / "images" / f"{meta.names[k]}.png").astype(np.float32) / 255
-    cams = meta.world_cameras()
-    rows = []
-    for i in picks:
-        cells = [captured] + [render_view(model, cams[i], meta.intrinsics, float(meta.times[k]), sources=s)
-                              for s in (None, sources)]
-        rows.append(np.concatenate([np.pad(c, ((2, 2), (2, 2), (0, 0)), constant_values=1.0) for c in cells], 1))
-    write_rgb(path, np.concatenate(rows, 0))
-    return path
+    def cells(model, c2w, intr, t):
+        sources = ensure_sources(run, model)
+        return [render_view(model, c2w, intr, t, sources=s) for s in (None, sources)]
+    return frozen_sheet(run, path, at, cells=cells)
 
 
 def main() -> int:

@@ -232,7 +232,7 @@ class TextureConfig:
     # at wrong depths) takes the static sources' colour where their own depth surfaces cross the ray within this
     # NDC band of it, outside frame n's motion mask
     background_band: float = 0.3
-    background_steps: int = 9  # depths a ray is sampled at over that band to find the crossings
+    background_steps: int = 5  # depths a ray is sampled at over that band to find the crossings
     resolution_weight: float = 0.5  # ULR's resolution penalty, max(0, source distance / view distance - 1), in radians
     # a source pixel the blur kernel spreads over b pixels weighs 1 / (1 + (b / blur_px)^2) against sharper ones
     blur_px: float = 1.0

@@ -21,7 +21,7 @@ from nsff_core.config import RENDER_MODES, Config
 from nsff_core.images import read_rgb, write_mp4, write_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.progress import Progress, silent
-from nsff_core.rays import ndc_to_world, project
+from nsff_core.rays import ndc_to_world, pixel_centres, project
 from nsff_core.scene_data import SceneMeta
 from nsff_core.sources import SourceFrames, ViewTexture
 
@@ -62,17 +62,11 @@ def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
     return model.eval()
 
 
-def _pixel_grid(intr: Intrinsics, device) -> torch.Tensor:
-    v, u = torch.meshgrid(torch.arange(intr.height, device=device), torch.arange(intr.width, device=device),
-                          indexing="ij")
-    return torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
-
-
 def _by_chunks(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, chunk: int, render
                ) -> dict[str, torch.Tensor]:
     """Every pixel's ray through `render` (NDCRays -> {name: [R, ...]}), `chunk` rays at a time; returns
     {name: [H, W, ...]}."""
-    uv = _pixel_grid(intr, c2w.device)
+    uv = pixel_centres(intr.width, intr.height, c2w.device)
     parts: dict[str, list] = {}
     for k in range(0, uv.shape[0], chunk):
         rays = model.ndc_rays(c2w, uv[k:k + chunk], intr.fx, intr.fy, intr.cx, intr.cy)
@@ -114,7 +108,7 @@ def render_splatted(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, n: in
     colour from the source frames before it moves, as `render_frame` colours it at a frame's time."""
     meta = model.meta
     t0, t1 = SceneMeta.field_time(meta.times[n]), SceneMeta.field_time(meta.times[n + 1])
-    uv = _pixel_grid(intr, c2w.device)
+    uv = pixel_centres(intr.width, intr.height, c2w.device)
     S, HW = model.render_samples, intr.width * intr.height
     layers = [torch.zeros(S, HW, 5, device=c2w.device) for _ in range(2)]  # the images at frames n and n + 1
     texture = texture if mode != "depth" else None

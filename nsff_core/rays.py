@@ -90,11 +90,22 @@ def project(x: torch.Tensor, c2w: torch.Tensor, fx: float, fy: float, cx: float,
     Returns pixel coords uv [..., 2] (centres at col + 0.5) and the depth in front of the camera [...].
     """
     R, t = c2w[..., :3, :3], c2w[..., :3, 3]
-    cam = ((x - t).unsqueeze(-2) @ R).squeeze(-2)  # R^T (x - t)
+    return pinhole((((x - t).unsqueeze(-2) @ R).squeeze(-2)), fx, fy, cx, cy)  # R^T (x - t)
+
+
+def pinhole(cam: torch.Tensor, fx, fy, cx, cy) -> tuple[torch.Tensor, torch.Tensor]:
+    """Points in an OpenGL camera's frame cam: [..., 3] (looking along -z) -> pixel coords uv [..., 2] (centres
+    at col + 0.5) and the depth in front of the camera [...]."""
     z = -cam[..., 2]
     u = fx * cam[..., 0] / z + cx
     v = -fy * cam[..., 1] / z + cy
     return torch.stack([u, v], -1), z
+
+
+def pixel_centres(width: int, height: int, device=None) -> torch.Tensor:
+    """Every pixel centre (u, v) = (col + 0.5, row + 0.5) of a width x height image, row by row: [H * W, 2]."""
+    v, u = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
+    return torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
 
 
 def stratified_depths(n_rays: int, n_samples: int, perturb: bool, generator: torch.Generator | None = None,

@@ -38,13 +38,16 @@ from nsff_core.files import read_json, write_json
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.progress import Progress, silent
-from nsff_core.rays import NDCRays, ndc_to_world
+from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres
 from nsff_core.scene_data import SceneMeta
 
 SOURCES = "sources"  # the folder in a run
 # a neighbour frame's view of a moving point weighs as a view this much further off in angle (radians): its
 # point is carried there by a learnt scene flow, frame n's is where the field put it
 _NEIGHBOUR_PENALTY = 0.05
+# a layer (or the share of a dynamic layer frame n leaves untextured) of less opacity than this is not looked up:
+# it cannot change its pixel by more than this
+_UNSEEN = 0.01
 
 
 class SourcesError(RuntimeError):
@@ -59,17 +62,12 @@ def _link(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-def _pixel_grid(width: int, height: int, device) -> torch.Tensor:
-    v, u = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device), indexing="ij")
-    return torch.stack([u, v], -1).reshape(-1, 2).float() + 0.5
-
-
 @torch.no_grad()
 def frame_depth(model: NSFFModel, j: int, band: float, chunk: int = 8192) -> np.ndarray:
     """The view-axis depth [H, W] (normalised world units) of the run's render of frame j at its own camera and
     time: the surface of its blended weights (`rendering.surface_depth`)."""
     intr, c2w = model.meta.frame_intrinsics[j], model.c2w[j]
-    uv = _pixel_grid(intr.width, intr.height, c2w.device)
+    uv = pixel_centres(intr.width, intr.height, c2w.device)
     t = SceneMeta.field_time(model.meta.times[j])
     out = []
     for k in range(0, uv.shape[0], chunk):
@@ -87,7 +85,7 @@ def frame_blur(model: NSFFModel, j: int, chunk: int = 16384) -> np.ndarray | Non
     if model.kernel is None:
         return None
     intr = model.meta.frame_intrinsics[j]
-    uv = _pixel_grid(intr.width, intr.height, model.c2w.device)
+    uv = pixel_centres(intr.width, intr.height, model.c2w.device)
     out = []
     for k in range(0, uv.shape[0], chunk):
         part = uv[k:k + chunk]
@@ -110,31 +108,34 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
                            "was trained on")
     tmp = run_dir / f".{SOURCES}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    depths, blurs = [], []
+    (tmp / "maps").mkdir(parents=True)
+    depth_medians, blur_medians = [], []
     for j, f in enumerate(frames):
         progress("sources", j / len(frames), f"depth of source frame {j + 1}/{len(frames)}, for the textured renders")
         _link(scene_dir / f["file_path"], tmp / "images" / f"{names[j]}.png")
         if f.get("full_file_path"):
             _link(scene_dir / f["full_file_path"], tmp / "images_full" / f"{names[j]}.png")
         _link(scene_dir / f["mask_path"], tmp / "masks" / f"{names[j]}.png")
-        depths.append(frame_depth(model, j, cfg.surface_band))
-        blurs.append(frame_blur(model, j))
-    trained_blur = [float(np.median(b)) for j, b in enumerate(blurs) if b is not None and j not in untrained]
-    (tmp / "maps").mkdir(parents=True)
-    for j, (d, b) in enumerate(zip(depths, blurs)):
-        maps = {"depth": d.astype(np.float16)}
-        if b is not None:
-            maps["blur"] = (np.full_like(b, np.median(trained_blur)) if j in untrained and trained_blur
-                            else b).astype(np.float16)
+        depth, blur = frame_depth(model, j, cfg.surface_band), frame_blur(model, j)
+        maps = {"depth": depth.astype(np.float16)}
+        if blur is not None:
+            maps["blur"] = blur.astype(np.float16)
+            if j not in untrained:
+                blur_medians.append(float(np.median(blur)))
         np.savez(tmp / "maps" / f"{names[j]}.npz", **maps)
-    valid = np.concatenate([d[d > 0].ravel() for d in depths])
+        if (depth > 0).any():
+            depth_medians.append(float(np.median(depth[depth > 0])))
+    for j in untrained if blur_medians else ():
+        maps = dict(np.load(tmp / "maps" / f"{names[j]}.npz"))
+        maps["blur"] = np.full_like(maps["blur"], np.median(blur_medians))
+        np.savez(tmp / "maps" / f"{names[j]}.npz", **maps)
     full = tf.get("full_size")
     write_json(tmp / "sources.json", {
         "step": int(model.step), "written": time.time(), "names": names,
         "times": [float(t) for t in model.meta.times],
         "size": [model.meta.frame_intrinsics[0].width, model.meta.frame_intrinsics[0].height],
         "full_size": full if full and any(f.get("full_file_path") for f in frames) else None,
-        "typical_depth": float(np.median(valid)) if valid.size else 1.0})
+        "typical_depth": float(np.median(depth_medians)) if depth_medians else 1.0})
     final = run_dir / SOURCES
     old = run_dir / f".{SOURCES}.old-{os.getpid()}"
     if final.exists():
@@ -294,7 +295,10 @@ class ViewTexture:
         self.src, self.cfg, self.n = sources, sources.cfg, n
         self.eye = c2w[:3, 3]
         full = sources.has_full_for(height)
-        self.static = sources.gather(sources.nearest(c2w, self.cfg.candidates), full)
+        nearest = sources.nearest(c2w, self.cfg.candidates)
+        self.static = sources.gather(nearest, full)
+        # the background behind a dynamic layer is looked for in the nearest few: each costs a lookup per depth
+        self.background = sources.gather(nearest[:self.cfg.blend + 1], full)
         N, ok = len(sources.meta.names), set(sources.usable)
         self.dynamic, self.gate = {}, {}
         for f in (n, n + 1) if r > 0 else (n,):
@@ -352,10 +356,10 @@ class ViewTexture:
         return self._blend(g, X, colours, sees, sharp, len(g.frames), extra)
 
     def colour_background(self, rays: NDCRays, s: torch.Tensor, f: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The static sources' colour where their own depth surfaces cross the rays within `background_band` of s
-        [R] (NDC), outside their motion masks and where frame f's mask sees no mover at the rays' points -> (texture
-        [R, 3], confidence [R])."""
-        g, gate, meta = self.static, self.gate[f], self.src.meta
+        """The nearest static sources' colour where their own depth surfaces cross the rays within
+        `background_band` of s [R] (NDC), outside their motion masks and where frame f's mask sees no mover at the
+        rays' points -> (texture [R, 3], confidence [R])."""
+        g, gate, meta = self.background, self.gate[f], self.src.meta
         R = s.shape[0]
         if g is None or gate is None:
             return rays.origins.new_zeros(R, 3), s.new_zeros(R)
@@ -381,13 +385,18 @@ class ViewTexture:
         """(texture [R, 3], confidence [R]) of the static layer whose surface lies at s [R] along the rays."""
         return self.colour_static(ndc_to_world(rays.origins + s[:, None] * rays.directions, self.src.meta.ndc))
 
-    def dynamic_layer(self, rays: NDCRays, s: torch.Tensor, thickness: torch.Tensor, f: int
+    def dynamic_layer(self, rays: NDCRays, s: torch.Tensor, thickness: torch.Tensor, opacity: torch.Tensor, f: int
                       ) -> tuple[torch.Tensor, torch.Tensor]:
         """(texture [R, 3], confidence [R]) of frame f's dynamic layer at s [R] along the rays, `thickness` [R]
-        deep: frame f's where it sees the layer as one surface, the static background's in what is left."""
+        deep, of `opacity` [R]: frame f's where it sees the layer as one surface, the static background's in what
+        is left (looked up only where what is left shows: the lookup is the costliest part of a textured render)."""
         tex, conf = self.colour_dynamic(f, rays.origins + s[:, None] * rays.directions, rays.viewdirs)
         conf = conf * tx.thickness_weight(thickness, self.cfg.dynamic_thickness)
-        back, conf_back = self.colour_background(rays, s, f)
+        back, conf_back = torch.zeros_like(tex), torch.zeros_like(conf)
+        left = torch.nonzero((1 - conf) * opacity > _UNSEEN).squeeze(1)
+        if left.numel():
+            sub = NDCRays(rays.origins[left], rays.directions[left], rays.viewdirs[left])
+            back[left], conf_back[left] = self.colour_background(sub, s[left], f)
         return tx.first_then(tex, conf, back, conf_back)
 
     def shade(self, rays: NDCRays, out: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -398,8 +407,12 @@ class ViewTexture:
             if f"{layer}_rgb" not in out:
                 continue
             premult, opacity, s = out[f"{layer}_rgb"], out[f"{layer}_opacity"], out[f"{layer}_s"]
-            tex, conf = (self.static_layer(rays, s) if layer == "static" else
-                         self.dynamic_layer(rays, s, out[f"{layer}_spread"], self.n))
+            tex, conf = torch.zeros_like(premult), torch.zeros_like(opacity)
+            shown = torch.nonzero(opacity > _UNSEEN).squeeze(1)  # a layer too faint to see is not looked up
+            sub = NDCRays(rays.origins[shown], rays.directions[shown], rays.viewdirs[shown])
+            tex[shown], conf[shown] = (self.static_layer(sub, s[shown]) if layer == "static" else
+                                       self.dynamic_layer(sub, s[shown], out[f"{layer}_spread"][shown],
+                                                          opacity[shown], self.n))
             rgb += tx.recolour_layer(premult, opacity, tex, conf)
         return rgb
 
@@ -410,6 +423,6 @@ class ViewTexture:
         What splatting moves and composites, so each layer gets one textured colour a ray, as `shade` gives it."""
         surface = vr.surface_depth(weights, s, self.cfg.surface_band)
         tex, conf = (self.static_layer(rays, surface) if frame is None else
-                     self.dynamic_layer(rays, surface, vr.weight_spread(weights, s), frame))
+                     self.dynamic_layer(rays, surface, vr.weight_spread(weights, s), weights.sum(-1), frame))
         c = conf[:, None, None]
         return c * tex[:, None] + (1.0 - c) * rgb

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from nsff_core.rays import project
+from nsff_core.rays import pinhole
 
 # a source that cannot see a point (depth disagrees, off its image, in its mask) is pushed past every visible
 # one in the ULR ranking by this many radians of penalty (far past pi), so where fewer sources than the blend's
@@ -27,7 +27,8 @@ def project_into(X: torch.Tensor, c2w: torch.Tensor, intr: torch.Tensor) -> tupl
     """Points X [K, R, 3] (world) into K cameras c2w [K, 4, 4] with intrinsics rows intr [K, 4] = (fx, fy, cx,
     cy) -> pixels uv [K, R, 2] (centres at col + 0.5) and view-axis depths z [K, R] (<= 0 behind the camera)."""
     fx, fy, cx, cy = (intr[:, i:i + 1] for i in range(4))
-    return project(X, c2w[:, None], fx, fy, cx, cy)
+    # R^T (x - t) for each camera as one batched product (rays.project would broadcast R to every point)
+    return pinhole(torch.bmm(X - c2w[:, None, :3, 3], c2w[:, :3, :3]), fx, fy, cx, cy)
 
 
 def sample_maps(maps: torch.Tensor, uv: torch.Tensor, width: int, height: int, mode: str = "bilinear"

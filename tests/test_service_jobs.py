@@ -80,6 +80,9 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         # frame 5 of 16 held out of training (every 10th inner frame), scored once trained
         q = scene["quality"]
         assert q["frames"] == [5] and q["step"] == 60 and 5 < q["psnr"] < 60 and 0 < q["ssim"] <= 1, q
+        # of the textured render, as renders are; the fields' own colours beside it
+        assert q["textured"] is True and 5 < q["field_only"]["psnr"] < 60 and q["field_only"]["psnr"] != q["psnr"]
+        assert scene["prepare"]["working_size"] == scene["prepare"]["source_size"] == [160, 90]
         assert png_size(c.get(scene["links"]["preview"]).content)[0] > 0
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         assert len(cams["frames"]) == 16 and "transform_matrix" in cams["frames"][0]
@@ -89,7 +92,7 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         assert len(path["camera_path"]) == 8 and path["render_width"] == 96
         r1 = c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": path}, headers={"Idempotency-Key": "r1"})
         r2 = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "slowmo", "frames": 5, "width": 64,
-                                                                   "height": 36}, "samples": 6})
+                                                                   "height": 36}, "samples": 6, "textured": False})
         assert r1.status_code == r2.status_code == 202
         rid = r1.json()["id"]
         render = wait_for(c, f"/v1/renders/{rid}", {"ready", "failed"}, 180, stack)
@@ -98,6 +101,9 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         other = wait_for(c, f"/v1/renders/{r2.json()['id']}", {"ready", "failed"}, 180, stack)
         assert other["state"] == "ready" and other["result"]["frames"] == 5
         assert other["samples"] == 6 and render["samples"] is None  # a quick preview; the run's own count
+        # textured from the clip's frames by default (the train stage left the run its sources); on request not
+        assert render["textured"] is True and render["result"]["textured"] is True
+        assert other["textured"] is False and other["result"]["textured"] is False
         assert [x["id"] for x in c.get(f"/v1/scenes/{sid}/renders").json()["items"]] == [r2.json()["id"], rid]
 
         video = c.get(render["links"]["video"])

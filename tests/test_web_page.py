@@ -160,11 +160,14 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
                                              "v.videoHeight]))") == [28, 16]  # 96x54 scaled to 16 px high, even
     assert preview.locator("video").evaluate("v => v.getBoundingClientRect().width") <= 240  # not stretched
     expect(preview).to_contain_text("a quick preview: a quarter of the size")
+    expect(preview).not_to_contain_text("the fields' colours only")  # textured from the clip's frames by default
+    page.get_by_label(re.compile("Colours from your clip's frames")).uncheck()  # the full render with the fields'
     render = page.get_by_role("button", name="Render", exact=True)
     render.focus()
     page.keyboard.press("Enter")  # keyboard reachable
     card = page.locator("article.render").first
     expect(card.locator("h3")).to_have_text("Render")
+    expect(card).to_contain_text("the fields' colours only")
     expect(card).to_have_attribute("data-state", "ready", timeout=240_000)
     video = card.locator("video")
     expect(video).to_be_visible()
