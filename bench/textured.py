@@ -12,8 +12,8 @@ the geometry right (`true geometry`: every pixel's surface at the generator's tr
 dynamic layer, and the sources' visibility tested against their true depth: what the path gives when the fields'
 geometry is exact). `--sheet` writes RUN/textured_sheet.png: four orbit views and two held-out views, columns
 truth | field-only | textured | true geometry, the movers outlined in magenta.
-`time` renders the run's first training camera at 512x288 with each path (`--repeats` times, the first a warm-up)
-and prints the seconds; run it alone on the machine. `frozen` is for a real clip (no ground truth): the moment
+`time` renders the run's first training camera at 512x288 with each path, alternating (`--repeats` times, the
+first a warm-up), and prints the seconds, their medians and the ratio; run it alone on the machine. `frozen` is for a real clip (no ground truth): the moment
 `--time` frozen, seen from four captured cameras around it, rows of the captured frame nearest that time |
 field-only | textured.
 """
@@ -130,6 +130,8 @@ def sheet(images: dict, path: Path) -> Path:
 
 
 def timing(run: Path, repeats: int, size=(512, 288)) -> dict:
+    """Seconds of each path for the run's first training camera at `size`, the two alternating so that a change
+    in the machine's speed falls on both; the first of each is a warm-up (not in the medians)."""
     import torch
 
     from nsff_core.novel_views import render_view
@@ -137,16 +139,15 @@ def timing(run: Path, repeats: int, size=(512, 288)) -> dict:
     model, sources = _load(run)
     meta = model.meta
     intr = meta.intrinsics.scaled(*size)
-    out = {}
-    for name, src in (("field", None), ("textured", sources)):
-        ts = []
-        with torch.no_grad():
-            for _ in range(repeats):
+    out = {"field": [], "textured": []}
+    with torch.no_grad():
+        for _ in range(repeats):
+            for name, src in (("field", None), ("textured", sources)):
                 t = time.perf_counter()
                 render_view(model, meta.world_cameras()[0], intr, float(meta.times[0]), sources=src)
-                ts.append(round(time.perf_counter() - t, 3))
-        out[name] = ts
-    return out
+                out[name].append(round(time.perf_counter() - t, 3))
+    med = {k: float(np.median(v[1:] if len(v) > 1 else v)) for k, v in out.items()}
+    return {**out, "median_s": med, "ratio": round(med["textured"] / med["field"], 2)}
 
 
 def frozen(run: Path, path: Path, at: float) -> Path:

@@ -104,7 +104,10 @@ def cmd_train(a) -> int:
     bar.close()
     print(f"run: {result.run_dir} stopped ({result.stopped}) at step {result.step}; checkpoint {result.checkpoint}")
     if result.quality:
-        print(f"held-out frames {', '.join(result.quality['names'])}: {quality_line(result.quality)}")
+        q = result.quality
+        field = f"; the fields' colours only: {quality_line(q['field_only'])}" if q.get("field_only") else ""
+        print(f"held-out frames {', '.join(q['names'])}: {'textured ' if q.get('textured') else ''}"
+              f"{quality_line(q)}{field}")
     if result.stopped == "signal":
         print(f"  continue with: bullettime train {a.scene} --out {a.out} --resume", file=sys.stderr)
         return 143

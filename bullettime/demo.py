@@ -135,6 +135,7 @@ def run_demo(out_root: Path, minutes: float, frames: int, url: str | None = None
         if proc is not None:
             stop_server(proc)
     r = render["result"]
-    print(f"demo: done. {r['frames']} frames {r['width']}x{r['height']} at {r['fps']:g} fps")
+    how = "textured from the clip's frames" if r.get("textured") else "the trained fields' colours"
+    print(f"demo: done. {r['frames']} frames {r['width']}x{r['height']} at {r['fps']:g} fps, {how}")
     print(f"shot: {shot.resolve()}")
     return shot

@@ -312,7 +312,12 @@ def test_textured_renders_draw_the_frames_colours(tiny, trained):
     plain, layered = model.render_mode(rays, t), model.render_mode(rays, t, layers=0.05)
     assert torch.allclose(layered["rgb"], plain["rgb"]) and torch.allclose(layered["depth"], plain["depth"])
     assert torch.allclose(layered["static_rgb"] + layered["dynamic_rgb"], plain["rgb"], atol=1e-6)
-    assert ((layered["static_opacity"] + layered["dynamic_opacity"]) <= 1 + 1e-6).all()
+    # each layer's opacity is its sum of NSFF's blended weights W^s, W^d (the pair may exceed 1 by sum T a_st a_dy)
+    with torch.no_grad():
+        rs = model.sample_rays(rays, t, perturb=False, samples=model.render_samples)
+        w_st, w_dy = vr.blended_weights(rs.alpha_static, rs.alpha_dynamic, rs.static.blend)
+    assert torch.allclose(layered["static_opacity"], w_st.sum(-1), atol=1e-3)
+    assert torch.allclose(layered["dynamic_opacity"], w_dy.sum(-1), atol=1e-3)
     with torch.no_grad():
         at_n = render_frame(model, c2w, intr, t, texture=ViewTexture(src, c2w, intr.height, n))["rgb"]
         s0 = render_splatted(model, c2w, intr, n, 1e-4, "full", texture=ViewTexture(src, c2w, intr.height, n, 1e-4))
