@@ -18,7 +18,7 @@ def _prepare_options(a):
                          height=None if a.height == 0 else a.height,
                          **({"target_frames": None} if a.all_frames else {}))
     return PrepareOptions(selection=sel, camera_model=a.camera_model, matching=a.matching,
-                          flow_weights=a.flow_weights, depth_weights=a.depth_weights, force=a.force)
+                          flow_weights=a.flow_weights, depth_model=a.depth_model, force=a.force)
 
 
 def cmd_prepare(a) -> int:
@@ -63,6 +63,13 @@ def cmd_synthetic(a) -> int:
     meta = generate(a.out, SyntheticConfig(width=a.width, height=a.height, frames=a.frames, seed=a.seed), bar)
     bar.close()
     print(f"synthetic capture in {a.out}: {meta['frames']} frames, clip {Path(a.out) / 'clip.mp4'}")
+    return 0
+
+
+def cmd_models(a) -> int:
+    from nsff_core.prepare.depth_models import listing
+
+    print(listing())
     return 0
 
 
@@ -315,7 +322,7 @@ def _shot(a):
 
 def build_parser() -> argparse.ArgumentParser:
     from nsff_core.config import DEFAULT_PRESET, RENDER_MODES, TRAINING_PRESETS
-    from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection
+    from nsff_core.prepare.options import CAMERA_MODELS, DEPTH_AUTO, FrameSelection
 
     p = argparse.ArgumentParser(prog="bullettime", description="Bullet-time shots from one moving camera.")
     s = p.add_subparsers(dest="command", required=True)
@@ -334,7 +341,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--camera-model", default=CAMERA_MODELS[0], choices=CAMERA_MODELS)
     pr.add_argument("--matching", default="auto", choices=["auto", "sequential", "exhaustive"])
     pr.add_argument("--flow-weights", help="local TorchScript optical-flow model (default: OpenCV DIS)")
-    pr.add_argument("--depth-weights", help="local TorchScript monocular depth model (default: SfM points)")
+    pr.add_argument("--depth-model", default=DEPTH_AUTO,
+                    help="monocular depth model of the depth prior: auto (the best in the local model store, "
+                         "`bullettime models`; the SfM points without one), none (the SfM points), a model's name in "
+                         "the store, or the path of a Hugging Face model folder or a TorchScript .pt file")
     pr.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
     pr.set_defaults(func=cmd_prepare)
 
@@ -357,6 +367,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     tr.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1 ...")
     tr.set_defaults(func=cmd_train)
+
+    mo = s.add_parser("models", help="the depth models in the local model store, and how to add one (with licences)")
+    mo.set_defaults(func=cmd_models)
 
     co = s.add_parser("config", help="every training config key of a preset, its value and what --set may set")
     co.add_argument("--preset", choices=TRAINING_PRESETS, default=DEFAULT_PRESET)

@@ -1,6 +1,8 @@
 """Shared fixtures: one synthetic capture and its prepared scene per test session; the real data in ../shared."""
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -9,6 +11,11 @@ from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.synthetic import SyntheticConfig, generate
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+# prepare takes the best depth model of the local model store by default: the suite runs with an empty store of
+# its own (a developer's installed models must not change its figures), and the processes it starts inherit it;
+# the tests of the store set their own
+os.environ["BULLETTIME_MODELS"] = tempfile.mkdtemp(prefix="bullettime-test-models-")
 
 
 def shared_data(rel: str) -> Path:

@@ -209,6 +209,7 @@ def prepare_job(scene_id: str) -> str:
                "clip_frames": result["frames"]["in_range"], "stride": result["frames"]["stride"],
                "points": p.get("points", p.get("triangulated_points")),  # COLMAP's, or from known poses
                "flow": result["flow"]["method"], "depth_prior": result["depth_prior"]["source"],
+               "depth_prior_s": result["depth_prior"]["seconds"],
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"],
                "working_size": result["source"]["working_size"], "source_size": result["source"]["source_size"]}
     budget = _train_budget_s(ctx.settings, scene)

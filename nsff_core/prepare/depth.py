@@ -2,9 +2,10 @@
 
 Classical path (no weights): sparse depths of static 3D points seen by the frame (COLMAP's points, or
 points triangulated from flow with known poses), interpolated in disparity over the image.
-Learned path: a monocular TorchScript model from a local file (MiDaS-style: input [1, 3, H, W] RGB in
-[0, 1], output relative inverse depth [1, 1, h, w] or [1, h, w]), aligned in scale and shift to the
-sparse points' disparity where there are enough of them.
+Learned path: a monocular depth model from the local model store (`depth_models`: a Hugging Face folder, or a
+TorchScript file, MiDaS-style: input [1, 3, H, W] RGB in [0, 1], output relative inverse depth [1, 1, h, w] or
+[1, h, w]), aligned in scale and shift to the sparse points' disparity (robustly, per frame) where there are
+enough of them.
 """
 from __future__ import annotations
 
@@ -76,6 +77,24 @@ def align_scale_shift(pred: np.ndarray, target: np.ndarray) -> tuple[float, floa
     return float(s), float(b)
 
 
+def robust_scale_shift(pred: np.ndarray, target: np.ndarray, cut: float = 3.0, rounds: int = 3
+                       ) -> tuple[float, float]:
+    """`align_scale_shift` over the inliers: fitted again `rounds` times without the points whose residual
+    exceeds `cut` robust standard deviations (1.4826 x the median absolute residual): a monocular prior's errors
+    at edges and the odd mismatched SfM point must not tilt a whole frame's disparity."""
+    keep = np.ones(len(pred), bool)
+    s, b = align_scale_shift(pred, target)
+    for _ in range(rounds):
+        r = np.abs(s * pred + b - target)
+        sigma = 1.4826 * float(np.median(r[keep]))
+        new = r <= cut * max(sigma, 1e-12)
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        s, b = align_scale_shift(pred[keep], target[keep])
+    return s, b
+
+
 def aligned_correlation(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Pearson correlation between pred and gt after scale-shift alignment (alignment leaves it unchanged
     for positive scale; reported signed so an inverted prior shows as negative)."""
@@ -93,7 +112,7 @@ class MonocularDepth:
         path = Path(weights)
         if not path.is_file():
             raise PrepareError("depth", "weights_missing", f"depth weights {path} do not exist",
-                               "pass the path of a TorchScript depth model, or leave --depth-weights out")
+                               "pass the path of a TorchScript depth model, or leave --depth-model out")
         try:
             self._model = torch.jit.load(str(path), map_location=device).eval()
         except Exception as e:
@@ -111,13 +130,16 @@ class MonocularDepth:
         return cv2.resize(out, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_LINEAR)
 
 
-def monocular_depth(model: MonocularDepth, img: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Depth [H, W] from the model's disparity, scaled and shifted onto the sparse points' disparity."""
+def monocular_depth(model, img: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Depth [H, W] from a model's disparity (`.disparity(img)`: a TorchScript file, a Hugging Face folder,
+    `depth_models`), scaled and shifted onto the frame's static points' disparity (robustly, per frame: a
+    monocular network's scale and shift change from frame to frame). Inside the motion masks the model's depth
+    stays: it is what the prior is for."""
     disp = model.disparity(img)
     if len(z) >= 10:
         cols = np.clip(uv[:, 0].astype(int), 0, img.shape[1] - 1)
         rows = np.clip(uv[:, 1].astype(int), 0, img.shape[0] - 1)
-        s, b = align_scale_shift(disp[rows, cols], 1.0 / z)
+        s, b = robust_scale_shift(disp[rows, cols], 1.0 / z)
         disp = s * disp + b
     else:  # no metric anchor: keep the relative disparity, normalised to [0.1, 1]
         disp = 0.1 + 0.9 * (disp - disp.min()) / max(float(np.ptp(disp)), 1e-6)

@@ -9,6 +9,7 @@ from nsff_core.prepare.errors import PrepareError
 CAMERA_MODELS = ("SIMPLE_RADIAL", "SIMPLE_PINHOLE", "PINHOLE")  # COLMAP's names; the first is the default
 FRAMES_STAGE = "frames"  # the stage a bad frame selection fails in
 TARGET_FRAMES = 30
+DEPTH_AUTO, DEPTH_NONE = "auto", "none"  # PrepareOptions.depth_model: the store's best model, or none
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,9 @@ class PrepareOptions:
     matching: str = "auto"  # auto: exhaustive up to `exhaustive_max` frames, else sequential
     exhaustive_max: int = 100
     flow_weights: str | None = None
-    depth_weights: str | None = None
+    # the monocular depth model of the depth prior: "auto" the best in the local model store (`depth_models`; the
+    # SfM points when the store has none), "none" the SfM points, else a model's name in the store or its path
+    depth_model: str = DEPTH_AUTO
     epipolar_px: float = 1.0  # design note: epipolar distance above 1 px is motion
     residual_px: float = 1.5  # rigid-flow residual threshold: residual_px + residual_rel * |rigid flow|
     residual_rel: float = 0.25

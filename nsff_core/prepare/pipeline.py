@@ -32,6 +32,7 @@ from nsff_core.cameras import Intrinsics, project
 from nsff_core.files import write_json, write_npz, write_ply
 from nsff_core.images import write_mask, write_rgb
 from nsff_core.prepare import depth as depth_prior
+from nsff_core.prepare import depth_models
 from nsff_core.prepare.bounds import depth_bounds, normalization
 from nsff_core.prepare.errors import PrepareError
 from nsff_core.prepare.flow import FlowEstimator, FlowPair, make_estimator
@@ -41,7 +42,7 @@ from nsff_core.prepare.masks import (
     agreed_motion, clean_mask, depth_from_flow, fundamental_from_flow, fundamental_from_poses, motion_evidence,
     rigid_flow,
 )
-from nsff_core.prepare.options import FRAMES_STAGE, FrameSelection, PrepareOptions
+from nsff_core.prepare.options import DEPTH_AUTO, DEPTH_NONE, FRAMES_STAGE, FrameSelection, PrepareOptions
 from nsff_core.prepare.register import Registration, register_by_flow
 from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
@@ -406,7 +407,18 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             [p.fwd_valid.mean() for p in pairs] + [p.bwd_valid.mean() for p in pairs])), 4)}
 
     with run.stage("depth"):
-        mono = depth_prior.MonocularDepth(opt.depth_weights) if opt.depth_weights else None
+        t_depth = time.perf_counter()
+        chosen = (None if opt.depth_model == DEPTH_NONE else depth_models.best_installed()
+                  if opt.depth_model == DEPTH_AUTO else depth_models.resolve(opt.depth_model))
+        try:
+            mono = depth_models.load(chosen) if chosen else None
+        except PrepareError as e:
+            if opt.depth_model != DEPTH_AUTO:
+                raise
+            # the store's model is broken (a half-finished download): a studio's clip still prepares
+            run.report["warnings"].append(f"the depth model {chosen.name} in the model store could not be loaded "
+                                          f"({e.cause}); the depth prior is the SfM points")
+            chosen, mono = None, None
         source = mono.name if mono else ("sfm-points" if run.report["poses"]["source"] == "colmap"
                                          else "triangulated-flow")
         depths = []
@@ -419,7 +431,9 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             depths.append(d)
             say("depth", 0.7 + 0.1 * (k + 1) / n, f"depth prior {k + 1}/{n}")
         points = round(float(np.mean([len(s[1]) for s in cap.sparse])), 1)
-        run.report["depth_prior"] = {"source": source, "sparse_points_per_frame": points}
+        run.report["depth_prior"] = {"source": source, "sparse_points_per_frame": points,
+                                     "model_path": str(chosen.path) if chosen else None,
+                                     "seconds": round(time.perf_counter() - t_depth, 3)}
 
     with run.stage("motion_masks"):
         masked = []
@@ -435,10 +449,10 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
         run.report["depth_prior"]["inside_motion_masks"] = "learned prior" if mono else "none (static points only)"
         if mono is None and np.mean(masked) > 0.005:
             run.report["warnings"].append(
-                "no depth model was given, so nothing tells how far away the moving subject is: it will look right "
-                "from the cameras that filmed it, but may drift or fade in views far from them; a monocular depth "
-                "model tells it (given to prepare with --depth-weights, on a server by its administrator; "
-                "docs/subject.md)")
+                "no depth model was installed, so nothing tells how far away the moving subject is: it will look "
+                "right from the cameras that filmed it, but may drift or fade in views far from them; a monocular "
+                "depth model tells it: `bullettime models` says how to add one to the model store (on a server, "
+                "its administrator adds it on the worker hosts)")
 
     with run.stage("bounds"):
         if cap.bounds is not None:

@@ -7,6 +7,17 @@ import { rendersPanel } from './renders.js';
 
 const ACTIVE = ['queued', 'preparing', 'training'];
 
+const POINTS_PRIORS = ['sfm-points', 'triangulated-flow']; // nsff_core's names of the classical prior
+
+function depthPrior(p) {
+  if (!p.depth_prior) return '';
+  const took = p.depth_prior_s !== undefined && p.depth_prior_s !== null ? ` (${p.depth_prior_s.toFixed(1)} s)` : '';
+  if (!POINTS_PRIORS.includes(p.depth_prior)) return `the depth model ${p.depth_prior}${took}`;
+  return `the scene's 3D points only${took}: no depth model is installed on this server, so the moving subject's ` +
+    'depth is a guess and it may fade in views far from the camera; the server\'s administrator adds one with ' +
+    '`bullettime models` on the worker hosts (Depth Anything V2 Small is free for commercial use)';
+}
+
 function prepareReport(p, state) {
   if (!p && state === 'failed') return h('p', {}, 'None: the clip could not be prepared (the reason is above).');
   if (!p && state === 'canceled') return h('p', {}, 'None: the scene was canceled before its clip was prepared.');
@@ -18,7 +29,7 @@ function prepareReport(p, state) {
     ['Camera poses', p.pose_source === 'colmap' ? 'COLMAP (structure from motion)' : p.pose_source],
     ['3D points', p.points ?? ''],
     ['Optical flow', p.flow ?? ''],
-    ['Depth prior', p.depth_prior ?? ''],
+    ['Depth prior', depthPrior(p)],
     ['Moving pixels (motion masks)', p.masked_fraction === undefined ? '' : `${(100 * p.masked_fraction).toFixed(1)}%`],
   ];
   return h('div', {},
