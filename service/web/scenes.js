@@ -47,6 +47,8 @@ function uploadCard() {
     h('h2', { id: 'upload-title' }, 'New scene'),
     h('p', {}, 'A clip filmed by one camera moving around a moving subject (mp4, mov, mkv, webm, avi), or a zip of ' +
       'frames with transforms.json or poses_bounds.npy.'),
+    h('p', { class: 'hint', id: 'depth-prior-hint' }, 'The moving subject\'s depth comes from the depth model ' +
+      'installed on this server\'s workers, where there is one; the scene\'s page says which depth prior was used.'),
     h('div', { class: 'row' }, field('Clip', file), field('Name', name)),
     h('details', {}, h('summary', {}, 'Options'),
       h('div', { class: 'grid' },
