@@ -126,3 +126,22 @@ def test_prepare_takes_the_stores_model_offline_and_names_it(tmp_path, monkeypat
     with pytest.raises(PrepareError, match="cannot be loaded as a depth model"):
         prepare(capture / "train", tmp_path / "scene3", PrepareOptions(selection=FrameSelection(height=None),
                                                                       depth_model="depth-anything-v2-base"))
+
+
+def test_the_command_line_prepares_a_clip_with_a_model_folder_offline(tmp_path, small_clip):
+    """`bullettime prepare CLIP --out D --depth-model FOLDER`, a real subprocess on a real clip, with the hub
+    pointed at a closed port: any download attempt would fail the run."""
+    import os
+    import subprocess
+    import sys
+
+    folder = tiny_depth_anything(tmp_path / "da-tiny")
+    env = {**os.environ, "HF_ENDPOINT": "http://127.0.0.1:9", "HF_HUB_OFFLINE": "1"}
+    r = subprocess.run([sys.executable, "-m", "bullettime.cli", "prepare", str(small_clip), "--out",
+                        str(tmp_path / "scene"), "--depth-model", str(folder)], capture_output=True, text=True,
+                       env=env)
+    assert r.returncode == 0, r.stderr
+    report = read_json(tmp_path / "scene" / "report.json")
+    assert report["depth_prior"]["source"] == "depth_anything:da-tiny"
+    assert report["depth_prior"]["model_path"] == str(folder)
+    assert "da-tiny" in r.stdout  # the summary names the prior too

@@ -55,13 +55,16 @@ function figures(q) {
   return parts.join(' · ');
 }
 
-function qualityReport(q) {
+function qualityReport(q, prepared) {
   if (!q) return null;
   const frames = q.names.length === 1 ? 'frame' : 'frames';
   const field = q.textured && q.field_only ? ` (the trained fields' own colours: ${figures(q.field_only)})` : '';
+  const noModel = POINTS_PRIORS.includes(prepared?.depth_prior) ? '. Prepared without a depth model: one would ' +
+    'sharpen the moving subject; the server\'s administrator adds one to the worker hosts\' model store ' +
+    '(`bullettime models` prints the command), and the scene is then uploaded again' : '';
   return h('p', { class: 'quality', id: 'quality' },
     `Quality on ${q.names.length} ${frames} of your clip left out of training` +
-    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}`);
+    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}${noModel}`);
 }
 
 export function sceneView(main, sceneId, authLost) {
@@ -112,7 +115,7 @@ export function sceneView(main, sceneId, authLost) {
         h('button', { type: 'button', class: 'danger', onclick: () => act('delete') }, 'Delete'));
       replace(status,
         h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
-        progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
+        progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality, scene.prepare));
       replace(report, prepareReport(scene.prepare, scene.state));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;
