@@ -21,9 +21,14 @@ def align_similarity(c2w_est: np.ndarray, c2w_ref: np.ndarray) -> tuple[float, n
 
 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Angle of rotation matrices [..., 3, 3] in degrees."""
+    """Angle of rotation matrices [..., 3, 3] in degrees: atan2(sin, cos), sin from the skew part.
+
+    arccos of the trace loses half the digits near 0 (an ulp of cos is sqrt(2 eps) ~ 1e-6 deg of angle);
+    atan2 keeps small angles to a relative ulp.
+    """
     tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return np.degrees(np.arctan2(np.linalg.norm(skew, axis=-1) / 2, (tr - 1) / 2))
 
 
 def pose_errors(c2w_est: np.ndarray, c2w_ref: np.ndarray) -> dict:

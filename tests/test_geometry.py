@@ -192,5 +192,10 @@ def test_pose_errors_measure_a_known_perturbation():
     err = pose_errors(est, ref)
     assert 1.5 < err["rotation_deg_max"] <= 2.0 + 1e-9
     assert rotation_angle_deg(_rot([1, 0, 0], 30)) == pytest.approx(30)
+    # small angles keep their digits (arccos of the trace gave ~1e-6 deg for any angle below that), and so do
+    # angles near a half turn
+    for deg in (1e-9, 1e-5, 179.9, 180.0):
+        assert rotation_angle_deg(_rot([1, 2, 3], deg)) == pytest.approx(deg, rel=1e-6)
+    assert rotation_angle_deg(np.eye(3)) == 0.0
     s, R, t = align_similarity(ref, ref)
     assert s == pytest.approx(1) and np.allclose(R, np.eye(3)) and np.allclose(t, 0)

@@ -22,7 +22,8 @@ def test_transforms_json_round_trip(synthetic, tmp_path):
     # triangulated with the true poses: a depth prior and masks as good as or better than SfM's
     q = against_synthetic(tmp_path / "scene", synthetic)
     print("known-pose figures:", q)
-    assert q["rotation_deg_max"] < 1e-6 and q["centre_rel_max"] < 1e-9
+    # the matrices are equal: what is left is the alignment's arithmetic, a few ulps of a rotation (~1e-14 deg)
+    assert q["rotation_deg_max"] < 1e-9 and q["centre_rel_max"] < 1e-9
     assert q["depth_disparity_corr"] > 0.5 and q["mask_iou"] > 0.4
     assert report["depth_prior"]["source"] == "triangulated-flow"
     # made from static points, the classical prior has no depth for what moves: none inside the motion masks

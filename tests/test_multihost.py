@@ -50,20 +50,21 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
     for name in ("api", "w1", "w2"):  # each host's only folder is its own
         (root / name).mkdir()
     api_env = env | {"BULLETTIME_SCRATCH": str(root / "api" / "scratch")}
-    hosts.popen("api", bullettime("serve", "--host", hosts.ip("api"), "--port", "8000", "--workers", "0"),
-                root / "api.log", api_env, root / "api")
+    api_proc = hosts.popen("api", bullettime("serve", "--host", hosts.ip("api"), "--port", "8000", "--workers", "0"),
+                           root / "api.log", api_env, root / "api")
     workers = {n: hosts.popen(n, bullettime("worker", "--queues", "cpu,gpu", "--name", n), root / f"{n}.log",
                               env | {"BULLETTIME_SCRATCH": str(root / n / "scratch")}, root / n)
                for n in ("w1", "w2")}
     api = f"http://{hosts.ip('api')}:8000"
-    deadline = time.monotonic() + 90
+    # up when ready, failed when the process died: the backstop is only for a hang, far past a loaded machine's start
+    deadline = time.monotonic() + 600
     while True:
         try:
             if httpx.get(api + "/readyz", timeout=2).status_code == 200:
                 break
         except httpx.TransportError:
             pass
-        assert time.monotonic() < deadline, (root / "api.log").read_text()[-3000:]
+        assert api_proc.poll() is None and time.monotonic() < deadline, (root / "api.log").read_text()[-3000:]
         time.sleep(0.5)
     made = subprocess.run([*hosts.wrap("api"), *bullettime("keys", "create", "far-studio")], env=api_env,
                           cwd=root / "api", capture_output=True, text=True, check=True)
