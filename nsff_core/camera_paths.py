@@ -24,6 +24,7 @@ from nsff_core.cameras import Intrinsics, view_camera
 from nsff_core.files import read_json, write_json
 
 MAX_RENDER_SIZE = 4096
+MAX_FPS = 240.0  # a shot's frame rate; beyond it a 'seconds' figure means nothing to a player
 ORTHONORMAL_TOL = 1e-3
 ASPECT_TOL = 0.01
 
@@ -180,8 +181,8 @@ def parse_camera_path(d: dict, *, default_time: float | None = None) -> CameraPa
         raise CameraPathError("camera_type", f"{d['camera_type']!r} is not supported; only 'perspective' renders")
     width, height = _size(d, "render_width"), _size(d, "render_height")
     fps = _finite(d, "fps", "fps", "give the frame rate as a positive number")
-    if fps <= 0:
-        raise CameraPathError("fps", f"must be positive, got {fps}")
+    if not 0 < fps <= MAX_FPS:
+        raise CameraPathError("fps", f"must be positive and at most {MAX_FPS:g}, got {fps:g}")
     if default_time is not None and not (math.isfinite(default_time) and 0.0 <= default_time <= 1.0):
         raise ValueError(f"default_time must be in [0, 1], got {default_time}")
 

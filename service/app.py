@@ -10,6 +10,7 @@ from starlette.exceptions import HTTPException
 
 from service.body_limit import BodyLimit
 from service.deps import Context
+from service.downloads import IgnoreMalformedRange
 from service.openapi import document_errors
 from service.errors import (
     ApiError,
@@ -49,16 +50,21 @@ def create_app(settings: ApiSettings) -> FastAPI:
                 t.join(timeout=10)
             conn.close()
 
-    app = FastAPI(title="BulletTime", version="1", description=DESCRIPTION, lifespan=lifespan)
+    # no 307 to a trailing-slash twin: it would point at whatever Host header the client sent
+    app = FastAPI(title="BulletTime", version="1", description=DESCRIPTION, lifespan=lifespan,
+                  redirect_slashes=False)
     app.add_exception_handler(ApiError, api_error_handler)
     app.add_exception_handler(RequestValidationError, validation_error_handler)
     app.add_exception_handler(HTTPException, http_error_handler)
     app.add_exception_handler(Exception, unexpected_error_handler)
-    for r in (health.router, scenes.router, renders.router, session.router, web.router):
+    routers = (health.router, scenes.router, renders.router, session.router, web.router)
+    for r in routers:
         document_errors(r.routes)
         app.include_router(r)
+    app.state.routes = [route for r in routers for route in r.routes]  # the 405's Allow (errors.allowed_methods)
     app.mount("/web", web.static_files(), name="web")
     # the clip upload streams to disk under its own limit (service/uploads.py); every other body is capped
     app.add_middleware(BodyLimit, limit=settings.max_json_bytes, stall_s=settings.body_stall_s,
                        exempt=lambda scope: scope["method"] == "POST" and scope["path"] == scenes.UPLOAD_PATH)
+    app.add_middleware(IgnoreMalformedRange)
     return app

@@ -38,6 +38,33 @@ def byte_range(header: str | None, size: int) -> tuple[int, int] | None | bool:
     return (start, end) if start <= end and start < size else False
 
 
+_RANGES = re.compile(r"\s*bytes\s*=\s*(\d*\s*-\s*\d*)(\s*,\s*\d*\s*-\s*\d*)*\s*", re.IGNORECASE)
+
+
+def well_formed_range(header: str) -> bool:
+    """Whether a Range header is RFC 9110's byte-ranges syntax with no backwards range."""
+    if not _RANGES.fullmatch(header):
+        return False
+    specs = [p.split("-") for p in header.split("=", 1)[1].split(",")]
+    return all((a.strip() or b.strip()) and (not a.strip() or not b.strip() or int(a) <= int(b)) for a, b in specs)
+
+
+class IgnoreMalformedRange:
+    """ASGI middleware: a malformed Range header is dropped, so the whole file is sent, as RFC 9110 says a server
+    does (Starlette's file responses answer it with a plain-text 400, outside the API's error shape)."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http":
+            headers = scope["headers"]
+            bad = [v for k, v in headers if k == b"range" and not well_formed_range(v.decode("latin-1"))]
+            if bad:
+                scope = {**scope, "headers": [(k, v) for k, v in headers if k != b"range"]}
+        await self.app(scope, receive, send)
+
+
 def stored_file(storage: Storage, stored: Stored, request: Request, media_type: str,
                 headers: dict[str, str] | None = None, filename: str | None = None) -> Response:
     """The file, looked up once: its absence is `stored.missing()`, raised here for every route."""

@@ -8,6 +8,7 @@ from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
+from starlette.routing import Match
 
 log = logging.getLogger("bullettime.api")
 
@@ -19,9 +20,18 @@ class ApiError(Exception):
         super().__init__(message)
 
 
+# what a message quotes of a client's own string (an id, a path): enough to recognise, never its whole 100 KB
+ECHO_CHARS = 80
+
+
+def echo(text: str) -> str:
+    """A client's string as a message quotes it: repr, cut to ECHO_CHARS with the length said."""
+    return repr(text) if len(text) <= ECHO_CHARS else f"{text[:ECHO_CHARS]!r}... ({len(text)} characters)"
+
+
 def not_found(kind: str, rid: str) -> ApiError:
     where = "GET /v1/scenes" if kind == "scene" else "GET /v1/scenes/{scene_id}/renders"
-    return ApiError(404, "not_found", f"no {kind} {rid!r} for this API key; list yours with {where}")
+    return ApiError(404, "not_found", f"no {kind} {echo(rid)} for this API key; list yours with {where}")
 
 
 def error_body(code: str, message: str, field: str | None) -> dict:
@@ -52,12 +62,36 @@ async def validation_error_handler(request: Request, exc: RequestValidationError
     return JSONResponse(error_body("invalid_request", f"{field or 'request'}: {msg}", field or None), status_code=422)
 
 
+# what FastAPI raises when a body is not JSON it can decode (e.g. nested past the parser's recursion limit)
+BODY_PARSE_DETAIL = "There was an error parsing the body"
+
+
+def allowed_methods(request: Request) -> str:
+    """Every method some route takes on this path (a path's GET and HEAD are separate routes: Starlette's own
+    Allow names the first one's only). `app.state.routes`: every route of the app's routers (create_app)."""
+    methods: set[str] = set()
+    for route in request.app.state.routes:
+        match, _ = route.matches({**request.scope, "method": ""})
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
+
+
 async def http_error_handler(request: Request, exc: HTTPException) -> JSONResponse:
+    path, headers = echo(request.url.path), dict(getattr(exc, "headers", None) or {})
+    if exc.status_code == 400 and exc.detail == BODY_PARSE_DETAIL:
+        return JSONResponse(error_body("invalid_request", "the request body could not be parsed as JSON (nested "
+                                       "too deep, or not UTF-8); send a JSON object", None), status_code=422)
+    if exc.status_code == 404:
+        msg = (f"there is no {path}; drop the trailing slash" if request.url.path.endswith("/") and
+               request.url.path != "/" else f"there is no {path}; the API is under /v1 (see /docs)")
+    elif exc.status_code == 405:
+        headers["Allow"] = allowed_methods(request)
+        msg = f"{request.method} is not allowed on {path}; it takes {headers['Allow']} (see /docs)"
+    else:
+        msg = str(exc.detail)
     code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-    msg = {404: f"there is no {request.url.path}; the API is under /v1 (see /docs)",
-           405: f"{request.method} is not allowed on {request.url.path} (see /docs)"}.get(exc.status_code,
-                                                                                        str(exc.detail))
-    return JSONResponse(error_body(code, msg, None), status_code=exc.status_code, headers=getattr(exc, "headers", None))
+    return JSONResponse(error_body(code, msg, None), status_code=exc.status_code, headers=headers or None)
 
 
 async def unexpected_error_handler(request: Request, exc: Exception) -> JSONResponse:

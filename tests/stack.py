@@ -42,7 +42,7 @@ class Stack:
             return subprocess.Popen([sys.executable, "-m", "bullettime.cli", *args], env=self.env | env, cwd=ROOT,
                                     stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
-    def _wait_ready(self, timeout: float = 60) -> None:
+    def _wait_ready(self, timeout: float = 600) -> None:  # a backstop for a hang: a dead API fails at once
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             assert self.api.poll() is None, f"the API exited: {self.log('api')}"

@@ -93,7 +93,10 @@ def test_session_cookie_is_for_reads_only(stack, keys):
         head = c.head("/v1/scenes")  # the GET routes answer HEAD: headers, no body
         assert head.status_code == 200 and head.content == b"" and head.headers["content-type"] == "application/json"
         error(c.post("/v1/scenes", content=b"x"), 401, "missing_api_key")  # ... but never to write
-        assert c.delete("/v1/session").status_code == 204
+        out = c.delete("/v1/session")
+        assert out.status_code == 204
+        gone = out.headers["set-cookie"].lower()  # deleted with the attributes it was set with
+        assert "max-age=0" in gone and "samesite=strict" in gone and "httponly" in gone and "path=/v1" in gone
         error(c.get("/v1/scenes"), 401, "missing_api_key")
     for stale in (token, keys["a"]):  # the old token, ended on the server; a key is no session token
         with httpx.Client(base_url=stack.url, cookies={"bt_session": stale}) as c:
@@ -573,3 +576,40 @@ def test_the_service_never_imports_torch():
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_what_a_careless_client_sends_gets_the_documented_answer(stack, keys, scene):
+    """Issue 36's smaller findings, each the way the API documents it."""
+    with stack.client(keys["a"]) as c:
+        long_id = "scn_" + "x" * 50_000  # httpx sends up to 64 KiB of URL
+        body = error(c.get(f"/v1/scenes/{long_id}"), 404, "not_found")
+        assert len(body["message"]) < 300 and "50004 characters" in body["message"]  # not echoed whole
+        # a trailing slash: a 404 saying so, never a 307 to whatever Host header the client sent
+        r = c.get(f"/v1/scenes/{scene['id']}/", headers={"Host": "evil.example"}, follow_redirects=False)
+        assert "trailing slash" in error(r, 404, "not_found")["message"] and "location" not in r.headers
+        # JSON nested past the parser's limit: the documented 422, not a 400
+        deep = b"[" * 100_000 + b"]" * 100_000
+        r = c.post(f"/v1/scenes/{scene['id']}/renders", content=deep, headers={"Content-Type": "application/json"})
+        error(r, 422, "invalid_request")
+        # a camera path's frame rate is bounded as a preset's is
+        path = {"camera_type": "perspective", "render_width": 32, "render_height": 18, "fps": 1e308,
+                "camera_path": [{"camera_to_world": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], "fov": 50}]}
+        r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"camera_path": path})
+        assert "at most 240" in error(r, 422, "invalid_camera_path")["message"]
+        # a 405 names every method the path takes
+        r = c.put("/v1/scenes")
+        error(r, 405, "method_not_allowed")
+        assert set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "POST"}
+    with stack.client(None) as c:
+        for url in ("/healthz", "/readyz", "/"):  # every GET answers HEAD, the unauthenticated ones too
+            r = c.head(url)
+            assert r.status_code == 200 and r.content == b"", (url, r.status_code)
+    # a malformed Range is ignored (RFC 9110): the whole file, not a plain-text 400
+    with stack.client(None) as c:
+        for bad in ("bytes=abc", "bytes=5-2", "lines=0-1"):
+            r = c.get("/favicon.ico", headers={"Range": bad})
+            assert r.status_code == 200 and r.content == (ROOT / "service" / "web" / "favicon.svg").read_bytes(), bad
+    # a key's name with a line break would forge lines of logs and listings: refused
+    r = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "evil\r\nroot"], env=stack.env,
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and "control character" in r.stderr

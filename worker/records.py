@@ -114,6 +114,10 @@ class Records:
         """A new API key; returns (the secret, shown once, and its record). Only the hash is stored.
         Without `tenant` the key gets a new tenant of its own name; joining an existing tenant (and seeing
         its scenes) takes naming it."""
+        for what, text in (("name", name), ("tenant", tenant or "")):
+            if any(not c.isprintable() for c in text) or text != text.strip():
+                raise ValueError(f"the key's {what} {text!r} has a control character (a line break, a tab) or "
+                                 "leading or trailing spaces: it would break logs and listings; use printable text")
         secret = "bt_" + secrets.token_urlsafe(32)
         if tenant is None:
             tenant = name

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 
 import redis
-from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from rq import Worker
 
 from service.deps import CtxDep
+from service.routers import ReadRouter
 
-router = APIRouter(tags=["health"])
+router = ReadRouter(tags=["health"])
 
 
 @router.get("/healthz", summary="the process is up")

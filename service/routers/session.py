@@ -23,5 +23,6 @@ def close_session(request: Request, ctx: CtxDep) -> Response:
     if token := request.cookies.get(SESSION_COOKIE):
         ctx.records.close_session(token)
     response = Response(status_code=204)
-    response.delete_cookie(SESSION_COOKIE, path="/v1")
+    response.delete_cookie(SESSION_COOKIE, path="/v1", httponly=True, samesite="strict",
+                           secure=request.url.scheme == "https")
     return response

@@ -3,16 +3,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fastapi import APIRouter
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
+
+from service.routers import ReadRouter
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 # The page keeps the API key in localStorage: allow no script, style or connection that is not our own.
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; media-src 'self'; "
        "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'")
 
-router = APIRouter(include_in_schema=False)
+router = ReadRouter(include_in_schema=False)
 
 
 @router.get("/")
