@@ -78,6 +78,7 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.connections import Limits, server_config
     from service.settings import ApiSettings
 
     # uvicorn handles SIGTERM and SIGINT while it serves, then restores the handlers it found and raises the
@@ -112,10 +113,11 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
             local = LocalWorkers(workers, queues, env, logs)
             local.start()
             print(f"{workers} local worker(s) on queues {queues}; logs in {logs}", flush=True)
-        app = create_app(ApiSettings.from_env(url, storage=storage))
         print(f"API on http://{host}:{port} (docs at /docs); storage {storage}", flush=True)
-        uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="info",
-                                      timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)).run()
+        api = ApiSettings.from_env(url, storage=storage)
+        limits = Limits(api.max_connections, api.max_connections_per_client, api.head_timeout_s)
+        uvicorn.Server(server_config(create_app(api), host, port, limits, api.keep_alive_s,
+                                     GRACEFUL_SHUTDOWN_S)).run()
     except KeyboardInterrupt:  # SIGINT, raised again by uvicorn after its shutdown
         return 130
     finally:

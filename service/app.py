@@ -8,8 +8,8 @@ from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException
 
-from service.body_limit import BodyLimit
-from service.deps import Context
+from service.body_limit import BodyLimit, Pace
+from service.deps import Context, authenticate_first
 from service.downloads import IgnoreMalformedRange
 from service.openapi import document_errors
 from service.errors import (
@@ -64,7 +64,9 @@ def create_app(settings: ApiSettings) -> FastAPI:
     app.state.routes = [route for r in routers for route in r.routes]  # the 405's Allow (errors.allowed_methods)
     app.mount("/web", web.static_files(), name="web")
     # the clip upload streams to disk under its own limit (service/uploads.py); every other body is capped
-    app.add_middleware(BodyLimit, limit=settings.max_json_bytes, stall_s=settings.body_stall_s,
+    pace = Pace(settings.body_stall_s, settings.body_deadline_s, settings.upload_min_bytes_per_s,
+                settings.upload_grace_s)
+    app.add_middleware(BodyLimit, limit=settings.max_json_bytes, pace=pace, authenticate=authenticate_first,
                        exempt=lambda scope: scope["method"] == "POST" and scope["path"] == scenes.UPLOAD_PATH)
     app.add_middleware(IgnoreMalformedRange)
     return app

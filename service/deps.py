@@ -10,7 +10,7 @@ from fastapi import Depends, Header, Request
 
 from service.errors import ApiError
 from service.settings import ApiSettings
-from worker.records import Records
+from worker.records import AuthThrottled, Records
 from worker.storage import Storage
 
 
@@ -47,16 +47,42 @@ def presented_key(x_api_key: str | None, authorization: str | None) -> str | Non
     return x_api_key
 
 
+# where a caller authenticated before its request's body was read (`authenticate_first`) is kept in the scope
+CALLER_STATE = "caller"
+
+
 async def get_caller(request: Request, ctx: Annotated[Context, Depends(get_context)],
                x_api_key: Annotated[str | None, Header(description="your API key (or `Authorization: Bearer`)")] = None,
                authorization: Annotated[str | None, Header(include_in_schema=False)] = None) -> Caller:
-    secret = presented_key(x_api_key, authorization)
+    known = request.scope.get("state", {}).get(CALLER_STATE)
+    return known if known is not None else authenticate(ctx, request, presented_key(x_api_key, authorization))
+
+
+async def authenticate_first(scope) -> Caller:
+    """The caller of a request whose body is still to come (service/body_limit.py): raises ApiError as the
+    dependency does; the caller is kept in the scope, so the request is counted against its rate once."""
+    request = Request(scope)
+    ctx = request.app.state.ctx
+    caller = authenticate(ctx, request, presented_key(request.headers.get("x-api-key"),
+                                                      request.headers.get("authorization")))
+    scope.setdefault("state", {})[CALLER_STATE] = caller
+    return caller
+
+
+def authenticate(ctx: Context, request: Request, secret: str | None) -> Caller:
+    """The caller a request's key (or, for reads, its session cookie) names, counted against the key's rate."""
     session = request.cookies.get(SESSION_COOKIE) if not secret and request.method in ("GET", "HEAD") else None
     if not secret and not session:
         raise ApiError(401, "missing_api_key", "no API key: send your studio's key in the X-API-Key header; the "
                        "server's administrator creates keys (bullettime keys create NAME)",
                        headers={"WWW-Authenticate": "Bearer"})
-    key, n, reset_s = ctx.records.authorize(secret, session=session)
+    try:
+        key, n, reset_s = ctx.records.authorize(secret, session=session, client=request.client.host if
+                                                request.client else "", max_failures=ctx.settings.auth_failures_per_minute)
+    except AuthThrottled as e:
+        raise ApiError(429, "too_many_failed_attempts", f"more than {ctx.settings.auth_failures_per_minute} "
+                       f"requests with an unknown key or an ended session from your address in a minute; retry in "
+                       f"{e.reset_s} s with a valid key", headers={"Retry-After": str(e.reset_s)}) from None
     if key is None and session:
         raise ApiError(401, "session_expired", "this page's session has ended (signed out, expired after "
                        f"{SESSION_TTL_S // 86400} days, or its key was revoked): sign in again with your API key",

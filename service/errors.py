@@ -10,6 +10,8 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 from starlette.routing import Match
 
+from worker.storage import store_failure
+
 log = logging.getLogger("bullettime.api")
 
 
@@ -98,6 +100,11 @@ async def unexpected_error_handler(request: Request, exc: Exception) -> JSONResp
     if isinstance(exc, redis.RedisError):
         return JSONResponse(error_body("unavailable", "the queue's database cannot be reached right now; retry in a "
                                   "few seconds", None), status_code=503, headers={"Retry-After": "5"})
+    if failure := store_failure(exc):
+        log.warning("object store failed on %s %s: %s", request.method, request.url.path, failure)
+        return JSONResponse(error_body("storage_unavailable", f"the server's file store failed ({failure}) after "
+                                       "retries; retry in a minute", None), status_code=503,
+                            headers={"Retry-After": "30"})
     log.exception("unexpected error on %s %s", request.method, request.url.path)
     return JSONResponse(error_body("internal_error", "the server failed on this request; it is logged. Retry, and "
                               "if it happens again report the time and request", None), status_code=500)

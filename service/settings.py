@@ -15,8 +15,24 @@ class ApiSettings:
     max_json_bytes: int = setting(4 * 1024**2, "BULLETTIME_MAX_JSON_BYTES")
     # a request body from which nothing arrives this long is answered 408
     body_stall_s: float = setting(20.0, "BULLETTIME_BODY_STALL_S")
+    # a JSON body (4 MiB at most) not whole this long after its head is answered 408, however it trickles
+    body_deadline_s: float = setting(60.0, "BULLETTIME_BODY_DEADLINE_S")
+    # an upload averaging under this many bytes a second, once past its first minute (the grace), is cut (408) and gives
+    # its job slot back: 2 GiB at this rate is a day and a half
+    upload_min_bytes_per_s: int = setting(16 * 1024, "BULLETTIME_UPLOAD_MIN_BYTES_PER_S")
+    upload_grace_s: float = setting(60.0, "BULLETTIME_UPLOAD_GRACE_S")
+    # open connections, in all and per client address (service/connections.py); the first is also kept under
+    # the process's fd limit
+    max_connections: int = setting(4096, "BULLETTIME_MAX_CONNECTIONS")
+    max_connections_per_client: int = setting(256, "BULLETTIME_MAX_CONNECTIONS_PER_CLIENT")
+    # a request head (line and headers) not whole this long after the connection opened or its previous response
+    # ended is answered 408 and the connection closed
+    head_timeout_s: float = setting(10.0, "BULLETTIME_HEAD_TIMEOUT_S")
+    keep_alive_s: float = setting(5.0, "BULLETTIME_KEEP_ALIVE_S")
     # requests per API key per minute (a page polling at 1 Hz uses 60)
     rate_limit_per_minute: int = setting(600, "BULLETTIME_RATE_LIMIT_PER_MINUTE")
+    # requests with an unknown key (or an ended session) per client address per minute; past it, 429 unchecked
+    auth_failures_per_minute: int = setting(30, "BULLETTIME_AUTH_FAILURES_PER_MINUTE")
     max_active_jobs: int = setting(4, "BULLETTIME_MAX_ACTIVE_JOBS")  # scenes + renders queued or running, per tenant
     max_render_frames: int = 2000
     max_render_pixels: int = 3840 * 2160

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import resource
 import signal
 import subprocess
 import sys
@@ -20,7 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class Stack:
-    def __init__(self, root: Path, **env: str):
+    def __init__(self, root: Path, api_fds: int | None = None, **env: str):
+        """`api_fds`: the API process's file-descriptor limit (soft and hard), as a small server has."""
         self.root = root
         self.redis = EmbeddedRedis(root / "redis")
         self.conn = connect(self.redis.url)
@@ -30,17 +32,20 @@ class Stack:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.workers: list[subprocess.Popen] = []
-        self.api = self._spawn("api", ["serve", "--port", str(self.port), "--workers", "0"])
+        self.api = self._spawn("api", ["serve", "--port", str(self.port), "--workers", "0"],
+                               preexec=(lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (api_fds, api_fds)))
+                               if api_fds else None)
         try:
             self._wait_ready()
         except BaseException:
             self.close()
             raise
 
-    def _spawn(self, name: str, args: list[str], **env: str) -> subprocess.Popen:
+    def _spawn(self, name: str, args: list[str], preexec=None, **env: str) -> subprocess.Popen:
         with open(self.root / f"{name}.log", "ab") as log:
             return subprocess.Popen([sys.executable, "-m", "bullettime.cli", *args], env=self.env | env, cwd=ROOT,
-                                    stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                                    stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                    preexec_fn=preexec)
 
     def _wait_ready(self, timeout: float = 600) -> None:  # a backstop for a hang: a dead API fails at once
         deadline = time.monotonic() + timeout

@@ -152,3 +152,40 @@ def test_round_trip_with_a_bucket_as_the_only_shared_store(s3, tmp_path, small_c
     finally:
         stack.close()
 
+
+
+def test_transient_store_errors_are_retried(s3, tmp_path, monkeypatch):
+    """Every second request to the store answered 503 SlowDown or 500 InternalError (a proxy in front of the
+    real server): every operation still succeeds, by botocore's standard retries, and the errors did happen."""
+    from tests.faulty_proxy import FaultyProxy
+
+    proxy = FaultyProxy(s3.endpoint, every=2)
+    try:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", proxy.url)
+        store = open_storage(s3.url("t-flaky"), tmp_path / "scratch")
+        src = tmp_path / "clip.bin"
+        data = os.urandom(PART_BYTES + 777)  # a multipart upload: its parts are retried one by one
+        src.write_bytes(data)
+        store.put_file("scenes/s1/upload/clip.mp4", src)
+        assert store.read_bytes("scenes/s1/upload/clip.mp4") == data
+        assert store.size("scenes/s1/upload/clip.mp4") == len(data)
+        store.put_bytes("renders/r1/camera_path.json", b"{}")
+        with pytest.raises(FileExistsError):  # the store's refusal is not transient: it is not retried away
+            store.put_bytes("renders/r1/camera_path.json", b"{}")
+        assert store.check() == "ok"
+        assert proxy.failed >= 5 and proxy.passed >= 5, (proxy.failed, proxy.passed)
+    finally:
+        proxy.close()
+
+
+def test_a_lasting_store_failure_is_named():
+    """What the API's 503 says of a store error that outlasted the retries; other errors are not the store's."""
+    from botocore.exceptions import ClientError, EndpointConnectionError
+
+    from worker.storage import store_failure
+
+    e = ClientError({"Error": {"Code": "InternalError", "Message": "We encountered an internal error."}},
+                    "ListObjectsV2")
+    assert store_failure(e) == "InternalError: We encountered an internal error."
+    assert store_failure(EndpointConnectionError(endpoint_url="http://s3:9")).startswith("EndpointConnectionError: ")
+    assert store_failure(ValueError("x")) is None and store_failure(FileExistsError("y")) is None

@@ -70,15 +70,21 @@ def _key_sessions(key_hash: str) -> str:
 # window (ARGV[2] the window number, ARGV[3] the counter's lifetime): the key, rate and session lookups one
 # round trip instead of three
 _AUTHORIZE = """
+local fails = '""" + P + """authfail:' .. ARGV[4] .. ':' .. ARGV[2]
+if tonumber(redis.call('get', fails) or '0') >= tonumber(ARGV[5]) then return {'throttled'} end
 local h = ARGV[1]
 local keys = KEYS[1]
+local rec = false
 if h == 'session' then
   h = redis.call('get', KEYS[1])
   keys = KEYS[2]
-  if not h then return false end
 end
-local rec = redis.call('hget', keys, h)
-if not rec then return false end
+if h then rec = redis.call('hget', keys, h) end
+if not rec then
+  redis.call('incr', fails)
+  redis.call('expire', fails, ARGV[3])
+  return false
+end
 local counter = '""" + P + """rate:' .. h .. ':' .. ARGV[2]
 local n = redis.call('incr', counter)
 redis.call('expire', counter, ARGV[3])
@@ -103,6 +109,14 @@ def is_id(kind: str, rid: str) -> bool:
     """Whether rid has the exact form of a `kind` id: anything else (`scn_x:renders`, which names another
     Redis key) never reaches Redis."""
     return kind in _ID and isinstance(rid, str) and _ID[kind].fullmatch(rid) is not None
+
+
+class AuthThrottled(Exception):
+    """Too many failed authentications from one address in the window; `reset_s` until it ends."""
+
+    def __init__(self, reset_s: int):
+        self.reset_s = reset_s
+        super().__init__(f"throttled for {reset_s} s")
 
 
 class Records:
@@ -307,18 +321,21 @@ class Records:
     def idempotency_release(self, tenant: str, key: str) -> None:
         self.r.delete(_idem_key(tenant, key))
 
-    def authorize(self, secret: str | None = None, *, session: str | None = None,
-                  window_s: int = 60) -> tuple[dict | None, int, int]:
+    def authorize(self, secret: str | None = None, *, session: str | None = None, client: str = "",
+                  max_failures: int = 1 << 30, window_s: int = 60) -> tuple[dict | None, int, int]:
         """A request's key record (from its secret, or from a page session's token) and its place in the key's
         rate window, in one round trip: (the record or None, requests so far, seconds until the window
-        resets). Nothing is counted for an unknown key."""
+        resets). An unknown key counts as a failure of `client` (its address); past `max_failures` in a
+        window every attempt from it raises AuthThrottled, the key unchecked."""
         window = int(time.time() // window_s)
         if session is not None:
-            keys, args = [_session_key(hash_key(session)), P + "keys"], ["session", window, window_s + 5]
+            keys, head = [_session_key(hash_key(session)), P + "keys"], "session"
         else:
-            keys, args = [P + "keys"], [hash_key(secret), window, window_s + 5]
-        found = self.r.eval(_AUTHORIZE, len(keys), *keys, *args)
+            keys, head = [P + "keys"], hash_key(secret)
+        found = self.r.eval(_AUTHORIZE, len(keys), *keys, head, window, window_s + 5, client, max_failures)
         reset = int(window_s - time.time() % window_s) + 1
+        if found and found[0] == b"throttled":
+            raise AuthThrottled(reset)
         if not found:
             return None, 0, reset
         key_hash, raw, n = found[0].decode(), found[1], int(found[2])

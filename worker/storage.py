@@ -214,12 +214,28 @@ class LocalStorage(Storage):
         return "ok" if self.root.is_dir() and os.access(self.root, os.W_OK) else f"{self.root} is not a writable folder"
 
 
+# tries of each store request: botocore's "standard" retries (exponential backoff with jitter) take transient
+# errors (5xx, InternalError, SlowDown and other throttling, dropped connections) again; only a lasting one
+# reaches the API (503) or fails a job's stage, with the store's own message
+S3_ATTEMPTS = 8
+
+
+def store_failure(exc: BaseException) -> str | None:
+    """What a lasting object-store failure says (the store's code and message, after every retry), or None
+    for any other exception: the API answers it 503, naming it, instead of a 500 and a traceback."""
+    if not type(exc).__module__.startswith("botocore"):
+        return None
+    err = getattr(exc, "response", {}).get("Error", {}) if hasattr(exc, "response") else {}
+    return f"{err.get('Code', type(exc).__name__)}: {err.get('Message') or exc}"
+
+
 class S3Storage(Storage):
     def __init__(self, bucket: str, prefix: str, scratch: Path):
         import boto3  # only where a bucket is the store
+        from botocore.config import Config
 
         # endpoint, region and credentials: AWS_ENDPOINT_URL, AWS_DEFAULT_REGION, AWS_ACCESS_KEY_ID, ...
-        self.client = boto3.client("s3")
+        self.client = boto3.client("s3", config=Config(retries={"max_attempts": S3_ATTEMPTS, "mode": "standard"}))
         self.bucket, self.prefix = bucket, prefix
         self.scratch = Path(scratch)
         self.tmp_dir = self.scratch / "tmp"

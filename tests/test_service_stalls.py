@@ -1,0 +1,214 @@
+"""No client can stall the API (issue 36), against a real stack: connections that hold file descriptors without
+a request, bodies of many small keys, and bodies and uploads dripped a byte at a time. Throughout, /healthz is
+asked from an address of its own (as a load balancer's checks come) and must answer at once."""
+from __future__ import annotations
+
+import json
+import select
+import socket
+import statistics
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import pytest
+
+from tests.stack import Stack
+
+pytestmark = pytest.mark.service
+
+HEAD_TIMEOUT_S = 2.0
+STALL_S = 1.5
+BODY_DEADLINE_S = 4.0
+PER_CLIENT = 40
+API_FDS = 1024  # the API process's fd limit here: 1,000 held connections would exhaust it without the caps
+HEALTH_FROM = "127.0.0.2"  # every 127/8 address is loopback: the checker is another "host" than the clients
+SCENE = "/v1/scenes/scn_0000000000000000/renders"
+AUTH_FAILURES = 40  # per address and minute (the keyless flood below makes 30 from 127.0.0.1)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("stalls"), api_fds=API_FDS, BULLETTIME_MAX_ACTIVE_JOBS="1",
+              BULLETTIME_HEAD_TIMEOUT_S=str(HEAD_TIMEOUT_S), BULLETTIME_BODY_STALL_S=str(STALL_S),
+              BULLETTIME_BODY_DEADLINE_S=str(BODY_DEADLINE_S), BULLETTIME_MAX_CONNECTIONS_PER_CLIENT=str(PER_CLIENT),
+              BULLETTIME_UPLOAD_GRACE_S="2", BULLETTIME_UPLOAD_MIN_BYTES_PER_S="2000",
+              BULLETTIME_RATE_LIMIT_PER_MINUTE="100000", BULLETTIME_AUTH_FAILURES_PER_MINUTE=str(AUTH_FAILURES))
+    yield s
+    s.close()
+
+
+class Health:
+    """/healthz asked every 50 ms from HEALTH_FROM on a thread, each on a new connection; the seconds each took
+    (a refused or failed one counts as infinity)."""
+
+    def __init__(self, url: str):
+        self.url, self.times, self._stop = url, [], threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            t = time.perf_counter()
+            try:
+                with httpx.Client(transport=httpx.HTTPTransport(local_address=HEALTH_FROM), timeout=10) as c:
+                    ok = c.get(self.url + "/healthz").status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            self.times.append(time.perf_counter() - t if ok else float("inf"))
+            self._stop.wait(0.05)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+
+    def check(self, what: str) -> None:
+        assert len(self.times) >= 5, what
+        ms = sorted(1000 * t for t in self.times)
+        median, p90 = statistics.median(ms), ms[int(0.9 * (len(ms) - 1))]
+        print(f"/healthz while {what}: {len(ms)} asked, median {median:.1f} ms, p90 {p90:.1f} ms, max {ms[-1]:.1f} ms")
+        assert ms[-1] < 1000 and median < 100 and p90 < 100, (what, ms)
+
+
+def _connect(port: int, source: str) -> socket.socket:
+    s = socket.socket()
+    s.bind((source, 0))
+    s.settimeout(30)
+    s.connect(("127.0.0.1", port))
+    return s
+
+
+RESET = b"(reset)"
+
+
+def _answer(s: socket.socket) -> bytes:
+    """What the server sent before closing (b"" if it closed without a word, RESET if the connection was reset)."""
+    out = b""
+    try:
+        while chunk := s.recv(4096):
+            out += chunk
+    except ConnectionResetError:
+        return RESET
+    return out
+
+
+def test_held_connections_neither_exhaust_the_server_nor_stay(stack):
+    """1,000 connections from 10 addresses that send nothing, half a head, or a header line every 0.5 s: the
+    ones over an address's cap are refused at once (503), the rest get a 408 within the head deadline, and
+    /healthz answers throughout; without the caps the API's 1,024 fds ran out (and /healthz with them)."""
+    sources = [f"127.0.1.{k}" for k in range(1, 11)]
+    socks, refused = [], 0
+    with Health(stack.url) as health:
+        for k in range(1000):
+            s = _connect(stack.port, sources[k % len(sources)])
+            kind = k % 3
+            if kind == 1:
+                s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # never the blank line
+            socks.append((s, kind))
+        dripping = [s for s, kind in socks if kind == 2]
+        drip_until = time.monotonic() + 3 * HEAD_TIMEOUT_S
+        while time.monotonic() < drip_until and dripping:
+            answered = set(select.select(dripping, [], [], 0)[0])  # writing after the answer would reset it
+            dripping = [s for s in dripping if s not in answered]
+            for s in dripping:
+                s.sendall(b"X-Drip: 1\r\n")
+            time.sleep(0.5)
+        answers = [_answer(s) for s, _ in socks]
+    for s, _ in socks:
+        s.close()
+    health.check("1,000 connections were held open")
+    # a refused client that sent its half head after the 503 and the close gets a reset in its place
+    refused = sum(a.startswith(b"HTTP/1.1 503") or a is RESET for a in answers)
+    timed_out = sum(a.startswith(b"HTTP/1.1 408") for a in answers)
+    assert refused == 1000 - PER_CLIENT * len(sources) and timed_out == PER_CLIENT * len(sources), (refused, timed_out)
+    assert b"too_many_connections" in next(a for a in answers if a.startswith(b"HTTP/1.1 503"))
+    log = stack.log("api")
+    assert "Too many open files" not in log and log.count("refused") < 10  # once per interval, not per connection
+
+
+def test_big_bodies_of_small_keys_are_refused_before_parsing(stack):
+    """20 clients sending 3 bodies each of 4 MB of unknown keys, with a key and without: refused at once, on the
+    bytes (422) or on the missing key (401, before a byte of the body is read)."""
+    key, _ = stack.create_key("keys-flood")
+    body = json.dumps({f"k{i}": 0 for i in range(300_000)}).encode()  # 4.09 MB, under the 4 MiB cap
+    assert 4_000_000 < len(body) < 4 * 1024**2
+
+    def post(k: int) -> list[int]:
+        headers = {"Content-Type": "application/json", **({"X-API-Key": key} if k % 2 else {})}
+        with httpx.Client(base_url=stack.url, timeout=60) as c:
+            return [c.post(SCENE, content=body, headers=headers).status_code for _ in range(3)]
+
+    with Health(stack.url) as health, ThreadPoolExecutor(20) as pool:
+        codes = [c for cs in pool.map(post, range(20)) for c in cs]
+    health.check("20 clients sent 4 MB bodies of small keys")
+    assert sorted(set(codes)) == [401, 422] and codes.count(401) == 30, codes
+    with httpx.Client(base_url=stack.url, headers={"X-API-Key": key}) as c:
+        r = c.post(SCENE, content=body, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and "at most 50000 keys" in r.json()["error"]["message"]
+
+
+def _drip(port: int, head: bytes, piece: bytes, every_s: float, seconds: float) -> tuple[bytes, float]:
+    """Send `head`, then `piece` every `every_s` until the server answers or `seconds` pass: (answer, when)."""
+    s = _connect(port, "127.0.0.1")
+    t0 = time.monotonic()
+    s.sendall(head)
+    s.settimeout(every_s)
+    out = b""
+    while time.monotonic() - t0 < seconds:
+        try:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            out += chunk
+            if b"\r\n\r\n" in out:
+                break
+        except TimeoutError:
+            try:
+                s.sendall(piece)
+            except OSError:
+                break
+    s.close()
+    return out, time.monotonic() - t0
+
+
+def test_a_dripped_body_is_cut_at_its_deadline(stack):
+    """A JSON body a byte every 0.5 s never stalls for STALL_S, but is not whole by BODY_DEADLINE_S: 408."""
+    key, _ = stack.create_key("dripper")
+    head = (f"POST {SCENE} HTTP/1.1\r\nHost: x\r\nX-API-Key: {key}\r\nContent-Type: application/json\r\n"
+            "Content-Length: 1000\r\n\r\n").encode()
+    answer, after = _drip(stack.port, head, b" ", 0.5, 5 * BODY_DEADLINE_S)
+    assert answer.startswith(b"HTTP/1.1 408") and b"not whole" in answer, answer
+    assert BODY_DEADLINE_S <= after < BODY_DEADLINE_S + 2 * STALL_S
+
+
+def test_a_dripped_upload_is_cut_and_gives_its_slot_back(stack, small_clip):
+    """An upload arriving at 20 bytes a second is cut once past its grace (408), and its job slot (the tenant
+    may have one job at a time here) is free for the next upload."""
+    key, _ = stack.create_key("slow-uploader")
+    head = (f"POST /v1/scenes HTTP/1.1\r\nHost: x\r\nX-API-Key: {key}\r\nContent-Type: video/mp4\r\n"
+            f"Content-Length: {small_clip.stat().st_size}\r\n\r\n").encode()
+    answer, _ = _drip(stack.port, head, b"\0" * 10, 0.5, 60)
+    assert answer.startswith(b"HTTP/1.1 408") and b"bytes a second" in answer, answer
+    with httpx.Client(base_url=stack.url, headers={"X-API-Key": key}, timeout=60) as c:
+        r = c.post("/v1/scenes", content=small_clip.read_bytes(), headers={"Content-Type": "video/mp4"})
+        assert r.status_code == 202, r.text
+
+
+def test_failed_authentication_is_throttled_per_address(stack):
+    """Past AUTH_FAILURES unknown keys in a minute from one address, every request from it is a 429 with
+    Retry-After, a valid key's too (unchecked); other addresses are not affected."""
+    key, _ = stack.create_key("throttled-neighbour")
+    guesser = httpx.Client(base_url=stack.url, transport=httpx.HTTPTransport(local_address="127.0.0.3"))
+    with guesser:
+        codes = [guesser.get("/v1/scenes", headers={"X-API-Key": f"bt_guess{k}"}).status_code
+                 for k in range(AUTH_FAILURES + 5)]
+        assert codes[:AUTH_FAILURES] == [401] * AUTH_FAILURES and set(codes[AUTH_FAILURES:]) == {429}, codes
+        r = guesser.get("/v1/scenes", headers={"X-API-Key": key})
+        assert r.status_code == 429 and r.json()["error"]["code"] == "too_many_failed_attempts"
+        assert 0 < int(r.headers["retry-after"]) <= 61
+    with httpx.Client(base_url=stack.url, headers={"X-API-Key": key}) as c:
+        assert c.get("/v1/scenes").status_code == 200
