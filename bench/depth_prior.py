@@ -3,6 +3,7 @@
     .venv/bin/python bench/depth_prior.py models            # write bench/out/depth_models/{simulated,true}.pt
     .venv/bin/python bench/depth_prior.py scenes            # prepare the sharp capture with each as --depth-model
     .venv/bin/python bench/depth_prior.py train --prior simulated --seed 0 [--steps 3000]
+    .venv/bin/python bench/depth_prior.py accuracy          # each prior's depth error, static pixels and movers'
     then bench/textured.py eval on the runs (field-only and textured, held-out views and the frozen orbit)
 
 No depth network's weights can be downloaded here, so the prior is *simulated*: the generator's true depth,
@@ -18,6 +19,7 @@ simulated prior's, never a real network's.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -102,16 +104,37 @@ def prior_scenes(models: dict[str, Path]) -> dict[str, Path]:
     return out
 
 
+def accuracy(scene: Path) -> dict:
+    """Median relative depth error of a prepared scene's depth prior against the generator's true depth, on the
+    static pixels and on the movers' (the generator's exact masks), and the share of movers' pixels with a prior."""
+    from nsff_core.files import read_json
+
+    capture = synthetic_scenes()["capture"]
+    static, movers, covered = [], [], []
+    for f in read_json(scene / "transforms.json")["frames"]:
+        gt = np.load(capture / "train" / "gt" / f"{f['frame_index']:05d}.npz")
+        prior, true, dyn = np.load(scene / f["depth_file_path"]), gt["depth"], gt["dynamic"].astype(bool)
+        err = np.abs(prior - true) / true
+        static.append(err[~dyn & np.isfinite(err)])
+        movers.append(err[dyn & np.isfinite(err)])
+        covered.append(np.isfinite(prior[dyn]).mean() if dyn.any() else 1.0)
+    med = lambda parts: round(float(np.median(np.concatenate(parts))), 4) if sum(map(len, parts)) else None  # noqa: E731
+    return {"scene": scene.name, "static_rel_err": med(static), "movers_rel_err": med(movers),
+            "movers_with_prior": round(float(np.mean(covered)), 3)}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("models")
     sub.add_parser("scenes")
+    sub.add_parser("accuracy", help="each prior's median relative depth error, static pixels and movers'")
     t = sub.add_parser("train")
     t.add_argument("--prior", choices=("simulated", "true"), required=True)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--steps", type=int, default=3000)
     t.add_argument("--set", action="append", default=[])
+    t.add_argument("--tag", default="", help="added to the run's folder name (a variant's runs apart)")
     a = p.parse_args()
     if a.cmd == "models":
         for name, path in write_models().items():
@@ -119,6 +142,9 @@ def main() -> int:
     elif a.cmd == "scenes":
         for name, scene in prior_scenes({n: MODELS / f"{n}.pt" for n in ("simulated", "true")}).items():
             print(name, scene)
+    elif a.cmd == "accuracy":
+        for scene in (synthetic_scenes()["sharp"], *prior_scenes({n: MODELS / f"{n}.pt" for n in ("simulated", "true")}).values()):
+            print(json.dumps(accuracy(scene)))
     else:
         from nsff_core.config import apply_overrides, preset
         from nsff_core.trainer import Trainer
@@ -127,7 +153,7 @@ def main() -> int:
         scene = prior_scenes({a.prior: MODELS / f"{a.prior}.pt"})[a.prior]
         cfg = apply_overrides(preset("rfct-fast"), [*SYNTHETIC_RUN, "train.preview_every=1000000000",
                                                     f"train.seed={a.seed}", *a.set])
-        run = OUT / "subject" / f"rfct-fast_prior_{a.prior}_s{a.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
+        run = OUT / "subject" / f"rfct-fast_prior_{a.prior}{a.tag and '_' + a.tag}_s{a.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
         result = Trainer(scene, run, cfg).train(steps=a.steps)
         print(f"{run}: {result.step} steps")
     return 0

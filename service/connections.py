@@ -1,7 +1,7 @@
 """Connection-level limits of the API server, below HTTP routing: no client can hold the process's file
 descriptors or its connections without sending a request.
 
-uvicorn (h11) accepts every connection and waits on a request head forever; 20,100 half-sent heads exhausted the
+uvicorn accepts every connection and waits on a request head forever; 20,100 half-sent heads exhausted the
 process's 20,000 fds (every later accept failed, /healthz with it, and asyncio logged a traceback per try). Here:
 - a cap on open connections, in total and per client address; one over it is answered 503 and closed at once
   (logged once per interval, not per connection);
@@ -93,13 +93,23 @@ class Guard:
             del self.per_client[client]
 
 
-def guarded_protocol(guard: Guard) -> type[H11Protocol]:
-    """uvicorn's h11 protocol with `guard`'s caps and head deadline (module docstring)."""
+def _request_in_progress(protocol) -> bool:
+    """Whether a request's head has arrived and its response is not complete (uvicorn's protocols alike)."""
+    return protocol.cycle is not None and not protocol.cycle.response_complete
 
-    class GuardedH11Protocol(H11Protocol):
+
+def guarded_protocol(guard: Guard, base: type | None = None) -> type:
+    """uvicorn's HTTP protocol (httptools where installed, as uvicorn's own "auto" picks, else h11) with `guard`'s
+    caps and head deadline (module docstring)."""
+    if base is None:
+        try:
+            from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol as base
+        except ImportError:
+            base = H11Protocol
+
+    class GuardedProtocol(base):
         _admitted = False
         _head_timer = None
-        _cycle_seen = None
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -122,16 +132,13 @@ def guarded_protocol(guard: Guard) -> type[H11Protocol]:
             if not self._admitted:
                 return
             super().data_received(data)
-            if self.cycle is not None and self.cycle is not self._cycle_seen:  # a new request's head has arrived
-                self._cycle_seen = self.cycle
+            if _request_in_progress(self):  # its head has arrived: the app and the body limits take over
                 self._stop_head_timer()
 
         def on_response_complete(self) -> None:
-            super().on_response_complete()  # may start a pipelined request's cycle at once
-            if self.cycle is not self._cycle_seen:
-                self._cycle_seen = self.cycle
-            elif not self.transport.is_closing():  # kept alive: the next head has its own deadline
-                self._await_head()
+            super().on_response_complete()  # may start a pipelined request at once
+            if not self.transport.is_closing() and not _request_in_progress(self):
+                self._await_head()  # kept alive: the next head has its own deadline
 
         def _await_head(self) -> None:
             self._stop_head_timer()
@@ -144,11 +151,11 @@ def guarded_protocol(guard: Guard) -> type[H11Protocol]:
 
         def _head_timed_out(self) -> None:
             self._head_timer = None
-            if not self.transport.is_closing():
+            if not self.transport.is_closing() and not _request_in_progress(self):
                 self.transport.write(HEAD_TIMEOUT)
                 self.transport.close()
 
-    return GuardedH11Protocol
+    return GuardedProtocol
 
 
 def server_config(app, host: str, port: int, limits: Limits, keep_alive_s: float, graceful_shutdown_s: float):
@@ -159,4 +166,4 @@ def server_config(app, host: str, port: int, limits: Limits, keep_alive_s: float
     limits = Limits(min(limits.max_connections, max(fds - RESERVED_FDS, 16)), limits.max_per_client,
                     limits.head_timeout_s)
     return uvicorn.Config(app, host=host, port=port, log_level="info", http=guarded_protocol(Guard(limits)),
-                          timeout_keep_alive=keep_alive_s, timeout_graceful_shutdown=graceful_shutdown_s)
+                          loop="auto", timeout_keep_alive=keep_alive_s, timeout_graceful_shutdown=graceful_shutdown_s)
