@@ -28,10 +28,26 @@ def check_options(ctx: Context, opts: SceneOptions) -> dict:
     return train_config
 
 
+def check_range(opts: SceneOptions, upload: Upload) -> None:
+    """`start` inside the clip, as its container gives its length: past it, prepare would fail minutes later
+    with no frame read (an `end` past the clip just reads to its end)."""
+    length = upload.duration_s
+    if length is None:
+        return
+    if opts.start is not None and opts.start >= length:
+        raise ApiError(422, "invalid_request", f"start: {opts.start:g} s is past the end of the clip, which is "
+                       f"{length:.2f} s long; give a start before it", field="start")
+
+
 def create(ctx: Context, caller: Caller, opts: SceneOptions, train_config: dict, upload: Upload,
            idem_key: str | None, slot: str | None) -> tuple[dict, bool]:
     """(record, created): a new scene with the upload kept as sent and its prepare stage queued, in the
     capacity slot `slot` (`resources.capacity_slot`); `train_config` is `check_options`'s."""
+    try:
+        check_range(opts, upload)
+    except ApiError:
+        upload.path.unlink(missing_ok=True)
+        raise
     options = opts.spec().model_dump(mode="json")
     fp = fingerprint("scene", options, opts.name, str(opts.webhook_url or ""), upload.sha256)
     try:

@@ -28,6 +28,7 @@ class Upload:
     kind: str  # "video" or "capture" (frames plus poses, zipped)
     ext: str
     content_type: str
+    duration_s: float | None = None  # a clip's length, as its container says (None: a zip, or not said)
 
 
 def _sniff(head: bytes) -> tuple[str, str] | None:
@@ -73,6 +74,16 @@ def _probe_video(path: Path) -> str | None:
     return None
 
 
+def _duration_s(path: Path) -> float | None:
+    """The clip's length from its container (ffmpeg's "Duration:" line), None where it does not say."""
+    import imageio_ffmpeg
+
+    p = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-nostdin", "-i", str(path)],
+                       capture_output=True, text=True, timeout=60, check=False)
+    m = re.search(r"Duration: (\d+):(\d\d):(\d\d(?:\.\d+)?)", p.stderr)
+    return int(m[1]) * 3600 + int(m[2]) * 60 + float(m[3]) if m else None
+
+
 def _disk_full() -> ApiError:
     return ApiError(507, "insufficient_storage", "the server's disk has no room for this upload; try again "
                     "later, and tell the server's administrator if it persists")
@@ -116,6 +127,7 @@ async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
             if problem:
                 raise ApiError(400, "unreadable_video", f"the clip cannot be read to its end ({problem}); it may be "
                                "truncated or corrupt: export or copy it again and upload the whole file")
+            duration = await run_in_threadpool(_duration_s, tmp)
         else:
             try:
                 await run_in_threadpool(archives.check, tmp)
@@ -133,4 +145,5 @@ async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return Upload(tmp, size, digest.hexdigest(), kind[0], kind[1], request.headers.get("content-type", ""))
+    return Upload(tmp, size, digest.hexdigest(), kind[0], kind[1], request.headers.get("content-type", ""),
+                  duration if kind[0] == "video" else None)

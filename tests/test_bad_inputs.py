@@ -146,7 +146,7 @@ def test_a_zip_that_does_not_fit_the_disk_is_refused_before_unpacking(tmp_path, 
 
     archive = tmp_path / "capture.zip"
     with zipfile.ZipFile(archive, "w", zipfile.ZIP_STORED) as z:  # 16 MiB of frames for a 4 MiB disk
-        z.writestr("transforms.json", "{}")
+        z.writestr("transforms.json", json.dumps({"frames": [{"file_path": f"frames/{k:05d}.png"} for k in range(8)]}))
         z.writestr("frames/00000.png", np.random.default_rng(0).bytes(16 * 1024**2))
     with pytest.raises(PrepareError) as e:
         _extract_capture(archive, small_disk / "capture")

@@ -22,6 +22,8 @@ from worker.records import hash_key
 
 pytestmark = pytest.mark.service
 STALL_S = 1.5  # the stack's body stall timeout (20 s by default)
+EIGHT_FRAMES = [{"file_path": f"frames/{k:05d}.png", "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
+                                                                        [0, 0, 0, 1]]} for k in range(8)]
 
 
 @pytest.fixture(scope="module")
@@ -430,9 +432,10 @@ def test_cancel_and_delete_a_queued_scene(stack, small_clip):
 
 
 def test_a_zip_is_checked_at_upload(stack, keys, tmp_path):
-    """A zip's central directory is read when it arrives: a broken or empty zip, a zip bomb (1 MB expanding to
-    1 GB), names that leave the archive, links and a zip without poses are 4xx at once with their reasons,
-    not a failed prepare later (an empty zip used to fail in the worker with a storage path in its message)."""
+    """A zip is checked when it arrives: a broken or empty zip, a zip bomb (1 MB expanding to 1 GB), names that
+    leave the archive, links, a zip without poses or whose poses list too few frames, and one whose directory
+    understates an entry's size are 4xx at once with their reasons, not a failed prepare later (an empty zip used
+    to fail in the worker with a storage path in its message)."""
     def make(name: str, entries: dict[str, bytes], link: str | None = None) -> bytes:
         path = tmp_path / name
         with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
@@ -451,7 +454,14 @@ def test_a_zip_is_checked_at_upload(stack, keys, tmp_path):
             for _ in range(1024):
                 f.write(bytes(1024**2))
     assert bomb.stat().st_size < 2 * 1024**2
-    poses = {"transforms.json": b"{}", "frames/00000.png": b"png"}
+    poses = {"transforms.json": json.dumps({"frames": EIGHT_FRAMES}).encode(), "frames/00000.png": b"png"}
+    understated = tmp_path / "understated.zip"  # the central directory says 3 bytes of a 4096-byte entry
+    with zipfile.ZipFile(understated, "w", zipfile.ZIP_STORED) as z:
+        for n, data in (poses | {"frames/00001.png": bytes(4096)}).items():
+            z.writestr(n, data)
+    raw = bytearray(understated.read_bytes())
+    at = raw.rindex(b"PK\x01\x02", 0, raw.rindex(b"frames/00001.png") + 1)  # that entry's directory record
+    raw[at + 24:at + 28] = (3).to_bytes(4, "little")  # its uncompressed size
     cases = [
         (b"PK\x03\x04" + bytes(range(256)) * 8, 400, "invalid_archive", "not a readable zip"),
         (make("empty.zip", {}), 400, "invalid_archive", "empty"),
@@ -460,6 +470,9 @@ def test_a_zip_is_checked_at_upload(stack, keys, tmp_path):
         (make("absolute.zip", poses | {"/etc/cron.d/x": b"x"}), 400, "invalid_archive", "outside"),
         (make("link.zip", poses, link="frames/link.png"), 400, "invalid_archive", "symbolic link"),
         (make("noposes.zip", {"frames/00000.png": b"png"}), 400, "no_poses", "transforms.json"),
+        (make("noframes.zip", poses | {"transforms.json": b'{"frames": []}'}), 400, "too_few_frames", "lists 0 frames"),
+        (make("nolist.zip", poses | {"transforms.json": b'{"fl_x": 100}'}), 400, "invalid_archive", "lists no frames"),
+        (bytes(raw), 400, "invalid_archive", "does not match"),
     ]
     with stack.client(keys["a"]) as c:
         before = c.get("/v1/scenes").json()["items"]
@@ -484,11 +497,20 @@ def test_an_upload_the_disk_cannot_hold_is_a_507(tmp_path, small_clip, small_dis
         s.close()
 
 
+def test_a_start_past_the_clips_end_is_refused_at_upload(stack, keys, small_clip):
+    with stack.client(keys["a"]) as c:
+        r = upload(c, small_clip, start=1000)
+        err = error(r, 422, "invalid_request")
+        assert err["field"] == "start" and "past the end of the clip" in err["message"] and " s long" in err["message"]
+        assert upload(c, small_clip, start=0.5).status_code == 202  # inside it
+    assert not list((stack.storage / "tmp").glob("*.upload"))
+
+
 def test_frames_and_poses_zip_is_accepted(stack, small_clip, tmp_path):
     key, _ = stack.create_key("zipper")
     z = tmp_path / "capture.zip"
     with zipfile.ZipFile(z, "w") as f:
-        f.writestr("capture/transforms.json", json.dumps({"frames": []}))
+        f.writestr("capture/transforms.json", json.dumps({"frames": EIGHT_FRAMES}))
     with stack.client(key) as c:
         r = c.post("/v1/scenes", content=z.read_bytes(), headers={"Content-Type": "application/zip"})
         assert r.status_code == 202, r.text

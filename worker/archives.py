@@ -8,6 +8,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
+from nsff_core.prepare.options import PrepareOptions
+
 MAX_ENTRIES = 100_000
 MAX_BYTES = 64 * 1024**3  # unpacked
 # frames (PNG, JPEG) barely compress and poses are small: an entry of over 1 MiB that expands more than this
@@ -15,12 +17,14 @@ MAX_BYTES = 64 * 1024**3  # unpacked
 MAX_RATIO = 100
 RATIO_FLOOR_BYTES = 1024**2
 POSE_FILES = ("transforms.json", "poses_bounds.npy")
+MIN_FRAMES = PrepareOptions.min_frames
+MAX_POSE_FILE_BYTES = 64 * 1024**2  # a transforms.json of 100,000 frames is about 60 MB
 DISK_MARGIN_BYTES = 256 * 1024**2  # left free after unpacking, for the scene's own outputs to start
 
 
 @dataclass
 class ArchiveProblem(Exception):
-    code: str  # invalid_archive, archive_too_large, no_poses, disk_full
+    code: str  # invalid_archive, archive_too_large, no_poses, too_few_frames, disk_full
     message: str  # what is wrong
     hint: str  # what to do
 
@@ -33,11 +37,41 @@ def _bad_name(name: str) -> bool:
     return p.is_absolute() or ".." in p.parts or (len(name) > 1 and name[1] == ":")
 
 
+def _check_frames_listed(z: zipfile.ZipFile, pose_file: str) -> None:
+    """The pose file lists at least MIN_FRAMES frames (what prepare needs), read without unpacking."""
+    import io
+    import json
+
+    import numpy as np
+
+    info = z.getinfo(pose_file)
+    if info.file_size > MAX_POSE_FILE_BYTES:
+        raise ArchiveProblem("invalid_archive", f"{pose_file} is {info.file_size} bytes, over "
+                             f"{MAX_POSE_FILE_BYTES // 1024**2} MiB", "give the poses of the frames in the zip only")
+    try:
+        if pose_file.endswith(".json"):
+            frames = json.loads(z.read(info)).get("frames")
+            n = len(frames) if isinstance(frames, list) else None
+        else:
+            arr = np.load(io.BytesIO(z.read(info)), allow_pickle=False)
+            n = arr.shape[0] if arr.ndim == 2 else None
+    except (ValueError, AttributeError, OSError, zipfile.BadZipFile, EOFError) as e:
+        raise ArchiveProblem("invalid_archive", f"{pose_file} cannot be read ({e})",
+                             "write it again (nerfstudio's transforms.json or LLFF's poses_bounds.npy)") from None
+    if n is None:
+        raise ArchiveProblem("invalid_archive", f"{pose_file} lists no frames (a transforms.json needs a 'frames' "
+                             "list; poses_bounds.npy one row per frame)", "write the poses of the zip's frames")
+    if n < MIN_FRAMES:
+        raise ArchiveProblem("too_few_frames", f"{pose_file} lists {n} frame{'s' * (n != 1)}; a scene needs at "
+                             f"least {MIN_FRAMES}", "zip more frames of the capture, with their poses")
+
+
 def check(path: Path, unpack_to: Path | None = None) -> list[zipfile.ZipInfo]:
     """The archive's entries, or ArchiveProblem: not a zip, empty, too many entries or bytes, an entry that
     expands over MAX_RATIO times, a name that leaves the archive (absolute, `..`) or a link, no
-    transforms.json / poses_bounds.npy at the top or in one top folder, or (with `unpack_to`) not enough free
-    disk there to unpack it."""
+    transforms.json / poses_bounds.npy at the top or in one top folder, one that lists under MIN_FRAMES frames, an
+    entry whose data does not match the directory (every entry is read through, nothing written), or (with
+    `unpack_to`) not enough free disk there to unpack it."""
     try:
         with zipfile.ZipFile(path) as z:
             infos = z.infolist()
@@ -67,10 +101,21 @@ def check(path: Path, unpack_to: Path | None = None) -> list[zipfile.ZipInfo]:
                                  "zip the files themselves, not links to them")
     names = {PurePosixPath(i.filename) for i in files}
     tops = {p.parts[0] for p in names if len(p.parts) > 1}
-    if not any(PurePosixPath(f) in names or any(PurePosixPath(t, f) in names for t in tops) for f in POSE_FILES):
+    poses = [str(c) for f in POSE_FILES for c in (PurePosixPath(f), *(PurePosixPath(t, f) for t in tops))
+             if c in names]
+    if not poses:
         raise ArchiveProblem("no_poses", "the archive holds no transforms.json or poses_bounds.npy at its top or in "
                              "its top folder", "put the frames and transforms.json (or poses_bounds.npy) at the top "
                              "of the zip")
+    with zipfile.ZipFile(path) as z:
+        _check_frames_listed(z, poses[0])
+        try:
+            damaged = z.testzip()  # every entry read through: its size and CRC against the directory's
+        except Exception as e:  # noqa: BLE001 - a damaged stream fails in many ways (zlib, struct, EOF)
+            damaged = f"({type(e).__name__}: {e})"
+    if damaged:
+        raise ArchiveProblem("invalid_archive", f"the archive entry {damaged} is damaged: its data does not match "
+                             "the zip's directory (size or checksum)", "zip the frames again and upload the new zip")
     if unpack_to is not None:
         free = shutil.disk_usage(unpack_to).free
         if free < total + DISK_MARGIN_BYTES:
