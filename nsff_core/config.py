@@ -146,6 +146,9 @@ class LossConfig:
     flow_chain: float = 0.0
     chain_frames: int = 4  # the tracks of the multi-frame L_geo reach frames i -+ 2..this
     depth: float = 0.04  # b1 * beta_z on L_z (eq. 6)
+    # L_z's residual again over the motion-mask rays alone (normalised over the whole batch): with a learned prior
+    # the movers have a depth to follow, but they are a few percent of the rays (docs/depth.md)
+    depth_moving: float = 0.0
     # whose depth L_z compares with the prior: "dynamic" (official NSFF: the dynamic-only render) or "blended"
     # (the full render, what is seen: the static field's surfaces where the dynamic field is empty)
     depth_of: str = "dynamic"

@@ -83,6 +83,15 @@ def depth_loss(pred_ndc_depth: torch.Tensor, prior_disparity: torch.Tensor) -> t
     return ((_normalize_depth(-pred_ndc_depth) - _normalize_depth(prior_disparity)) ** 2).mean()
 
 
+def depth_loss_on(pred_ndc_depth: torch.Tensor, prior_disparity: torch.Tensor, on: torch.Tensor) -> torch.Tensor:
+    """L_z's residual (eq. 6, normalised over all the rays given) averaged over the rays `on` alone [R] bool: the
+    moving subject is a few percent of a batch, where L_z's mean over every ray barely pulls its depth."""
+    if not bool(on.any()):
+        return pred_ndc_depth.sum() * 0.0
+    err = (_normalize_depth(-pred_ndc_depth) - _normalize_depth(prior_disparity)) ** 2
+    return err[on].mean()
+
+
 def cycle_loss(flow_ij: torch.Tensor, flow_ji_warped: torch.Tensor, disocc_ij: torch.Tensor,
                valid: torch.Tensor) -> torch.Tensor:
     """L_cyc (eq. 3): |f_{i->j}(x) + f_{j->i}(x + f_{i->j}(x))|_1 weighted by (1 - p_{i->j}(x)).

@@ -77,6 +77,9 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     if cfg.depth and int(dv.sum()) > 8:
         terms["z"] = cfg.depth * decay * L.depth_loss(out[f"depth_{_choice(cfg, 'depth_of')}"][dv],
                                                       batch.disparity.to(dev)[dv])
+    if cfg.depth_moving and int(dv.sum()) > 8:
+        terms["z_moving"] = cfg.depth_moving * decay * L.depth_loss_on(
+            out[f"depth_{_choice(cfg, 'depth_of')}"][dv], batch.disparity.to(dev)[dv], batch.moving.to(dev)[dv].bool())
     if cfg.cycle:
         terms["cyc"] = cfg.cycle * L.cycle_loss(out["flow_ij"], out["flow_ji"], out["disocc"], nb)
 

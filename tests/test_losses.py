@@ -49,6 +49,14 @@ def test_depth_loss_scale_shift_invariant():
         pytest.approx(1 / 6)
 
 
+def test_depth_loss_on_the_moving_rays():
+    # normalised over all three rays as above ([-1.5, 0, 1.5] against [-1, 0, 2]), averaged over the `on` ones
+    pred, prior = -torch.tensor([1.0, 2.0, 3.0]), torch.tensor([1.0, 2.0, 4.0])
+    assert L.depth_loss_on(pred, prior, torch.tensor([False, False, True])).item() == pytest.approx(0.25)
+    assert L.depth_loss_on(pred, prior, torch.tensor([True, True, False])).item() == pytest.approx(0.125)
+    assert L.depth_loss_on(pred, prior, torch.tensor([False, False, False])).item() == 0.0
+
+
 def test_cycle_loss():
     f = torch.tensor([0.1, 0.0, 0.0]).expand(2, 1, 2, 3)
     assert L.cycle_loss(f, -f, torch.zeros(2, 1, 2), torch.ones(2, 1)).item() == pytest.approx(0.0)
