@@ -149,6 +149,9 @@ class LossConfig:
     # L_z's residual again over the motion-mask rays alone (normalised over the whole batch): with a learned prior
     # the movers have a depth to follow, but they are a few percent of the rays (docs/depth.md)
     depth_moving: float = 0.0
+    # the full render's weight on the motion-mask rays pulled to the prior's depth (`losses.depth_spread_loss`):
+    # L_z meets a weight smeared along the ray as well as one on the surface (docs/depth.md)
+    depth_spread: float = 0.0
     # whose depth L_z compares with the prior: "dynamic" (official NSFF: the dynamic-only render) or "blended"
     # (the full render, what is seen: the static field's surfaces where the dynamic field is empty)
     depth_of: str = "dynamic"

@@ -83,6 +83,21 @@ def depth_loss(pred_ndc_depth: torch.Tensor, prior_disparity: torch.Tensor) -> t
     return ((_normalize_depth(-pred_ndc_depth) - _normalize_depth(prior_disparity)) ** 2).mean()
 
 
+def prior_ndc_depth(pred_ndc_depth: torch.Tensor, prior_disparity: torch.Tensor) -> torch.Tensor:
+    """The prior's disparity [R] in the render's NDC depth [R]: L_z's normalisation of the prior undone with the
+    render's own median and mean absolute deviation (the scale and shift eq. 6 leaves free), detached."""
+    neg = -pred_ndc_depth.detach()
+    med = neg.median()
+    return -(_normalize_depth(prior_disparity) * (neg - med).abs().mean() + med)
+
+
+def depth_spread_loss(weights: torch.Tensor, s: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """How far a ray's weight lies from its prior depth: mean_r sum_k w_rk |s_rk - target_r| (an L1 form of
+    DS-NeRF's ray-termination loss, Deng et al. 2022). L_z compares the expected depth only, which a weight
+    smeared in front of and behind the surface meets as well as one on it. weights, s: [R, S]; target: [R]."""
+    return (weights * (s - target[:, None]).abs()).sum(-1).mean()
+
+
 def depth_loss_on(pred_ndc_depth: torch.Tensor, prior_disparity: torch.Tensor, on: torch.Tensor) -> torch.Tensor:
     """L_z's residual (eq. 6, normalised over all the rays given) averaged over the rays `on` alone [R] bool: the
     moving subject is a few percent of a batch, where L_z's mean over every ray barely pulls its depth."""

@@ -80,6 +80,12 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
     if cfg.depth_moving and int(dv.sum()) > 8:
         terms["z_moving"] = cfg.depth_moving * decay * L.depth_loss_on(
             out[f"depth_{_choice(cfg, 'depth_of')}"][dv], batch.disparity.to(dev)[dv], batch.moving.to(dev)[dv].bool())
+    if cfg.depth_spread and int(dv.sum()) > 8:
+        on = batch.moving.to(dev)[dv].bool()
+        if bool(on.any()):
+            target = L.prior_ndc_depth(out[f"depth_{_choice(cfg, 'depth_of')}"][dv], batch.disparity.to(dev)[dv])
+            w = (out["w_static"] + out["w_dynamic"])[dv]
+            terms["z_spread"] = cfg.depth_spread * decay * L.depth_spread_loss(w[on], out["s"][dv][on], target[on])
     if cfg.cycle:
         terms["cyc"] = cfg.cycle * L.cycle_loss(out["flow_ij"], out["flow_ji"], out["disocc"], nb)
 

@@ -57,6 +57,15 @@ def test_depth_loss_on_the_moving_rays():
     assert L.depth_loss_on(pred, prior, torch.tensor([False, False, False])).item() == 0.0
 
 
+def test_prior_depth_in_the_renders_units_and_the_spread_about_it():
+    # a render whose -z_ndc is 2 * disparity + 1 everywhere: the prior comes back as the render's own depth
+    disp = torch.tensor([0.1, 0.4, 0.2, 0.9])
+    assert torch.allclose(L.prior_ndc_depth(-(2 * disp + 1), disp), -(2 * disp + 1), atol=1e-6)
+    # two rays, two samples at s = 0.2 / 0.6: weights (0.5, 0.5) about 0.2 -> 0.5 * 0.4; (0, 1) about 0.6 -> 0
+    w, s = torch.tensor([[0.5, 0.5], [0.0, 1.0]]), torch.tensor([[0.2, 0.6], [0.2, 0.6]])
+    assert L.depth_spread_loss(w, s, torch.tensor([0.2, 0.6])).item() == pytest.approx((0.2 + 0.0) / 2)
+
+
 def test_cycle_loss():
     f = torch.tensor([0.1, 0.0, 0.0]).expand(2, 1, 2, 3)
     assert L.cycle_loss(f, -f, torch.zeros(2, 1, 2), torch.ones(2, 1)).item() == pytest.approx(0.0)
