@@ -370,6 +370,10 @@ def _nsff_fast() -> Config:
     cfg.loss.plane_tv = 1e-3
     # L_z on the full render's depth: the dynamic field is empty on the static scene here
     cfg.loss.depth_of = "blended"
+    # with a learned depth prior, the movers' weight pulled onto its depth: the frozen orbit's movers +2.3 dB over
+    # no prior, +1.3 / +0.8 over the prior with L_z alone (simulated prior, docs/depth.md); inert without one
+    # (the classical prior has no depth inside the motion masks)
+    cfg.loss.depth_spread = 0.1
     return cfg
 
 

@@ -145,3 +145,26 @@ def test_the_command_line_prepares_a_clip_with_a_model_folder_offline(tmp_path, 
     assert report["depth_prior"]["source"] == "depth_anything:da-tiny"
     assert report["depth_prior"]["model_path"] == str(folder)
     assert "da-tiny" in r.stdout  # the summary names the prior too
+
+
+def test_the_movers_weight_is_pulled_to_a_learned_prior_only(tmp_path):
+    """rfct-fast's L_z spread term acts on the motion-mask rays where the prior has a depth: with a model's prior
+    it is in the loss; with the classical prior (no depth inside the masks) it never is, so nothing changes for a
+    scene prepared without a model."""
+    from nsff_core.config import apply_overrides, preset
+    from nsff_core.trainer import Trainer, read_log
+
+    capture = tmp_path / "capture"
+    generate(capture, TINY)
+    folder = tiny_depth_anything(tmp_path / "models" / "tiny")
+    cfg = apply_overrides(preset("rfct-fast"), ["train.preview_every=1000000000", "train.log_every=1",
+                                                "train.steps=12", "train.checkpoint_every=12"])
+    assert cfg.loss.depth_spread > 0
+    seen = {}
+    for name, model in (("learned", str(folder)), ("classical", "none")):
+        prepare(capture / "train", tmp_path / name, PrepareOptions(selection=FrameSelection(height=None),
+                                                                   depth_model=model))
+        Trainer(tmp_path / name, tmp_path / f"run_{name}", cfg).train()
+        seen[name] = [row.get("z_spread") for row in read_log(tmp_path / f"run_{name}")]
+    assert any(v is not None and v > 0 for v in seen["learned"]), seen
+    assert all(v is None for v in seen["classical"]), seen

@@ -7,7 +7,8 @@ import json
 import select
 import socket
 import statistics
-import threading
+import subprocess
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -39,32 +40,38 @@ def stack(tmp_path_factory):
     s.close()
 
 
+PROBE = """
+import sys, time, httpx
+url, source = sys.argv[1], sys.argv[2]
+while True:
+    t = time.perf_counter()
+    try:
+        with httpx.Client(transport=httpx.HTTPTransport(local_address=source), timeout=10) as c:
+            ok = c.get(url + "/healthz").status_code == 200
+    except httpx.HTTPError:
+        ok = False
+    print(time.perf_counter() - t if ok else "inf", flush=True)
+    time.sleep(0.05)
+"""
+
+
 class Health:
-    """/healthz asked every 50 ms from HEALTH_FROM on a thread, each on a new connection; the seconds each took
-    (a refused or failed one counts as infinity)."""
+    """/healthz asked every 50 ms from HEALTH_FROM by a process of its own (the test's threads would hold its
+    GIL), each on a new connection; the seconds each took (a refused or failed one counts as infinity)."""
 
     def __init__(self, url: str):
-        self.url, self.times, self._stop = url, [], threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            t = time.perf_counter()
-            try:
-                with httpx.Client(transport=httpx.HTTPTransport(local_address=HEALTH_FROM), timeout=10) as c:
-                    ok = c.get(self.url + "/healthz").status_code == 200
-            except httpx.HTTPError:
-                ok = False
-            self.times.append(time.perf_counter() - t if ok else float("inf"))
-            self._stop.wait(0.05)
+        self.url, self.times = url, []
 
     def __enter__(self):
-        self._t.start()
+        self._proc = subprocess.Popen([sys.executable, "-c", PROBE, self.url, HEALTH_FROM], stdout=subprocess.PIPE,
+                                      text=True)
+        self._proc.stdout.readline()  # it is asking before the load starts
         return self
 
     def __exit__(self, *exc):
-        self._stop.set()
-        self._t.join()
+        self._proc.terminate()
+        out, _ = self._proc.communicate(timeout=30)
+        self.times = [float(x) for x in out.split()]  # the first one, before the load, left out
 
     def check(self, what: str) -> None:
         assert len(self.times) >= 5, what
