@@ -28,13 +28,22 @@ MAX_JSON_DEPTH = 32
 _NOT_BRACKETS = bytes(c for c in range(256) if c not in b"[]{}")
 
 
-def json_shape(body: bytes) -> tuple[int, int]:
-    """(keys, nesting depth) of a JSON document, counted on its bytes without parsing: `":` pairs, and the
-    running balance of brackets. Upper bounds (a string holding `":` or brackets counts too), in milliseconds
-    for 4 MB."""
-    brackets = np.frombuffer(body.translate(None, _NOT_BRACKETS), np.uint8)
-    step = np.where((brackets == ord("{")) | (brackets == ord("[")), 1, -1)
-    return body.count(b'":'), int(np.cumsum(step).max()) if len(step) else 0
+class JsonShape:
+    """(keys, nesting depth) of a JSON document counted on its bytes as they arrive, without parsing: `":` pairs
+    and the running balance of brackets, a chunk at a time (so no one step of the event loop counts 4 MB).
+    Upper bounds: a string holding `":` or brackets counts too."""
+
+    def __init__(self):
+        self.keys = self.depth = self._level = 0
+        self._last = b""
+
+    def feed(self, chunk: bytes) -> None:
+        self.keys += (self._last + chunk[:1]).count(b'":') + chunk.count(b'":')  # a pair split between chunks
+        self._last = chunk[-1:]
+        brackets = np.frombuffer(chunk.translate(None, _NOT_BRACKETS), np.uint8)
+        if len(brackets):
+            level = self._level + np.cumsum(np.where((brackets == ord("{")) | (brackets == ord("[")), 1, -1))
+            self.depth, self._level = max(self.depth, int(level.max())), int(level[-1])
 
 
 @dataclass(frozen=True)
@@ -125,7 +134,7 @@ class BodyLimit:
         length = dict(scope.get("headers") or ()).get(b"content-length")
         if length is not None and length.isdigit() and int(length) > self.limit:
             return await self._too_large(scope, receive, send, f"is {int(length)} bytes")
-        chunks, size, more = [], 0, True
+        chunks, size, more, shape = [], 0, True, JsonShape()
         while more:
             msg = await receive()
             if msg["type"] == "http.disconnect":
@@ -134,14 +143,16 @@ class BodyLimit:
             size += len(chunks[-1])
             if size > self.limit:
                 return await self._too_large(scope, receive, send, "passed it while streaming in")
+            shape.feed(chunks[-1])
             more = msg.get("more_body", False)
+            if shape.keys > MAX_JSON_KEYS or shape.depth > MAX_JSON_DEPTH:
+                if more:
+                    await self._drain(scope, receive)
+                return await self._refuse(scope, receive, send, 422, "invalid_request",
+                                          f"the request body has over {MAX_JSON_KEYS} keys or nests over "
+                                          f"{MAX_JSON_DEPTH} deep; a request to this API has at most {MAX_JSON_KEYS} "
+                                          f"keys nested {MAX_JSON_DEPTH} deep (see /docs for its fields)")
         body, replayed = b"".join(chunks), False
-        keys, depth = json_shape(body)
-        if keys > MAX_JSON_KEYS or depth > MAX_JSON_DEPTH:
-            return await self._refuse(scope, receive, send, 422, "invalid_request",
-                                      f"the request body has {keys} keys nested {depth} deep; a request to "
-                                      f"this API has at most {MAX_JSON_KEYS} keys nested {MAX_JSON_DEPTH} deep "
-                                      "(see /docs for its fields)")
 
         async def replay():
             nonlocal replayed

@@ -24,6 +24,7 @@ log = logging.getLogger("bullettime.api")
 # fds the process keeps for itself beside its clients' connections: Redis, files being read and written, pipes
 RESERVED_FDS = 512
 LOG_EVERY_S = 10.0
+LINGER_S = 2.0  # how long a timed-out connection is read from (and dropped) after its 408
 
 
 def _plain(status: str, body: bytes) -> bytes:
@@ -110,6 +111,7 @@ def guarded_protocol(guard: Guard, base: type | None = None) -> type:
     class GuardedProtocol(base):
         _admitted = False
         _head_timer = None
+        _lingering = False
 
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
@@ -129,7 +131,7 @@ def guarded_protocol(guard: Guard, base: type | None = None) -> type:
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
-            if not self._admitted:
+            if not self._admitted or self._lingering:
                 return
             super().data_received(data)
             if _request_in_progress(self):  # its head has arrived: the app and the body limits take over
@@ -151,9 +153,17 @@ def guarded_protocol(guard: Guard, base: type | None = None) -> type:
 
         def _head_timed_out(self) -> None:
             self._head_timer = None
-            if not self.transport.is_closing() and not _request_in_progress(self):
-                self.transport.write(HEAD_TIMEOUT)
+            if self.transport.is_closing() or _request_in_progress(self):
+                return
+            self.transport.write(HEAD_TIMEOUT)
+            if not self.transport.can_write_eof():
                 self.transport.close()
+                return
+            # a lingering close: our side ends at once, what still comes is read and dropped for a moment,
+            # so that a client still sending gets the 408, not a reset that would discard it
+            self.transport.write_eof()
+            self._lingering = True
+            self.loop.call_later(LINGER_S, self.transport.close)
 
     return GuardedProtocol
 

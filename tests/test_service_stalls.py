@@ -43,11 +43,11 @@ def stack(tmp_path_factory):
 PROBE = """
 import sys, time, httpx
 url, source = sys.argv[1], sys.argv[2]
+c = httpx.Client(transport=httpx.HTTPTransport(local_address=source), timeout=10, headers={"Connection": "close"})
 while True:
     t = time.perf_counter()
     try:
-        with httpx.Client(transport=httpx.HTTPTransport(local_address=source), timeout=10) as c:
-            ok = c.get(url + "/healthz").status_code == 200
+        ok = c.get(url + "/healthz").status_code == 200  # a new connection each time
     except httpx.HTTPError:
         ok = False
     print(time.perf_counter() - t if ok else "inf", flush=True)
@@ -57,7 +57,8 @@ while True:
 
 class Health:
     """/healthz asked every 50 ms from HEALTH_FROM by a process of its own (the test's threads would hold its
-    GIL), each on a new connection; the seconds each took (a refused or failed one counts as infinity)."""
+    GIL), each on a new connection (`Connection: close`); the seconds each took (a refused or failed one counts
+    as infinity)."""
 
     def __init__(self, url: str):
         self.url, self.times = url, []
@@ -103,6 +104,21 @@ def _answer(s: socket.socket) -> bytes:
     return out
 
 
+def test_json_shape_is_counted_across_chunks():
+    from service.body_limit import JsonShape
+
+    whole = JsonShape()
+    whole.feed(b'{"a": [1, {"b": 2}], "c": {"d": [[3]]}}')
+    assert (whole.keys, whole.depth) == (4, 4)
+    split = JsonShape()
+    for part in (b'{"a', b'": [1, {"b"', b': 2}], "c": {"d": [', b"[3]]}}"):  # a pair and a level across chunks
+        split.feed(part)
+    assert (split.keys, split.depth) == (4, 4)
+    empty = JsonShape()
+    empty.feed(b"")
+    assert (empty.keys, empty.depth) == (0, 0)
+
+
 def test_held_connections_neither_exhaust_the_server_nor_stay(stack):
     """1,000 connections from 10 addresses that send nothing, half a head, or a header line every 0.5 s: the
     ones over an address's cap are refused at once (503), the rest get a 408 within the head deadline, and
@@ -115,14 +131,19 @@ def test_held_connections_neither_exhaust_the_server_nor_stay(stack):
             kind = k % 3
             if kind == 1:
                 s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # never the blank line
+            elif kind == 2:
+                s.sendall(b"GET /healthz HTTP/1.1\r\n")  # then a header line every 0.5 s
             socks.append((s, kind))
         dripping = [s for s, kind in socks if kind == 2]
         drip_until = time.monotonic() + 3 * HEAD_TIMEOUT_S
         while time.monotonic() < drip_until and dripping:
             answered = set(select.select(dripping, [], [], 0)[0])  # writing after the answer would reset it
             dripping = [s for s in dripping if s not in answered]
-            for s in dripping:
-                s.sendall(b"X-Drip: 1\r\n")
+            for s in list(dripping):
+                try:
+                    s.sendall(b"X-Drip: 1\r\n")
+                except OSError:  # refused and reset before its answer showed
+                    dripping.remove(s)
             time.sleep(0.5)
         answers = [_answer(s) for s, _ in socks]
     for s, _ in socks:
@@ -171,8 +192,13 @@ def _drip(port: int, head: bytes, piece: bytes, every_s: float, seconds: float) 
             if not chunk:
                 break
             out += chunk
-            if b"\r\n\r\n" in out:
-                break
+            if b"\r\n\r\n" in out:  # answered: the rest of it, to the close
+                when = time.monotonic() - t0
+                s.settimeout(10)
+                while chunk := s.recv(4096):
+                    out += chunk
+                s.close()
+                return out, when
         except TimeoutError:
             try:
                 s.sendall(piece)
