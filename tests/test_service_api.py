@@ -333,10 +333,15 @@ def test_a_huge_json_body_is_refused_before_it_is_parsed(stack, keys, scene):
         assert time.monotonic() - t0 < 5  # a generous bound: it answers before reading the body
         assert str(4 * 1024**2) in body["message"]
 
-        def chunks():  # no Content-Length
-            for k in range(0, len(big), 1_000_000):
-                yield big[k:k + 1_000_000]
-        error(c.post(url, content=chunks(), headers=json_headers), 413, "body_too_large")
+        def chunks(body):  # no Content-Length
+            for k in range(0, len(body), 1_000_000):
+                yield body[k:k + 1_000_000]
+        # streamed, it is refused by its key count (counted on the bytes as they come) before it passes the size
+        # cap; a body of few keys, by the cap
+        err = error(c.post(url, content=chunks(big), headers=json_headers), 422, "invalid_request")
+        assert "at most 50000 keys" in err["message"]
+        few_keys = json.dumps({"camera_path": " " * 6_000_000}).encode()
+        error(c.post(url, content=chunks(few_keys), headers=json_headers), 413, "body_too_large")
         assert c.get("/healthz").status_code == 200
         error(c.post(url, json={}), 422, "invalid_request")  # a body under the limit is validated as before
         for camera in (cam, {"fov": "wide"}):  # the count is checked before any camera is parsed

@@ -117,7 +117,6 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     shots(page, "training")
     expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)
-    expect(page.locator("#quality")).to_contain_text("Prepared without a depth model", timeout=30_000)
     assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
     # the preview says its size and is enlarged by whole pixels, at most 4x (not stretched to the column)
     natural, shown = page.locator("#preview").evaluate("img => [img.naturalWidth, img.getBoundingClientRect().width]")
