@@ -74,18 +74,18 @@ def total_loss(out: dict[str, torch.Tensor], batch: Batch, cfg: LossConfig, step
             out["chain_pixels"].flatten(0, 1), batch.uv.to(dev)[on], batch.chain_flow.to(dev)[:, :, on].flatten(0, 1),
             batch.chain_valid.to(dev)[:, :, on].flatten(0, 1))
     dv = batch.disparity_valid.to(dev)
-    if cfg.depth and int(dv.sum()) > 8:
-        terms["z"] = cfg.depth * decay * L.depth_loss(out[f"depth_{_choice(cfg, 'depth_of')}"][dv],
-                                                      batch.disparity.to(dev)[dv])
-    if cfg.depth_moving and int(dv.sum()) > 8:
-        terms["z_moving"] = cfg.depth_moving * decay * L.depth_loss_on(
-            out[f"depth_{_choice(cfg, 'depth_of')}"][dv], batch.disparity.to(dev)[dv], batch.moving.to(dev)[dv].bool())
-    if cfg.depth_spread and int(dv.sum()) > 8:
-        on = batch.moving.to(dev)[dv].bool()
-        if bool(on.any()):
-            target = L.prior_ndc_depth(out[f"depth_{_choice(cfg, 'depth_of')}"][dv], batch.disparity.to(dev)[dv])
+    if (cfg.depth or cfg.depth_moving or cfg.depth_spread) and int(dv.sum()) > 8:
+        depth, prior = out[f"depth_{_choice(cfg, 'depth_of')}"][dv], batch.disparity.to(dev)[dv]  # [V]
+        moving = batch.moving.to(dev)[dv].bool()
+        if cfg.depth:
+            terms["z"] = cfg.depth * decay * L.depth_loss(depth, prior)
+        if cfg.depth_moving:
+            terms["z_moving"] = cfg.depth_moving * decay * L.depth_loss_on(depth, prior, moving)
+        if cfg.depth_spread and bool(moving.any()):
+            target = L.prior_ndc_depth(depth, prior)
             w = (out["w_static"] + out["w_dynamic"])[dv]
-            terms["z_spread"] = cfg.depth_spread * decay * L.depth_spread_loss(w[on], out["s"][dv][on], target[on])
+            terms["z_spread"] = cfg.depth_spread * decay * L.depth_spread_loss(w[moving], out["s"][dv][moving],
+                                                                                target[moving])
     if cfg.cycle:
         terms["cyc"] = cfg.cycle * L.cycle_loss(out["flow_ij"], out["flow_ji"], out["disocc"], nb)
 
