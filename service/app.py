@@ -41,7 +41,8 @@ def create_app(settings: ApiSettings) -> FastAPI:
         storage = settings.worker.open_storage()
         app.state.ctx = Context(settings, conn, Records(conn), storage)
         storage.sweep_tmp()
-        threads, stop = maintenance.start(conn, settings.allow_private_webhooks)
+        threads, stop = maintenance.start(conn, settings.worker.maintenance_interval_s,
+                                           settings.allow_private_webhooks)
         try:
             yield
         finally:

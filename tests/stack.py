@@ -18,6 +18,11 @@ import imageio_ffmpeg
 from worker.connection import EmbeddedRedis, connect, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
+# a dead worker's job lapses in seconds, not RQ's default minute and a half: heartbeats every 2 s, kept 10 s
+# more, looked for every 2 s (the tests that kill a worker wait on this, not on a wall-clock guess)
+QUICK_LAPSE = {"BULLETTIME_MONITOR_INTERVAL_S": "2", "BULLETTIME_HEARTBEAT_GRACE_S": "10",
+               "BULLETTIME_MAINTENANCE_INTERVAL_S": "2"}
+LAPSE_S = sum(map(int, QUICK_LAPSE.values()))
 
 
 class Stack:

@@ -15,7 +15,7 @@ import pytest
 
 from tests import netns
 from tests.s3server import BUCKET, WEED, S3Server
-from tests.stack import probe_video, upload, wait_for
+from tests.stack import LAPSE_S, QUICK_LAPSE, probe_video, upload, wait_for
 from worker.connection import redis_server_binary
 
 pytestmark = [pytest.mark.service, pytest.mark.multihost]
@@ -46,7 +46,7 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
                 root / "redis.log", {}, root / "redis")
     s3 = S3Server(root / "s3", ip=hosts.ip("s3"), wrap=hosts.wrap("s3"))
     env = {"PATH": "/usr/bin:/bin", "HOME": str(root), "REDIS_URL": redis_url,
-           "BULLETTIME_STORAGE": s3.url("hosts"), **s3.env}
+           "BULLETTIME_STORAGE": s3.url("hosts"), **s3.env, **QUICK_LAPSE}
     for name in ("api", "w1", "w2"):  # each host's only folder is its own
         (root / name).mkdir()
     api_env = env | {"BULLETTIME_SCRATCH": str(root / "api" / "scratch")}
@@ -119,7 +119,7 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
         print(f"worker host {trainer} lost -> training running again on {other} after {running_again_s:.0f} s; steps "
               f"lost: {lost} ({trainer} had logged step {last_on_lost}, {other} resumed from the stored checkpoint "
               f"{resumed_from}; checkpoints every {EVERY})")
-        assert running_again_s < 120
+        assert running_again_s < LAPSE_S + 40  # the lapse, then the other host fetching and loading the scene
         assert 0 <= lost <= EVERY + 5, (last_on_lost, resumed_from)  # at most a checkpoint interval (+ a log step)
         left = [p for p in (root / "api").rglob("*") if p.is_file()]
         assert left == [], f"the API host kept {left}"

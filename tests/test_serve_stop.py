@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.stack import ROOT
+from tests.stack import QUICK_LAPSE, ROOT
 from worker.connection import URL_FILE, free_port
 
 pytestmark = pytest.mark.service
@@ -50,7 +50,7 @@ def _serve(storage: Path, port: int) -> subprocess.Popen:
     log = open(storage.parent / "serve.log", "ab")  # noqa: SIM115 (the child keeps it)
     return subprocess.Popen([sys.executable, "-m", "bullettime.cli", "serve", "--storage", str(storage),
                              "--port", str(port), "--workers", "1", "--queues", "cpu,gpu"],
-                            env=env | {"BULLETTIME_STORAGE": str(storage)}, cwd=ROOT, stdout=log,
+                            env=env | QUICK_LAPSE | {"BULLETTIME_STORAGE": str(storage)}, cwd=ROOT, stdout=log,
                             stderr=subprocess.STDOUT)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.stack import Stack, upload, wait_for
+from tests.stack import LAPSE_S, QUICK_LAPSE, Stack, upload, wait_for
 
 pytestmark = pytest.mark.service
 
@@ -37,7 +37,7 @@ def alive(pid: int) -> bool:
 
 
 def test_sigkilled_worker_job_resumes_from_its_checkpoint(tmp_path, small_clip):
-    s = Stack(tmp_path)
+    s = Stack(tmp_path, **QUICK_LAPSE)
     try:
         first = s.start_worker()
         key, _ = s.create_key("survivor")
@@ -67,7 +67,7 @@ def test_sigkilled_worker_job_resumes_from_its_checkpoint(tmp_path, small_clip):
                 time.sleep(0.5)
             requeued_s = time.time() - killed_at
             print(f"SIGKILL -> training running again on the new worker after {requeued_s:.0f} s")
-            assert requeued_s < 120
+            assert requeued_s < LAPSE_S + 40  # the lapse, then a new work horse loading the scene
             scene = wait_for(c, f"/v1/scenes/{sid}", {"ready", "failed"}, 240, s)
             assert scene["state"] == "ready", scene["error"]
             assert scene["train"]["steps"] == 150

@@ -40,7 +40,7 @@ def _loop(stop: threading.Event, every_s: float, name: str, work) -> None:
         stop.wait(max(every_s - (time.monotonic() - t0), 0.5))
 
 
-def start(conn: redis.Redis, allow_private_webhooks: bool = False, reap_every_s: float = 15.0,
+def start(conn: redis.Redis, reap_every_s: float, allow_private_webhooks: bool = False,
           deliver_every_s: float = 1.0) -> tuple[list[threading.Thread], threading.Event]:
     """Two daemon threads, so a slow webhook receiver never delays re-queuing a dead worker's job."""
     stop = threading.Event()

@@ -20,6 +20,16 @@ class BulletTimeWorker(Worker):
     training stage checkpoints and goes back on the queue at once instead of the shutdown waiting for it
     (RQ alone would wait, then SIGKILL it and lose the steps since the last checkpoint)."""
 
+    heartbeat_grace_s = 60
+
+    def get_heartbeat_ttl(self, job, working_time: float = 0.0) -> int:
+        """RQ's heartbeat lifetime (the time to the next heartbeat, at most the job's time left) with this
+        server's grace instead of RQ's fixed 60 s: how long a silent worker's job waits to be re-queued."""
+        until_next = self.job_monitoring_interval
+        if job.timeout and job.timeout > 0:
+            until_next = min(job.timeout - working_time, until_next)
+        return int(until_next) + self.heartbeat_grace_s
+
     def request_stop(self, signum, frame):
         super().request_stop(signum, frame)
         if self.horse_pid:
@@ -39,5 +49,6 @@ def run_worker(redis_url: str, queues: list[str], settings: Settings, burst: boo
                          job_monitoring_interval=settings.monitor_interval_s,
                          maintenance_interval=settings.maintenance_interval_s,
                          work_horse_killed_handler=on_horse_killed)
+    w.heartbeat_grace_s = settings.heartbeat_grace_s
     logging.getLogger("bullettime").setLevel(logging.INFO)
     return w.work(burst=burst, with_scheduler=False, logging_level="INFO")

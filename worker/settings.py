@@ -68,10 +68,12 @@ class Settings:
     # a failed stage goes straight back on its queue (no delay: RQ's delayed retries need its scheduler
     # process, one more thing to outlive a killed worker); training resumes from its checkpoint
     retries: int = setting(2, "BULLETTIME_RETRIES")
-    # a job whose worker died is re-queued once its heartbeat (every `monitor_interval_s`, kept 60 s more)
-    # lapses and a maintenance pass (every `maintenance_interval_s`) sees it: well within 2 minutes
+    # a job whose worker died is re-queued once its heartbeat (every `monitor_interval_s`, kept
+    # `heartbeat_grace_s` more) lapses and a maintenance pass (every `maintenance_interval_s`, in the workers
+    # and the API) sees it: well within 2 minutes
     monitor_interval_s: int = setting(10, "BULLETTIME_MONITOR_INTERVAL_S")
-    maintenance_interval_s: int = 15
+    heartbeat_grace_s: int = setting(60, "BULLETTIME_HEARTBEAT_GRACE_S")
+    maintenance_interval_s: int = setting(15, "BULLETTIME_MAINTENANCE_INTERVAL_S")
     # training defaults for scenes that do not say
     train_preset: str = setting(DEFAULT_PRESET, "BULLETTIME_TRAIN_PRESET")
     train_minutes: float = setting(4.0, "BULLETTIME_TRAIN_MINUTES")
