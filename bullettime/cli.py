@@ -323,6 +323,7 @@ def _shot(a):
 def build_parser() -> argparse.ArgumentParser:
     from nsff_core.config import DEFAULT_PRESET, RENDER_MODES, TRAINING_PRESETS
     from nsff_core.prepare.options import CAMERA_MODELS, DEPTH_AUTO, FrameSelection
+    from nsff_core.synthetic import SyntheticConfig
 
     p = argparse.ArgumentParser(prog="bullettime", description="Bullet-time shots from one moving camera.")
     s = p.add_subparsers(dest="command", required=True)
@@ -350,10 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sy = s.add_parser("synthetic", help="generate a synthetic bullet-time capture with ground truth")
     sy.add_argument("out")
-    sy.add_argument("--width", type=int, default=256)
-    sy.add_argument("--height", type=int, default=144)
-    sy.add_argument("--frames", type=int, default=36)
-    sy.add_argument("--seed", type=int, default=0)
+    for name in ("width", "height", "frames", "seed"):
+        sy.add_argument(f"--{name}", type=int, default=getattr(SyntheticConfig, name))
     sy.set_defaults(func=cmd_synthetic)
 
     tr = s.add_parser("train", help="train NSFF-RFCT on a prepared scene")

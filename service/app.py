@@ -19,7 +19,7 @@ from service.errors import (
     unexpected_error_handler,
     validation_error_handler,
 )
-from service.routers import health, renders, scenes, session, web
+from service.routers import health, renders, scenes, session, usage, web
 from service.settings import ApiSettings
 from worker import maintenance
 from worker.connection import connect
@@ -58,7 +58,7 @@ def create_app(settings: ApiSettings) -> FastAPI:
     app.add_exception_handler(RequestValidationError, validation_error_handler)
     app.add_exception_handler(HTTPException, http_error_handler)
     app.add_exception_handler(Exception, unexpected_error_handler)
-    routers = (health.router, scenes.router, renders.router, session.router, web.router)
+    routers = (health.router, scenes.router, renders.router, session.router, usage.router, web.router)
     for r in routers:
         document_errors(r.routes)
         app.include_router(r)

@@ -116,6 +116,12 @@ def creating(ctx: Context, caller: Caller, key: str | None, fp: str, rid: str,
         ctx.records.idempotency_store(caller.tenant, key, fp, rid)
 
 
+def usage(ctx: Context, caller: Caller) -> dict:
+    s = ctx.settings
+    return {"stored_bytes": ctx.records.stored_bytes(caller.tenant), "quota_bytes": s.storage_quota_bytes or None,
+            "active_jobs": ctx.records.active_jobs(caller.tenant), "max_active_jobs": s.max_active_jobs}
+
+
 def parse_cursor(cursor: str | None) -> int | None:
     if cursor is None:
         return None

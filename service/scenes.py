@@ -39,6 +39,25 @@ def check_range(opts: SceneOptions, upload: Upload) -> None:
                        f"{length:.2f} s long; give a start before it", field="start")
 
 
+def _over_quota(ctx: Context, used: int, size: int | None) -> ApiError:
+    more = f"this upload of {size} bytes would take that" if size is not None else "a new upload would take that"
+    return ApiError(413, "storage_quota_exceeded", f"your scenes and renders keep {used} bytes in storage; {more} "
+                    f"past your quota of {ctx.settings.storage_quota_bytes} bytes. Delete scenes you no longer need "
+                    "(DELETE /v1/scenes/{id}: canceled and failed scenes keep their upload and files until then) and "
+                    "upload again")
+
+
+def check_room(ctx: Context, caller: Caller, content_length: str | None) -> None:
+    """Before the body: a 413 when the tenant's quota is used up, or the size the request announces passes it."""
+    quota = ctx.settings.storage_quota_bytes
+    if not quota:
+        return
+    used = ctx.records.stored_bytes(caller.tenant)
+    size = int(content_length) if content_length and content_length.isdigit() else None
+    if used >= quota or (size is not None and used + size > quota):
+        raise _over_quota(ctx, used, size)
+
+
 def create(ctx: Context, caller: Caller, opts: SceneOptions, train_config: dict, upload: Upload,
            idem_key: str | None, slot: str | None) -> tuple[dict, bool]:
     """(record, created): a new scene with the upload kept as sent and its prepare stage queued, in the
@@ -63,9 +82,14 @@ def create(ctx: Context, caller: Caller, opts: SceneOptions, train_config: dict,
     def undo():
         upload.path.unlink(missing_ok=True)
         ctx.records.delete("scene", sid)
+        ctx.records.release_storage(caller.tenant, sid)
         ctx.storage.delete_scene(sid)
 
     with creating(ctx, caller, idem_key, fp, sid, undo):
+        # counted at once, atomically beside parallel uploads (what the workers store is added as they store it)
+        fits, used = ctx.records.claim_storage(caller.tenant, sid, upload.size, ctx.settings.storage_quota_bytes)
+        if not fits:
+            raise _over_quota(ctx, used, upload.size)
         name = "clip" + upload.ext if upload.kind == "video" else "capture.zip"
         ctx.storage.put_file(f"{upload_key(sid)}/{name}", upload.path, move=True)
         rec = ctx.records.create("scene", {

@@ -119,6 +119,15 @@ class SessionView(BaseModel):
     key_name: str
 
 
+class UsageView(BaseModel):
+    stored_bytes: int = Field(description="what your scenes and renders keep in storage: uploads, prepared scenes, "
+                              "runs, shots (a stage's files are counted when it ends)")
+    quota_bytes: int | None = Field(description="the most they may keep; a new upload past it is refused (413) "
+                                    "until you delete scenes. null: no quota")
+    active_jobs: int = Field(description="your scenes and renders queued or running")
+    max_active_jobs: int
+
+
 class ScenePage(BaseModel):
     items: list[SceneView]
     next_cursor: str | None = Field(None, description="pass as `cursor` for the next (older) page")

@@ -34,6 +34,9 @@ class ApiSettings:
     # requests with an unknown key (or an ended session) per client address per minute; past it, 429 unchecked
     auth_failures_per_minute: int = setting(30, "BULLETTIME_AUTH_FAILURES_PER_MINUTE")
     max_active_jobs: int = setting(4, "BULLETTIME_MAX_ACTIVE_JOBS")  # scenes + renders queued or running, per tenant
+    # the bytes a tenant's scenes and renders may keep in storage (uploads, prepared scenes, runs, shots); a new
+    # upload past it is refused (413) until the tenant deletes some; 0: no quota
+    storage_quota_bytes: int = setting(50 * 1024**3, "BULLETTIME_STORAGE_QUOTA_BYTES")
     max_render_frames: int = 2000
     max_render_pixels: int = 3840 * 2160
     # webhooks to private/loopback addresses (a studio's own network)

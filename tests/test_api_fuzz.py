@@ -1,6 +1,6 @@
 """Schemathesis over /openapi.json against a real stack (redis-server, uvicorn): generated and mutated
-requests to every operation, with a real scene and render behind the ids, must get no server error and no
-status the spec does not list."""
+requests to every operation (50 examples each and phase, a count, not a time), with a real
+scene and render behind the ids, must get no server error and no status the spec does not list."""
 from __future__ import annotations
 
 import os
@@ -31,7 +31,7 @@ def test_no_server_error_and_no_undocumented_status(tmp_path, small_clip):
         run = subprocess.run(
             [st, "--config-file", str(tmp_path / "schemathesis.toml"), "run", f"{s.url}/openapi.json",
              "-H", f"X-API-Key: {key}", "--checks", "not_a_server_error,status_code_conformance",
-             "--max-time", "60", "--workers", "1", "--seed", "1", "--no-color",
+             "--max-examples", "50", "--workers", "1", "--seed", "1", "--no-color",
              "--suppress-health-check", "all"],
             cwd=tmp_path, capture_output=True, text=True, timeout=300, check=False)
         assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]

@@ -138,9 +138,12 @@ def test_round_trip_with_a_bucket_as_the_only_shared_store(s3, tmp_path, small_c
             head = c.head(render["links"]["video"])
             assert head.status_code == 200 and int(head.headers["content-length"]) == len(video.content)
             assert c.get(f"/v1/renders/{rr.json()['id']}/frames/2.png").content[:4] == b"\x89PNG"
+            stored = c.get("/v1/usage").json()["stored_bytes"]
 
-        keys = {o["Key"] for page in s3.client().get_paginator("list_objects_v2").paginate(
+        objects = {o["Key"]: o["Size"] for page in s3.client().get_paginator("list_objects_v2").paginate(
             Bucket="bullettime-test", Prefix="e2e/") for o in page.get("Contents", [])}
+        keys = set(objects)
+        assert stored == sum(objects.values())  # the quota counts the bucket's own sizes
         for want in (f"e2e/scenes/{sid}/upload/clip.mp4", f"e2e/scenes/{sid}/scene/transforms.json",
                      f"e2e/scenes/{sid}/run/checkpoints/step_0000030.pt",
                      f"e2e/renders/{rr.json()['id']}/result/video.mp4"):

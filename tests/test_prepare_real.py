@@ -35,6 +35,9 @@ def test_real_clip_registers_most_frames(clip, tmp_path):
     assert saved["source"]["working_size"][1] == 288
     assert saved["poses"]["total"] <= 32
     assert saved["poses"]["registered_fraction"] >= 0.9
+    # mapped again only while the largest model lacks frames (skate's first try held all 31 beside a stray model)
+    p = saved["poses"]
+    assert p["mapping_attempts"] == 1 or p["registered_by_colmap"] < p["total"], p
     assert len(read_json(tmp_path / "scene" / "transforms.json")["frames"]) == saved["poses"]["registered"]
     assert report["status"] == "done"
 

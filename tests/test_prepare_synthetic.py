@@ -11,8 +11,10 @@ def test_poses_flow_depth_masks_against_ground_truth(synthetic_scene, synthetic)
     q = against_synthetic(scene, synthetic)
     print("synthetic prepare figures:", q)
     assert q["registered_fraction"] >= 0.95
-    assert q["rotation_deg_mean"] <= 0.5
-    assert q["centre_rel_mean"] <= 0.01
+    # 0.04-0.06 deg and 0.1% of the extent in three runs at this size (0.015-0.036 deg at 512x288, alone and
+    # beside two busy cores): a bound well under the 0.17-0.38 deg an earlier report saw
+    assert q["rotation_deg_mean"] <= 0.15
+    assert q["centre_rel_mean"] <= 0.005
     assert q["flow_epe_px"] < 1.0
     assert q["depth_disparity_corr"] > 0.5
     assert q["mask_iou"] > 0.4

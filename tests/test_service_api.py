@@ -545,6 +545,41 @@ def test_limits(tmp_path, small_clip):
         s.close()
 
 
+def test_the_storage_quota_refuses_uploads_until_scenes_are_deleted(tmp_path, small_clip):
+    clip = small_clip.read_bytes()
+    quota = 2 * len(clip) + len(clip) // 2  # room for two uploads, not three (no worker: nothing else is stored)
+    s = Stack(tmp_path, BULLETTIME_STORAGE_QUOTA_BYTES=str(quota), BULLETTIME_MAX_ACTIVE_JOBS="10")
+    try:
+        key, _ = s.create_key("thrifty")
+        with s.client(key) as c:
+            first, second = (c.post("/v1/scenes", content=clip).json()["id"] for _ in range(2))
+            assert c.get("/v1/usage").json() == {"stored_bytes": 2 * len(clip), "quota_bytes": quota,
+                                                 "active_jobs": 2, "max_active_jobs": 10}
+            r = c.post("/v1/scenes", content=clip)  # announced by its Content-Length: refused before the body
+            error(r, 413, "storage_quota_exceeded")
+            assert f"keep {2 * len(clip)} bytes" in r.json()["error"]["message"]
+            assert "DELETE /v1/scenes/{id}" in r.json()["error"]["message"]
+
+            def chunked():  # no Content-Length: counted once the body is in, and refused then
+                yield clip[:1000]
+                yield clip[1000:]
+            error(c.post("/v1/scenes", content=chunked()), 413, "storage_quota_exceeded")
+            assert c.get("/v1/usage").json()["stored_bytes"] == 2 * len(clip)  # the refused ones left nothing
+            assert sorted(p.name for p in (s.storage / "scenes").iterdir()) == sorted([first, second])
+
+            assert c.post(f"/v1/scenes/{first}/cancel").status_code == 200  # a canceled scene keeps its upload
+            error(c.post("/v1/scenes", content=clip), 413, "storage_quota_exceeded")
+            assert c.delete(f"/v1/scenes/{first}").status_code == 204
+            assert c.get("/v1/usage").json()["stored_bytes"] == len(clip)
+            assert c.post("/v1/scenes", content=clip).status_code == 202
+        other, _ = s.create_key("neighbour", tenant="elsewhere")
+        with s.client(other) as c:  # the quota is the tenant's
+            assert c.get("/v1/usage").json()["stored_bytes"] == 0
+            assert c.post("/v1/scenes", content=clip).status_code == 202
+    finally:
+        s.close()
+
+
 def test_the_active_job_limit_holds_under_parallel_uploads(tmp_path, small_clip):
     """10 parallel uploads from a tenant with a limit of 4: exactly 4 accepted (a check before the body and a
     create after it let all 10 in). A request that fails after taking its slot gives the slot back."""

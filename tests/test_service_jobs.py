@@ -129,6 +129,12 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         again = c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": path}, headers={"Idempotency-Key": "r1"})
         assert again.status_code == 200 and again.json()["id"] == rid
 
+        # the quota counts what the stages stored: the upload, the prepared scene, the run, both shots
+        on_disk = sum(p.stat().st_size for d in (stack.storage / "scenes" / sid, stack.storage / "renders" / rid,
+                                                 stack.storage / "renders" / r2.json()["id"])
+                      for p in d.rglob("*") if p.is_file())
+        assert c.get("/v1/usage").json()["stored_bytes"] == on_disk > 2 * small_clip.stat().st_size
+
     # every state change was posted, signed with the tenant's secret; the refused first one was retried
     deadline = time.monotonic() + 30
     while "scene.ready" not in hooks.events() and time.monotonic() < deadline:

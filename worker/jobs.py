@@ -131,8 +131,19 @@ class Reporter:
             self.synced, self.last_sync = found, time.monotonic()
 
 
+_FILES = {"scene": scene_key, "render": render_key}  # the folder of everything a record keeps in storage
+
+
+def _measure(ctx: _Context, rec: dict | None) -> None:
+    """Count what the record's stages have stored so far against its tenant's quota."""
+    if rec is not None:
+        kind = rec["kind"]
+        ctx.records.measured(kind, rec["id"], rec["tenant"], ctx.storage.bytes_under(_FILES[kind](rec["id"])))
+
+
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
     rec = ctx.records.transition(kind, rid, "failed", only_from=ACTIVE[kind], error={"code": code, "message": message})
+    _measure(ctx, rec)
     if rec is not None and kind == "scene":
         fail_waiting_renders(ctx.records, rid, message)
 
@@ -213,9 +224,11 @@ def prepare_job(scene_id: str) -> str:
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"],
                "working_size": result["source"]["working_size"], "source_size": result["source"]["source_size"]}
     budget = _train_budget_s(ctx.settings, scene)
-    if ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
-                              prepare=summary,
-                              progress=progress_info(0.0, "queued: waiting for a free training worker")):
+    rec = ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
+                                 prepare=summary,
+                                 progress=progress_info(0.0, "queued: waiting for a free training worker"))
+    _measure(ctx, rec)
+    if rec:
         queue.enqueue_train(ctx.conn, ctx.settings, scene_id, budget)
     return "prepared"
 
@@ -270,11 +283,13 @@ def train_job(scene_id: str) -> str:
                                   "checkpoint")
     except Canceled:
         return "canceled"
-    if ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
-                              train={"steps": result.step, "checkpoint": result.checkpoint.name,
-                                     "preset": scene["train_config"]["preset"]},
-                              quality=result.quality, **preview,
-                              progress=progress_info(1.0, f"trained {result.step} steps", 0.0)):
+    rec = ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
+                                 train={"steps": result.step, "checkpoint": result.checkpoint.name,
+                                        "preset": scene["train_config"]["preset"]},
+                                 quality=result.quality, **preview,
+                                 progress=progress_info(1.0, f"trained {result.step} steps", 0.0))
+    _measure(ctx, rec)
+    if rec:
         release_waiting_renders(ctx.records, ctx.conn, s, scene_id)
     return f"trained {result.step} steps"
 
@@ -347,10 +362,10 @@ def render_job(render_id: str) -> str:
             video_bytes = (final / "video.mp4").stat().st_size
     except Canceled:
         return "canceled"
-    ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
+    _measure(ctx, ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
         "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
         "video_bytes": video_bytes, "textured": sources is not None},
-        progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0))
+        progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0)))
     return f"rendered {len(result.frames)} frames"
 
 

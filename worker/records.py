@@ -57,6 +57,26 @@ return n
 """
 
 
+def _stored_key(tenant: str) -> str:
+    """{scene or render id: the bytes it keeps in storage}: what the tenant's storage quota counts."""
+    return P + f"t:{tenant}:stored"
+
+
+# a new upload's bytes, counted against the quota ARGV[3] (0: none) with the rest in one step, as slots are
+_CLAIM = """
+local used = 0
+for _, v in ipairs(redis.call('hvals', KEYS[1])) do used = used + tonumber(v) end
+local quota = tonumber(ARGV[3])
+if quota > 0 and used + tonumber(ARGV[2]) > quota then return -used - 1 end
+redis.call('hset', KEYS[1], ARGV[1], ARGV[2])
+return used + tonumber(ARGV[2])
+"""
+# a finished stage's measured footprint, kept only while its record exists (a deleted scene stays uncounted)
+_MEASURED = """
+if redis.call('exists', KEYS[2]) == 1 then redis.call('hset', KEYS[1], ARGV[1], ARGV[2]) end
+"""
+
+
 def _session_key(token_hash: str) -> str:
     return P + f"session:{token_hash}"
 
@@ -265,6 +285,10 @@ class Records:
         n = int(self.r.eval(_RESERVE, 2, _active_key(tenant), _slots_key(tenant), limit, slot, time.time(), ttl_s))
         return (slot, n) if n >= 0 else (None, -n - 1)
 
+    def active_jobs(self, tenant: str) -> int:
+        """The tenant's scenes and renders queued or running (slots reserved for uploads under way left out)."""
+        return sum(1 for m in self.r.smembers(_active_key(tenant)) if not m.startswith(b"slot:"))
+
     def release_slot(self, tenant: str, slot: str) -> None:
         """Give a reserved slot back (nothing happens once `create` has made it a job's)."""
         with self.r.pipeline() as p:
@@ -272,12 +296,30 @@ class Records:
             p.zrem(_slots_key(tenant), slot)
             p.execute()
 
+    # -- the tenant's stored bytes ----------------------------------------------------------------------
+    def stored_bytes(self, tenant: str) -> int:
+        return sum(int(v) for v in self.r.hvals(_stored_key(tenant)))
+
+    def claim_storage(self, tenant: str, rid: str, nbytes: int, quota: int) -> tuple[bool, int]:
+        """(whether `nbytes` more fit the tenant's `quota` (0: no quota) and are now counted for `rid`; the
+        bytes it then stores, or stored before, when refused)."""
+        n = int(self.r.eval(_CLAIM, 1, _stored_key(tenant), rid, nbytes, quota))
+        return (True, n) if n >= 0 else (False, -n - 1)
+
+    def release_storage(self, tenant: str, rid: str) -> None:
+        self.r.hdel(_stored_key(tenant), rid)
+
+    def measured(self, kind: str, rid: str, tenant: str, nbytes: int) -> None:
+        """What the record `rid` now keeps in storage, after a stage wrote its files."""
+        self.r.eval(_MEASURED, 2, _stored_key(tenant), self._key(kind, rid), rid, nbytes)
+
     def delete(self, kind: str, rid: str) -> None:
         rec = self.get(kind, rid)
         if rec is None:
             return
         with self.r.pipeline() as p:
             p.delete(self._key(kind, rid))
+            p.hdel(_stored_key(rec["tenant"]), rid)
             p.zrem(P + f"t:{rec['tenant']}:{kind}s", rid)
             p.srem(_active_key(rec["tenant"]), f"{kind}:{rid}")
             if kind == "render":

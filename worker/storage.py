@@ -91,6 +91,10 @@ class Storage:
         """Every key under the folder `prefix` (sorted)."""
         raise NotImplementedError
 
+    def bytes_under(self, prefix: str) -> int:
+        """The bytes stored under the folder `prefix` (what a tenant's quota counts)."""
+        raise NotImplementedError
+
     def delete_prefix(self, prefix: str) -> None:
         raise NotImplementedError
 
@@ -196,6 +200,10 @@ class LocalStorage(Storage):
         if not base.is_dir():
             return []
         return sorted(p.relative_to(self.root).as_posix() for p in base.rglob("*") if p.is_file())
+
+    def bytes_under(self, prefix: str) -> int:
+        base = self.path(prefix)
+        return sum(p.stat().st_size for p in base.rglob("*") if p.is_file()) if base.is_dir() else 0
 
     def delete_prefix(self, prefix: str) -> None:
         shutil.rmtree(self.path(prefix), ignore_errors=True)
@@ -320,13 +328,17 @@ class S3Storage(Storage):
         finally:
             body.close()
 
-    def keys(self, prefix: str) -> list[str]:
+    def _listing(self, prefix: str) -> Iterator[dict]:
         full = self._key(prefix.rstrip("/") + "/")
-        cut = len(self._key(""))
-        out = []
         for page in self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=full):
-            out += [o["Key"][cut:] for o in page.get("Contents", [])]
-        return sorted(out)
+            yield from page.get("Contents", [])
+
+    def keys(self, prefix: str) -> list[str]:
+        cut = len(self._key(""))
+        return sorted(o["Key"][cut:] for o in self._listing(prefix))
+
+    def bytes_under(self, prefix: str) -> int:
+        return sum(o["Size"] for o in self._listing(prefix))
 
     def delete_prefix(self, prefix: str) -> None:
         ks = self.keys(prefix)

@@ -301,7 +301,7 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
             "registered_by_colmap": len(mapped), "registered_by_flow": [names[k] for k in sorted(placed)],
             "mean_reprojection_error_px": round(sfm.mean_reprojection_error, 4),
             "flow_registration_error_px": round(float(np.mean([v["error_px"] for v in placed.values()])), 4)
-            if placed else None, "models": sfm.num_models,
+            if placed else None, "models": sfm.num_models, "mapping_attempts": sfm.mapping_attempts,
             "points": len(sfm.points), "k1": sfm.k1, "intrinsics": sfm.intrinsics.as_dict(),
         }
         if frac < opt.min_registered:

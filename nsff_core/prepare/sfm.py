@@ -36,6 +36,7 @@ class SfmResult:
     observations: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # name -> (uv [n,2], idx [n])
     mean_reprojection_error: float = 0.0
     num_models: int = 1
+    mapping_attempts: int = 1
 
 
 def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[str], sequential: bool,
@@ -75,13 +76,15 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     sparse.mkdir(exist_ok=True)
     models: dict = {}
     report = _MappingProgress(progress, len(names))
-    for seed in range(MAPPING_TRIES):
+    for seed in range(MAPPING_TRIES):  # noqa: B007 - the last seed is the number of attempts, less one
         # the mapper is not fully deterministic across threads: a clip it once split into several small
-        # models (a test clip did, 4 of 16 frames in the largest) is mapped again from another start
+        # models (a test clip did, 4 of 16 frames in the largest) is mapped again from another start; a split
+        # whose largest model already holds every frame (skate: all 31, beside a stray 4-frame model without
+        # points) is kept, not mapped twice more
         attempt = _map(db, image_dir, sparse / f"try{seed}", seed, report.start(seed))
         if _registered(attempt) > _registered(models):
             models = attempt
-        if len(attempt) <= 1:
+        if len(attempt) <= 1 or _registered(models) == len(names):
             break
     if not models:
         raise PrepareError(STAGE, "sfm_failed", "COLMAP could not build any model: no two frames matched "
@@ -92,7 +95,7 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     best.mkdir(exist_ok=True)
     rec.write(best)
     progress(1.0, f"{rec.num_reg_images()} of {len(names)} frames registered")
-    return _result(rec, len(models))
+    return _result(rec, len(models), seed + 1)
 
 
 class _MappingProgress:
@@ -164,7 +167,7 @@ def _log_to(path: Path) -> None:
     lg.set_log_destination(lg.INFO, str(path))
 
 
-def _result(rec: pycolmap.Reconstruction, num_models: int) -> SfmResult:
+def _result(rec: pycolmap.Reconstruction, num_models: int, attempts: int) -> SfmResult:
     cams = list(rec.cameras.values())
     cam = cams[0]
     params = list(cam.params)
@@ -193,7 +196,8 @@ def _result(rec: pycolmap.Reconstruction, num_models: int) -> SfmResult:
         p2d = [(p.xy, index[p.point3D_id]) for p in img.points2D if p.has_point3D()]
         uv = np.array([xy for xy, _ in p2d]).reshape(-1, 2)
         obs[img.name] = (uv, np.array([i for _, i in p2d], dtype=np.int64))
-    return SfmResult(c2w, intr, k, pts, cols, errs, obs, float(rec.compute_mean_reprojection_error()), num_models)
+    return SfmResult(c2w, intr, k, pts, cols, errs, obs, float(rec.compute_mean_reprojection_error()), num_models,
+                     attempts)
 
 
 def undistort_maps(intr: Intrinsics, k1: float):

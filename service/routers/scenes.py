@@ -34,7 +34,8 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
              responses={200: {"description": "an Idempotency-Key replay: the scene created before"}} | errors(507))
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
-    train_config = await run_in_threadpool(scenes.check_options, ctx, options)  # both before receiving gigabytes
+    train_config = await run_in_threadpool(scenes.check_options, ctx, options)  # all before receiving gigabytes
+    scenes.check_room(ctx, caller, request.headers.get("content-length"))
     with capacity_slot(ctx, caller, needed=not is_replay(ctx, caller, idempotency_key)) as slot:
         upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
         # off the event loop: with a bucket, storing the upload is a multipart upload of it
