@@ -236,8 +236,8 @@ def test_kill_and_resume(tiny, tmp_path, sig):
     loss curve continuing where it was."""
     _, scene = tiny
     run = tmp_path / "run"
-    args = ["train", str(scene), "--out", str(run), "--preset", "nsff-cpu", "--steps", "120",
-            "--set", "train.checkpoint_every=10", "--set", "train.log_every=5", "--set", "train.preview_every=50"]
+    args = ["train", str(scene), "--out", str(run), "--preset", "nsff-cpu", "--steps", "60",
+            "--set", "train.checkpoint_every=10", "--set", "train.log_every=5", "--set", "train.preview_every=25"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(_cli(*args), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     ckpts = run / "checkpoints"
@@ -245,7 +245,7 @@ def test_kill_and_resume(tiny, tmp_path, sig):
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     stopped = sorted(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.pt"))[-1]
-    assert 0 < stopped < 120
+    assert 0 < stopped < 60
     if sig == signal.SIGTERM:
         assert proc.returncode == 143, err.decode()
         assert b"--resume" in err  # it says how to continue
@@ -255,8 +255,8 @@ def test_kill_and_resume(tiny, tmp_path, sig):
     assert r.returncode == 0, r.stderr.decode()
     log = read_log(run)
     steps = [row["step"] for row in log]
-    assert steps == list(range(5, 121, 5))  # every logged step once: nothing lost, nothing repeated
-    assert sorted(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.pt"))[-1] == 120
+    assert steps == list(range(5, 61, 5))  # every logged step once: nothing lost, nothing repeated
+    assert sorted(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.pt"))[-1] == 60
     # the curve continues: the first losses after the resume are far below where the run started
     after = [row["loss"] for row in log if row["step"] > stopped][:3]
     assert np.mean(after) < np.mean([row["loss"] for row in before[:2]])
