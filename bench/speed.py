@@ -59,7 +59,7 @@ def train_one(name: str, minutes: float, marks: int, device: str, overrides: lis
     holder["trainer"] = trainer = Trainer(scenes["sharp"], run, cfg, device=device, progress=progress)
     error = None
     try:
-        result = trainer.train(minutes=minutes)
+        result = trainer.train(minutes=minutes, finish=False)  # scored here, from the checkpoints
         steps = result.step
     except RuntimeError as e:  # a CUDA error: keep the figures up to it, and say at which step
         error, steps = {"step": trainer.step, "message": str(e)[:2000]}, trainer.step

@@ -230,8 +230,10 @@ class Trainer:
         r["psnr"] = -10 * math.log10(max(mse, 1e-10)) if math.isfinite(mse) else float("nan")
         return r
 
-    def train(self, steps: int | None = None, minutes: float | None = None) -> TrainResult:
-        """Train up to `steps` total steps (default: the config's) or for `minutes` of wall time."""
+    def train(self, steps: int | None = None, minutes: float | None = None, finish: bool = True) -> TrainResult:
+        """Train up to `steps` total steps (default: the config's) or for `minutes` of wall time. `finish`: then
+        write the last preview, the textured renders' sources and the held-out scores (a benchmark that scores
+        the run's checkpoints itself leaves them out: the sources are a full render of every frame)."""
         tc = self.cfg.train
         if steps is not None and steps != tc.steps:
             tc.steps = steps  # a run may be given a longer (or shorter) budget, also on resume
@@ -277,7 +279,7 @@ class Trainer:
         path = self.checkpoint()
         quality = None
         self.model.step = self.step  # the step the weights are at, as `load_trained_model` sets it
-        if stopped != "signal":  # a signalled process should exit promptly
+        if finish and stopped != "signal":  # a signalled process should exit promptly
             self.preview()
             self.write_sources()
             quality = self.score()

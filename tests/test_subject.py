@@ -1,4 +1,5 @@
 """The subject survives (issue 19): after a short real training run, the moving subject is in the novel views.
+(The same run shows that training learns: its held-out views are well above the mean colour's.)
 
 A synthetic set whose movers are textured spheres, prepared from its known poses (the classical depth prior,
 no depth weights). The held-out views (same times, other angles) are rendered; on the movers' own pixels (the
@@ -11,17 +12,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from nsff_core.config import apply_overrides, preset
-from nsff_core.evaluation import read_views
+from nsff_core.config import Config, apply_overrides, preset
+from nsff_core.evaluation import evaluate, mean_colour_baseline, read_views
 from nsff_core.novel_views import load_trained_model, render_view
 from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.synthetic import SyntheticConfig, generate
-from nsff_core.trainer import Trainer
+from nsff_core.trainer import Trainer, read_log
 
 SET = SyntheticConfig(width=128, height=72, frames=16, held_out_every=4, orbit_frames=6, blur_subframes=3,
                       texture_detail=0.5)
 VANISHED_MARGIN_DB = 3.0
+BASELINE_MARGIN_DB = 2.5  # about half the mean colour's squared error
 STATIC_MARGIN_DB = 1.5
 
 
@@ -34,10 +36,20 @@ def test_the_moving_subject_is_in_the_held_out_views(tmp_path):
     prepare(tmp_path / "capture" / "train", tmp_path / "scene", PrepareOptions(selection=FrameSelection(height=None)))
     cfg = apply_overrides(preset("rfct-fast"), ["train.steps=900", "train.preview_every=1000000",
                                                  "train.checkpoint_every=1000000"])
-    Trainer(tmp_path / "scene", tmp_path / "run", cfg).train()
+    result = Trainer(tmp_path / "scene", tmp_path / "run", cfg).train()
+    # it learns: the loss falls, and the held-out views are well above the mean colour's
+    assert result.step == 900 and result.stopped == "done"
+    log = read_log(tmp_path / "run")
+    assert log[-1]["step"] == 900 and np.mean([r["loss"] for r in log[-5:]]) < np.mean([r["loss"] for r in log[:5]])
+    assert Config.load(tmp_path / "run" / "config.json") == cfg
     model = load_trained_model(tmp_path / "run")
-
+    metrics = evaluate(model, tmp_path / "capture" / "held_out" / "transforms.json")
+    baseline = mean_colour_baseline(tmp_path / "capture" / "train" / "transforms.json",
+                                    tmp_path / "capture" / "held_out" / "transforms.json")
+    print(f"held-out PSNR {metrics['mean']['psnr']:.2f} dB, the mean colour's {baseline:.2f}")
     views = read_views(tmp_path / "capture" / "held_out" / "transforms.json")
+    assert len(metrics["views"]) == len(views) and metrics["mean"]["psnr"] > baseline + BASELINE_MARGIN_DB
+
     empty = {v["name"]: v["image"] for v in read_views(tmp_path / "capture" / "static" / "transforms.json")}
     rows = []
     for v in views:

@@ -1,4 +1,5 @@
-"""Real training on a tiny synthetic scene: it learns, every term runs, runs resume exactly, renders work."""
+"""Real training on a tiny synthetic scene: every term runs, runs resume exactly, renders work (that training
+learns is shown on a larger set, in tests/test_subject.py)."""
 from __future__ import annotations
 
 import json
@@ -18,7 +19,7 @@ from nsff_core import losses as L
 from nsff_core import rendering as vr
 from nsff_core.checkpoints import is_checkpoint
 from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
-from nsff_core.evaluation import evaluate, mean_colour_baseline, score_held_out
+from nsff_core.evaluation import score_held_out
 from nsff_core.metrics import psnr
 from nsff_core.novel_views import load_trained_model, render_frame, render_image, render_splatted
 from nsff_core.prepare.options import FrameSelection
@@ -43,22 +44,6 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
 
 def tiny_config(name: str = "nsff-cpu", *overrides: str) -> Config:
     return apply_overrides(preset(name), ["train.preview_every=1000000000", "train.log_every=5", *overrides])
-
-
-def test_training_beats_the_mean_colour_baseline(tiny, tmp_path):
-    capture, scene = tiny
-    cfg = tiny_config("nsff-cpu", "train.steps=800", "train.checkpoint_every=800")
-    result = Trainer(scene, tmp_path / "run", cfg).train()
-    assert result.step == 800 and result.stopped == "done"
-    log = read_log(tmp_path / "run")
-    assert log[-1]["step"] == 800 and np.mean([r["loss"] for r in log[-5:]]) < np.mean([r["loss"] for r in log[:5]])
-    model = load_trained_model(tmp_path / "run")
-    metrics = evaluate(model, capture / "held_out" / "transforms.json")
-    baseline = mean_colour_baseline(capture / "train" / "transforms.json", capture / "held_out" / "transforms.json")
-    # "well above": at most about half the mean-colour baseline's squared error after 800 steps (~1 min)
-    assert metrics["mean"]["psnr"] > baseline + 2.5, (metrics["mean"], baseline)
-    assert len(metrics["views"]) == 6
-    assert (tmp_path / "run" / "config.json").exists() and Config.load(tmp_path / "run" / "config.json") == cfg
 
 
 @pytest.mark.parametrize("name, extra", [("rfct-cpu", []), ("rfct-fast", []),
