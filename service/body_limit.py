@@ -61,14 +61,14 @@ class _BodyStalled(Exception):
     """The body did not arrive as `Pace` asks; the message says how."""
 
 
-def _declared_length(scope) -> int | None:
+def declared_length(scope) -> int | None:
     """The request's Content-Length, None without a readable one."""
     length = dict(scope.get("headers") or ()).get(b"content-length")
     return int(length) if length is not None and length.isdigit() else None
 
 
 def _has_body(scope) -> bool:
-    return bool(_declared_length(scope)) or b"transfer-encoding" in dict(scope.get("headers") or ())
+    return bool(declared_length(scope)) or b"transfer-encoding" in dict(scope.get("headers") or ())
 
 
 class BodyLimit:
@@ -135,7 +135,7 @@ class BodyLimit:
                 await self._refuse(scope, receive, send, 408, "body_stalled", str(e))
 
     async def _buffered(self, scope, receive, send):
-        length = _declared_length(scope)
+        length = declared_length(scope)
         if length is not None and length > self.limit:
             return await self._too_large(scope, receive, send, f"is {length} bytes")
         chunks, size, more, shape = [], 0, True, JsonShape()
@@ -169,7 +169,7 @@ class BodyLimit:
 
     async def _drain(self, scope, receive) -> None:
         """The body read and dropped, up to the size cap (past it, or announcing more, the connection is cut)."""
-        length = _declared_length(scope)
+        length = declared_length(scope)
         if length is not None and length > self.limit:
             return
         size, more = 0, True

@@ -47,13 +47,12 @@ def _over_quota(ctx: Context, used: int, size: int | None) -> ApiError:
                     "upload again")
 
 
-def check_room(ctx: Context, caller: Caller, content_length: str | None) -> None:
-    """Before the body: a 413 when the tenant's quota is used up, or the size the request announces passes it."""
+def check_room(ctx: Context, caller: Caller, size: int | None) -> None:
+    """Before the body: a 413 when the tenant's quota is used up, or the `size` the request announces passes it."""
     quota = ctx.settings.storage_quota_bytes
     if not quota:
         return
     used = ctx.records.stored_bytes(caller.tenant)
-    size = int(content_length) if content_length and content_length.isdigit() else None
     if used >= quota or (size is not None and used + size > quota):
         raise _over_quota(ctx, used, size)
 

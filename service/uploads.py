@@ -14,6 +14,7 @@ from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
+from service.body_limit import declared_length
 from service.errors import ApiError
 from worker import archives
 
@@ -91,12 +92,11 @@ def _disk_full() -> ApiError:
 
 async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
     """Stream the body to `tmp` and check it; raises ApiError (400, 413, 415, 507) and leaves no file behind."""
-    length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > max_bytes:
-        raise ApiError(413, "upload_too_large", f"the upload is {int(length)} bytes, over this server's limit of "
+    length = declared_length(request.scope)
+    if length is not None and length > max_bytes:
+        raise ApiError(413, "upload_too_large", f"the upload is {length} bytes, over this server's limit of "
                        f"{max_bytes} bytes; trim the clip (or lower its resolution) and upload again")
-    if length is not None and length.isdigit() and \
-            shutil.disk_usage(tmp.parent).free < int(length) + archives.DISK_MARGIN_BYTES:
+    if length is not None and shutil.disk_usage(tmp.parent).free < length + archives.DISK_MARGIN_BYTES:
         raise _disk_full()
     digest, size = hashlib.sha256(), 0
     try:
@@ -112,7 +112,7 @@ async def receive(request: Request, tmp: Path, max_bytes: int) -> Upload:
         if size == 0:
             raise ApiError(400, "empty_upload", f"the request body is empty; send the file itself as the body "
                            f"(e.g. curl --data-binary @clip.mp4); {VIDEO_HINT}")
-        if length is not None and length.isdigit() and size != int(length):
+        if length is not None and size != length:
             raise ApiError(400, "truncated_upload", f"received {size} of the {length} bytes announced; upload "
                            "the file again")
         with open(tmp, "rb") as f:  # noqa: ASYNC230

@@ -25,7 +25,7 @@ from worker import archives, queue
 from worker.records import ACTIVE, Records
 from worker.settings import Settings
 from worker.specs import RenderSpec, SceneSpec
-from worker.storage import prepared_key, render_key, run_key, scene_key, upload_key
+from worker.storage import prepared_key, record_key, render_key, run_key, scene_key, upload_key
 
 log = logging.getLogger("bullettime.jobs")
 # with a bucket as the storage, a new checkpoint is pushed at the next progress report (within a second), so a
@@ -131,14 +131,11 @@ class Reporter:
             self.synced, self.last_sync = found, time.monotonic()
 
 
-_FILES = {"scene": scene_key, "render": render_key}  # the folder of everything a record keeps in storage
-
-
 def _measure(ctx: _Context, rec: dict | None) -> None:
     """Count what the record's stages have stored so far against its tenant's quota."""
     if rec is not None:
-        kind = rec["kind"]
-        ctx.records.measured(kind, rec["id"], rec["tenant"], ctx.storage.bytes_under(_FILES[kind](rec["id"])))
+        ctx.records.measured(rec["kind"], rec["id"], rec["tenant"],
+                             ctx.storage.bytes_under(record_key(rec["kind"], rec["id"])))
 
 
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:

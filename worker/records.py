@@ -57,6 +57,9 @@ return n
 """
 
 
+SLOT = "slot:"  # an active-set member held for an upload under way, not yet a job
+
+
 def _stored_key(tenant: str) -> str:
     """{scene or render id: the bytes it keeps in storage}: what the tenant's storage quota counts."""
     return P + f"t:{tenant}:stored"
@@ -281,13 +284,13 @@ class Records:
         """(a slot token, or None when the tenant's active jobs and reserved slots already reach `limit`;
         how many it had). Give it to `create`, or back with `release_slot`; one not given back lapses after
         `ttl_s` (the longest an upload may take)."""
-        slot = "slot:" + secrets.token_hex(8)
+        slot = SLOT + secrets.token_hex(8)
         n = int(self.r.eval(_RESERVE, 2, _active_key(tenant), _slots_key(tenant), limit, slot, time.time(), ttl_s))
         return (slot, n) if n >= 0 else (None, -n - 1)
 
     def active_jobs(self, tenant: str) -> int:
         """The tenant's scenes and renders queued or running (slots reserved for uploads under way left out)."""
-        return sum(1 for m in self.r.smembers(_active_key(tenant)) if not m.startswith(b"slot:"))
+        return sum(1 for m in self.r.smembers(_active_key(tenant)) if not m.startswith(SLOT.encode()))
 
     def release_slot(self, tenant: str, slot: str) -> None:
         """Give a reserved slot back (nothing happens once `create` has made it a job's)."""

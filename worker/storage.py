@@ -44,6 +44,11 @@ def render_key(render_id: str) -> str:
     return f"renders/{render_id}"
 
 
+def record_key(kind: str, rid: str) -> str:
+    """The folder of everything a scene or render record keeps in storage."""
+    return {"scene": scene_key, "render": render_key}[kind](rid)
+
+
 def is_object_store(location: str | Path) -> bool:
     return str(location).startswith(S3_SCHEME)
 

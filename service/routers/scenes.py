@@ -8,6 +8,7 @@ from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from service import scenes
+from service.body_limit import declared_length
 from service.deps import CallerDep, CtxDep
 from service.downloads import stored_file
 from service.openapi import errors
@@ -35,7 +36,7 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the clip itself
 async def create_scene(request: Request, response: Response, ctx: CtxDep, caller: CallerDep,
                        options: Annotated[SceneOptions, Query()], idempotency_key: IdemKey = None):
     train_config = await run_in_threadpool(scenes.check_options, ctx, options)  # all before receiving gigabytes
-    scenes.check_room(ctx, caller, request.headers.get("content-length"))
+    scenes.check_room(ctx, caller, declared_length(request.scope))
     with capacity_slot(ctx, caller, needed=not is_replay(ctx, caller, idempotency_key)) as slot:
         upload = await receive(request, ctx.storage.temp_path(".upload"), ctx.settings.max_upload_bytes)
         # off the event loop: with a bucket, storing the upload is a multipart upload of it
