@@ -245,3 +245,23 @@ def test_failed_authentication_is_throttled_per_address(stack):
         assert 0 < int(r.headers["retry-after"]) <= 61
     with httpx.Client(base_url=stack.url, headers={"X-API-Key": key}) as c:
         assert c.get("/v1/scenes").status_code == 200
+
+
+def test_failed_authentication_window_slides(stack):
+    """The failures are counted over the last window, not per fixed window: a burst just before a window boundary
+    still throttles just after it (a fixed minute let a guesser make twice the limit in a few seconds), and the
+    address is let in again once its oldest failure is a window old."""
+    from worker.records import AuthThrottled, Records
+
+    records, window_s, limit, client = Records(stack.conn), 2, 5, "198.51.100.7"
+    while time.time() % window_s < window_s - 0.6:  # start the burst in the last 0.6 s of a fixed window
+        time.sleep(0.05)
+    started = time.time()
+    for k in range(limit):
+        assert records.authorize(f"bt_guess{k}", client=client, max_failures=limit, window_s=window_s)[0] is None
+    time.sleep(max(0.0, window_s - started % window_s) + 0.2)  # past the boundary
+    with pytest.raises(AuthThrottled) as throttled:
+        records.authorize("bt_guess", client=client, max_failures=limit, window_s=window_s)
+    assert 1 <= throttled.value.reset_s <= window_s
+    time.sleep(max(0.0, started + window_s + 0.3 - time.time()))
+    assert records.authorize("bt_guess", client=client, max_failures=limit, window_s=window_s)[0] is None

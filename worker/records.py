@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 import secrets
 import time
@@ -91,10 +92,16 @@ def _key_sessions(key_hash: str) -> str:
 
 # resolve a key (ARGV[1] its hash, or "session": KEYS[1] holds the hash) and count the request in its rate
 # window (ARGV[2] the window number, ARGV[3] the counter's lifetime): the key, rate and session lookups one
-# round trip instead of three
+# round trip instead of three. An address's failures are a sliding window (a sorted set of their times, ARGV[6]
+# now, ARGV[7] the window's length, ARGV[8] a unique member): a fixed minute let a guesser split a burst across
+# its boundary, twice the limit in a few seconds. Full, it returns the oldest failure's time (when room opens).
 _AUTHORIZE = """
-local fails = '""" + P + """authfail:' .. ARGV[4] .. ':' .. ARGV[2]
-if tonumber(redis.call('get', fails) or '0') >= tonumber(ARGV[5]) then return {'throttled'} end
+local fails = '""" + P + """authfail:' .. ARGV[4]
+local now = tonumber(ARGV[6])
+redis.call('zremrangebyscore', fails, '-inf', now - tonumber(ARGV[7]))
+if redis.call('zcard', fails) >= tonumber(ARGV[5]) then
+  return {'throttled', redis.call('zrange', fails, 0, 0, 'withscores')[2]}
+end
 local h = ARGV[1]
 local keys = KEYS[1]
 local rec = false
@@ -104,8 +111,8 @@ if h == 'session' then
 end
 if h then rec = redis.call('hget', keys, h) end
 if not rec then
-  redis.call('incr', fails)
-  redis.call('expire', fails, ARGV[3])
+  redis.call('zadd', fails, now, ARGV[8])
+  redis.call('expire', fails, math.ceil(tonumber(ARGV[7])) + 5)
   return false
 end
 local counter = '""" + P + """rate:' .. h .. ':' .. ARGV[2]
@@ -135,7 +142,7 @@ def is_id(kind: str, rid: str) -> bool:
 
 
 class AuthThrottled(Exception):
-    """Too many failed authentications from one address in the window; `reset_s` until it ends."""
+    """Too many failed authentications from one address in the last window; `reset_s` until one ages out."""
 
     def __init__(self, reset_s: int):
         self.reset_s = reset_s
@@ -371,16 +378,18 @@ class Records:
         """A request's key record (from its secret, or from a page session's token) and its place in the key's
         rate window, in one round trip: (the record or None, requests so far, seconds until the window
         resets). An unknown key counts as a failure of `client` (its address); past `max_failures` in a
-        window every attempt from it raises AuthThrottled, the key unchecked."""
-        window = int(time.time() // window_s)
+        window_s (a sliding one) every attempt from it raises AuthThrottled, the key unchecked."""
+        now = time.time()
+        window = int(now // window_s)
         if session is not None:
             keys, head = [_session_key(hash_key(session)), P + "keys"], "session"
         else:
             keys, head = [P + "keys"], hash_key(secret)
-        found = self.r.eval(_AUTHORIZE, len(keys), *keys, head, window, window_s + 5, client, max_failures)
-        reset = int(window_s - time.time() % window_s) + 1
+        found = self.r.eval(_AUTHORIZE, len(keys), *keys, head, window, window_s + 5, client, max_failures,
+                            repr(now), window_s, secrets.token_hex(8))
         if found and found[0] == b"throttled":
-            raise AuthThrottled(reset)
+            raise AuthThrottled(max(1, math.ceil(float(found[1]) + window_s - now)))
+        reset = int(window_s - now % window_s) + 1
         if not found:
             return None, 0, reset
         key_hash, raw, n = found[0].decode(), found[1], int(found[2])
