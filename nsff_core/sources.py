@@ -11,6 +11,7 @@ Written once when training ends (`write_sources`; `ensure_sources` writes them f
                                    `rendering.surface_depth`): what every later render tests visibility against;
                                    blur [H, W] float16: the blur kernel's spread at each pixel (pixels; absent
                                    without a kernel)
+    run/sources/moment/            the frozen moment's coloured points for a shot designer (`moment`)
 The images and masks are hard links to the scene's where the filesystem allows (else copies), so a run renders
 from its own folder on any host, as its checkpoints do.
 
@@ -37,6 +38,7 @@ from nsff_core.config import Config, TextureConfig
 from nsff_core.files import read_json, write_json
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.model import NSFFModel
+from nsff_core.moment import MOMENT, write_moment
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres
 from nsff_core.scene_data import SceneMeta
@@ -136,6 +138,8 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
         "size": [model.meta.frame_intrinsics[0].width, model.meta.frame_intrinsics[0].height],
         "full_size": full if full and any(f.get("full_file_path") for f in frames) else None,
         "typical_depth": float(np.median(depth_medians)) if depth_medians else 1.0})
+    progress("sources", 0.99, "the frozen moments, for the shot designer")
+    _write_moment(tmp, model.meta, cfg)
     final = run_dir / SOURCES
     old = run_dir / f".{SOURCES}.old-{os.getpid()}"
     if final.exists():
@@ -168,7 +172,14 @@ def ensure_sources(run_dir: str | Path, model: NSFFModel, progress: Progress = s
                                "not here to make them from: render with the fields' colours only (--field-only), or "
                                "give the run its scene back")
         write_sources(model, scene, run_dir, cfg, _held_out(run_dir, model), progress)
+    elif not (run_dir / SOURCES / MOMENT / "moment.json").is_file():  # sources written before frozen moments
+        _write_moment(run_dir / SOURCES, model.meta, cfg)
     return SourceFrames(run_dir, model, cfg, exclude)
+
+
+def _write_moment(folder: Path, meta: SceneMeta, cfg: TextureConfig) -> Path:
+    return write_moment(folder, meta.world_cameras(), float(meta.normalization["scale"]), meta.frame_intrinsics,
+                        cfg.mask_dilate_px)
 
 
 def texture_config(run_dir: str | Path) -> TextureConfig:

@@ -90,3 +90,13 @@ def stored_file(storage: Storage, stored: Stored, request: Request, media_type: 
         return Response(status_code=status, headers=h, media_type=media_type)
     return StreamingResponse(storage.read_range(key, start, end), status_code=status, headers=h,
                              media_type=media_type)
+
+
+def stored_files(storage: Storage, keys: list[str], sizes: list[int], request: Request, media_type: str,
+                 headers: dict[str, str]) -> Response:
+    """Stored files of known sizes sent back to back as one body (no Range: a whole small payload)."""
+    h = {"Content-Length": str(sum(sizes)), **headers}
+    if request.method == "HEAD":
+        return Response(headers=h, media_type=media_type)
+    chunks = (c for key, size in zip(keys, sizes) if size for c in storage.read_range(key, 0, size - 1))
+    return StreamingResponse(chunks, headers=h, media_type=media_type)

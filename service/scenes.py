@@ -2,6 +2,9 @@
 scene's cameras and preset paths. Route functions only call these."""
 from __future__ import annotations
 
+import json
+from typing import NamedTuple
+
 from service import renders
 from service.deps import Caller, Context
 from service.downloads import Stored
@@ -13,7 +16,7 @@ from service.uploads import Upload
 from worker import queue
 from worker.records import ACTIVE, new_id
 from worker.specs import PresetSpec
-from worker.storage import prepared_key, upload_key
+from worker.storage import moment_key, prepared_key, upload_key
 
 
 def check_options(ctx: Context, opts: SceneOptions) -> dict:
@@ -179,6 +182,38 @@ def points_file(ctx: Context, caller: Caller, sid: str) -> Stored:
     return Stored(f"{prepared_key(sid)}/sparse/points3D.ply", missing)
 
 
+class Moment(NamedTuple):
+    """A frozen moment to send: its stored blocks in order (static, then the dynamic layer at `time`)."""
+
+    keys: list[str]
+    sizes: list[int]
+    time: float
+    points: int
+
+
+def moment(ctx: Context, caller: Caller, sid: str, time: float) -> Moment:
+    """The frozen moment nearest `time` (the dynamic layer is baked at the source frames' times, when training
+    ends): the static points and that frame's moving ones, as nsff_core.moment writes them."""
+    rec = get(ctx, caller, sid)
+
+    def missing(why: str) -> ApiError:
+        return ApiError(404, "no_moment", f"scene {sid} {why}")
+
+    if rec["state"] != "ready":
+        raise missing(f"is {rec['state']}: its frozen moment is made when training ends; poll the scene")
+    folder = moment_key(sid)
+    try:
+        index = json.loads(ctx.storage.read_bytes(f"{folder}/moment.json"))
+    except FileNotFoundError:
+        raise missing("was trained before frozen moments were made: upload it again to see it in 3D") from None
+    frame = min(index["frames"], key=lambda f: abs(f["time"] - time))
+    keys = [f"{folder}/{index['static']['file']}", f"{folder}/{frame['file']}"]
+    sizes = [ctx.storage.size(k) for k in keys]
+    if None in sizes:
+        raise missing("has lost part of its frozen moment: upload it again to see it in 3D")
+    return Moment(keys, sizes, frame["time"], index["static"]["points"] + frame["points"])
+
+
 def preview_file(ctx: Context, caller: Caller, sid: str) -> Stored:
     """The training preview, whose key the train stage records once the preview is stored."""
     key = get(ctx, caller, sid).get("preview")
@@ -198,6 +233,8 @@ def view(rec: dict) -> dict:
     if rec.get("prepare"):  # recorded when the prepared scene was stored
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
         links["points"] = f"/v1/scenes/{sid}/points.ply"
+    if rec["state"] == "ready":
+        links["moment"] = f"/v1/scenes/{sid}/moment"
     if rec.get("preview"):
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
     return public(rec) | {"links": links}

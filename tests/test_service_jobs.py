@@ -11,6 +11,7 @@ import time
 import zipfile
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+import numpy as np
 import pytest
 from rq import Worker
 from rq.job import Job, JobStatus
@@ -59,6 +60,30 @@ def png_size(data: bytes) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+def check_moment(c, scene: dict, cams: dict) -> None:
+    """The frozen moment: the static layer and the moving one at the source frame nearest the time asked, in the
+    cameras' frame (most points seen by the cameras), its header's count; a time outside [0, 1] is a 422."""
+    from nsff_core.cameras import Intrinsics, project
+    from nsff_core.moment import DYNAMIC, STATIC, decode_blocks
+
+    r = c.get(scene["links"]["moment"], params={"time": 0.3})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/vnd.bullettime.moment", r.text
+    blocks = decode_blocks(r.content)
+    assert [b["layer"] for b in blocks] == [STATIC, DYNAMIC]
+    assert sum(len(b["points"]) for b in blocks) == int(r.headers["x-moment-points"]) > 1000
+    times = [f["time"] for f in cams["frames"]]
+    nearest = min(times, key=lambda t: abs(t - 0.3))
+    assert abs(float(r.headers["x-moment-time"]) - nearest) < 1e-5 and abs(blocks[1]["time"] - nearest) < 1e-5
+    frame = cams["frames"][times.index(nearest)]
+    intr = Intrinsics.of_frame(cams, frame)
+    uv, z = project(blocks[0]["points"].astype(np.float64), np.array(frame["transform_matrix"]), intr.matrix())
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < intr.width) & (uv[:, 1] >= 0) & (uv[:, 1] < intr.height)
+    assert inside.mean() > 0.5, inside.mean()
+    assert c.get(scene["links"]["moment"], params={"time": 1.5}).status_code == 422
+    head = c.head(scene["links"]["moment"], params={"time": 0.3})
+    assert head.status_code == 200 and int(head.headers["content-length"]) == len(r.content)
+
+
 def test_upload_train_render_download(stack, small_clip, tmp_path):
     key, hook_secret = stack.create_key("studio")
     hooks = Receiver()
@@ -70,6 +95,9 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         seen = set()
         deadline = time.monotonic() + 240
         while (scene := c.get(f"/v1/scenes/{sid}").json())["state"] not in ("ready", "failed"):
+            if (scene["state"], scene["stage"]) not in seen:  # no frozen moment before training has ended
+                r = c.get(f"/v1/scenes/{sid}/moment")
+                assert r.status_code == 404 and r.json()["error"]["code"] == "no_moment", r.text
             seen.add((scene["state"], scene["stage"]))
             assert time.monotonic() < deadline, scene
             time.sleep(0.2)
@@ -86,6 +114,9 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         assert png_size(c.get(scene["links"]["preview"]).content)[0] > 0
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         assert len(cams["frames"]) == 16 and "transform_matrix" in cams["frames"][0]
+        check_moment(c, scene, cams)
+        with stack.client(stack.create_key("moment-neighbour")[0]) as other:
+            assert other.get(scene["links"]["moment"]).status_code == 404
 
         # a path designed from the preset, posted back; and a preset by name: many renders per scene
         path = c.get(f"/v1/scenes/{sid}/paths/bullet", params={"frames": 8, "width": 96, "height": 54}).json()

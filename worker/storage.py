@@ -40,6 +40,11 @@ def run_key(scene_id: str) -> str:
     return f"scenes/{scene_id}/run"
 
 
+def moment_key(scene_id: str) -> str:
+    """A trained run's frozen moments for the shot designer (nsff_core.moment: run/sources/moment)."""
+    return f"{run_key(scene_id)}/sources/moment"
+
+
 def render_key(render_id: str) -> str:
     return f"renders/{render_id}"
 

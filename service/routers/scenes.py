@@ -10,7 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from service import scenes
 from service.body_limit import declared_length
 from service.deps import CallerDep, CtxDep
-from service.downloads import stored_file
+from service.downloads import stored_file, stored_files
 from service.openapi import errors
 from service.resources import capacity_slot, is_replay
 from service.routers import ReadRouter
@@ -88,6 +88,26 @@ def get_points(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerD
 def get_preset_path(scene_id: SceneId, name: ShotName, ctx: CtxDep, caller: CallerDep,
                     spec: Annotated[PresetSpec, Query()]):
     return scenes.preset_path(ctx, caller, scene_id, spec.model_copy(update={"name": name}))
+
+
+MOMENT_TYPE = "application/vnd.bullettime.moment"
+MOMENT_RESPONSE = {200: {"description": "the frozen moment's coloured points: blocks back to back, the static layer "
+                         "then the moving subject's (each: b'BTM1', u8 layer, 3 zero bytes, u32 count N, f32 origin[3], "
+                         "f32 step[3], f32 time; i16 positions [N, 3] with world = origin + step * (q + 32768); u8 "
+                         "sRGB colours [N, 3]; each part zero-padded to 4 bytes), in the cameras' frame; headers "
+                         "X-Moment-Time (the source frame's time used) and X-Moment-Points",
+                         "content": {MOMENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}}
+
+
+@router.get("/{scene_id}/moment", summary="the scene frozen at a moment, as coloured 3D points, for a shot designer",
+            response_class=Response, responses=MOMENT_RESPONSE)
+def get_moment(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep,
+               time: Annotated[float, Query(ge=0, le=1, description="0 the start of the clip, 1 its end; the "
+                                            "nearest source frame's moment is sent")] = 0.5):
+    m = scenes.moment(ctx, caller, scene_id, time)
+    return stored_files(ctx.storage, m.keys, m.sizes, request, MOMENT_TYPE, headers={
+        "X-Moment-Time": f"{m.time:.6f}", "X-Moment-Points": str(m.points),
+        "Cache-Control": "private, max-age=3600"})  # a ready run's moments never change
 
 
 @router.get("/{scene_id}/preview.png", summary="the latest training preview", response_class=FileResponse)

@@ -1,0 +1,181 @@
+"""A frozen moment as coloured 3D points: what a shot designer draws so a studio sees the scene and its subject.
+
+Baked from a run's source frames (`sources`: each frame's rendered depth, its pixels, its motion mask), in the frame
+of the scene's transforms.json, as the textured renders lift the clip's pixels:
+    static layer   every source frame's pixels outside its (grown) motion mask, lifted by its depth, thinned to
+                   one point per voxel of about a pixel's footprint at the scene's typical depth
+    dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth
+Depths are median-filtered and depth edges dropped (`smooth_depth`): the surface render blends foreground and
+background there and would leave a trail of points between them.
+
+Written beside the sources (`write_moment`):
+    sources/moment/moment.json        the step, the frames' names and times, each layer's file and point count
+    sources/moment/static.bin         one block
+    sources/moment/dynamic/NAME.bin   one block per frame
+A block (little-endian, every part 4-byte aligned, so blocks can be sent back to back and read in place):
+    magic b"BTM1", u8 layer (0 static, 1 dynamic), 3 bytes zero, u32 count N, f32 origin [3], f32 step [3],
+    f32 time; i16 positions [N, 3] (world = origin + step * (q + 32768)); zero pad to 4; u8 colours [N, 3]
+    (sRGB); zero pad to 4.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from nsff_core.cameras import Intrinsics, pixel_grid
+from nsff_core.files import read_json, write_json
+from nsff_core.images import read_mask, read_rgb
+
+MOMENT = "moment"  # the folder in a run's sources
+MAGIC = b"BTM1"
+STATIC, DYNAMIC = 0, 1
+_HEADER = struct.Struct("<4sB3xI3f3ff")  # 40 bytes
+STATIC_POINTS = 200_000  # the static layer's cap: with a dynamic layer, a few MB that a laptop draws at 60 fps
+DYNAMIC_POINTS = 50_000  # one frame's cap
+EDGE_TOLERANCE = 0.05  # relative depth step to a neighbour that makes a pixel a depth edge
+VOXEL_PX = 1.5  # the static layer's voxel: this many pixels' footprint at the scene's typical depth
+
+
+def lift(depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """Pixel centres lifted to 3D: depth [H, W] along the camera's -z axis (OpenGL), c2w [4, 4] -> points [H, W, 3]
+    in c2w's frame."""
+    uv = pixel_grid(intr.width, intr.height)
+    cam = np.stack([(uv[..., 0] - intr.cx) / intr.fx * depth, -(uv[..., 1] - intr.cy) / intr.fy * depth, -depth], -1)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def depth_edges(depth: np.ndarray, tolerance: float = EDGE_TOLERANCE) -> np.ndarray:
+    """[H, W] bool: pixels whose depth differs from a 4-neighbour's by more than `tolerance` of the smaller one
+    (both sides of a step are marked)."""
+    d = depth.astype(np.float64)
+    edge = np.zeros(d.shape, bool)
+    down = np.abs(d[1:] - d[:-1]) > tolerance * np.minimum(d[1:], d[:-1])
+    edge[1:] |= down
+    edge[:-1] |= down
+    across = np.abs(d[:, 1:] - d[:, :-1]) > tolerance * np.minimum(d[:, 1:], d[:, :-1])
+    edge[:, 1:] |= across
+    edge[:, :-1] |= across
+    return edge
+
+
+def thin_to_voxels(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point per occupied voxel of side `voxel` (the first point that falls in it), ascending:
+    points [P, 3]."""
+    if not len(points):
+        return np.zeros(0, np.int64)
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def encode_block(layer: int, points: np.ndarray, colours: np.ndarray, time: float = 0.0) -> bytes:
+    """One block (module docstring): points [N, 3] float, colours [N, 3] uint8."""
+    n = len(points)
+    lo = points.min(0) if n else np.zeros(3)
+    hi = points.max(0) if n else np.ones(3)
+    step = np.maximum(hi - lo, 1e-9) / 65535.0
+    q = (np.rint((points - lo) / step) - 32768).clip(-32768, 32767).astype("<i2") if n else np.zeros((0, 3), "<i2")
+    pos = q.tobytes()
+    col = np.ascontiguousarray(colours, np.uint8).tobytes()
+    pad = lambda b: b + b"\0" * (-len(b) % 4)  # noqa: E731
+    return _HEADER.pack(MAGIC, layer, n, *map(float, lo), *map(float, step), float(time)) + pad(pos) + pad(col)
+
+
+def decode_blocks(data: bytes) -> list[dict]:
+    """Blocks back to back -> [{layer, time, points [N, 3] float32, colours [N, 3] uint8}] (what the page reads)."""
+    out, at = [], 0
+    while at < len(data):
+        magic, layer, n, *rest = _HEADER.unpack_from(data, at)
+        if magic != MAGIC:
+            raise ValueError(f"not a moment block at byte {at}")
+        origin, step, time = np.array(rest[:3]), np.array(rest[3:6]), rest[6]
+        at += _HEADER.size
+        q = np.frombuffer(data, "<i2", 3 * n, at).reshape(n, 3)
+        at += 6 * n + (-6 * n % 4)
+        colours = np.frombuffer(data, np.uint8, 3 * n, at).reshape(n, 3)
+        at += 3 * n + (-3 * n % 4)
+        points = (origin + step * (q.astype(np.float64) + 32768)).astype(np.float32)
+        out.append({"layer": layer, "time": time, "points": points, "colours": colours})
+    return out
+
+
+def smooth_depth(depth: np.ndarray, tolerance: float = EDGE_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """A rendered depth map [H, W] -> (its 5x5 median [H, W], usable [H, W] bool): a pixel is usable where its own
+    depth is within `tolerance` of the median (not a lone flyer) and the median has no step there (`depth_edges`).
+    The renders' depth is noisy pixel to pixel (on the real clips 10% of pixels are off their median by > 5%),
+    which a step test on the raw map would take for edges nearly everywhere."""
+    d = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    med = cv2.medianBlur(d, 5)
+    ok = (med > 0) & (np.abs(d - med) <= tolerance * med) & ~depth_edges(med, tolerance)
+    return med, ok
+
+
+def _frame(folder: Path, name: str):
+    depth, ok = smooth_depth(np.load(folder / "maps" / f"{name}.npz")["depth"])
+    rgb = read_rgb(folder / "images" / f"{name}.png")
+    mask = read_mask(folder / "masks" / f"{name}.png")
+    return depth, rgb, mask, ok
+
+
+def _static_ok(mask: np.ndarray, dilate_px: int) -> np.ndarray:
+    if not dilate_px:
+        return ~mask
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+    return cv2.dilate(mask.astype(np.uint8), k) == 0
+
+
+def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame_intrinsics: list[Intrinsics],
+                 mask_dilate_px: int = 3, far: float = 4.0) -> Path:
+    """Bake the frozen-moment layers of a run's sources folder into sources/moment (replaced whole). world_c2w
+    [N, 4, 4]: the frames' cameras in the frame of transforms.json; scale: normalised units per world unit (the
+    sources' depths are normalised); far: points beyond this many typical depths are dropped (the NDC far plane's
+    background would stretch the view)."""
+    sources = Path(sources)
+    info = read_json(sources / "sources.json")
+    names, times = info["names"], info["times"]
+    typical = float(info.get("typical_depth") or 1.0)
+    tmp = sources / f".{MOMENT}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "dynamic").mkdir(parents=True)
+    # about 4x the static cap in candidates before thinning, spread evenly over the frames
+    pixels = sum(i.width * i.height for i in frame_intrinsics)
+    stride = max(1, int(np.ceil(np.sqrt(pixels / (4 * STATIC_POINTS)))))
+    static_pts, static_rgb, frames = [], [], []
+    for j, name in enumerate(names):
+        intr = frame_intrinsics[j]
+        depth, rgb, mask, ok = _frame(sources, name)
+        ok &= depth < far * typical
+        pts = lift(depth / scale, world_c2w[j], intr)
+        keep = ok & _static_ok(mask, mask_dilate_px)
+        sub = np.zeros_like(keep)
+        sub[stride // 2::stride, stride // 2::stride] = True
+        static_pts.append(pts[keep & sub])
+        static_rgb.append(rgb[keep & sub])
+        moving = ok & mask
+        dp, dc = pts[moving], rgb[moving]
+        if len(dp) > DYNAMIC_POINTS:
+            pick = np.linspace(0, len(dp) - 1, DYNAMIC_POINTS).astype(np.int64)
+            dp, dc = dp[pick], dc[pick]
+        (tmp / "dynamic" / f"{name}.bin").write_bytes(encode_block(DYNAMIC, dp, dc, times[j]))
+        frames.append({"name": name, "time": float(times[j]), "points": int(len(dp)),
+                       "file": f"dynamic/{name}.bin"})
+    pts, rgb = np.concatenate(static_pts), np.concatenate(static_rgb)
+    fx = float(np.median([i.fx for i in frame_intrinsics]))
+    keep = thin_to_voxels(pts, VOXEL_PX * typical / scale / fx)
+    if len(keep) > STATIC_POINTS:
+        keep = keep[np.linspace(0, len(keep) - 1, STATIC_POINTS).astype(np.int64)]
+    (tmp / "static.bin").write_bytes(encode_block(STATIC, pts[keep], rgb[keep]))
+    write_json(tmp / "moment.json", {"step": info["step"], "static": {"file": "static.bin", "points": int(len(keep))},
+                                     "frames": frames})
+    final, old = sources / MOMENT, sources / f".{MOMENT}.old-{os.getpid()}"
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
