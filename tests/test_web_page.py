@@ -133,7 +133,8 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     page.get_by_label("Height (px)").fill("54")
     expect(caption).to_have_attribute("data-path-cameras", "8", timeout=10_000)
     expect(caption).to_contain_text("bullet path: 8 cameras, 96×54")
-    shots(page, "designer")
+    expect(caption).to_contain_text("within the seen views")  # the sweep setting, said
+    check_frozen_moment(stack, key, page, shots)
 
     # the path round-trips as nerfstudio JSON: download it, upload it back, the designer uses it
     with page.expect_download() as dl:
@@ -194,6 +195,45 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     row = page.locator("tr", has_text="web take")
     expect(row.locator(".badge")).to_have_text("ready")
     shots(page, "scene-list")
+
+
+def drawn_share(page, selector: str) -> float:
+    """The share of a canvas's pixels that differ from its background (#10141b), from a screenshot of it."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(page.locator(selector).screenshot(), np.uint8), cv2.IMREAD_COLOR)
+    return float((np.abs(img.astype(int) - [0x1b, 0x14, 0x10]).sum(-1) > 30).mean())
+
+
+def check_frozen_moment(stack, key, page, shots) -> None:
+    """The designer draws the scene frozen at the slider's moment (its points cover much of the view), reloads it
+    when the slider moves, and flies the view through the path's cameras to the last one."""
+    status = page.locator("#moment-status")
+    expect(status).to_have_attribute("data-points", re.compile(r"\d{4,}"), timeout=30_000)
+    sid = page.url.rsplit("/", 1)[-1]
+    with stack.client(key) as c:
+        cams = c.get(f"/v1/scenes/{sid}/cameras").json()
+        path = c.get(f"/v1/scenes/{sid}/paths/bullet", params={"frames": 8, "width": 96, "height": 54}).json()
+    times = [f["time"] for f in cams["frames"]]
+    nearest = lambda t: min(times, key=lambda x: abs(x - t))  # noqa: E731
+    assert abs(float(status.get_attribute("data-time")) - nearest(0.5)) < 1e-4
+    shots(page, "designer-moment")
+    assert drawn_share(page, "canvas.view3d") > 0.08  # the sparse points alone draw a few per cent
+    page.locator("#path-time").evaluate("el => { el.value = '0.9'; el.dispatchEvent(new Event('input', {bubbles: true}));"
+                                        " el.dispatchEvent(new Event('change', {bubbles: true})); }")
+    expect(status).to_have_attribute("data-time", re.compile("^" + re.escape(f"{nearest(0.9):.6f}"[:6])),
+                                      timeout=20_000)
+    assert int(status.get_attribute("data-ms")) < 10_000
+    expect(page.locator("#designer-caption")).to_have_attribute("data-path-cameras", "8", timeout=10_000)
+    canvas = page.locator("canvas.view3d")
+    page.locator("#path-fly").click()
+    expect(canvas).to_have_attribute("data-view-frame", "7", timeout=20_000)
+    expect(canvas).to_have_attribute("data-flying", "false", timeout=20_000)
+    last = json.loads(canvas.get_attribute("data-view-position"))
+    centre = [path["camera_path"][-1]["camera_to_world"][k] for k in (3, 7, 11)]
+    assert max(abs(a - b) for a, b in zip(last, centre)) < 1e-4 * (1 + max(map(abs, centre))), (last, centre)
+    shots(page, "designer")
 
 
 def test_bad_key_rejected_upload_and_failed_job_say_why(stack, page, tmp_path, shots):

@@ -60,6 +60,9 @@ export const get = (path, query) => request('GET', path, { query });
 export async function getBytes(path) {
   return (await send('GET', path)).arrayBuffer();
 }
+
+// The Response itself, for a binary answer whose headers say something (e.g. the moment's X-Moment-Time).
+export const getResponse = (path, query) => send('GET', path, { query });
 export const post = (path, body, query) => request('POST', path, { body, query });
 
 // Sign in: the server checks the key and sets the media cookie; the key is kept only if it is good.

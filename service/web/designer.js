@@ -1,8 +1,9 @@
-// The shot designer: the scene's captured cameras and static points in 3D (three.js), the chosen camera
-// path drawn over them, preset controls (bullet, slowmo, spiral, replay), path JSON download/upload, a
-// quick low-resolution preview render and the full render.
+// The shot designer: the scene frozen at the chosen moment (the trained run's coloured points, static and
+// moving) with its captured cameras in 3D (three.js), the chosen camera path drawn over them and flown through,
+// preset controls (bullet, slowmo, spiral, replay), path JSON download/upload, a quick low-resolution preview
+// render and the full render.
 import * as THREE from './vendor/three-0.187.0.min.js';
-import { get, getBytes } from './api.js';
+import { get, getBytes, getResponse } from './api.js';
 import { field, h, replace } from './dom.js';
 
 const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
@@ -42,6 +43,42 @@ function previewSize(w, ht) {
   return [Math.max(16, 2 * Math.round(w * s / 2)), Math.max(16, 2 * Math.round(ht * s / 2))];
 }
 
+// The frozen moment's blocks (GET /v1/scenes/{id}/moment: each b'BTM1', u8 layer, 3 zero bytes, u32 count, f32
+// origin[3], f32 step[3], f32 time; i16 positions [N, 3]; u8 colours [N, 3]; parts padded to 4 bytes) as one
+// point geometry: world = origin + step * (q + 32768).
+export function parseMoment(buffer) {
+  const dv = new DataView(buffer);
+  const pos = [], col = [];
+  let at = 0, n = 0;
+  while (at < buffer.byteLength) {
+    if (dv.getUint32(at, false) !== 0x42544d31) throw new Error(`not a frozen moment (byte ${at})`);
+    const count = dv.getUint32(at + 8, true);
+    const o = [0, 1, 2].map((k) => dv.getFloat32(at + 12 + 4 * k, true));
+    const st = [0, 1, 2].map((k) => dv.getFloat32(at + 24 + 4 * k, true));
+    at += 40;
+    const q = new Int16Array(buffer, at, 3 * count);
+    at += 6 * count + ((4 - (6 * count) % 4) % 4);
+    const c = new Uint8Array(buffer, at, 3 * count);
+    at += 3 * count + ((4 - (3 * count) % 4) % 4);
+    const p = new Float32Array(3 * count);
+    for (let i = 0; i < 3 * count; i++) p[i] = o[i % 3] + st[i % 3] * (q[i] + 32768);
+    pos.push(p); col.push(c); n += count;
+  }
+  const position = new Float32Array(3 * n), colour = new Uint8Array(3 * n);
+  let k = 0;
+  pos.forEach((p, i) => { position.set(p, k); colour.set(col[i], k); k += p.length; });
+  const g = new THREE.BufferGeometry();
+  g.setAttribute('position', new THREE.BufferAttribute(position, 3));
+  g.setAttribute('color', new THREE.BufferAttribute(colour, 3, true));
+  return g;
+}
+
+// [lo, hi] percentiles of one coordinate of many points: a robust box for framing the view
+function spread(values, lo = 0.05, hi = 0.95) {
+  const s = Float32Array.from(values).sort();
+  return s.length ? [s[Math.floor(lo * (s.length - 1))], s[Math.floor(hi * (s.length - 1))]] : [0, 0];
+}
+
 function median(values) {
   const s = [...values].sort((a, b) => a - b);
   return s.length ? s[Math.floor(s.length / 2)] : 0;
@@ -59,6 +96,9 @@ class View3D {
     this.controls.listenToKeyEvents(canvas); // arrow keys pan once the canvas has the focus
     this.controls.addEventListener('change', () => this.draw());
     this.path = null;
+    this.moment = null;
+    this.sparse = null;
+    this.flight = null;
     this.resize = new ResizeObserver(() => this.fit());
     this.resize.observe(canvas);
   }
@@ -74,33 +114,105 @@ class View3D {
 
   draw() { this.renderer.render(this.scene, this.camera); }
 
-  // Captured cameras (grey frustums) and points; frames the view on them with the capture's up direction.
+  // Captured cameras (grey frustums) and the scene's sparse points; frames the view on them (`frame`).
   setCapture(cams, points) {
-    const centres = cams.map((c) => new THREE.Vector3().setFromMatrixPosition(c.m));
-    const up = cams.reduce((u, c) => u.add(new THREE.Vector3().setFromMatrixColumn(c.m, 1)), new THREE.Vector3())
+    this.cams = cams;
+    this.centres = cams.map((c) => new THREE.Vector3().setFromMatrixPosition(c.m));
+    this.up = cams.reduce((u, c) => u.add(new THREE.Vector3().setFromMatrixColumn(c.m, 1)), new THREE.Vector3())
       .normalize();
     const pos = points?.getAttribute('position');
-    const src = pos && pos.count ? Array.from({ length: pos.count }, (_, i) => new THREE.Vector3().fromBufferAttribute(pos, i))
-      : centres;
-    const target = new THREE.Vector3(median(src.map((v) => v.x)), median(src.map((v) => v.y)), median(src.map((v) => v.z)));
-    const radius = Math.max(1e-3, median(centres.map((c) => c.distanceTo(target))));
-    this.size = 0.06 * radius;
-    const lines = cams.flatMap((c) => frustum(c.m, c.fov, c.aspect, this.size));
-    this.scene.add(segments(lines, lines.map(() => new THREE.Color(0x8893a5))));
     if (pos && pos.count) {
-      this.scene.add(new THREE.Points(points, new THREE.PointsMaterial({
-        size: 0.02 * radius, vertexColors: points.hasAttribute('color'), color: points.hasAttribute('color') ? 0xffffff : 0xb0b8c4 })));
+      this.sparse = new THREE.Points(points, new THREE.PointsMaterial({ size: 3, sizeAttenuation: false,
+        vertexColors: points.hasAttribute('color'), color: points.hasAttribute('color') ? 0xffffff : 0xb0b8c4 }));
+      this.scene.add(this.sparse);
     }
-    const mean = centres.reduce((a, c) => a.add(c), new THREE.Vector3()).divideScalar(centres.length);
-    const back = mean.clone().sub(target);
-    if (back.length() < 1e-6) back.set(0, 0, radius);
-    this.camera.up.copy(up.lengthSq() ? up : new THREE.Vector3(0, 1, 0));
-    this.camera.position.copy(target).add(back.multiplyScalar(2.2)).addScaledVector(this.camera.up, 0.8 * radius);
+    this.frame(pos);
+  }
+
+  // The view fitted to the captured cameras and the scene's points (5-95th percentiles, so a few stray points
+  // far off do not shrink it), seen from behind the cameras along their mean view, the capture's up direction
+  // up; frustums sized to the cameras' spacing and the scene, so they read at this zoom.
+  frame(pos) {
+    const cams = this.cams, centres = this.centres;
+    const pts = pos && pos.count ? Array.from({ length: Math.min(pos.count, 20000) }, (_, i) =>
+      new THREE.Vector3().fromBufferAttribute(pos, Math.floor(i * pos.count / Math.min(pos.count, 20000)))) : [];
+    const all = [...pts, ...centres];
+    const box = new THREE.Box3(
+      new THREE.Vector3(spread(all.map((v) => v.x))[0], spread(all.map((v) => v.y))[0], spread(all.map((v) => v.z))[0]),
+      new THREE.Vector3(spread(all.map((v) => v.x))[1], spread(all.map((v) => v.y))[1], spread(all.map((v) => v.z))[1]));
+    for (const c of centres) box.expandByPoint(c);
+    const target = pts.length ? new THREE.Vector3(median(pts.map((v) => v.x)), median(pts.map((v) => v.y)),
+      median(pts.map((v) => v.z))) : box.getCenter(new THREE.Vector3());
+    const radius = Math.max(1e-3, 0.5 * box.getSize(new THREE.Vector3()).length());
+    const steps = centres.slice(1).map((c, i) => c.distanceTo(centres[i]));
+    const gap = steps.length ? median(steps) : 0;
+    const depth = Math.max(1e-3, median(centres.map((c) => c.distanceTo(target))));
+    this.size = Math.min(0.15 * depth, Math.max(2 * gap, 0.05 * depth));
+    if (this.frusta) { this.scene.remove(this.frusta); this.frusta.geometry.dispose(); }
+    const lines = cams.flatMap((c) => frustum(c.m, c.fov, c.aspect, this.size));
+    this.frusta = segments(lines, lines.map(() => new THREE.Color(0x8893a5)));
+    this.scene.add(this.frusta);
+    const view = cams.reduce((d, c) => d.add(new THREE.Vector3().setFromMatrixColumn(c.m, 2)), new THREE.Vector3());
+    if (view.lengthSq() < 1e-12) view.set(0, 0, 1);
+    view.normalize(); // cameras look down -z: +z points back, behind them
+    this.camera.up.copy(this.up.lengthSq() ? this.up : new THREE.Vector3(0, 1, 0));
+    const fit = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2));
+    this.camera.position.copy(target).addScaledVector(view, 0.8 * fit).addScaledVector(this.camera.up, 0.2 * radius);
     this.camera.near = radius * 1e-3;
     this.camera.far = radius * 1e3;
     this.controls.target.copy(target);
     this.controls.update();
+    this.home = { position: this.camera.position.clone(), target: target.clone(), fov: this.camera.fov };
     this.fit();
+  }
+
+  // The frozen moment's points replace the sparse ones; the first one also refits the view to them.
+  setMoment(geometry) {
+    const first = !this.moment;
+    if (this.moment) { this.scene.remove(this.moment); this.moment.geometry.dispose(); this.moment.material.dispose(); }
+    this.moment = new THREE.Points(geometry, new THREE.PointsMaterial({ size: 2, sizeAttenuation: false, vertexColors: true }));
+    this.scene.add(this.moment);
+    if (this.sparse) this.sparse.visible = false;
+    if (first && this.cams) this.frame(geometry.getAttribute('position'));
+    this.draw();
+  }
+
+  // Flies the view through the path's cameras in real time (its fps), then back to the orbit view; onFrame(i)
+  // after each camera shown. A second call stops a flight under way.
+  fly(cp, onFrame, onEnd) {
+    if (this.flight) { this.land(); return; }
+    const cams = cp.camera_path, fps = cp.fps || 30, t0 = performance.now();
+    const ms = cams.map((c) => matrix(c.camera_to_world));
+    this.controls.enabled = false;
+    if (this.path) this.path.visible = false;
+    const step = () => {
+      const i = Math.min(cams.length - 1, Math.floor((performance.now() - t0) / 1000 * fps));
+      this.camera.matrix.copy(ms[i]);
+      this.camera.matrix.decompose(this.camera.position, this.camera.quaternion, this.camera.scale);
+      this.camera.fov = cams[i].fov ?? this.home.fov;
+      this.camera.updateProjectionMatrix();
+      this.renderer.render(this.scene, this.camera);
+      onFrame(i, this.camera.position);
+      if (i < cams.length - 1 && this.flight) this.flight.raf = requestAnimationFrame(step);
+      else this.land();
+    };
+    this.flight = { raf: requestAnimationFrame(step), onEnd };
+  }
+
+  land() {
+    if (!this.flight) return;
+    cancelAnimationFrame(this.flight.raf);
+    const { onEnd } = this.flight;
+    this.flight = null;
+    this.camera.position.copy(this.home.position);
+    this.camera.fov = this.home.fov;
+    this.camera.updateProjectionMatrix();
+    this.controls.target.copy(this.home.target);
+    this.controls.enabled = true;
+    if (this.path) this.path.visible = true;
+    this.controls.update();
+    this.draw();
+    onEnd?.();
   }
 
   // The render path: a line through its centres and a frustum every few cameras, coloured by render time.
@@ -128,6 +240,7 @@ class View3D {
   }
 
   dispose() {
+    this.land();
     this.resize.disconnect();
     this.controls.dispose();
     this.scene.traverse((o) => { o.geometry?.dispose(); o.material?.dispose(); });
@@ -144,7 +257,7 @@ function capturedCameras(t) {
   });
 }
 
-async function loadPoints(url) {
+async function loadPoints(url) { // the sparse SfM points, shown until the frozen moment has loaded
   try {
     return new THREE.PLYLoader().parse(await getBytes(url));
   } catch (err) {
@@ -164,8 +277,11 @@ export function shotDesigner(slot, scene, submit) {
   const canvas = h('canvas', { class: 'view3d', tabindex: 0, role: 'img',
     'aria-label': '3D view of the captured cameras, the scene points and the shot path: drag to orbit, scroll to zoom, arrow keys to pan' });
   const caption = h('p', { class: 'caption', id: 'designer-caption', 'aria-live': 'polite' }, 'Loading the cameras…');
-  const legend = h('p', { class: 'caption' }, 'Grey: the captured cameras. The path is coloured by time: blue at the ' +
-    'start of the clip, green in the middle, red at the end.');
+  const legend = h('p', { class: 'caption' }, 'The scene frozen at the chosen moment, from your clip\'s pixels on the ' +
+    'trained depth. Grey: the captured cameras. The path is coloured by time: blue at the start of the clip, green ' +
+    'in the middle, red at the end.');
+  const momentStatus = h('p', { class: 'caption', id: 'moment-status', 'aria-live': 'polite' }, '');
+  const flyButton = h('button', { type: 'button', id: 'path-fly', disabled: true }, '▶ Look through the path');
   const alert = h('p', { class: 'alert', role: 'alert', id: 'designer-error', hidden: true });
 
   const preset = h('select', { name: 'preset', id: 'path-preset' },
@@ -212,7 +328,8 @@ export function shotDesigner(slot, scene, submit) {
       h('button', { type: 'button', id: 'path-download', onclick: download }, 'Download path JSON'),
       h('button', { type: 'button', onclick: () => uploadInput.click() }, 'Upload path JSON'), uploadInput),
     h('div', { class: 'actions' }, previewButton, renderButton));
-  slot.append(h('div', { class: 'designer' }, h('div', { class: 'view-wrap' }, canvas, caption, legend), controls), alert);
+  slot.append(h('div', { class: 'designer' }, h('div', { class: 'view-wrap' }, canvas,
+    h('div', { class: 'actions' }, flyButton, momentStatus), caption, legend), controls), alert);
 
   let view = null;
   let current = null; // the camera path shown (and posted), nerfstudio JSON
@@ -243,9 +360,13 @@ export function shotDesigner(slot, scene, submit) {
     current = cp;
     view?.setPath(cp);
     const t = cp.camera_path.map((c) => c.render_time);
+    const sweep = !uploaded && ['bullet', 'slowmo'].includes(preset.value)
+      ? (Number(extend.value) ? `, sweeping ${Math.round(100 * Number(extend.value))}% past the seen views at each end`
+        : ', within the seen views') : '';
     caption.textContent = `${counts} · ${what}: ${cp.camera_path.length} cameras, ${cp.render_width}×${cp.render_height}, ` +
-      `time ${Math.min(...t).toFixed(2)}–${Math.max(...t).toFixed(2)}`;
+      `time ${Math.min(...t).toFixed(2)}–${Math.max(...t).toFixed(2)}${sweep}`;
     caption.dataset.pathCameras = cp.camera_path.length;
+    flyButton.disabled = !view;
   }
 
   async function refreshPath() {
@@ -263,6 +384,52 @@ export function shotDesigner(slot, scene, submit) {
   function schedule() { clearTimeout(timer); timer = setTimeout(refreshPath, 200); }
   presetControls.addEventListener('input', schedule);
   presetControls.addEventListener('change', schedule);
+
+  // The frozen moment at the slider's time: reloaded 250 ms after the slider stops (at once on release); an
+  // answer overtaken by a newer request is dropped. Its status says how long from release to drawn.
+  let momentSeq = 0, momentTimer = null, asked = 0, momentLink = scene.links.moment;
+  async function loadMoment() {
+    if (!view || !momentLink) return;
+    const seq = ++momentSeq, t = Number(time.value);
+    momentStatus.textContent = `Loading the moment at ${t.toFixed(2)}…`;
+    momentStatus.setAttribute('aria-busy', 'true');
+    momentStatus.classList.add('busy');
+    try {
+      const res = await getResponse(momentLink, { time: t });
+      const data = await res.arrayBuffer();
+      if (seq !== momentSeq) return;
+      const g = parseMoment(data);
+      view.setMoment(g);
+      await new Promise((r) => requestAnimationFrame(r));
+      if (seq !== momentSeq) return;
+      const ms = Math.round(performance.now() - asked), n = g.getAttribute('position').count;
+      const at = Number(res.headers.get('X-Moment-Time'));
+      momentStatus.textContent = `Frozen at ${at.toFixed(2)} (the nearest frame of the clip): ${n.toLocaleString('en')} ` +
+        `points, ${(data.byteLength / 1e6).toFixed(1)} MB, drawn in ${(ms / 1000).toFixed(1)} s`;
+      Object.assign(momentStatus.dataset, { points: n, time: at, bytes: data.byteLength, ms });
+    } catch (err) {
+      if (seq === momentSeq) momentStatus.textContent = `The frozen moment could not be loaded: ${err.message}`;
+    } finally {
+      if (seq === momentSeq) { momentStatus.removeAttribute('aria-busy'); momentStatus.classList.remove('busy'); }
+    }
+  }
+  function momentSoon(delay) {
+    clearTimeout(momentTimer);
+    asked = performance.now();
+    momentTimer = setTimeout(loadMoment, delay);
+  }
+  time.addEventListener('input', () => momentSoon(250));
+  time.addEventListener('change', () => momentSoon(0));
+
+  flyButton.addEventListener('click', () => {
+    if (!current || !view) return;
+    flyButton.textContent = '■ Stop';
+    canvas.dataset.flying = 'true';
+    view.fly(current, (i, p) => {
+      canvas.dataset.viewFrame = i;
+      canvas.dataset.viewPosition = JSON.stringify([p.x, p.y, p.z]);
+    }, () => { flyButton.textContent = '▶ Look through the path'; canvas.dataset.flying = 'false'; });
+  });
 
   function download() {
     if (!current) return;
@@ -342,12 +509,16 @@ export function shotDesigner(slot, scene, submit) {
       caption.dataset.cameras = cams.length;
       caption.dataset.points = n;
       caption.textContent = counts;
+      if (momentLink) momentSoon(0);
+      else momentStatus.textContent = 'The scene frozen in 3D appears here once training has finished.';
       await refreshPath();
     } catch (err) { showError(err); }
   })();
 
   return {
     setEnabled(on) { previewButton.disabled = renderButton.disabled = !on; },
-    dispose() { clearTimeout(timer); view?.dispose(); },
+    // the scene polled again: once training has ended, its frozen moment
+    update(s) { if (s.links.moment && !momentLink) { momentLink = s.links.moment; if (view?.cams) momentSoon(0); } },
+    dispose() { clearTimeout(timer); clearTimeout(momentTimer); momentSeq++; view?.dispose(); },
   };
 }

@@ -129,6 +129,7 @@ export function sceneView(main, sceneId, authLost) {
     }
     const usable = !['failed', 'canceled'].includes(scene.state);
     designer?.setEnabled(usable);
+    designer?.update(scene);
     renders.setUsable(usable);
     const wait = designerSlot.querySelector('#designer-wait');
     if (wait && !usable) wait.textContent = `This scene is ${scene.state}: no shot can be rendered from it.`;
