@@ -347,8 +347,9 @@ class Trainer:
         meta: SceneMeta = self.data.meta
         k = len(meta.names) // 2
         cam = meta.frame_intrinsics[k]
-        h = min(self.cfg.train.preview_height, cam.height)
-        intr = cam.scaled(round(cam.width * h / cam.height), h)
+        # the shorter side at preview_height: a portrait clip's preview as sharp as a landscape one's
+        scale = min(self.cfg.train.preview_height, cam.width, cam.height) / min(cam.width, cam.height)
+        intr = cam.scaled(max(1, round(cam.width * scale)), max(1, round(cam.height * scale)))
         self.model.eval()
         with torch.no_grad():
             img = render_image(self.model, self.model.c2w[k], intr, SceneMeta.field_time(meta.times[k]),

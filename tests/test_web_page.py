@@ -106,6 +106,10 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     page.get_by_role("button", name="Upload").click()
     expect(page).to_have_url(re.compile(r"#/scenes/scn_"), timeout=30_000)
     expect(page.get_by_role("heading", name="web take")).to_be_visible()
+    # the status bar sampled every 100 ms over the whole job: within a stage it never goes backwards
+    page.evaluate("""() => { window.seenProgress = []; setInterval(() => {
+        const p = document.querySelector('#scene-status progress');
+        if (p) window.seenProgress.push([p.getAttribute('aria-label'), p.value]); }, 100); }""")
 
     title = page.locator(".title-row .badge")
     expect(title).to_have_text("training", timeout=240_000)
@@ -117,6 +121,14 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     shots(page, "training")
     expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)
+    seen = page.evaluate("window.seenProgress")
+    by_stage: dict[str, list[float]] = {}
+    for label, value in seen:
+        by_stage.setdefault(label, []).append(value)
+    assert "Training progress" in by_stage and len(set(by_stage["Training progress"])) > 2, by_stage.keys()
+    for label, values in by_stage.items():
+        drops = [(a, b) for a, b in zip(values, values[1:]) if b < a]
+        assert not drops, f"{label} went backwards: {drops[:5]}"
     assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
     # the preview says its size and is enlarged by whole pixels, at most 4x (not stretched to the column)
     natural, shown = page.locator("#preview").evaluate("img => [img.naturalWidth, img.getBoundingClientRect().width]")
@@ -182,6 +194,9 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     assert card.locator(".strip img").count() == 8
     assert card.get_by_role("link", name=re.compile("Download mp4")).get_attribute("href").endswith("/video.mp4")
     shots(page, "render-playing")
+    assert video.get_attribute("poster").endswith("/frames/0.png")  # not black until played
+    expect(card).to_contain_text("8 frames (0.27 s)")  # a short shot's length, which its player shows as 0:00
+    check_players_fit(stack, key, page, shots)
 
     page.set_viewport_size({"width": 820, "height": 1180})  # a tablet held upright
     page.wait_for_timeout(300)
@@ -234,6 +249,27 @@ def check_frozen_moment(stack, key, page, shots) -> None:
     centre = [path["camera_path"][-1]["camera_to_world"][k] for k in (3, 7, 11)]
     assert max(abs(a - b) for a, b in zip(last, centre)) < 1e-4 * (1 + max(map(abs, centre))), (last, centre)
     shots(page, "designer")
+
+
+def check_players_fit(stack, key, page, shots) -> None:
+    """In a 1400x900 window, a portrait shot's player is wholly visible (no taller than 70% of the window), as
+    the landscape one's is."""
+    sid = page.url.rsplit("/", 1)[-1]
+    with stack.client(key) as c:
+        r = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "frames": 2, "width": 270,
+                                                                   "height": 480}, "samples": 4, "textured": False,
+                                                        "label": "portrait"})
+        assert r.status_code == 202, r.text
+    page.set_viewport_size({"width": 1400, "height": 900})
+    portrait = page.locator(f"article.render[data-render='{r.json()['id']}']")
+    expect(portrait).to_have_attribute("data-state", "ready", timeout=240_000)
+    for v in page.locator("article.render video").all():
+        v.evaluate("v => new Promise(r => v.readyState >= 1 ? r() : v.onloadedmetadata = () => r())")
+        box = v.bounding_box()
+        assert box["height"] <= 0.7 * 900 + 1 and box["width"] <= 1400, box
+    assert portrait.locator("video").bounding_box()["height"] > 300  # fitted, not shrunk to a thumbnail
+    portrait.scroll_into_view_if_needed()
+    shots(page, "portrait-player")
 
 
 def test_bad_key_rejected_upload_and_failed_job_say_why(stack, page, tmp_path, shots):

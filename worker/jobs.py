@@ -75,13 +75,23 @@ STAGE_WORDS = {"frames": "reading the frames", "initial_masks": "first motion ma
                "render": "rendering"}
 
 
+# a stage's nsff_core steps each count 0..1 on their own: their share of the stage's one bar (about their share of
+# its time on a 4-minute run), so the bar never jumps back when training hands over to the textures and scores
+TRAIN_PHASES = {"train": (0.0, 0.85), "sources": (0.85, 0.95), "eval": (0.95, 1.0)}
+
+
 class Reporter:
     """The progress callback handed to nsff_core: writes {fraction, message, eta_s} into the record and the
-    job's meta at most once a second, and raises Canceled once the record is no longer in `state`."""
+    job's meta at most once a second, and raises Canceled once the record is no longer in `state`. With `phases`
+    ({step: (start, end)}) each step's fraction is placed in its share of the whole; the fraction shown never
+    goes down within an attempt."""
 
-    def __init__(self, ctx: _Context, kind: str, rid: str, state: str, stage: str, interval_s: float = 1.0):
+    def __init__(self, ctx: _Context, kind: str, rid: str, state: str, stage: str, interval_s: float = 1.0,
+                 phases: dict[str, tuple[float, float]] | None = None):
         self.ctx, self.kind, self.rid, self.state, self.stage = ctx, kind, rid, state, stage
         self.interval_s = interval_s
+        self.phases = phases or {}
+        self.shown = 0.0
         self.t0 = time.monotonic()
         self.f0: float | None = None
         self.last = 0.0
@@ -95,6 +105,10 @@ class Reporter:
         from nsff_core.checkpoints import checkpoints
 
         t = time.monotonic()
+        if step in self.phases:
+            a, b = self.phases[step]
+            fraction = a + (b - a) * fraction
+        fraction = self.shown = max(self.shown, fraction)
         if self.f0 is None:
             self.f0, self.t0 = fraction, t
         # a new checkpoint goes to the store at once, not at the next throttled report: a fast run writes
@@ -185,7 +199,7 @@ def _extract_capture(archive: Path, dest: Path) -> Path:
 def prepare_job(scene_id: str) -> str:
     ctx = _Context()
     scene = ctx.records.transition("scene", scene_id, "preparing", only_from={"queued", "preparing"},
-                                   stage="prepare", error=None)
+                                   stage="prepare", error=None, progress=progress_info(0.0, "starting to prepare"))
     if scene is None:
         done = ctx.records.get("scene", scene_id)
         if done and done["state"] == "training" and not queue.is_pending(ctx.conn, "train", scene_id):
@@ -243,6 +257,9 @@ def train_job(scene_id: str) -> str:
         release_waiting_renders(ctx.records, ctx.conn, ctx.settings, scene_id)
     if scene is None or scene["state"] != "training":
         return "skipped: not training"
+    # no longer "queued": a worker has it (the fraction a resumed attempt had is kept)
+    ctx.records.transition("scene", scene_id, only_from={"training"}, progress=progress_info(
+        (scene.get("progress") or {}).get("fraction", 0.0), "starting training"))
     from nsff_core.checkpoints import is_checkpoint, latest_checkpoint
     from nsff_core.config import Config
     from nsff_core.scene_data import SceneError
@@ -254,7 +271,7 @@ def train_job(scene_id: str) -> str:
     if stored and not any(is_checkpoint(k) for k in stored):
         # an attempt that died before its first checkpoint: keep it aside, start afresh
         st.move_prefix(run_prefix, f"{scene_key(scene_id)}/run.incomplete-{int(time.time())}")
-    report = Reporter(ctx, "scene", scene_id, "training", "train")
+    report = Reporter(ctx, "scene", scene_id, "training", "train", phases=TRAIN_PHASES)
     try:
         with st.workdir(prepared_key(scene_id), pull=True, push=False) as prepared, \
                 st.workdir(run_prefix, pull=True, push=True) as run:
@@ -306,7 +323,7 @@ def release_waiting_renders(records: Records, conn, settings: Settings, scene_id
 def render_job(render_id: str) -> str:
     ctx = _Context()
     r = ctx.records.transition("render", render_id, "rendering", only_from={"queued", "rendering"}, stage="render",
-                               error=None)
+                               error=None, progress=progress_info(0.0, "starting to render"))
     if r is None:
         return "skipped: not queued"
     from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path

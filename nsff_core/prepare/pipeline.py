@@ -450,9 +450,10 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
         if mono is None and np.mean(masked) > 0.005:
             run.report["warnings"].append(
                 "no depth model was installed, so nothing tells how far away the moving subject is: it will look "
-                "right from the cameras that filmed it, but may drift or fade in views far from them; a monocular "
-                "depth model tells it: `bullettime models` says how to add one to the model store (on a server, "
-                "its administrator adds it on the worker hosts)")
+                "right from the cameras that filmed it, but may drift or fade in views far from them. A monocular "
+                "depth model tells it: on a BulletTime server, ask its administrator to add one to the worker "
+                "hosts' model store (`bullettime models` there prints the command for each), then upload the clip "
+                "again; on your own machine, run `bullettime models` and prepare again")
 
     with run.stage("bounds"):
         if cap.bounds is not None:

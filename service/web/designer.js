@@ -45,32 +45,29 @@ function previewSize(w, ht) {
 
 // The frozen moment's blocks (GET /v1/scenes/{id}/moment: each b'BTM1', u8 layer, 3 zero bytes, u32 count, f32
 // origin[3], f32 step[3], f32 time; i16 positions [N, 3]; u8 colours [N, 3]; parts padded to 4 bytes) as one
-// point geometry: world = origin + step * (q + 32768).
+// point geometry per block: [{layer (0 static, 1 moving), time, geometry}], world = origin + step * (q + 32768).
 export function parseMoment(buffer) {
   const dv = new DataView(buffer);
-  const pos = [], col = [];
-  let at = 0, n = 0;
+  const blocks = [];
+  let at = 0;
   while (at < buffer.byteLength) {
     if (dv.getUint32(at, false) !== 0x42544d31) throw new Error(`not a frozen moment (byte ${at})`);
-    const count = dv.getUint32(at + 8, true);
+    const layer = dv.getUint8(at + 4), count = dv.getUint32(at + 8, true), time = dv.getFloat32(at + 36, true);
     const o = [0, 1, 2].map((k) => dv.getFloat32(at + 12 + 4 * k, true));
     const st = [0, 1, 2].map((k) => dv.getFloat32(at + 24 + 4 * k, true));
     at += 40;
     const q = new Int16Array(buffer, at, 3 * count);
     at += 6 * count + ((4 - (6 * count) % 4) % 4);
-    const c = new Uint8Array(buffer, at, 3 * count);
+    const colour = new Uint8Array(buffer.slice(at, at + 3 * count));
     at += 3 * count + ((4 - (3 * count) % 4) % 4);
-    const p = new Float32Array(3 * count);
-    for (let i = 0; i < 3 * count; i++) p[i] = o[i % 3] + st[i % 3] * (q[i] + 32768);
-    pos.push(p); col.push(c); n += count;
+    const position = new Float32Array(3 * count);
+    for (let i = 0; i < 3 * count; i++) position[i] = o[i % 3] + st[i % 3] * (q[i] + 32768);
+    const geometry = new THREE.BufferGeometry();
+    geometry.setAttribute('position', new THREE.BufferAttribute(position, 3));
+    geometry.setAttribute('color', new THREE.BufferAttribute(colour, 3, true));
+    blocks.push({ layer, time, geometry });
   }
-  const position = new Float32Array(3 * n), colour = new Uint8Array(3 * n);
-  let k = 0;
-  pos.forEach((p, i) => { position.set(p, k); colour.set(col[i], k); k += p.length; });
-  const g = new THREE.BufferGeometry();
-  g.setAttribute('position', new THREE.BufferAttribute(position, 3));
-  g.setAttribute('color', new THREE.BufferAttribute(colour, 3, true));
-  return g;
+  return blocks;
 }
 
 // [lo, hi] percentiles of one coordinate of many points: a robust box for framing the view
@@ -129,25 +126,21 @@ class View3D {
     this.frame(pos);
   }
 
-  // The view fitted to the captured cameras and the scene's points (5-95th percentiles, so a few stray points
-  // far off do not shrink it), seen from behind the cameras along their mean view, the capture's up direction
-  // up; frustums sized to the cameras' spacing and the scene, so they read at this zoom.
+  // The view on the scene as the clip saw it: from a little behind and above the mean captured camera, looking at
+  // the points' median, the capture's up direction up (a bounding box would be set by a far background and leave
+  // the subject a speck); frustums sized to the cameras' spacing and the scene, so they read at this zoom.
   frame(pos) {
     const cams = this.cams, centres = this.centres;
-    const pts = pos && pos.count ? Array.from({ length: Math.min(pos.count, 20000) }, (_, i) =>
-      new THREE.Vector3().fromBufferAttribute(pos, Math.floor(i * pos.count / Math.min(pos.count, 20000)))) : [];
-    const all = [...pts, ...centres];
-    const box = new THREE.Box3(
-      new THREE.Vector3(spread(all.map((v) => v.x))[0], spread(all.map((v) => v.y))[0], spread(all.map((v) => v.z))[0]),
-      new THREE.Vector3(spread(all.map((v) => v.x))[1], spread(all.map((v) => v.y))[1], spread(all.map((v) => v.z))[1]));
-    for (const c of centres) box.expandByPoint(c);
+    const k = pos && pos.count ? Math.min(pos.count, 20000) : 0;
+    const pts = Array.from({ length: k }, (_, i) => new THREE.Vector3().fromBufferAttribute(pos, Math.floor(i * pos.count / k)));
     const target = pts.length ? new THREE.Vector3(median(pts.map((v) => v.x)), median(pts.map((v) => v.y)),
-      median(pts.map((v) => v.z))) : box.getCenter(new THREE.Vector3());
-    const radius = Math.max(1e-3, 0.5 * box.getSize(new THREE.Vector3()).length());
+      median(pts.map((v) => v.z)))
+      : centres.reduce((a, c) => a.add(c), new THREE.Vector3()).divideScalar(centres.length);
+    const depth = Math.max(1e-3, median(centres.map((c) => c.distanceTo(target))));
+    const radius = Math.max(spread(pts.map((p) => p.distanceTo(target)), 0, 0.95)[1], 2 * depth);
     const steps = centres.slice(1).map((c, i) => c.distanceTo(centres[i]));
     const gap = steps.length ? median(steps) : 0;
-    const depth = Math.max(1e-3, median(centres.map((c) => c.distanceTo(target))));
-    this.size = Math.min(0.15 * depth, Math.max(2 * gap, 0.05 * depth));
+    this.size = Math.min(0.1 * depth, Math.max(2 * gap, 0.04 * depth));
     if (this.frusta) { this.scene.remove(this.frusta); this.frusta.geometry.dispose(); }
     const lines = cams.flatMap((c) => frustum(c.m, c.fov, c.aspect, this.size));
     this.frusta = segments(lines, lines.map(() => new THREE.Color(0x8893a5)));
@@ -156,8 +149,9 @@ class View3D {
     if (view.lengthSq() < 1e-12) view.set(0, 0, 1);
     view.normalize(); // cameras look down -z: +z points back, behind them
     this.camera.up.copy(this.up.lengthSq() ? this.up : new THREE.Vector3(0, 1, 0));
-    const fit = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2));
-    this.camera.position.copy(target).addScaledVector(view, 0.8 * fit).addScaledVector(this.camera.up, 0.2 * radius);
+    // from behind the mean camera, a little above it: the clip's own view of the scene, the cameras in front
+    const mean = centres.reduce((a, c) => a.add(c), new THREE.Vector3()).divideScalar(centres.length);
+    this.camera.position.copy(mean).addScaledVector(view, 0.6 * depth).addScaledVector(this.camera.up, 0.2 * depth);
     this.camera.near = radius * 1e-3;
     this.camera.far = radius * 1e3;
     this.controls.target.copy(target);
@@ -166,14 +160,23 @@ class View3D {
     this.fit();
   }
 
-  // The frozen moment's points replace the sparse ones; the first one also refits the view to them.
-  setMoment(geometry) {
+  // The frozen moment's layers replace the sparse points (the moving subject's drawn larger, so it stands out
+  // among the static points); the first moment also refits the view to its static points.
+  setMoment(blocks) {
     const first = !this.moment;
-    if (this.moment) { this.scene.remove(this.moment); this.moment.geometry.dispose(); this.moment.material.dispose(); }
-    this.moment = new THREE.Points(geometry, new THREE.PointsMaterial({ size: 2, sizeAttenuation: false, vertexColors: true }));
+    if (this.moment) {
+      this.scene.remove(this.moment);
+      this.moment.traverse((o) => { o.geometry?.dispose(); o.material?.dispose(); });
+    }
+    this.moment = new THREE.Group();
+    for (const b of blocks) {
+      this.moment.add(new THREE.Points(b.geometry, new THREE.PointsMaterial({ size: b.layer === 1 ? 3.5 : 2,
+        sizeAttenuation: false, vertexColors: true })));
+    }
     this.scene.add(this.moment);
     if (this.sparse) this.sparse.visible = false;
-    if (first && this.cams) this.frame(geometry.getAttribute('position'));
+    const still = blocks.find((b) => b.layer === 0);
+    if (first && this.cams && still) this.frame(still.geometry.getAttribute('position'));
     this.draw();
   }
 
@@ -398,11 +401,12 @@ export function shotDesigner(slot, scene, submit) {
       const res = await getResponse(momentLink, { time: t });
       const data = await res.arrayBuffer();
       if (seq !== momentSeq) return;
-      const g = parseMoment(data);
-      view.setMoment(g);
+      const blocks = parseMoment(data);
+      view.setMoment(blocks);
       await new Promise((r) => requestAnimationFrame(r));
       if (seq !== momentSeq) return;
-      const ms = Math.round(performance.now() - asked), n = g.getAttribute('position').count;
+      const ms = Math.round(performance.now() - asked);
+      const n = blocks.reduce((k, b) => k + b.geometry.getAttribute('position').count, 0);
       const at = Number(res.headers.get('X-Moment-Time'));
       momentStatus.textContent = `Frozen at ${at.toFixed(2)} (the nearest frame of the clip): ${n.toLocaleString('en')} ` +
         `points, ${(data.byteLength / 1e6).toFixed(1)} MB, drawn in ${(ms / 1000).toFixed(1)} s`;

@@ -23,9 +23,11 @@ function shot(r) {
 function player(r) {
   const res = r.result;
   const video = h('video', { controls: true, muted: true, playsinline: true, preload: 'metadata', loop: true,
-    src: r.links.video, width: res.width, height: res.height, 'aria-label': `render ${r.label || r.id}` });
-  // a small render is not stretched past 4x its size, nor below the width its controls need
-  video.style.maxWidth = `${Math.min(768, Math.max(4 * res.width, 240))}px`;
+    src: r.links.video, width: res.width, height: res.height, poster: r.links.frame.replace('{index}', 0),
+    'aria-label': `render ${r.label || r.id}` });
+  // a small render is not stretched past 4x its size, nor below the width its controls need; a tall one is
+  // never taller than 70% of the window (a portrait shot fits a laptop's screen whole)
+  video.style.maxWidth = `min(${Math.min(768, Math.max(4 * res.width, 240))}px, calc(70vh * ${res.width / res.height}))`;
   const picks = Array.from({ length: Math.min(STRIP, res.frames) },
     (_, k) => Math.round(k * (res.frames - 1) / Math.max(1, Math.min(STRIP, res.frames) - 1)));
   const strip = h('ol', { class: 'strip', 'aria-label': 'frames' }, [...new Set(picks)].map((i) =>
@@ -35,7 +37,8 @@ function player(r) {
   const downloads = h('p', { class: 'downloads' },
     h('a', { href: r.links.video, download: `${r.id}.mp4` }, `Download mp4 (${bytes(res.video_bytes)})`), ' · ',
     h('a', { href: r.links.frames_zip, download: `${r.id}-frames.zip` }, 'Download frames (zip of PNG)'),
-    ` · ${res.frames} frames, ${res.width}×${res.height}, ${res.fps} fps` +
+    ` · ${res.frames} frames (${(res.frames / res.fps).toFixed(res.frames / res.fps < 10 ? 2 : 1)} s), ` +
+    `${res.width}×${res.height}, ${res.fps} fps` +
     (r.label === 'preview' ? ' (a quick preview: a quarter of the size, few samples)' : ''));
   return [video, strip, downloads];
 }
