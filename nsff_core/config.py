@@ -212,7 +212,7 @@ class TrainConfig:
     checkpoint_every: int = 1000  # steps between checkpoints (a run resumes from the latest)
     keep_checkpoints: int = 2  # the newest this many are kept
     preview_every: int = 5000  # steps between preview renders (previews/)
-    preview_height: int = 96  # pixels on the preview's shorter side (its height for a landscape clip)
+    preview_height: int = 72  # pixels on the preview's shorter side (its height for a landscape clip)
 
 
 @dataclass

@@ -4,14 +4,16 @@ Baked from a run's source frames (`sources`: each frame's rendered depth, its pi
 of the scene's transforms.json, as the textured renders lift the clip's pixels:
     static layer   every source frame's pixels outside its (grown) motion mask, lifted by its depth, thinned to
                    one point per voxel of about a pixel's footprint at the scene's typical depth
-    dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth
+    dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth; between frames
+                   n and n+1 (`BETWEEN` moments each), the nearer frame's moving points carried there by the run's
+                   scene flow (`carry`), as NSFF renders a time between frames
 Depths are median-filtered and depth edges dropped (`smooth_depth`): the surface render blends foreground and
 background there and would leave a trail of points between them.
 
 Written beside the sources (`write_moment`):
     sources/moment/moment.json        the step, the frames' names and times, each layer's file and point count
     sources/moment/static.bin         one block
-    sources/moment/dynamic/NAME.bin   one block per frame
+    sources/moment/dynamic/NAME.bin   one block per frame; NAME+K.bin the K-th moment after it (K = 1..BETWEEN)
 A block (little-endian, every part 4-byte aligned, so blocks can be sent back to back and read in place):
     magic b"BTM1", u8 layer (0 static, 1 dynamic), 3 bytes zero, u32 count N, f32 origin [3], f32 step [3],
     f32 time; i16 positions [N, 3] (world = origin + step * (q + 32768)); zero pad to 4; u8 colours [N, 3]
@@ -22,6 +24,7 @@ from __future__ import annotations
 import os
 import shutil
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -39,6 +42,10 @@ STATIC_POINTS = 200_000  # the static layer's cap: with a dynamic layer, a few M
 DYNAMIC_POINTS = 50_000  # one frame's cap
 EDGE_TOLERANCE = 0.05  # relative depth step to a neighbour that makes a pixel a depth edge
 VOXEL_PX = 1.5  # the static layer's voxel: this many pixels' footprint at the scene's typical depth
+BETWEEN = 3  # moments baked between two frames: the designer's slider (steps of 0.01) finds one within 1/8 frame
+# carry(points [N, 3], n, direction +1 / -1, alpha) -> points [N, 3]: frame n's points moved the share alpha of the
+# way to frame n + direction by the scene flow (world units of transforms.json)
+Carry = Callable[[np.ndarray, int, int, float], np.ndarray]
 
 
 def lift(depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -130,11 +137,11 @@ def _static_ok(mask: np.ndarray, dilate_px: int) -> np.ndarray:
 
 
 def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame_intrinsics: list[Intrinsics],
-                 mask_dilate_px: int = 3, far: float = 4.0) -> Path:
+                 mask_dilate_px: int = 3, far: float = 4.0, carry: Carry | None = None) -> Path:
     """Bake the frozen-moment layers of a run's sources folder into sources/moment (replaced whole). world_c2w
     [N, 4, 4]: the frames' cameras in the frame of transforms.json; scale: normalised units per world unit (the
     sources' depths are normalised); far: points beyond this many typical depths are dropped (the NDC far plane's
-    background would stretch the view)."""
+    background would stretch the view); carry: the scene flow, for the moments between frames (None: none)."""
     sources = Path(sources)
     info = read_json(sources / "sources.json")
     names, times = info["names"], info["times"]
@@ -145,7 +152,7 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     # about 4x the static cap in candidates before thinning, spread evenly over the frames
     pixels = sum(i.width * i.height for i in frame_intrinsics)
     stride = max(1, int(np.ceil(np.sqrt(pixels / (4 * STATIC_POINTS)))))
-    static_pts, static_rgb, frames = [], [], []
+    static_pts, static_rgb, frames, moving_layers = [], [], [], []
     for j, name in enumerate(names):
         intr = frame_intrinsics[j]
         depth, rgb, mask, ok = _frame(sources, name)
@@ -161,9 +168,22 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         if len(dp) > DYNAMIC_POINTS:
             pick = np.linspace(0, len(dp) - 1, DYNAMIC_POINTS).astype(np.int64)
             dp, dc = dp[pick], dc[pick]
+        moving_layers.append((dp, dc))
         (tmp / "dynamic" / f"{name}.bin").write_bytes(encode_block(DYNAMIC, dp, dc, times[j]))
         frames.append({"name": name, "time": float(times[j]), "points": int(len(dp)),
                        "file": f"dynamic/{name}.bin"})
+    for j in range(len(names) - 1) if carry is not None else ():
+        for k in range(1, BETWEEN + 1):
+            alpha = k / (BETWEEN + 1)
+            t = times[j] + alpha * (times[j + 1] - times[j])
+            # from the nearer frame: frame j forward, or frame j + 1 backward
+            src, direction, share = (j, 1, alpha) if alpha <= 0.5 else (j + 1, -1, 1 - alpha)
+            dp, dc = moving_layers[src]
+            dp = carry(dp, src, direction, share) if len(dp) else dp
+            file = f"dynamic/{names[j]}+{k}.bin"
+            (tmp / file).write_bytes(encode_block(DYNAMIC, dp, dc, t))
+            frames.append({"name": names[src], "time": float(t), "points": int(len(dp)), "file": file})
+    frames.sort(key=lambda f: f["time"])
     pts, rgb = np.concatenate(static_pts), np.concatenate(static_rgb)
     fx = float(np.median([i.fx for i in frame_intrinsics]))
     keep = thin_to_voxels(pts, VOXEL_PX * typical / scale / fx)

@@ -38,9 +38,9 @@ from nsff_core.config import Config, TextureConfig
 from nsff_core.files import read_json, write_json
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.model import NSFFModel
-from nsff_core.moment import MOMENT, write_moment
+from nsff_core.moment import MOMENT, Carry, write_moment
 from nsff_core.progress import Progress, silent
-from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres
+from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres, world_to_ndc
 from nsff_core.scene_data import SceneMeta
 
 SOURCES = "sources"  # the folder in a run
@@ -139,7 +139,7 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
         "full_size": full if full and any(f.get("full_file_path") for f in frames) else None,
         "typical_depth": float(np.median(depth_medians)) if depth_medians else 1.0})
     progress("sources", 0.99, "the frozen moments, for the shot designer")
-    _write_moment(tmp, model.meta, cfg)
+    _write_moment(tmp, model, cfg)
     final = run_dir / SOURCES
     old = run_dir / f".{SOURCES}.old-{os.getpid()}"
     if final.exists():
@@ -173,13 +173,40 @@ def ensure_sources(run_dir: str | Path, model: NSFFModel, progress: Progress = s
                                "give the run its scene back")
         write_sources(model, scene, run_dir, cfg, _held_out(run_dir, model), progress)
     elif not (run_dir / SOURCES / MOMENT / "moment.json").is_file():  # sources written before frozen moments
-        _write_moment(run_dir / SOURCES, model.meta, cfg)
+        _write_moment(run_dir / SOURCES, model, cfg)
     return SourceFrames(run_dir, model, cfg, exclude)
 
 
-def _write_moment(folder: Path, meta: SceneMeta, cfg: TextureConfig) -> Path:
+def _write_moment(folder: Path, model: NSFFModel, cfg: TextureConfig) -> Path:
+    meta = model.meta
     return write_moment(folder, meta.world_cameras(), float(meta.normalization["scale"]), meta.frame_intrinsics,
-                        cfg.mask_dilate_px)
+                        cfg.mask_dilate_px, carry=scene_flow_carry(model))
+
+
+def scene_flow_carry(model: NSFFModel, chunk: int = 65536) -> Carry:
+    """`moment.Carry` from the run's dynamic field: points of frame n in the frame of transforms.json -> NDC, moved
+    by alpha times its scene flow to frame n -+ 1 (an NDC offset, NSFF's fractional-time splatting's), and back."""
+    meta = model.meta
+    to_norm = np.linalg.inv(np.asarray(meta.normalization["average_pose"], dtype=np.float64))
+    to_world = np.asarray(meta.normalization["average_pose"], dtype=np.float64)
+    s = float(meta.normalization["scale"])
+    device = model.c2w.device
+
+    @torch.no_grad()
+    def carry(points: np.ndarray, n: int, direction: int, alpha: float) -> np.ndarray:
+        out = []
+        for k in range(0, len(points), chunk):
+            p = points[k:k + chunk].astype(np.float64)
+            xn = (p @ to_norm[:3, :3].T + to_norm[:3, 3]) * s
+            x = world_to_ndc(torch.from_numpy(xn).float().to(device), meta.ndc)
+            d = torch.zeros_like(x)
+            d[:, 2] = -1.0  # view directions: the flow does not depend on them
+            flows = model.query_dynamic(x[:, None], SceneMeta.field_time(meta.times[n]), d, 0.0)
+            flow = (flows.flow_fwd if direction > 0 else flows.flow_bwd)[:, 0]
+            moved = ndc_to_world(x + alpha * flow, meta.ndc).double().cpu().numpy() / s
+            out.append(moved @ to_world[:3, :3].T + to_world[:3, 3])
+        return np.concatenate(out) if out else points
+    return carry
 
 
 def texture_config(run_dir: str | Path) -> TextureConfig:

@@ -192,8 +192,8 @@ class Moment(NamedTuple):
 
 
 def moment(ctx: Context, caller: Caller, sid: str, time: float) -> Moment:
-    """The frozen moment nearest `time` (the dynamic layer is baked at the source frames' times, when training
-    ends): the static points and that frame's moving ones, as nsff_core.moment writes them."""
+    """The frozen moment nearest `time` (baked when training ends at the frames' times and between them): the
+    static points and that moment's moving ones, as nsff_core.moment writes them."""
     rec = get(ctx, caller, sid)
 
     def missing(why: str) -> ApiError:

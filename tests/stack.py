@@ -131,3 +131,12 @@ def write_static_clip(path: Path, frames: int = 12) -> Path:
         w.send(img.tobytes())
     w.close()
     return path
+
+
+def moment_times(frame_times: list[float]) -> list[float]:
+    """The times a scene's frozen moments are baked at: its frames' and BETWEEN evenly spaced between each two."""
+    from nsff_core.moment import BETWEEN
+
+    between = [a + k / (BETWEEN + 1) * (b - a) for a, b in zip(frame_times, frame_times[1:])
+               for k in range(1, BETWEEN + 1)]
+    return sorted(frame_times + between)

@@ -132,3 +132,32 @@ def inside_square(points, c2w, mask):
     out = np.zeros(len(points), bool)
     out[ok] = mask[v[ok], u[ok]]
     return out
+
+
+def test_moments_between_frames_are_the_nearer_frames_points_carried_by_the_flow(tmp_path):
+    """With a scene flow (here a hand-made one: every point moves +x by one world unit a frame), BETWEEN moments
+    are baked between two frames at evenly spaced times, each from the nearer frame: frame 1's moving square
+    carried back a quarter of the way for the moment 3/4 of the way from frame 0; frame 0 has nothing moving."""
+    from nsff_core.moment import BETWEEN
+
+    cams = [look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, -1.0])) for x in (0.0, 0.05)]
+    depths = [np.full((INTR.height, INTR.width), 2.0)] * 2
+    moving = np.zeros((INTR.height, INTR.width), bool)
+    moving[8:16, 12:20] = True
+    _sources(tmp_path, cams, depths, [np.zeros_like(moving), moving], [(200, 10, 10), (10, 200, 10)])
+    calls = []
+
+    def carry(points, n, direction, alpha):
+        calls.append((n, direction, alpha))
+        return points + [direction * alpha, 0.0, 0.0]
+
+    out = write_moment(tmp_path, np.array(cams), 1.0, [INTR, INTR], mask_dilate_px=0, carry=carry)
+    index = __import__("json").loads((out / "moment.json").read_text())
+    assert BETWEEN == 3 and [f["time"] for f in index["frames"]] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert [f["points"] for f in index["frames"]] == [0, 0, 0, 64, 64]
+    assert calls == [(1, -1, 0.25)]  # frame 0's empty layer is not carried
+    at_1 = decode_blocks((out / index["frames"][4]["file"]).read_bytes())[0]
+    between = decode_blocks((out / index["frames"][3]["file"]).read_bytes())[0]
+    assert between["time"] == 0.75 and (between["colours"] == at_1["colours"]).all()
+    step = (at_1["points"].max(0) - at_1["points"].min(0)) / 65535
+    assert np.allclose(between["points"], at_1["points"] - [0.25, 0, 0], atol=2 * step.max() + 1e-6)

@@ -16,7 +16,7 @@ import pytest
 from rq import Worker
 from rq.job import Job, JobStatus
 
-from tests.stack import Stack, probe_video, upload, wait_for, write_static_clip
+from tests.stack import Stack, moment_times, probe_video, upload, wait_for, write_static_clip
 from worker import webhooks
 
 pytestmark = pytest.mark.service
@@ -72,9 +72,16 @@ def check_moment(c, scene: dict, cams: dict) -> None:
     assert [b["layer"] for b in blocks] == [STATIC, DYNAMIC]
     assert sum(len(b["points"]) for b in blocks) == int(r.headers["x-moment-points"]) > 1000
     times = [f["time"] for f in cams["frames"]]
-    nearest = min(times, key=lambda t: abs(t - 0.3))
+    nearest = min(moment_times(times), key=lambda t: abs(t - 0.3))
     assert abs(float(r.headers["x-moment-time"]) - nearest) < 1e-5 and abs(blocks[1]["time"] - nearest) < 1e-5
-    frame = cams["frames"][times.index(nearest)]
+    # a moment between frames: the nearer frame's moving points, moved by the scene flow (not that frame's own)
+    between = [t for t in moment_times(times) if t not in times][0]
+    carried = decode_blocks(c.get(scene["links"]["moment"], params={"time": between}).content)[1]
+    src = min(times, key=lambda t: abs(t - between))
+    own = decode_blocks(c.get(scene["links"]["moment"], params={"time": src}).content)[1]
+    assert len(carried["points"]) == len(own["points"]) > 0 and (carried["colours"] == own["colours"]).all()
+    assert 0 < np.abs(carried["points"] - own["points"]).max()
+    frame = cams["frames"][times.index(min(times, key=lambda t: abs(t - 0.3)))]
     intr = Intrinsics.of_frame(cams, frame)
     uv, z = project(blocks[0]["points"].astype(np.float64), np.array(frame["transform_matrix"]), intr.matrix())
     inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < intr.width) & (uv[:, 1] >= 0) & (uv[:, 1] < intr.height)

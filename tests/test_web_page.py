@@ -15,7 +15,7 @@ import pytest
 from nsff_core.config import TRAINING_PRESETS
 from nsff_core.prepare.options import FrameSelection
 from service.schemas import SceneOptions
-from tests.stack import Stack, write_static_clip
+from tests.stack import Stack, moment_times, write_static_clip
 
 pytestmark = [pytest.mark.service, pytest.mark.browser]
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is a test dependency (./bootstrap.sh test)")
@@ -230,15 +230,16 @@ def check_frozen_moment(stack, key, page, shots) -> None:
     with stack.client(key) as c:
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         path = c.get(f"/v1/scenes/{sid}/paths/bullet", params={"frames": 8, "width": 96, "height": 54}).json()
-    times = [f["time"] for f in cams["frames"]]
+    times = moment_times([f["time"] for f in cams["frames"]])
     nearest = lambda t: min(times, key=lambda x: abs(x - t))  # noqa: E731
     assert abs(float(status.get_attribute("data-time")) - nearest(0.5)) < 1e-4
     shots(page, "designer-moment")
     assert drawn_share(page, "canvas.view3d") > 0.08  # the sparse points alone draw a few per cent
     page.locator("#path-time").evaluate("el => { el.value = '0.9'; el.dispatchEvent(new Event('input', {bubbles: true}));"
                                         " el.dispatchEvent(new Event('change', {bubbles: true})); }")
-    expect(status).to_have_attribute("data-time", re.compile("^" + re.escape(f"{nearest(0.9):.6f}"[:6])),
-                                      timeout=20_000)
+    page.wait_for_function("t => Math.abs(Number(document.querySelector('#moment-status').dataset.time) - t) < 1e-4"
+                           " && !document.querySelector('#moment-status').hasAttribute('aria-busy')",
+                           arg=nearest(0.9), timeout=20_000)
     assert int(status.get_attribute("data-ms")) < 10_000
     expect(page.locator("#designer-caption")).to_have_attribute("data-path-cameras", "8", timeout=10_000)
     canvas = page.locator("canvas.view3d")

@@ -95,7 +95,7 @@ MOMENT_RESPONSE = {200: {"description": "the frozen moment's coloured points: bl
                          "then the moving subject's (each: b'BTM1', u8 layer, 3 zero bytes, u32 count N, f32 origin[3], "
                          "f32 step[3], f32 time; i16 positions [N, 3] with world = origin + step * (q + 32768); u8 "
                          "sRGB colours [N, 3]; each part zero-padded to 4 bytes), in the cameras' frame; headers "
-                         "X-Moment-Time (the source frame's time used) and X-Moment-Points",
+                         "X-Moment-Time (the baked moment's time) and X-Moment-Points",
                          "content": {MOMENT_TYPE: {"schema": {"type": "string", "format": "binary"}}}}}
 
 
@@ -103,7 +103,8 @@ MOMENT_RESPONSE = {200: {"description": "the frozen moment's coloured points: bl
             response_class=Response, responses=MOMENT_RESPONSE)
 def get_moment(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep,
                time: Annotated[float, Query(ge=0, le=1, description="0 the start of the clip, 1 its end; the "
-                                            "nearest source frame's moment is sent")] = 0.5):
+                                            "nearest baked moment is sent (the frames' times and 3 between each "
+                                            "two)")] = 0.5):
     m = scenes.moment(ctx, caller, scene_id, time)
     return stored_files(ctx.storage, m.keys, m.sizes, request, MOMENT_TYPE, headers={
         "X-Moment-Time": f"{m.time:.6f}", "X-Moment-Points": str(m.points),

@@ -408,7 +408,7 @@ export function shotDesigner(slot, scene, submit) {
       const ms = Math.round(performance.now() - asked);
       const n = blocks.reduce((k, b) => k + b.geometry.getAttribute('position').count, 0);
       const at = Number(res.headers.get('X-Moment-Time'));
-      momentStatus.textContent = `Frozen at ${at.toFixed(2)} (the nearest frame of the clip): ${n.toLocaleString('en')} ` +
+      momentStatus.textContent = `Frozen at ${at.toFixed(3)}: ${n.toLocaleString('en')} ` +
         `points, ${(data.byteLength / 1e6).toFixed(1)} MB, drawn in ${(ms / 1000).toFixed(1)} s`;
       Object.assign(momentStatus.dataset, { points: n, time: at, bytes: data.byteLength, ms });
     } catch (err) {
