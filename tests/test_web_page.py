@@ -257,8 +257,8 @@ def check_players_fit(stack, key, page, shots) -> None:
     the landscape one's is."""
     sid = page.url.rsplit("/", 1)[-1]
     with stack.client(key) as c:
-        r = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "frames": 2, "width": 270,
-                                                                   "height": 480}, "samples": 4, "textured": False,
+        r = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "frames": 2, "width": 144,
+                                                                   "height": 256}, "samples": 4, "textured": False,
                                                         "label": "portrait"})
         assert r.status_code == 202, r.text
     page.set_viewport_size({"width": 1400, "height": 900})
