@@ -164,7 +164,7 @@ def test_the_movers_weight_is_pulled_to_a_learned_prior_only(tmp_path):
     for name, model in (("learned", str(folder)), ("classical", "none")):
         prepare(capture / "train", tmp_path / name, PrepareOptions(selection=FrameSelection(height=None),
                                                                    depth_model=model))
-        Trainer(tmp_path / name, tmp_path / f"run_{name}", cfg).train()
+        Trainer(tmp_path / name, tmp_path / f"run_{name}", cfg).train(finish=False)  # only its log is read
         seen[name] = [row.get("z_spread") for row in read_log(tmp_path / f"run_{name}")]
     assert any(v is not None and v > 0 for v in seen["learned"]), seen
     assert all(v is None for v in seen["classical"]), seen

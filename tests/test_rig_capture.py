@@ -66,7 +66,7 @@ def test_rig_capture_prepares_trains_and_evaluates_with_each_frames_camera(tmp_p
     from nsff_core.novel_views import load_trained_model
     from nsff_core.trainer import Trainer
     cfg = apply_overrides(preset("rfct-fast"), ["train.steps=300", "train.preview_every=1000000"])
-    result = Trainer(scene, tmp_path / "run", cfg).train()
+    result = Trainer(scene, tmp_path / "run", cfg).train(finish=False)  # its own scores below, no sources
     model = load_trained_model(result.run_dir, device="cpu")
     assert model.meta.frame_intrinsics == [Intrinsics.from_json(f) for f in tf["frames"]]
     own = evaluate(model, scene / "transforms.json")["mean"]["psnr"]

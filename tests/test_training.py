@@ -42,6 +42,9 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     return root / "capture", root / "scene"
 
 
+# Tests that look only at the training itself train with finish=False: a run's finish (the last preview, the
+# textured renders' sources with their frozen moments, the held-out scores) is tested on its own below and in the
+# service's end-to-end tests.
 def tiny_config(name: str = "nsff-cpu", *overrides: str) -> Config:
     return apply_overrides(preset(name), ["train.preview_every=1000000000", "train.log_every=5", *overrides])
 
@@ -51,7 +54,7 @@ def tiny_config(name: str = "nsff-cpu", *overrides: str) -> Config:
 def test_rfct_runs_every_term(tiny, tmp_path, name, extra):
     _, scene = tiny
     cfg = tiny_config(name, "model.kernel.start_step=3", "train.steps=6", "train.log_every=1", *extra)
-    Trainer(scene, tmp_path / "run", cfg).train()
+    Trainer(scene, tmp_path / "run", cfg).train(finish=False)
     log = read_log(tmp_path / "run")
     first, last = log[0], log[-1]
     for term in ("cb", "pho", "pho_dynamic", "geo", "z", "dy", "ds", "disocc", "min_flow", "smooth_s",
@@ -63,7 +66,7 @@ def test_rfct_runs_every_term(tiny, tmp_path, name, extra):
     # the movers' depth order and the multi-frame L_geo: off in every preset (docs/subject.md), on when asked
     assert ("order" in last) == ("geo_chain" in last) == bool(extra)
     nsff = tiny_config("nsff-cpu", "train.steps=2", "train.log_every=1")
-    Trainer(scene, tmp_path / "nsff", nsff).train()
+    Trainer(scene, tmp_path / "nsff", nsff).train(finish=False)
     row = read_log(tmp_path / "nsff")[-1]
     assert "cyc" in row and not {"ali", "dy", "ds"} & set(row)
 
@@ -73,7 +76,7 @@ def test_grid_regularisers_and_the_masked_static_loss_run(tiny, tmp_path):
     extra = ["loss.plane_tv=1e-3", "loss.plane_time_smooth=1e-3", "loss.plane_l1_time=1e-4", "loss.static_masked=1"]
     # a K-planes dynamic field (rfct-fast's own is an MLP), so both fields have planes
     cfg = tiny_config("rfct-fast", "model.dynamic.encoding=planes", "train.steps=4", "train.log_every=1", *extra)
-    Trainer(scene, tmp_path / "fast", cfg).train()
+    Trainer(scene, tmp_path / "fast", cfg).train(finish=False)
     log = read_log(tmp_path / "fast")
     for term in ("tv", "smooth_time_planes", "l1_time", "static"):
         assert all(np.isfinite(r[term]) for r in log), term
@@ -82,7 +85,7 @@ def test_grid_regularisers_and_the_masked_static_loss_run(tiny, tmp_path):
     assert log[-1]["l1_time"] > 0 and log[0]["static"] > 0
     # frequency-encoded fields have no planes: only the masked static loss applies
     cpu = tiny_config("rfct-cpu", "train.steps=2", "train.log_every=1", *extra)
-    Trainer(scene, tmp_path / "cpu", cpu).train()
+    Trainer(scene, tmp_path / "cpu", cpu).train(finish=False)
     row = read_log(tmp_path / "cpu")[-1]
     assert "static" in row and not {"tv", "smooth_time_planes", "l1_time"} & set(row)
 
@@ -94,7 +97,7 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     cfg = tiny_config("rfct-cpu", "model.kernel.start_step=30", "train.log_every=1", "train.steps=1000000")
     # 24 s: on a slow, busy day this 2-core machine made only 51 steps in 15 s (the kernel from step 30)
     seen = []
-    result = Trainer(scene, tmp_path / "run", cfg, progress=lambda *a: seen.append(a)).train(minutes=0.4)
+    result = Trainer(scene, tmp_path / "run", cfg, progress=lambda *a: seen.append(a)).train(minutes=0.4, finish=False)
     # progress is the share of the budget, never going back, and names no step total (it is refitted)
     fractions = [f for stage, f, _ in seen if stage == "train"]
     assert len(fractions) > 20 and fractions == sorted(fractions) and fractions[-1] > 0.9
@@ -160,13 +163,13 @@ def test_resume_continues_exactly(tiny, tmp_path, name):
     _, scene = tiny
     cfg = tiny_config(name, "model.kernel.start_step=4", "model.proposal.start_step=3", "train.steps=10",
                       "train.log_every=1")
-    Trainer(scene, tmp_path / "straight", cfg).train()
+    Trainer(scene, tmp_path / "straight", cfg).train(finish=False)
     first = Trainer(scene, tmp_path / "split", cfg)
     first.progress = lambda stage, frac, msg: first.request_stop() if first.step == 5 else None
-    assert first.train().stopped == "stopped"
+    assert first.train(finish=False).stopped == "stopped"
     resumed = Trainer(None, tmp_path / "split", resume=True)
     assert resumed.step == 5
-    assert resumed.train().step == 10
+    assert resumed.train(finish=False).step == 10
     a, b = read_log(tmp_path / "straight"), read_log(tmp_path / "split")
     assert [r["step"] for r in b] == list(range(1, 11))
     assert np.allclose([r["loss"] for r in a], [r["loss"] for r in b], rtol=1e-5, atol=1e-7)
@@ -401,11 +404,11 @@ def test_compiled_fields_train_as_the_eager_ones(tiny, tmp_path):
     _, scene = tiny
     cfg = tiny_config("rfct-fast", "train.amp=false", "model.sigma_noise=0", "model.kernel.start_step=0",
                       "model.proposal.start_step=2", "train.steps=4", "train.log_every=1")
-    Trainer(scene, tmp_path / "eager", cfg).train()
+    Trainer(scene, tmp_path / "eager", cfg).train(finish=False)
     compiled = Trainer(scene, tmp_path / "compiled", apply_overrides(cfg, ["train.compile=true"]))
     assert all(f._compiled_call_impl is not None
                for f in (compiled.model.static, compiled.model.dynamic, compiled.model.proposal))
-    compiled.train()
+    compiled.train(finish=False)
     a, b = read_log(tmp_path / "eager"), read_log(tmp_path / "compiled")
     assert [r["step"] for r in b] == [1, 2, 3, 4]
     assert np.allclose([r["loss"] for r in a], [r["loss"] for r in b], rtol=1e-4, atol=1e-6)
@@ -596,7 +599,7 @@ def test_training_with_the_proposal_sampler(tiny, tmp_path):
     _, scene = tiny
     cfg = tiny_config("rfct-fast", "model.proposal.start_step=50", "model.kernel.start_step=20",
                       "train.steps=200", "train.log_every=1")
-    Trainer(scene, tmp_path / "run", cfg).train()
+    Trainer(scene, tmp_path / "run", cfg).train(finish=False)
     log = read_log(tmp_path / "run")
     assert all(np.isfinite(r["proposal"]) and np.isfinite(r["loss"]) for r in log) and "ali" in log[-1]
     model = load_trained_model(tmp_path / "run")
