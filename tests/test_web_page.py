@@ -209,6 +209,12 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     page.get_by_role("link", name="← All scenes").click()
     row = page.locator("tr", has_text="web take")
     expect(row.locator(".badge")).to_have_text("ready")
+    # what the tenant stores, as GET /v1/usage counts it (the upload, scene, run and the shots so far)
+    with stack.client(key) as c:
+        usage = c.get("/v1/usage").json()
+    expect(page.locator("#usage")).to_contain_text(f"of {usage['max_active_jobs']} jobs queued or running")
+    stored = int(page.locator("#usage").get_attribute("data-stored"))
+    assert stored > 0 and abs(stored - usage["stored_bytes"]) <= 0.05 * usage["stored_bytes"], (stored, usage)
     shots(page, "scene-list")
 
 

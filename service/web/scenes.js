@@ -99,10 +99,20 @@ function sceneRow(s) {
     h('td', {}, when(s.created_at)));
 }
 
+// What the tenant keeps in storage and runs, against its limits (GET /v1/usage): a studio sees the quota
+// coming before an upload is refused for it.
+function usageLine(u) {
+  const store = u.quota_bytes ? `${bytes(u.stored_bytes)} of ${bytes(u.quota_bytes)} stored` +
+    (u.stored_bytes >= 0.9 * u.quota_bytes ? ': delete scenes you no longer need (canceled and failed scenes keep ' +
+      'their files until you delete them)' : '') : `${bytes(u.stored_bytes)} stored (no quota)`;
+  return `${store} · ${u.active_jobs} of ${u.max_active_jobs} jobs queued or running`;
+}
+
 export function scenesView(main, authLost) {
+  const usage = h('p', { class: 'muted', id: 'usage', 'aria-live': 'polite' });
   const body = h('tbody');
   const list = h('section', { class: 'card', 'aria-labelledby': 'scenes-title' },
-    h('h2', { id: 'scenes-title' }, 'Your scenes'),
+    h('h2', { id: 'scenes-title' }, 'Your scenes'), usage,
     h('table', { class: 'scenes' },
       h('thead', {}, h('tr', {}, h('th', { scope: 'col' }, 'Scene'), h('th', { scope: 'col' }, 'State'),
         h('th', { scope: 'col' }, 'Progress'), h('th', { scope: 'col' }, 'Created'))), body));
@@ -111,8 +121,10 @@ export function scenesView(main, authLost) {
 
   let shown = null;
   return poll(async () => {
-    const page = await get('/v1/scenes', { limit: 50 });
+    const [page, u] = await Promise.all([get('/v1/scenes', { limit: 50 }), get('/v1/usage')]);
     banner.hidden = true;
+    usage.textContent = usageLine(u);
+    Object.assign(usage.dataset, { stored: u.stored_bytes, active: u.active_jobs });
     const now = JSON.stringify(page.items);
     if (now === shown) return; // rebuilding an unchanged table would steal the keyboard focus
     shown = now;
