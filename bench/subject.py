@@ -280,7 +280,7 @@ def lowpass(model, capture: Path, scene: Path, frames=(10, 14, 21)) -> dict:
 
     from nsff_core.files import read_json
     from nsff_core.novel_views import render_view
-    from nsff_core.synthetic.generate import SyntheticConfig, arc_pose, frame_theta, frame_time, intrinsics
+    from nsff_core.synthetic.capture import SyntheticConfig, arc_pose, frame_theta, frame_time, intrinsics
     from nsff_core.synthetic.scene import default_set, render
 
     meta = read_json(capture / "meta.json")["config"]
@@ -376,7 +376,7 @@ def slowmo(model, capture: Path, frames=(7, 14, 21, 28), r: float = 0.5) -> dict
     instant: PSNR of the whole frame and of its movers' pixels, per frame."""
     from nsff_core.files import read_json
     from nsff_core.novel_views import render_view
-    from nsff_core.synthetic.generate import SyntheticConfig, _view, arc_pose, frame_theta, frame_time, intrinsics
+    from nsff_core.synthetic.capture import SyntheticConfig, _view, arc_pose, frame_theta, frame_time, intrinsics
     from nsff_core.synthetic.scene import default_set
 
     cfg = SyntheticConfig(**{k: v for k, v in read_json(capture / "meta.json")["config"].items()

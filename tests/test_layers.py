@@ -77,3 +77,20 @@ def test_dependencies_point_one_way():
     wrong = sorted((mod, dep) for mod, deps in _imports().items() for dep in deps
                    if dep.split(".")[0] != mod.split(".")[0] and dep.split(".")[0] not in ALLOWED[mod.split(".")[0]])
     assert wrong == []
+
+
+def test_the_api_runs_on_its_own_install():
+    """The API's image installs the base dependencies only (no torch, no OpenCV: docker/Dockerfile.api): the
+    command line's parser, the app and what its routes call must import without them (the CLI's synthetic
+    defaults once pulled OpenCV into `bullettime serve` and the API image did not start)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "for m in ('torch', 'cv2', 'scipy', 'pycolmap', 'transformers', 'PIL'): sys.modules[m] = None\n"
+            "import bullettime.cli, bullettime.serve, service.app\n"
+            "bullettime.cli.build_parser()\n"
+            "import nsff_core.camera_paths, nsff_core.shots\n"  # the preset paths the API builds itself
+            "service.app.create_app\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]

@@ -5,7 +5,7 @@ import numpy as np
 from nsff_core.files import read_json
 from nsff_core.images import read_rgb
 from nsff_core.prepare.flow import warp
-from nsff_core.synthetic.generate import SyntheticConfig
+from nsff_core.synthetic.capture import SyntheticConfig
 
 
 def test_layout_and_counts(synthetic):

@@ -1,4 +1,13 @@
 """Procedural bullet-time captures with exact ground truth (tests, benchmarks, the demo)."""
-from nsff_core.synthetic.generate import SyntheticConfig, generate
+from nsff_core.synthetic.config import SyntheticConfig
 
 __all__ = ["SyntheticConfig", "generate"]
+
+
+def __getattr__(name: str):
+    # `generate` (capture.py: OpenCV, ffmpeg) is imported when first asked for: the config alone stays light
+    if name == "generate":
+        from nsff_core.synthetic.capture import generate
+
+        return generate
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

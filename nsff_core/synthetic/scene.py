@@ -95,7 +95,7 @@ class SceneSet:
 
 
 def default_set(texture_detail: float = 1.0) -> SceneSet:
-    """The standard set: cameras orbit the point (0, 0, -5) at radius ~5 (see synthetic.generate).
+    """The standard set: cameras orbit the point (0, 0, -5) at radius ~5 (see synthetic.capture).
 
     texture_detail scales every texture's frequency (below 1: smoother, easier scenes for quick tests)."""
     planes = (

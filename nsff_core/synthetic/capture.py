@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -29,29 +29,10 @@ from nsff_core.cameras import Intrinsics, look_at, pixel_rays
 from nsff_core.files import write_json, write_npz
 from nsff_core.images import write_mask, write_mp4, write_rgb
 from nsff_core.progress import Progress, silent
+from nsff_core.synthetic.config import SyntheticConfig
 from nsff_core.synthetic.scene import (
     SceneSet, default_set, flow_between, geometry, intersect, linear_to_srgb, render, shade,
 )
-
-
-@dataclass(frozen=True)
-class SyntheticConfig:
-    width: int = 256
-    height: int = 144
-    frames: int = 36
-    fps: float = 12.0
-    hfov_degrees: float = 55.0
-    radius: float = 5.0  # camera distance from the look-at point (0, 0, -5)
-    arc_degrees: float = 40.0  # total horizontal sweep of the capture
-    orbit_extra_degrees: float = 10.0  # the frozen-time orbit sweeps this much past each end
-    orbit_frames: int = 24
-    held_out_every: int = 6
-    blur_subframes: int = 7  # 0: no motion-blurred variant (no train_blur/, no clip_blur.mp4)
-    clip: bool = True  # write clip.mp4 (and clip_blur.mp4), the footage a studio uploads; False needs no ffmpeg
-    exposure: float = 0.8  # fraction of the frame interval the shutter is open
-    shake_degrees: float = 0.6  # camera rotation over one exposure in the blurred variant
-    texture_detail: float = 1.0  # texture frequency scale (below 1: smoother, for quick tests)
-    seed: int = 0
 
 
 TARGET = np.array([0.0, 0.0, -5.0])
