@@ -3,9 +3,21 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
+
+
+def replace_folder(tmp: Path, final: Path) -> Path:
+    """Put the finished folder `tmp` at `final`, replacing an older one whole (moved aside, then removed): a reader
+    sees the old set or the new one, never half of each."""
+    old = final.with_name(f".{final.name}.old-{os.getpid()}")
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
 
 
 def _replace_from_tmp(path: Path, write) -> Path:

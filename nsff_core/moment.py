@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from nsff_core.cameras import Intrinsics, pixel_grid
-from nsff_core.files import read_json, write_json
+from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import read_mask, read_rgb
 
 MOMENT = "moment"  # the folder in a run's sources
@@ -192,10 +192,5 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     (tmp / "static.bin").write_bytes(encode_block(STATIC, pts[keep], rgb[keep]))
     write_json(tmp / "moment.json", {"step": info["step"], "static": {"file": "static.bin", "points": int(len(keep))},
                                      "frames": frames})
-    final, old = sources / MOMENT, sources / f".{MOMENT}.old-{os.getpid()}"
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
-    return final
+    return replace_folder(tmp, sources / MOMENT)
 

@@ -35,7 +35,7 @@ import torch
 from nsff_core import rendering as vr
 from nsff_core import texturing as tx
 from nsff_core.config import Config, TextureConfig
-from nsff_core.files import read_json, write_json
+from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.moment import MOMENT, Carry, write_moment
@@ -140,12 +140,7 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
         "typical_depth": float(np.median(depth_medians)) if depth_medians else 1.0})
     progress("sources", 0.99, "the frozen moments, for the shot designer")
     _write_moment(tmp, model, cfg)
-    final = run_dir / SOURCES
-    old = run_dir / f".{SOURCES}.old-{os.getpid()}"
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
+    final = replace_folder(tmp, run_dir / SOURCES)
     progress("sources", 1.0, f"{len(frames)} source frames ready for textured renders")
     return final
 
