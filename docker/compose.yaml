@@ -4,6 +4,7 @@
 # (docker/README.md says how).
 #   docker compose -f docker/compose.yaml up -d --scale worker-gpu=2
 #   docker compose -f docker/compose.yaml exec api bullettime keys create my-studio
+# docker/check.sh builds the images and runs this file (with compose.offline.yaml) end to end.
 x-env: &env
   REDIS_URL: redis://redis:6379/0
   BULLETTIME_STORAGE: s3://bullettime/data
@@ -32,13 +33,15 @@ services:
     volumes: ["s3-data:/data"]
     restart: unless-stopped
 
-  bucket:  # one shot: the bucket the services store into
-    image: amazon/aws-cli:2.32.0
+  bucket:  # one shot: the bucket BULLETTIME_STORAGE names, made once the store answers (kept if it exists)
+    image: bullettime-api
     environment: *env
-    entrypoint: ["sh", "-c", "until aws s3 ls >/dev/null 2>&1; do sleep 1; done; aws s3 mb s3://bullettime || true"]
+    command: ["python", "-m", "worker.make_bucket"]
+    healthcheck: {disable: true}
     depends_on: [s3]
 
   api:
+    image: bullettime-api
     build: {context: .., dockerfile: docker/Dockerfile.api}
     environment: *env
     tmpfs: ["/scratch:size=8g"]  # uploads are received and probed here, then put in the bucket
@@ -47,6 +50,7 @@ services:
     restart: unless-stopped
 
   worker-cpu:
+    image: bullettime-worker
     build: {context: .., dockerfile: docker/Dockerfile.worker}
     command: ["bullettime", "worker", "--queues", "cpu"]
     environment: *env
@@ -56,6 +60,7 @@ services:
     restart: unless-stopped
 
   worker-gpu:
+    image: bullettime-worker
     build: {context: .., dockerfile: docker/Dockerfile.worker}
     command: ["bullettime", "worker", "--queues", "gpu"]
     environment: *env

@@ -192,3 +192,21 @@ def test_a_lasting_store_failure_is_named():
     assert store_failure(e) == "InternalError: We encountered an internal error."
     assert store_failure(EndpointConnectionError(endpoint_url="http://s3:9")).startswith("EndpointConnectionError: ")
     assert store_failure(ValueError("x")) is None and store_failure(FileExistsError("y")) is None
+
+
+def test_make_bucket_makes_it_once_and_keeps_what_it_holds(s3, tmp_path):
+    """compose's one-shot `bucket` service (python -m worker.make_bucket): a new bucket is made; on the next start
+    of the stack it is found and kept as it is."""
+    env = {**os.environ, "BULLETTIME_STORAGE": "s3://made-by-compose/data", "BULLETTIME_SCRATCH": str(tmp_path)}
+
+    def make() -> str:
+        p = subprocess.run([sys.executable, "-m", "worker.make_bucket"], env=env, capture_output=True, text=True,
+                           timeout=120)
+        assert p.returncode == 0, p.stderr
+        return p.stdout.strip()
+
+    assert make() == "bucket made-by-compose made"
+    store = open_storage("s3://made-by-compose/data", tmp_path / "scratch")
+    store.put_bytes("scenes/s1/upload/clip.mp4", b"clip")
+    assert make() == "bucket made-by-compose already there"
+    assert store.read_bytes("scenes/s1/upload/clip.mp4") == b"clip"

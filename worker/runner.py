@@ -21,6 +21,17 @@ class BulletTimeWorker(Worker):
     (RQ alone would wait, then SIGKILL it and lose the steps since the last checkpoint)."""
 
     heartbeat_grace_s = 60
+    pubsub_poll_s = 1.0
+
+    def subscribe(self):
+        """RQ's, with its command listener waking every second instead of every 60 s: RQ's shutdown waits for
+        that thread without a bound, and where the UNSUBSCRIBE reply did not wake it (a container's worker
+        after a training job) `docker stop` waited the whole 60 s and ended in SIGKILL."""
+        self.log.info("Worker %s: subscribing to channel %s", self.name, self.pubsub_channel_name)
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(sleep_time=self.pubsub_poll_s, daemon=True,
+                                                       exception_handler=self._pubsub_exception_handler)
 
     def get_heartbeat_ttl(self, job, working_time: float = 0.0) -> int:
         """RQ's heartbeat lifetime (the time to the next heartbeat, at most the job's time left) with this

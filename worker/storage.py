@@ -263,6 +263,24 @@ class S3Storage(Storage):
     def __repr__(self) -> str:
         return f"s3://{self.bucket}/{self.prefix}"
 
+    def make_bucket(self) -> bool:
+        """Create the bucket if it does not exist (a deployment's first start); True if this call made it."""
+        from botocore.exceptions import ClientError
+
+        try:
+            self.client.head_bucket(Bucket=self.bucket)
+            return False
+        except ClientError as e:
+            if e.response["Error"]["Code"] not in ("404", "NoSuchBucket", "NotFound"):
+                raise
+        try:
+            self.client.create_bucket(Bucket=self.bucket)
+        except ClientError as e:  # made meanwhile by another starting service
+            if e.response["Error"]["Code"] not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
+                raise
+            return False
+        return True
+
     def _key(self, key: str) -> str:
         return f"{self.prefix}/{key}" if self.prefix else key
 
