@@ -1,10 +1,10 @@
 """Concurrent clients polling a scene's status against `bullettime serve` (issue 21): requests/s, latency
 percentiles and errors.
 
-    python bench/load.py [--clients 50] [--seconds 30] [--url URL --api-key KEY]
+    python bench/load.py [--clients 50] [--seconds 30] [--http-processes N] [--url URL --api-key KEY]
 
 Without --url it starts `bullettime serve --workers 0` on a temporary storage (embedded Redis, the rate limit
-lifted), makes a key with `bullettime keys create`, uploads a small real clip, and polls that scene. Each
+lifted, BULLETTIME_HTTP_PROCESSES=N API processes, default 1), makes a key with `bullettime keys create`, uploads a small real clip, and polls that scene. Each
 client sends its next GET /v1/scenes/{id} as soon as the last one is answered (no think time), so on the
 project's 2-core machine client and server share the cores. Run it alone: figures beside another job are not
 figures.
@@ -36,11 +36,12 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def local_server(storage: Path):
+def local_server(storage: Path, processes: int):
     """(base URL, API key) of a fresh `bullettime serve` with one scene's worth of state."""
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"} | {
-        "BULLETTIME_STORAGE": str(storage), "BULLETTIME_RATE_LIMIT_PER_MINUTE": "100000000"}
+        "BULLETTIME_STORAGE": str(storage), "BULLETTIME_RATE_LIMIT_PER_MINUTE": "100000000",
+        "BULLETTIME_HTTP_PROCESSES": str(processes)}
     cli = [sys.executable, "-m", "bullettime.cli"]
     with open(storage.parent / "serve.log", "wb") as log:
         proc = subprocess.Popen([*cli, "serve", "--storage", str(storage), "--port", str(port), "--workers", "0"],
@@ -113,6 +114,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--clients", type=int, default=50)
     p.add_argument("--seconds", type=float, default=30)
+    p.add_argument("--http-processes", type=int, default=1, help="API processes of the local server")
     p.add_argument("--url")
     p.add_argument("--api-key")
     p.add_argument("--scene", help="the scene to poll (default: one uploaded for the run)")
@@ -122,7 +124,7 @@ def main() -> int:
         if a.url:
             url, key = a.url.rstrip("/"), a.api_key
         else:
-            url, key = stack.enter_context(local_server(Path(tmp) / "storage"))
+            url, key = stack.enter_context(local_server(Path(tmp) / "storage", a.http_processes))
         sid = a.scene
         if sid is None:
             r = httpx.post(url + "/v1/scenes", content=a_clip(Path(tmp)).read_bytes(), headers={"X-API-Key": key},
@@ -132,7 +134,7 @@ def main() -> int:
         lat, errors, non_200 = asyncio.run(poll(url, key, a.path or f"/v1/scenes/{sid}", a.clients, a.seconds))
     ms = np.array(lat) * 1000
     print(f"{a.clients} clients polling {a.path or 'GET /v1/scenes/{id}'} for {a.seconds:g} s against "
-          f"{url if a.url else 'bullettime serve --workers 0'}: "
+          f"{url if a.url else f'bullettime serve --workers 0 ({a.http_processes} API process(es))'}: "
           f"{len(ms) / a.seconds:.0f} requests/s, latency p50 {np.percentile(ms, 50):.1f} ms, "
           f"p99 {np.percentile(ms, 99):.1f} ms, max {ms.max():.1f} ms; {errors} transport errors, "
           f"{non_200} answers other than 200")

@@ -65,6 +65,52 @@ class LocalWorkers:
                     pass
 
 
+def _serve_http(app_settings, host: str, port: int, limits, sock=None) -> None:
+    """One API process: the app and its guarded server, on `sock` when processes share a listening socket."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.connections import server_config
+
+    config = server_config(create_app(app_settings), host, port, limits, app_settings.keep_alive_s,
+                           GRACEFUL_SHUTDOWN_S)
+    uvicorn.Server(config).run(sockets=[sock] if sock is not None else None)
+
+
+def _serve_processes(app_settings, host: str, port: int, limits, n: int) -> int:
+    """n API processes accepting on one socket bound here (the kernel spreads the connections); each gets 1/n
+    of the connection limits. SIGTERM or Ctrl+C stops them all (each finishes its open requests); one that
+    dies stops the rest, for the deployment's supervisor to restart the whole server."""
+    import multiprocessing
+    import uvicorn
+
+    from service.connections import Limits
+
+    sock = uvicorn.Config(None, host=host, port=port).bind_socket()
+    share = Limits(-(-limits.max_connections // n), -(-limits.max_per_client // n), limits.head_timeout_s)
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter each: no threads or locks copied by fork
+    procs = [ctx.Process(target=_serve_http, args=(app_settings, host, port, share, sock), name=f"api-{i}")
+             for i in range(n)]
+    for proc in procs:
+        proc.start()
+    try:
+        while all(proc.is_alive() for proc in procs):
+            time.sleep(0.5)
+        dead = [f"{proc.name} (exit {proc.exitcode})" for proc in procs if not proc.is_alive()]
+        log.error("API process %s exited; stopping the others", ", ".join(dead))
+        return 1
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                os.kill(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + GRACEFUL_SHUTDOWN_S + 5
+        for proc in procs:
+            proc.join(max(deadline - time.monotonic(), 0.1))
+            if proc.is_alive():
+                proc.kill()
+        sock.close()
+
+
 class Terminated(SystemExit):
     """SIGTERM (`kill`, `docker stop`) as an exception, so the children are stopped on the way out."""
 
@@ -75,10 +121,7 @@ def _raise_terminated(signum, frame) -> None:
 
 def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     """`storage`: a folder (made if missing) or s3://BUCKET/PREFIX (then REDIS_URL must be set)."""
-    import uvicorn
-
-    from service.app import create_app
-    from service.connections import Limits, server_config
+    from service.connections import Limits
     from service.settings import ApiSettings
 
     # uvicorn handles SIGTERM and SIGINT while it serves, then restores the handlers it found and raises the
@@ -113,11 +156,15 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
             local = LocalWorkers(workers, queues, env, logs)
             local.start()
             print(f"{workers} local worker(s) on queues {queues}; logs in {logs}", flush=True)
-        print(f"API on http://{host}:{port} (docs at /docs); storage {storage}", flush=True)
         api = ApiSettings.from_env(url, storage=storage)
+        n = max(api.http_processes, 1)
+        print(f"API on http://{host}:{port} (docs at /docs){f', {n} processes' if n > 1 else ''}; storage "
+              f"{storage}", flush=True)
         limits = Limits(api.max_connections, api.max_connections_per_client, api.head_timeout_s)
-        uvicorn.Server(server_config(create_app(api), host, port, limits, api.keep_alive_s,
-                                     GRACEFUL_SHUTDOWN_S)).run()
+        if n == 1:
+            _serve_http(api, host, port, limits)
+        elif _serve_processes(api, host, port, limits, n):
+            return 1
     except KeyboardInterrupt:  # SIGINT, raised again by uvicorn after its shutdown
         return 130
     finally:

@@ -40,6 +40,7 @@ cleanup() {
     if [ -n "$started_daemon" ]; then
         kill "$(cat "$work/docker.pid")" 2>/dev/null || true
         for _ in $(seq 30); do [ -e "$work/docker.pid" ] || break; sleep 1; done
+        for m in "$work"/exec/netns/*; do umount "$m" 2>/dev/null || true; done  # dockerd leaves this mounted
     fi
     rm -rf "$work" 2>/dev/null || true
     [ $rc -eq 0 ] && echo "docker check passed in $(( $(date +%s) - t_all )) s" || echo "docker check FAILED (exit $rc)" >&2

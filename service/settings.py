@@ -29,6 +29,9 @@ class ApiSettings:
     # ended is answered 408 and the connection closed
     head_timeout_s: float = setting(10.0, "BULLETTIME_HEAD_TIMEOUT_S")
     keep_alive_s: float = setting(5.0, "BULLETTIME_KEEP_ALIVE_S")
+    # API processes sharing the listening socket (`bullettime serve`): one event loop is one core, so a host with
+    # more cores answers more by running more; the connection limits above are split between them
+    http_processes: int = setting(1, "BULLETTIME_HTTP_PROCESSES")
     # requests per API key per minute (a page polling at 1 Hz uses 60)
     rate_limit_per_minute: int = setting(600, "BULLETTIME_RATE_LIMIT_PER_MINUTE")
     # requests with an unknown key (or an ended session) per client address per minute; past it, 429 unchecked

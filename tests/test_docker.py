@@ -27,7 +27,7 @@ def _compose() -> list[str]:
 def test_the_offline_stack_is_compose_yaml_with_stand_in_images():
     """check.sh runs compose.yaml itself: the offline file only swaps the public images for the stand-ins and
     lets the CPU worker take the gpu queue; every other setting a studio gets is the one checked."""
-    import yaml  # compose's own dependency; PyYAML comes with pip's test tooling here
+    import yaml  # the test extra
 
     cmd = [*_compose(), "-f", str(DOCKER / "compose.yaml")]
     plain = yaml.safe_load(subprocess.run([*cmd, "config"], capture_output=True, text=True, check=True).stdout)

@@ -161,3 +161,41 @@ def test_everything_sigkilled_mid_training_and_restarted_finishes_from_the_check
                 p.send_signal(signal.SIGTERM)
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     p.wait(60)
+
+
+def _sockets(pid: int) -> int:
+    return sum(1 for fd in Path(f"/proc/{pid}/fd").iterdir()
+               if os.readlink(fd).startswith("socket:")) if _alive(pid) else 0
+
+
+def test_api_processes_share_the_port_and_stop_together(tmp_path):
+    """BULLETTIME_HTTP_PROCESSES=2: two API processes accept on serve's one port (connections reach both), and
+    a SIGTERM to serve stops them, and its embedded Redis, with it."""
+    storage, port = tmp_path / "storage", free_port()
+    env = {k: v for k, v in os.environ.items() if k != "REDIS_URL"} | {
+        "BULLETTIME_STORAGE": str(storage), "BULLETTIME_HTTP_PROCESSES": "2"}
+    with open(tmp_path / "serve.log", "ab") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "bullettime.cli", "serve", "--storage", str(storage),
+                                 "--port", str(port), "--workers", "0"], env=env, cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT)
+    try:
+        _wait_ready(proc, port, tmp_path / "serve.log", workers=0)
+        api = [pid for pid in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert len(api) == 2, (api, (tmp_path / "serve.log").read_text()[-2000:])
+        before = {pid: _sockets(pid) for pid in api}
+        conns = []
+        for _ in range(40):  # each answered, then held open: its socket stays in the process that accepted it
+            c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
+            assert c.get("/healthz").status_code == 200
+            conns.append(c)
+        held = {pid: _sockets(pid) - before[pid] for pid in api}
+        assert sum(held.values()) >= 40 and all(n > 0 for n in held.values()), held
+        for c in conns:
+            c.close()
+        redis_pid = int((storage / URL_FILE).read_text().split()[1])
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 128 + signal.SIGTERM
+        assert not any(_alive(pid) for pid in [*api, redis_pid])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
