@@ -110,6 +110,25 @@ async def poll(url: str, key: str, path: str, clients: int, seconds: float) -> t
     return latencies, counts["errors"], counts["non_200"]
 
 
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time counters (user, nice, system, idle, iowait, irq, softirq, steal), or None off Linux."""
+    try:
+        return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
+def machine_share(before: list[int] | None, after: list[int] | None) -> str:
+    """Where the machine's CPU time went during the run: a virtual machine's hypervisor can take (steal) a share,
+    and then the figures are the host's, not the server's."""
+    if not before or not after:
+        return ""
+    d = [b - a for a, b in zip(before, after)]
+    total = sum(d) or 1
+    return (f"; the machine meanwhile: busy {(d[0] + d[1] + d[2] + d[5] + d[6]) / total:.0%}, idle {(d[3] + d[4]) / total:.0%}, "
+            f"stolen by the hypervisor {d[7] / total:.0%}")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--clients", type=int, default=50)
@@ -131,13 +150,15 @@ def main() -> int:
                            timeout=120)
             r.raise_for_status()
             sid = r.json()["id"]
+        before = cpu_times()
         lat, errors, non_200 = asyncio.run(poll(url, key, a.path or f"/v1/scenes/{sid}", a.clients, a.seconds))
+        share = machine_share(before, cpu_times())
     ms = np.array(lat) * 1000
     print(f"{a.clients} clients polling {a.path or 'GET /v1/scenes/{id}'} for {a.seconds:g} s against "
           f"{url if a.url else f'bullettime serve --workers 0 ({a.http_processes} API process(es))'}: "
           f"{len(ms) / a.seconds:.0f} requests/s, latency p50 {np.percentile(ms, 50):.1f} ms, "
           f"p99 {np.percentile(ms, 99):.1f} ms, max {ms.max():.1f} ms; {errors} transport errors, "
-          f"{non_200} answers other than 200")
+          f"{non_200} answers other than 200{share}")
     return 0 if errors == 0 and non_200 == 0 else 1
 
 
