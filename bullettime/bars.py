@@ -5,8 +5,8 @@ import sys
 
 
 class Bar:
-    """Progress callbacks (stage, fraction, message) shown as a tqdm bar on a terminal, or as one line
-    per stage in a log (a repainted bar would flood it)."""
+    """Progress callbacks (stage, fraction, message) shown as a tqdm bar on a terminal, or in a log (a repainted
+    bar would flood it) as a line when a stage starts and one each further tenth of it."""
 
     def __init__(self, desc: str):
         from tqdm import tqdm
@@ -15,13 +15,17 @@ class Bar:
         self._bar = tqdm(total=1000, desc=desc, disable=not self._tty,
                          bar_format="{desc} {percentage:3.0f}%|{bar}| {remaining} left · {postfix}")
         self._stage = None
+        self._tenth = -1  # the last tenth of the stage a log line was written for
 
     def __call__(self, stage: str, fraction: float, message: str) -> None:
-        if stage != self._stage:
-            self._stage = stage
-            self._bar.set_description(stage)
+        tenth = int(10 * min(max(fraction, 0.0), 1.0))
+        if stage != self._stage or (not self._tty and tenth > self._tenth):
+            if stage != self._stage:
+                self._stage = stage
+                self._bar.set_description(stage)
             if not self._tty:
                 print(f"[{100 * fraction:3.0f}%] {stage}: {message}", file=sys.stderr, flush=True)
+            self._tenth = tenth
         self._bar.n = int(1000 * min(max(fraction, 0.0), 1.0))
         self._bar.set_postfix_str(message[:60])
         self._bar.refresh()

@@ -46,3 +46,19 @@ def test_path_presets_and_train_errors_from_the_command_line(tmp_path):
     assert r.returncode == 2 and "keeps its saved config" in r.stderr
     r = _run("render", str(tmp_path / "run"), "--preset", "bullet", "--out", str(tmp_path / "shot"))
     assert r.returncode == 2 and "no checkpoint" in r.stderr
+
+
+def test_progress_in_a_log_is_a_line_a_stage_and_a_tenth(capsys):
+    """Not a terminal (a log, CI): a line when a stage starts and one each further tenth, not one per report; a
+    4-minute training used to show a single line."""
+    from bullettime.bars import Bar
+
+    bar = Bar("train")
+    for step in range(0, 1001, 5):  # 201 reports, as a long stage sends them
+        bar("train", step / 1000, f"step {step} of 1000")
+    bar("render", 0.0, "starting")
+    bar.close()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[0] == "[  0%] train: step 0 of 1000"
+    assert [line.split("]")[0] for line in lines[1:11]] == [f"[{10 * k:3d}%" for k in range(1, 11)]
+    assert lines[11:] == ["[  0%] render: starting"]
