@@ -43,7 +43,9 @@ services:
   api:
     image: bullettime-api
     build: {context: .., dockerfile: docker/Dockerfile.api}
-    environment: *env
+    environment:
+      <<: *env
+      BULLETTIME_HTTP_PROCESSES: "2"  # API processes on the port: one event loop is one core (docs/speed.md)
     tmpfs: ["/scratch:size=8g"]  # uploads are received and probed here, then put in the bucket
     ports: ["8000:8000"]
     depends_on: {redis: {condition: service_healthy}, bucket: {condition: service_completed_successfully}}
