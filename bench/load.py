@@ -4,10 +4,10 @@ percentiles and errors.
     python bench/load.py [--clients 50] [--seconds 30] [--http-processes N] [--url URL --api-key KEY]
 
 Without --url it starts `bullettime serve --workers 0` on a temporary storage (embedded Redis, the rate limit
-lifted, BULLETTIME_HTTP_PROCESSES=N API processes, default 1), makes a key with `bullettime keys create`, uploads a small real clip, and polls that scene. Each
-client sends its next GET /v1/scenes/{id} as soon as the last one is answered (no think time), so on the
-project's 2-core machine client and server share the cores. Run it alone: figures beside another job are not
-figures.
+lifted, BULLETTIME_HTTP_PROCESSES=N API processes, default 1), makes a key with `bullettime keys create`, uploads
+a small real clip, and polls that scene. Each client sends its next GET /v1/scenes/{id} as soon as the last one
+is answered (no think time), so on the project's 2-core machine client and server share the cores. Run it alone:
+figures beside another job are not figures.
 """
 from __future__ import annotations
 
@@ -125,8 +125,9 @@ def machine_share(before: list[int] | None, after: list[int] | None) -> str:
         return ""
     d = [b - a for a, b in zip(before, after)]
     total = sum(d) or 1
-    return (f"; the machine meanwhile: busy {(d[0] + d[1] + d[2] + d[5] + d[6]) / total:.0%}, idle {(d[3] + d[4]) / total:.0%}, "
-            f"stolen by the hypervisor {d[7] / total:.0%}")
+    busy, idle, stolen = d[0] + d[1] + d[2] + d[5] + d[6], d[3] + d[4], d[7]
+    return (f"; the machine meanwhile: busy {busy / total:.0%}, idle {idle / total:.0%}, stolen by the hypervisor "
+            f"{stolen / total:.0%}")
 
 
 def main() -> int:

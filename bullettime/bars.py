@@ -18,15 +18,14 @@ class Bar:
         self._tenth = -1  # the last tenth of the stage a log line was written for
 
     def __call__(self, stage: str, fraction: float, message: str) -> None:
-        tenth = int(10 * min(max(fraction, 0.0), 1.0))
-        if stage != self._stage or (not self._tty and tenth > self._tenth):
-            if stage != self._stage:
-                self._stage = stage
-                self._bar.set_description(stage)
-            if not self._tty:
-                print(f"[{100 * fraction:3.0f}%] {stage}: {message}", file=sys.stderr, flush=True)
-            self._tenth = tenth
-        self._bar.n = int(1000 * min(max(fraction, 0.0), 1.0))
+        done = min(max(fraction, 0.0), 1.0)
+        if stage != self._stage:
+            self._stage, self._tenth = stage, -1
+            self._bar.set_description(stage)
+        if not self._tty and int(10 * done) > self._tenth:
+            print(f"[{100 * fraction:3.0f}%] {stage}: {message}", file=sys.stderr, flush=True)
+            self._tenth = int(10 * done)
+        self._bar.n = int(1000 * done)
         self._bar.set_postfix_str(message[:60])
         self._bar.refresh()
 

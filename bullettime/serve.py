@@ -4,6 +4,7 @@ not set, and local worker processes (restarted if they die). In production each 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -87,7 +88,7 @@ def _serve_processes(app_settings, host: str, port: int, limits, n: int) -> int:
     from service.connections import Limits
 
     sock = uvicorn.Config(None, host=host, port=port).bind_socket()
-    share = Limits(-(-limits.max_connections // n), -(-limits.max_per_client // n), limits.head_timeout_s)
+    share = Limits(math.ceil(limits.max_connections / n), math.ceil(limits.max_per_client / n), limits.head_timeout_s)
     ctx = multiprocessing.get_context("spawn")  # a fresh interpreter each: no threads or locks copied by fork
     procs = [ctx.Process(target=_serve_http, args=(app_settings, host, port, share, sock), name=f"api-{i}")
              for i in range(n)]

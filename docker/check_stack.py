@@ -95,14 +95,20 @@ class Stack:
         raise CheckFailed(f"{path} stayed {rec['state']} ({rec.get('progress')}) for {timeout} s\n"
                           f"{self.logs('worker-cpu')[-4000:]}")
 
-    def stored(self, key_expr: str) -> bytes:
-        """A stored object's bytes, read inside the API container through the project's own storage layer."""
+    def up(self) -> None:
+        self.run("up", "-d", "--scale", "worker-gpu=0")
+        self.wait_ready(180)
+
+    def logged_steps(self, scene_id: str) -> list[int]:
+        """The steps of a scene's training log, read inside the API container through the project's own storage
+        layer (its key layout, whichever store)."""
         code = ("import os, sys; from worker import storage as s; st = s.open_storage("
-                "os.environ['BULLETTIME_STORAGE'], '/scratch'); sys.stdout.buffer.write(st.read_bytes(" + key_expr + "))")
-        p = subprocess.run([*self.compose, "exec", "-T", "api", "python", "-c", code], capture_output=True)
+                "os.environ['BULLETTIME_STORAGE'], '/scratch'); "
+                "sys.stdout.buffer.write(st.read_bytes(s.run_key(sys.argv[1]) + '/log.jsonl'))")
+        p = subprocess.run([*self.compose, "exec", "-T", "api", "python", "-c", code, scene_id], capture_output=True)
         if p.returncode:
-            raise CheckFailed(f"reading {key_expr} from the store: {p.stderr.decode(errors='replace')[-2000:]}")
-        return p.stdout
+            raise CheckFailed(f"reading {scene_id}'s training log: {p.stderr.decode(errors='replace')[-2000:]}")
+        return [json.loads(line)["step"] for line in p.stdout.decode().splitlines()]
 
 
 def training_step(scene: dict) -> int:
@@ -112,8 +118,7 @@ def training_step(scene: dict) -> int:
 
 def check(stack: Stack, clip: Path, steps: int) -> None:
     with step("compose up (redis, s3, bucket, api, worker-cpu)"):
-        stack.run("up", "-d", "--scale", "worker-gpu=0")
-        stack.wait_ready(180)
+        stack.up()
 
     with step("API key (bullettime keys create, inside the api container)"):
         out = stack.run("exec", "-T", "api", "bullettime", "keys", "create", f"check-{int(time.time())}")
@@ -146,15 +151,14 @@ def check(stack: Stack, clip: Path, steps: int) -> None:
         if not stopped:
             raise CheckFailed(f"the worker did not checkpoint on SIGTERM:\n{stack.logs('worker-cpu')[-4000:]}")
         print(f"   stopped at step {stopped.group(1)}")
-        log_key = f"s.run_key({sid!r}) + '/log.jsonl'"
-        before = [json.loads(x)["step"] for x in stack.stored(log_key).decode().splitlines()]
+        before = stack.logged_steps(sid)
 
     with step("docker start worker-cpu: training resumes and finishes (sources, moment, held-out scores)"):
         stack.run("start", "worker-cpu")
         scene = stack.wait_state(f"/v1/scenes/{sid}", {"ready"}, 1800)
         if scene["train"]["steps"] != steps:
             raise CheckFailed(f"trained {scene['train']['steps']} steps, asked {steps}")
-        logged = [json.loads(x)["step"] for x in stack.stored(log_key).decode().splitlines()]
+        logged = stack.logged_steps(sid)
         # resumed, not restarted: the log so far kept, then steps after the checkpoint, none twice
         if logged[:len(before)] != before or logged != sorted(set(logged)) or logged[-1] != steps:
             raise CheckFailed(f"the run did not go on from its checkpoint: steps logged before the stop {before}, "
@@ -186,8 +190,7 @@ def check(stack: Stack, clip: Path, steps: int) -> None:
     with step("compose down (volumes kept)"):
         stack.run("down")
     with step("compose up again"):
-        stack.run("up", "-d", "--scale", "worker-gpu=0")
-        stack.wait_ready(180)
+        stack.up()
 
     with step("after the restart: the key, the scene and the same mp4"):
         scene = stack.get_json(f"/v1/scenes/{sid}")
