@@ -1,7 +1,9 @@
 """Shared fixtures: one synthetic capture and its prepared scene per test session; the real data in ../shared."""
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -16,6 +18,7 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 # its own (a developer's installed models must not change its figures), and the processes it starts inherit it;
 # the tests of the store set their own
 os.environ["BULLETTIME_MODELS"] = tempfile.mkdtemp(prefix="bullettime-test-models-")
+atexit.register(shutil.rmtree, os.environ["BULLETTIME_MODELS"], ignore_errors=True)
 
 
 def shared_data(rel: str) -> Path:

@@ -54,7 +54,9 @@ def test_a_shot_at_the_clips_own_size(small_clip, tmp_path):
                        capture_output=True, timeout=600)
     assert r.returncode == 0, r.stderr.decode()
     sources = read_json(run / "sources" / "sources.json")
-    assert sources["full_size"] == [160, 90] and len(list((run / "sources" / "images_full").glob("*.png"))) == 16
+    # one full-size frame per posed frame (COLMAP leaves out a few of the 16 on some CPUs)
+    assert sources["full_size"] == [160, 90]
+    assert len(list((run / "sources" / "images_full").glob("*.png"))) == len(tf["frames"])
     out = tmp_path / "shot"
     r = subprocess.run(_cli("render", str(run), "--preset", "bullet", "--frames", "3", "--size", "source",
                             "--out", str(out)), capture_output=True, timeout=600)
