@@ -41,8 +41,12 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -146,10 +150,8 @@ def frozen_sheet(run: Path, path: Path, time: float, views: int = 4, spread: int
     return path
 
 
-def _true_ndc_depth(model, c2w: "torch.Tensor", intr, uv: "torch.Tensor", depth: "torch.Tensor"):
+def _true_ndc_depth(model, c2w: torch.Tensor, intr, uv: torch.Tensor, depth: torch.Tensor):
     """NDC ray parameter s [R] of the true surface at view-axis depth [R] (world units of transforms.json)."""
-    import torch
-
     from nsff_core.rays import camera_rays, to_ndc, world_to_ndc
 
     o, d = camera_rays(c2w, intr.fx, intr.fy, intr.cx, intr.cy, uv)
@@ -158,7 +160,7 @@ def _true_ndc_depth(model, c2w: "torch.Tensor", intr, uv: "torch.Tensor", depth:
     return (world_to_ndc(x, model.meta.ndc)[:, 2] - o_ndc[:, 2]) / d_ndc[:, 2].clamp_min(1e-9)
 
 
-def _world_to_model_ndc(model, xw: np.ndarray) -> "torch.Tensor":
+def _world_to_model_ndc(model, xw: np.ndarray) -> torch.Tensor:
     """Points [..., 3] in the capture's world (transforms.json) -> the model's NDC [..., 3] (its normalisation)."""
     import torch
 

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from tests.stack import ROOT, Stack, upload
+from tests.stack import Stack, upload
 
 pytestmark = pytest.mark.service
 

@@ -17,7 +17,6 @@ from nsff_core.camera_paths import (
 )
 from nsff_core.cameras import Intrinsics, look_at, project
 from nsff_core.shots import SHOT_PRESETS, Shot, focus_point, looks_at_focus, shot_path
-from nsff_core.shots import SHOT_PRESETS, Shot, focus_point, looks_at_focus, shot_path
 
 # height 100, fy 50: vertical fov = 2 atan(100 / (2 * 50)) = 2 atan(1) = 90 degrees
 INTR = Intrinsics(50.0, 50.0, 60.0, 50.0, 120, 100)

@@ -42,7 +42,7 @@ from nsff_core.prepare.masks import (
     agreed_motion, clean_mask, depth_from_flow, fundamental_from_flow, fundamental_from_poses, motion_evidence,
     rigid_flow,
 )
-from nsff_core.prepare.options import DEPTH_AUTO, DEPTH_NONE, FRAMES_STAGE, FrameSelection, PrepareOptions
+from nsff_core.prepare.options import DEPTH_AUTO, DEPTH_NONE, FRAMES_STAGE, PrepareOptions
 from nsff_core.prepare.register import Registration, register_by_flow
 from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
