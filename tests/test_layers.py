@@ -94,3 +94,13 @@ def test_the_api_runs_on_its_own_install():
             "service.app.create_app\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_no_unused_imports_or_undefined_names():
+    """pyflakes over the project's code: an import left behind, a name used but never defined."""
+    import subprocess
+    import sys
+
+    found = subprocess.run([sys.executable, "-m", "pyflakes", *PACKAGES, "bench", "docker", "tests"], cwd=ROOT,
+                           capture_output=True, text=True)
+    assert found.returncode == 0 and not found.stdout, found.stdout + found.stderr
