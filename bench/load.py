@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -140,6 +141,8 @@ def main() -> int:
     p.add_argument("--scene", help="the scene to poll (default: one uploaded for the run)")
     p.add_argument("--path", help="poll this path instead of the scene (e.g. /healthz: the client's own ceiling)")
     a = p.parse_args()
+    # SIGTERM as an exit, so the local server and its embedded Redis are stopped on the way out (they outlived it)
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         if a.url:
             url, key = a.url.rstrip("/"), a.api_key

@@ -120,6 +120,10 @@ def _raise_terminated(signum, frame) -> None:
     raise Terminated(128 + signum)
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     """`storage`: a folder (made if missing) or s3://BUCKET/PREFIX (then REDIS_URL must be set)."""
     from service.connections import Limits
@@ -129,6 +133,9 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
     # signal again: with SIGTERM's default handler the process died there, before `finally` stopped the
     # embedded Redis and the workers, and the next `serve` on this storage refused to start
     signal.signal(signal.SIGTERM, _raise_terminated)
+    # and a serve started as a script's background job inherits SIGINT ignored: uvicorn still stops on Ctrl-C,
+    # restores the ignore and raises the signal again into it, and serve exited 0 as if nothing had stopped it
+    signal.signal(signal.SIGINT, _raise_interrupt)
     if is_object_store(storage):
         settings = Settings.from_env(storage=storage)
         logs = settings.scratch_root / "logs"

@@ -45,13 +45,15 @@ def _workers_of(serve_pid: int) -> list[int]:
             if f"local-{serve_pid}-".encode() in Path(f"/proc/{pid}/cmdline").read_bytes()]
 
 
-def _serve(storage: Path, port: int) -> subprocess.Popen:
+def _serve(storage: Path, port: int, sigint_ignored: bool = False) -> subprocess.Popen:
+    """`sigint_ignored`: started as a script's background job (`serve &`) is, SIGINT ignored from the start."""
     env = {k: v for k, v in os.environ.items() if k not in ("REDIS_URL", "BULLETTIME_DEVICE")}
     log = open(storage.parent / "serve.log", "ab")  # noqa: SIM115 (the child keeps it)
+    sigint = signal.SIG_IGN if sigint_ignored else signal.SIG_DFL  # not what the suite's own shell left
     return subprocess.Popen([sys.executable, "-m", "bullettime.cli", "serve", "--storage", str(storage),
                              "--port", str(port), "--workers", "1", "--queues", "cpu,gpu"],
                             env=env | QUICK_LAPSE | {"BULLETTIME_STORAGE": str(storage)}, cwd=ROOT, stdout=log,
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT, preexec_fn=lambda: signal.signal(signal.SIGINT, sigint))
 
 
 def _wait_ready(proc: subprocess.Popen, port: int, log: Path, workers: int) -> None:
@@ -66,12 +68,15 @@ def _wait_ready(proc: subprocess.Popen, port: int, log: Path, workers: int) -> N
     raise AssertionError(f"serve was not ready in 90 s: {log.read_text()[-3000:]}")
 
 
-@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 128 + signal.SIGTERM), (signal.SIGINT, 130)])
-def test_a_signal_stops_the_embedded_redis_and_the_workers_and_serve_restarts(tmp_path, sig, code):
+# SIGINT to a serve that inherited it ignored (a script's background job; serve exited 0 there): serve sets its
+# own SIGINT handler either way, so this case takes the path of an inherited default handler too
+@pytest.mark.parametrize("sig,code,ignored", [(signal.SIGTERM, 128 + signal.SIGTERM, False),
+                                              (signal.SIGINT, 130, True)])
+def test_a_signal_stops_the_embedded_redis_and_the_workers_and_serve_restarts(tmp_path, sig, code, ignored):
     storage, log = tmp_path / "storage", tmp_path / "serve.log"
     storage.mkdir()
     port = free_port()
-    proc = _serve(storage, port)
+    proc = _serve(storage, port, sigint_ignored=ignored)
     try:
         _wait_ready(proc, port, log, workers=1)
         redis_pid = int((storage / URL_FILE).read_text().split()[1])

@@ -92,10 +92,10 @@ def test_grid_regularisers_and_the_masked_static_loss_run(tiny, tmp_path):
 
 def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     """The lr schedule is fitted to the budget from the measured step rate, and refitted as the rate changes:
-    here the kernel switches on after 30 steps and makes every later step slower."""
+    here the kernel switches on after 15 steps and makes every later step slower."""
     _, scene = tiny
-    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=30", "train.log_every=1", "train.steps=1000000")
-    # 24 s: on a slow, busy day this 2-core machine made only 51 steps in 15 s (the kernel from step 30)
+    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=15", "train.log_every=1", "train.steps=1000000")
+    # 24 s: beside 50 clients of bench/load.py this 2-core machine made 26 steps in it (the kernel from step 15)
     seen = []
     result = Trainer(scene, tmp_path / "run", cfg, progress=lambda *a: seen.append(a)).train(minutes=0.4, finish=False)
     # progress is the share of the budget, never going back, and names no step total (it is refitted)
@@ -104,7 +104,8 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     assert all(" of " not in m and m.startswith("step ") for stage, _, m in seen if stage == "train")
     log = read_log(tmp_path / "run")
     # "done" when the last steps ran faster than measured and the fitted length came a little before the deadline
-    assert result.stopped in ("time", "done") and result.step > 60
+    # the kernel ran for several steps: the refits had a changed rate to follow
+    assert result.stopped in ("time", "done") and result.step > cfg.model.kernel.start_step + 5, result.step
     # lr decays from 5e-3 to 5e-4 over the run: within a factor 1.5 of the final value at the deadline (a fit
     # from the first, kernel-free steps alone ends near 1.5e-3 here)
     assert log[-1]["lr"] < 1.5 * cfg.train.lr_final, log[-1]
