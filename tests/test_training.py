@@ -107,7 +107,7 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     # the kernel ran for several steps: the refits had a changed rate to follow
     assert result.stopped in ("time", "done") and result.step > cfg.model.kernel.start_step + 5, result.step
     # lr decays from 5e-3 to 5e-4 over the run: within a factor 1.5 of the final value at the deadline (a fit
-    # from the first, kernel-free steps alone ends near 1.5e-3 here)
+    # from the first, kernel-free steps alone ended near 1.5e-3 with the kernel from step 30)
     assert log[-1]["lr"] < 1.5 * cfg.train.lr_final, log[-1]
     assert Config.load(tmp_path / "run" / "config.json").train.steps == pytest.approx(result.step, rel=0.1)
 
