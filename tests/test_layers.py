@@ -3,6 +3,8 @@ nsff_core) and no modules import each other in a loop. Read from the sources (ev
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,9 +85,6 @@ def test_the_api_runs_on_its_own_install():
     """The API's image installs the base dependencies only (no torch, no OpenCV: docker/Dockerfile.api): the
     command line's parser, the app and what its routes call must import without them (the CLI's synthetic
     defaults once pulled OpenCV into `bullettime serve` and the API image did not start)."""
-    import subprocess
-    import sys
-
     code = ("import sys\n"
             "for m in ('torch', 'cv2', 'scipy', 'pycolmap', 'transformers', 'PIL'): sys.modules[m] = None\n"
             "import bullettime.cli, bullettime.serve, service.app\n"
@@ -98,9 +97,6 @@ def test_the_api_runs_on_its_own_install():
 
 def test_no_unused_imports_or_undefined_names():
     """pyflakes over the project's code: an import left behind, a name used but never defined."""
-    import subprocess
-    import sys
-
     found = subprocess.run([sys.executable, "-m", "pyflakes", *PACKAGES, "bench", "docker", "tests"], cwd=ROOT,
                            capture_output=True, text=True)
     assert found.returncode == 0 and not found.stdout, found.stdout + found.stderr
