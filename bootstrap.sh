@@ -23,12 +23,19 @@ fi
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 
-# The web page's browser tests drive Debian's chromium through Playwright (no browser download); without it
-# they skip, saying why.
-if [ "$cmd" = test ] && ! command -v chromium >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+# What some tests drive, from Debian (nothing downloaded at run time): chromium for the web page's browser tests
+# (through Playwright), docker-compose to read the deployment's compose files (not its recommended Docker
+# daemon: the test only reads the files); without them those tests skip, saying why.
+apt_for_tests() {  # COMMAND, then apt-get's arguments
+    command -v "$1" >/dev/null && return
+    shift
+    apt-get install -y -q "$@" >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 &&
+        apt-get install -y -q "$@" >/dev/null 2>&1; } || echo "could not install $*: the tests that need it will skip" >&2
+}
+if [ "$cmd" = test ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     export DEBIAN_FRONTEND=noninteractive
-    apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null 2>&1 &&
-        apt-get install -y -q chromium >/dev/null 2>&1; } || echo "could not install chromium: the browser tests will skip" >&2
+    apt_for_tests chromium chromium
+    apt_for_tests docker-compose --no-install-recommends docker-compose
 fi
 case "$cmd" in
     demo) exec .venv/bin/bullettime demo "$@" ;;

@@ -1,4 +1,5 @@
-"""Image and video files: RGB PNG read/write, H.264 mp4 writing (browser-playable)."""
+"""Images, masks and videos: RGB PNG read/write, masks read, written and grown, H.264 mp4 writing
+(browser-playable)."""
 from __future__ import annotations
 
 import os
@@ -43,6 +44,14 @@ def read_mask(path: str | Path) -> np.ndarray:
     if m is None:
         raise ValueError(f"{path} is not a readable mask image")
     return m > 127
+
+
+def grow_mask(mask: np.ndarray, px: int) -> np.ndarray:
+    """Grow a mask [H, W] by `px` pixels (a disc of radius px, so no square corners): bool [H, W]."""
+    if px <= 0:
+        return mask.astype(bool)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
 
 
 def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float, crf: int = 18) -> Path:

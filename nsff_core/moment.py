@@ -32,7 +32,7 @@ import numpy as np
 
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.files import read_json, replace_folder, write_json
-from nsff_core.images import read_mask, read_rgb
+from nsff_core.images import grow_mask, read_mask, read_rgb
 
 MOMENT = "moment"  # the folder in a run's sources
 MAGIC = b"BTM1"
@@ -129,13 +129,6 @@ def _frame(folder: Path, name: str):
     return depth, rgb, mask, ok
 
 
-def _static_ok(mask: np.ndarray, dilate_px: int) -> np.ndarray:
-    if not dilate_px:
-        return ~mask
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
-    return cv2.dilate(mask.astype(np.uint8), k) == 0
-
-
 def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame_intrinsics: list[Intrinsics],
                  mask_dilate_px: int = 3, far: float = 4.0, carry: Carry | None = None) -> Path:
     """Bake the frozen-moment layers of a run's sources folder into sources/moment (replaced whole). world_c2w
@@ -158,7 +151,7 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         depth, rgb, mask, ok = _frame(sources, name)
         ok &= depth < far * typical
         pts = lift(depth / scale, world_c2w[j], intr)
-        keep = ok & _static_ok(mask, mask_dilate_px)
+        keep = ok & ~grow_mask(mask, mask_dilate_px)
         sub = np.zeros_like(keep)
         sub[stride // 2::stride, stride // 2::stride] = True
         static_pts.append(pts[keep & sub])

@@ -36,7 +36,7 @@ from nsff_core import rendering as vr
 from nsff_core import texturing as tx
 from nsff_core.config import Config, TextureConfig
 from nsff_core.files import read_json, replace_folder, write_json
-from nsff_core.images import read_mask, read_rgb
+from nsff_core.images import grow_mask, read_mask, read_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.moment import MOMENT, Carry, write_moment
 from nsff_core.progress import Progress, silent
@@ -269,17 +269,14 @@ class SourceFrames:
         name = self.meta.names[j]
         maps = np.load(self.folder / "maps" / f"{name}.npz")
         depth = maps["depth"].astype(np.float32)
-        mask = read_mask(self.folder / "masks" / f"{name}.png").astype(np.uint8)
-        d = self.cfg.mask_dilate_px
-        if d:
-            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1, 2 * d + 1)))
+        moving = read_mask(self.folder / "masks" / f"{name}.png")
+        grown = grow_mask(moving, self.cfg.mask_dilate_px)
         # a soft edge (3 px box) so a static point's weight fades in as it leaves the mask: no seam
-        static_ok = 1.0 - cv2.blur(mask.astype(np.float32), (3, 3))
+        static_ok = 1.0 - cv2.blur(grown.astype(np.float32), (3, 3))
         blur = maps["blur"].astype(np.float32) if "blur" in maps else np.zeros_like(depth)
         sharp = tx.sharpness(torch.from_numpy(blur), self.cfg.blur_px).numpy()
-        moving = read_mask(self.folder / "masks" / f"{name}.png").astype(np.float32)
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(self.device)  # noqa: E731
-        return t(depth)[None], torch.stack([t(static_ok), t(sharp), t(moving)])
+        return t(depth)[None], torch.stack([t(static_ok), t(sharp), t(moving.astype(np.float32))])
 
     def _frame_image(self, j: int, full: bool) -> torch.Tensor:
         folder = "images_full" if full else "images"

@@ -20,6 +20,16 @@ SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 os.environ["BULLETTIME_MODELS"] = tempfile.mkdtemp(prefix="bullettime-test-models-")
 atexit.register(shutil.rmtree, os.environ["BULLETTIME_MODELS"], ignore_errors=True)
 
+# pytest-xdist runs one test process a core (pyproject's addopts): each, and the processes its tests start, gets
+# its share of the cores, or two processes' torch thread pools fight over each core
+_PROCESSES = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _PROCESSES > 1:
+    import torch
+
+    _THREADS = max(1, (os.cpu_count() or 1) // _PROCESSES)
+    os.environ.setdefault("OMP_NUM_THREADS", str(_THREADS))
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
 
 def shared_data(rel: str) -> Path:
     """A path under ../shared/data, or skip the test saying what is missing."""
@@ -66,3 +76,9 @@ def small_disk(tmp_path):
         pytest.skip("cannot mount a tmpfs here (needs root with CAP_SYS_ADMIN)")
     yield d
     subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+def pytest_collection_modifyitems(items):
+    """The files marked `long` first, in their own order, then the rest: with one test process a core, a file of
+    minutes started last would leave the other processes idle while it ends."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)  # a stable sort

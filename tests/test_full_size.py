@@ -12,8 +12,10 @@ import numpy as np
 from nsff_core.files import read_json
 from nsff_core.images import read_rgb
 from nsff_core.metrics import psnr
+from nsff_core.pose_eval import pose_errors
 from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
+from nsff_core.prepare.quality import scene_poses
 from nsff_core.shots import output_size
 
 
@@ -42,6 +44,13 @@ def test_a_shot_at_the_clips_own_size(small_clip, tmp_path):
     tf = read_json(scene / "transforms.json")
     assert tf["full_size"] == [160, 90] and (tf["w"], tf["h"]) == (86, 48)
     assert report["source"]["full_size_kept"] is True
+    # COLMAP read the frames at the clip's size (SIFT at 86x48 mapped 2-3 of the 16), its camera brought down
+    assert report["poses"]["sfm_size"] == [160, 90] and report["poses"]["registered_fraction"] >= 0.9
+    truth = read_json(small_clip.parent / "train" / "transforms.json")
+    assert abs(tf["fl_x"] / (truth["fl_x"] * 86 / 160) - 1) < 0.05, (tf["fl_x"], truth["fl_x"])  # 2-3% in 8 runs
+    est, posed = scene_poses(scene)
+    err = pose_errors(est, np.array([truth["frames"][f["frame_index"]]["transform_matrix"] for f in posed]))
+    assert err["rotation_deg_mean"] < 0.5, err
     for f in tf["frames"]:
         full, working = read_rgb(scene / f["full_file_path"]), read_rgb(scene / f["file_path"])
         assert full.shape == (90, 160, 3)

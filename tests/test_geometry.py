@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from nsff_core.cameras import Intrinsics, look_at, opengl_to_opencv, pixel_rays, project
+from nsff_core.images import grow_mask
 from nsff_core.pose_eval import align_similarity, pose_errors, rotation_angle_deg
 from nsff_core.prepare.flow import consistency_mask, end_point_error, warp
 from nsff_core.prepare.masks import (
@@ -146,6 +147,17 @@ def test_flow_residual_and_agreed_motion_hand_worked():
     bwd, bwd_valid = np.array([[True, False, False, False]]), np.array([[True, True, False, False]])
     np.testing.assert_array_equal(agreed_motion([(fwd, fwd_valid), (bwd, bwd_valid)]),
                                   [[True, False, True, False]])
+
+
+def test_grow_mask_by_a_disc():
+    one = np.zeros((21, 21), bool)
+    one[10, 10] = True
+    grown = grow_mask(one, 2)
+    # radius 2: the 5x5 square less two pixels at each corner, 25 - 8 = 17 pixels
+    assert grown.dtype == bool and grown.sum() == 17
+    assert grown[8, 10] and grown[10, 12] and grown[9, 9] and not grown[8, 8] and not grown[12, 11]
+    assert not grown[7, 10]
+    assert (grow_mask(one, 0) == one).all()
 
 
 def test_clean_mask_and_iou():

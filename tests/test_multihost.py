@@ -18,7 +18,7 @@ from tests.s3server import BUCKET, WEED, S3Server
 from tests.stack import LAPSE_S, QUICK_LAPSE, probe_video, upload, wait_for
 from worker.connection import redis_server_binary
 
-pytestmark = [pytest.mark.service, pytest.mark.multihost]
+pytestmark = [pytest.mark.service, pytest.mark.multihost, pytest.mark.long]
 EVERY = 10  # checkpoint interval, steps
 
 

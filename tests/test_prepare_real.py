@@ -10,6 +10,8 @@ from nsff_core.prepare.quality import scene_poses
 from tests.conftest import shared_data
 from tests.test_known_poses import _llff_reference
 
+pytestmark = pytest.mark.long
+
 
 def test_fern_estimated_poses_match_reference(tmp_path):
     images = shared_data("fern_llff/images_8")

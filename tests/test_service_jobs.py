@@ -19,7 +19,7 @@ from rq.job import Job, JobStatus
 from tests.stack import Stack, moment_times, probe_video, upload, wait_for, write_static_clip
 from worker import webhooks
 
-pytestmark = pytest.mark.service
+pytestmark = [pytest.mark.service, pytest.mark.long]
 
 
 class Receiver:

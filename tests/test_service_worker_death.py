@@ -14,7 +14,7 @@ import pytest
 
 from tests.stack import LAPSE_S, QUICK_LAPSE, Stack, upload, wait_for
 
-pytestmark = pytest.mark.service
+pytestmark = [pytest.mark.service, pytest.mark.long]
 
 
 def children(pid: int) -> list[int]:

@@ -11,6 +11,7 @@ render and the static-only render scored alike there (14.69 against 14.63 dB; af
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from nsff_core.config import Config, apply_overrides, preset
 from nsff_core.evaluation import evaluate, mean_colour_baseline, read_views
@@ -19,6 +20,8 @@ from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.synthetic import SyntheticConfig, generate
 from nsff_core.trainer import Trainer, read_log
+
+pytestmark = pytest.mark.long
 
 SET = SyntheticConfig(width=128, height=72, frames=16, held_out_every=4, orbit_frames=6, blur_subframes=3,
                       texture_detail=0.5)

@@ -29,6 +29,8 @@ from nsff_core.sources import SourceFrames, ViewTexture, sources_state
 from nsff_core.synthetic import SyntheticConfig, generate
 from nsff_core.trainer import RunError, Trainer, read_log
 
+pytestmark = pytest.mark.long
+
 TINY = SyntheticConfig(width=96, height=54, frames=12, held_out_every=4, orbit_frames=6, blur_subframes=3,
                        texture_detail=0.35)
 

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from nsff_core.cameras import pixel_grid, world_to_camera_cv
+from nsff_core.images import grow_mask
 
 
 def _skew(t: np.ndarray) -> np.ndarray:
@@ -75,9 +76,7 @@ def clean_mask(raw: np.ndarray, dilate_px: int) -> np.ndarray:
     k3 = np.ones((3, 3), np.uint8)
     m = cv2.morphologyEx(raw.astype(np.uint8), cv2.MORPH_OPEN, k3)
     m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
-    if dilate_px > 0:
-        m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1)))
-    return m.astype(bool)
+    return grow_mask(m, dilate_px)
 
 
 def depth_from_flow(flow: np.ndarray, c2w_i: np.ndarray, c2w_j: np.ndarray, K_i: np.ndarray, K_j: np.ndarray

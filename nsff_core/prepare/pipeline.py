@@ -13,7 +13,8 @@ Scene folder written:
     depth/NNNNN.npy        depth prior, float32 [H, W], view-axis depth in world units; NaN where there is none
                            (the classical prior, made from static points, has none inside the motion masks)
     sparse/points3D.ply    the static 3D points (COLMAP's, or triangulated with known poses)
-    colmap/                the SfM workspace (database, masked input frames, model) when poses were estimated
+    colmap/                the SfM workspace (database, masked input frames at `sfm_size`, model at that size)
+                           when poses were estimated
     report.json            what was done, timings, quality figures; on failure the error, and what exists
 Everything computed before a failure stays on disk.
 """
@@ -36,7 +37,7 @@ from nsff_core.prepare import depth_models
 from nsff_core.prepare.bounds import depth_bounds, normalization
 from nsff_core.prepare.errors import PrepareError
 from nsff_core.prepare.flow import FlowEstimator, FlowPair, make_estimator
-from nsff_core.prepare.frames import VIDEO_EXTENSIONS, Frame, read_image_folder, read_video
+from nsff_core.prepare.frames import VIDEO_EXTENSIONS, Frame, read_image_folder, read_video, resize
 from nsff_core.prepare.known_poses import PosedCapture, read_llff, read_transforms
 from nsff_core.prepare.masks import (
     agreed_motion, clean_mask, depth_from_flow, fundamental_from_flow, fundamental_from_poses, motion_evidence,
@@ -44,7 +45,7 @@ from nsff_core.prepare.masks import (
 )
 from nsff_core.prepare.options import DEPTH_AUTO, DEPTH_NONE, FRAMES_STAGE, PrepareOptions
 from nsff_core.prepare.register import Registration, register_by_flow
-from nsff_core.prepare.sfm import run_sfm, undistort_maps, undistort_points
+from nsff_core.prepare.sfm import run_sfm, sfm_size, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
 
 
@@ -137,8 +138,9 @@ BYTES_PER_FRAME_PIXEL = 32
 
 def _check_disk(out: Path, frames: int, width: int, height: int, full: list[int] | None = None) -> None:
     """Refuse before writing anything when the scene cannot fit on the disk under `out` (with the frames at the
-    source size `full` too, a PNG of at most 3 bytes a pixel each, where they are kept)."""
-    need = frames * (width * height * BYTES_PER_FRAME_PIXEL + (3 * full[0] * full[1] if full else 0))
+    source size `full` too, where they are kept: a PNG of at most 3 bytes a pixel each, and COLMAP's copy, which
+    reads them at up to that size, with its mask, 4 more)."""
+    need = frames * (width * height * BYTES_PER_FRAME_PIXEL + (7 * full[0] * full[1] if full else 0))
     where = next(p for p in (out, *out.parents) if p.exists())
     free = shutil.disk_usage(where).free
     if free < need:
@@ -247,19 +249,27 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
     images = [f.image for f in frames]
     names = [f"{k:05d}.png" for k in range(len(frames))]
     work = out / "colmap"
+    working = (images[0].shape[1], images[0].shape[0])
+    full = frames[0].full
+    size = sfm_size((full.shape[1], full.shape[0]), working) if full is not None else working
+    # the frames COLMAP reads, and their motion masks made at that size: masks made on small working frames and
+    # scaled up cover far more (a 160x90 clip prepared 48 px high, eight runs each: with its masks made at 86x48,
+    # a focal 0.18-1.27 of the truth, rotations 0.18-8.5 deg off and one run failed; made at 160x90, 0.97-0.98 and
+    # 0.13-0.23 deg)
+    seen = images if size == working else [resize(f.full, size) for f in frames]
     with run.stage("initial_masks"):
         run.report["camera_motion_px"] = _check_camera_moves(images, est, opt.min_camera_motion_px)
         report = sub(say, "initial_masks", 0.05, 0.15)
         pairs: dict[tuple[int, int], FlowPair] = {}  # (a, b), a < b: each pair's flow computed once
-        for k, img in enumerate(images):
+        for k, img in enumerate(seen):
             write_rgb(work / "images" / names[k], img)
             evidence = np.zeros(img.shape[:2], bool)
             # Neighbours 1 and 3 frames away: wider baselines expose motion the nearest pair hides.
             for j in (k - 3, k - 1, k + 1, k + 3):
-                if 0 <= j < len(images):
+                if 0 <= j < len(seen):
                     a, b = min(k, j), max(k, j)
                     if (a, b) not in pairs:
-                        pairs[a, b] = est.pair(images[a], images[b])
+                        pairs[a, b] = est.pair(seen[a], seen[b])
                     p = pairs[a, b]
                     flow, valid = (p.fwd, p.fwd_valid) if j > k else (p.bwd, p.bwd_valid)
                     F = fundamental_from_flow(flow, valid)
@@ -270,11 +280,12 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
             # COLMAP reads <image name>.png and skips features where the mask is black.
             write_mask(work / "masks" / f"{names[k]}.png", ~moving)
             report((k + 1) / len(images), f"initial motion mask {k + 1}/{len(images)}")
+    del seen
 
     with run.stage("poses"):
         sequential = opt.matching == "sequential" or (opt.matching == "auto" and len(frames) > opt.exhaustive_max)
         sfm = run_sfm(work / "images", work / "masks", work, names, sequential, opt.camera_model,
-                      sub(say, "poses", 0.15, 0.5))
+                      sub(say, "poses", 0.15, 0.5)).scaled(*working)
         # COLMAP's camera without its distortion from here on: the frames as pinhole images
         maps = undistort_maps(sfm.intrinsics, sfm.k1) if sfm.k1 != 0 else None
         pinhole = [img if maps is None else cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR,
@@ -302,7 +313,7 @@ def _estimate_poses(frames: list[Frame], out: Path, opt: PrepareOptions, est: Fl
             "mean_reprojection_error_px": round(sfm.mean_reprojection_error, 4),
             "flow_registration_error_px": round(float(np.mean([v["error_px"] for v in placed.values()])), 4)
             if placed else None, "models": sfm.num_models, "mapping_attempts": sfm.mapping_attempts,
-            "points": len(sfm.points), "k1": sfm.k1, "intrinsics": sfm.intrinsics.as_dict(),
+            "points": len(sfm.points), "k1": sfm.k1, "intrinsics": sfm.intrinsics.as_dict(), "sfm_size": list(size),
         }
         if frac < opt.min_registered:
             raise PrepareError("poses", "sfm_too_few_registered", f"only {len(names) - len(failed)} of {len(names)} "

@@ -5,7 +5,7 @@ feature extraction, the largest model kept. Images are undistorted afterwards (s
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -14,6 +14,7 @@ import numpy as np
 
 from nsff_core.cameras import Intrinsics, opencv_to_opengl
 from nsff_core.prepare.errors import PrepareError
+from nsff_core.prepare.frames import working_size
 from nsff_core.prepare.options import CAMERA_MODELS
 
 if TYPE_CHECKING:
@@ -21,6 +22,11 @@ if TYPE_CHECKING:
 
 STAGE = "poses"
 MAPPING_TRIES = 3  # incremental mapping runs, while it splits the clip into several models
+# COLMAP reads the frames at the clip's own size up to this height, never below the working size: SIFT on small
+# working frames finds too few features (a 160x90 test clip prepared at 48 px high: 2-3 of 16 frames mapped, all 16
+# at 90), and finer features place the cameras more precisely; above it extraction and matching cost more on a CPU
+# for precision a working size of a few hundred pixels cannot show
+SFM_MAX_HEIGHT = 720
 
 
 @dataclass
@@ -37,6 +43,23 @@ class SfmResult:
     mean_reprojection_error: float = 0.0
     num_models: int = 1
     mapping_attempts: int = 1
+
+    def scaled(self, width: int, height: int) -> "SfmResult":
+        """The same reconstruction in the pixels of the frames resampled to `width` x `height`: the camera and
+        the observations scaled (COLMAP's pixel centres sit at +0.5, so a pixel position scales as it is), the
+        errors by the mean scale; k1 acts on normalised coordinates and is unchanged."""
+        s = np.array([width / self.intrinsics.width, height / self.intrinsics.height])
+        obs = {n: (uv * s, idx) for n, (uv, idx) in self.observations.items()}
+        mean = float(s.mean())
+        return replace(self, intrinsics=self.intrinsics.scaled(width, height), observations=obs,
+                       point_errors=self.point_errors * mean, mean_reprojection_error=self.mean_reprojection_error * mean)
+
+
+def sfm_size(source: tuple[int, int], working: tuple[int, int]) -> tuple[int, int]:
+    """(w, h) of the frames COLMAP reads: the source's size brought down to `SFM_MAX_HEIGHT`, never below the
+    working size (a source no larger than the working size is read at the working size)."""
+    size = working_size(*source, SFM_MAX_HEIGHT)
+    return size if size[1] > working[1] else working
 
 
 def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[str], sequential: bool,
