@@ -39,6 +39,14 @@ if [ "$cmd" = test ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; the
 fi
 case "$cmd" in
     demo) exec .venv/bin/bullettime demo "$@" ;;
-    test) exec .venv/bin/python -m pytest "$@" ;;
+    test)  # the rest a test process a core, then the `timed` tests alone (tests/conftest.py); 5: none in a phase
+        rc=0
+        BULLETTIME_TEST_PHASE=untimed .venv/bin/python -m pytest "$@" || rc=$?
+        [ "$rc" = 5 ] && rc=0
+        timed=0
+        BULLETTIME_TEST_PHASE=timed .venv/bin/python -m pytest "$@" -n 0 || timed=$?
+        [ "$timed" = 5 ] && timed=0
+        [ "$rc" = 0 ] && [ "$timed" = 0 ] && exit 0
+        exit $((rc > timed ? rc : timed)) ;;
     *) echo "usage: ./bootstrap.sh demo|test [ARGS]" >&2; exit 2 ;;
 esac

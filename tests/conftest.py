@@ -78,7 +78,20 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(d)], check=False)
 
 
-def pytest_collection_modifyitems(items):
-    """The files marked `long` first, in their own order, then the rest: with one test process a core, a file of
-    minutes started last would leave the other processes idle while it ends."""
+# `./bootstrap.sh test` runs the suite in two phases (BULLETTIME_TEST_PHASE): the tests marked `timed` assert
+# latencies, which another test process's training on the other core pushes past their bounds (CI: /healthz p90
+# 109 ms against 100), so they run after the rest, alone; unset, everything runs
+PHASES = {"untimed": False, "timed": True}
+
+
+def pytest_collection_modifyitems(config, items):
+    """The phase's tests only; the files marked `long` first, in their own order, then the rest: with one test
+    process a core, a file of minutes started last would leave the other processes idle while it ends."""
+    phase = os.environ.get("BULLETTIME_TEST_PHASE")
+    if phase:
+        if phase not in PHASES:
+            raise pytest.UsageError(f"BULLETTIME_TEST_PHASE={phase!r}: use one of {', '.join(PHASES)}, or unset it")
+        timed = {item: item.get_closest_marker("timed") is not None for item in items}
+        config.hook.pytest_deselected(items=[item for item in items if timed[item] != PHASES[phase]])
+        items[:] = [item for item in items if timed[item] == PHASES[phase]]
     items.sort(key=lambda item: item.get_closest_marker("long") is None)  # a stable sort

@@ -17,7 +17,7 @@ import pytest
 
 from tests.stack import Stack
 
-pytestmark = pytest.mark.service
+pytestmark = [pytest.mark.service, pytest.mark.timed]
 
 HEAD_TIMEOUT_S = 2.0
 STALL_S = 1.5
