@@ -12,20 +12,25 @@ OUT = Path(os.environ.get("BULLETTIME_BENCH_OUT", ROOT / "bench" / "out"))  # wh
 SYNTHETIC_RUN = ["train.holdout_every=0"]
 
 
-def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36, footage: bool = True) -> dict[str, Path]:
+def synthetic_scenes(width: int = 256, height: int = 144, frames: int = 36, footage: bool = True,
+                     set_name: str = "room") -> dict[str, Path]:
     """{"capture": the synthetic capture, "sharp": its scene, "blur": the motion-blurred scene}. Without
     `footage`, the sharp frames alone, no blurred variant and no mp4 (a quarter of the rendering, and no
-    ffmpeg needed: the GPU machine has none), unless the whole capture is cached already."""
+    ffmpeg needed: the GPU machine has none), unless the whole capture is cached already. `set_name`: "room"
+    (the synthetic default) or "studio" (synthetic.STUDIO: a subject at the point a 100-degree arc circles)."""
+    from dataclasses import replace
+
     from nsff_core.prepare.options import FrameSelection
     from nsff_core.prepare.pipeline import PrepareOptions, prepare
-    from nsff_core.synthetic import SyntheticConfig, generate
+    from nsff_core.synthetic import STUDIO, SyntheticConfig, generate
 
-    cap = OUT / f"synthetic_{width}x{height}_{frames}"
+    cap = OUT / f"synthetic_{width}x{height}_{frames}{'' if set_name == 'room' else '_' + set_name}"
     if not footage and not (cap / "meta.json").exists():
         cap = cap.with_name(cap.name + "_frames_only")
     if not (cap / "meta.json").exists():
-        generate(cap, SyntheticConfig(width=width, height=height, frames=frames, blur_subframes=7 if footage else 0,
-                                      clip=footage))
+        base = STUDIO if set_name == "studio" else SyntheticConfig(set=set_name)
+        generate(cap, replace(base, width=width, height=height, frames=frames, blur_subframes=7 if footage else 0,
+                              clip=footage))
     scenes = {"capture": cap}
     for name, src in (("sharp", "train"), ("blur", "train_blur"))[:2 if (cap / "train_blur").exists() else 1]:
         scene = OUT / f"{cap.name}_scene_{name}"

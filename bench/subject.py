@@ -180,10 +180,10 @@ def _true_flow_ndc(model, capture: Path, c2w, intr, uv, depth: np.ndarray, times
 
     from nsff_core.files import read_json
     from nsff_core.rays import camera_rays
-    from nsff_core.synthetic.scene import default_set
+    from nsff_core.synthetic.scene import scene_set
 
     cfg = read_json(capture / "meta.json")["config"]
-    movers = [sp for sp in default_set(cfg["texture_detail"]).spheres if sp.dynamic]
+    movers = [sp for sp in scene_set(cfg.get("set", "room"), cfg["texture_detail"]).spheres if sp.dynamic]
     o, d = camera_rays(c2w, intr.fx, intr.fy, intr.cx, intr.cy, uv)
     x = (o + torch.from_numpy(depth * model.meta.normalization["scale"]).float()[:, None] * d).numpy()
     norm = model.meta.normalization
@@ -283,11 +283,11 @@ def lowpass(model, capture: Path, scene: Path, frames=(10, 14, 21)) -> dict:
     from nsff_core.files import read_json
     from nsff_core.novel_views import render_view
     from nsff_core.synthetic.capture import SyntheticConfig, arc_pose, frame_theta, frame_time, intrinsics
-    from nsff_core.synthetic.scene import default_set, render
+    from nsff_core.synthetic.scene import render, scene_set
 
     meta = read_json(capture / "meta.json")["config"]
     cfg = SyntheticConfig(**meta)
-    world, intr = default_set(cfg.texture_detail), intrinsics(cfg)
+    world, intr = scene_set(cfg.set, cfg.texture_detail), intrinsics(cfg)
     tf = read_json(scene / "transforms.json")
     rows = []
     for i in frames:
@@ -354,7 +354,7 @@ def tracking(model, capture: Path) -> list[float]:
     import torch
 
     from nsff_core.files import read_json
-    from nsff_core.synthetic.scene import default_set
+    from nsff_core.synthetic.scene import scene_set
 
     cfg = read_json(capture / "meta.json")["config"]
     times = np.asarray(model.meta.times)
@@ -362,7 +362,7 @@ def tracking(model, capture: Path) -> list[float]:
     u = np.random.default_rng(0).normal(size=(48, 3))
     u[:, 2] = np.abs(u[:, 2]) + 0.3  # the cameras look down -z from z ~ 0: the side facing +z is the one seen
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    for sp in (s for s in default_set(cfg["texture_detail"]).spheres if s.dynamic):
+    for sp in (s for s in scene_set(cfg.get("set", "room"), cfg["texture_detail"]).spheres if s.dynamic):
         xw = (np.stack([sp.center_at(t) for t in times])[:, None] + sp.radius * u[None]).reshape(-1, 3)  # [T*P, 3]
         x = _world_to_model_ndc(model, xw).reshape(len(times), len(u), 3)
         with torch.no_grad():
@@ -379,11 +379,11 @@ def slowmo(model, capture: Path, frames=(7, 14, 21, 28), r: float = 0.5) -> dict
     from nsff_core.files import read_json
     from nsff_core.novel_views import render_view
     from nsff_core.synthetic.capture import SyntheticConfig, _view, arc_pose, frame_theta, frame_time, intrinsics
-    from nsff_core.synthetic.scene import default_set
+    from nsff_core.synthetic.scene import scene_set
 
     cfg = SyntheticConfig(**{k: v for k, v in read_json(capture / "meta.json")["config"].items()
                              if k in SyntheticConfig.__dataclass_fields__})
-    intr, scene = intrinsics(cfg), default_set(cfg.texture_detail)
+    intr, scene = intrinsics(cfg), scene_set(cfg.set, cfg.texture_detail)
     out = {"frame": [], "psnr": [], "movers_px": []}
     for n in frames:
         c2w, t = arc_pose(cfg, frame_theta(cfg, n + r)), frame_time(cfg, n + r)

@@ -57,10 +57,13 @@ def _print_prepare_summary(report: dict, out) -> None:
 
 
 def cmd_synthetic(a) -> int:
-    from nsff_core.synthetic import SyntheticConfig, generate
+    from dataclasses import replace
+
+    from nsff_core.synthetic import STUDIO, SyntheticConfig, generate
 
     bar = Bar("synthetic")
-    meta = generate(a.out, SyntheticConfig(width=a.width, height=a.height, frames=a.frames, seed=a.seed), bar)
+    base = STUDIO if a.scene_set == "studio" else SyntheticConfig(set=a.scene_set)
+    meta = generate(a.out, replace(base, width=a.width, height=a.height, frames=a.frames, seed=a.seed), bar)
     bar.close()
     print(f"synthetic capture in {a.out}: {meta['frames']} frames, clip {Path(a.out) / 'clip.mp4'}")
     return 0
@@ -115,6 +118,10 @@ def cmd_train(a) -> int:
         field = f"; the fields' colours only: {quality_line(q['field_only'])}" if q.get("field_only") else ""
         print(f"held-out frames {', '.join(q['names'])}: {'textured ' if q.get('textured') else ''}"
               f"{quality_line(q)}{field}")
+        if sweep := q.get("subject_sweep"):
+            print(f"the subject along a frozen sweep: drawn whole in {sweep['coverage']:.0%} of {sweep['views']} "
+                  f"views, opacity {sweep['opacity']:.2f}" + (f"; warning: {sweep['warning']}" if sweep["warning"]
+                                                              else ""))
     if result.stopped == "signal":
         print(f"  continue with: bullettime train {a.scene} --out {a.out} --resume", file=sys.stderr)
         return 143
@@ -324,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     from nsff_core.config import DEFAULT_PRESET, RENDER_MODES, TRAINING_PRESETS
     from nsff_core.prepare.options import CAMERA_MODELS, DEPTH_AUTO, FrameSelection
     from nsff_core.synthetic import SyntheticConfig
+    from nsff_core.synthetic.config import SETS
 
     p = argparse.ArgumentParser(prog="bullettime", description="Bullet-time shots from one moving camera.")
     s = p.add_subparsers(dest="command", required=True)
@@ -353,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     sy.add_argument("out")
     for name in ("width", "height", "frames", "seed"):
         sy.add_argument(f"--{name}", type=int, default=getattr(SyntheticConfig, name))
+    sy.add_argument("--scene-set", choices=SETS, default=SyntheticConfig.set,
+                    help="room: movers in front of and behind the point a 40-degree arc looks at; studio: a subject "
+                    "at the point a 100-degree arc circles, standing on the floor and jumping once")
     sy.set_defaults(func=cmd_synthetic)
 
     tr = s.add_parser("train", help="train NSFF-RFCT on a prepared scene")

@@ -11,10 +11,10 @@ from nsff_core.files import read_json
 from nsff_core.images import read_rgb, write_rgb
 from nsff_core.metrics import image_metrics, load_lpips
 from nsff_core.model import NSFFModel
-from nsff_core.novel_views import render_frame, render_view
+from nsff_core.novel_views import render_at, render_frame, render_view
 from nsff_core.progress import Progress, silent
 from nsff_core.scene_data import SceneData, SceneMeta
-from nsff_core.sources import SourceFrames, ViewTexture
+from nsff_core.sources import SourceFrames
 
 
 def read_views(transforms: str | Path) -> list[dict]:
@@ -89,9 +89,8 @@ def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progres
         c2w, intr, t = model.c2w[k], model.meta.frame_intrinsics[k], SceneMeta.field_time(model.meta.times[k])
         gt, mask = data.images[k].to(c2w.device), data.masks[k].to(c2w.device)
         renders = {"field": render_frame(model, c2w, intr, t)["rgb"]}
-        if sources is not None:
-            renders["textured"] = render_frame(model, c2w, intr, t, texture=ViewTexture(sources, c2w, intr.height, k))[
-                "rgb"]
+        if sources is not None:  # what a shot at that camera and time shows (`novel_views.render_at`)
+            renders["textured"] = render_at(model, c2w, intr, float(model.meta.times[k]), sources=sources)
         for name, img in renders.items():
             img = img.clamp(0, 1)
             moving = float(-10 * torch.log10(((img - gt) ** 2)[mask].mean().clamp_min(1e-10))) if mask.any() else None
@@ -116,3 +115,18 @@ def mean_colour_baseline(train_transforms: str | Path, views_transforms: str | P
     views = read_views(views_transforms)
     mse = np.mean([((v["image"] - mean) ** 2).mean() for v in views])
     return float(-10 * np.log10(mse))
+
+
+def subject_sweep(model: NSFFModel, sources: SourceFrames, frames: int = 12, time: float = 0.5) -> dict | None:
+    """The subject layer's presence along the default bullet sweep frozen at `time` (`subject.layer.sweep_presence`,
+    `frames` views at the working size); None without a subject layer."""
+    if sources.subject_layer is None:
+        return None
+    from nsff_core.shots import Shot, shot_path
+    from nsff_core.subject.layer import sweep_presence
+
+    meta = model.meta
+    path = shot_path(Shot("bullet", frames=frames, time=time), meta.world_cameras(), meta.times, meta.intrinsics)
+    c2w = torch.tensor(np.stack([meta.normalize(c) for c in path.c2w]), dtype=torch.float32, device=model.c2w.device)
+    return sweep_presence(sources.subject_layer, c2w, path.intrinsics(0), time)
+

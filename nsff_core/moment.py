@@ -4,7 +4,8 @@ Baked from a run's source frames (`sources`: each frame's rendered depth, its pi
 of the scene's transforms.json, as the textured renders lift the clip's pixels:
     static layer   every source frame's pixels outside its (grown) motion mask, lifted by its depth, thinned to
                    one point per voxel of about a pixel's footprint at the scene's typical depth
-    dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth; between frames
+    dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth (the subject
+                   layer's silhouette and placed depth where the sources have one, `subject.layer`); between frames
                    n and n+1 (`BETWEEN` moments each), the nearer frame's moving points carried there by the run's
                    scene flow (`carry`), as NSFF renders a time between frames
 Depths are median-filtered and depth edges dropped (`smooth_depth`): the surface render blends foreground and
@@ -33,6 +34,7 @@ import numpy as np
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
+from nsff_core.subject.layer import SUBJECT
 
 MOMENT = "moment"  # the folder in a run's sources
 MAGIC = b"BTM1"
@@ -158,6 +160,12 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         static_rgb.append(rgb[keep & sub])
         moving = ok & mask
         dp, dc = pts[moving], rgb[moving]
+        subject = sources / SUBJECT / f"{name}.npz"
+        if subject.is_file():  # the subject where the shots draw it: its own silhouette at its placed depth
+            baked = np.load(subject)
+            moving = baked["alpha"].astype(np.float32) > 0.5
+            dp = lift(baked["depth"].astype(np.float32) / scale, world_c2w[j], intr)[moving]
+            dc = rgb[moving]
         if len(dp) > DYNAMIC_POINTS:
             pick = np.linspace(0, len(dp) - 1, DYNAMIC_POINTS).astype(np.int64)
             dp, dc = dp[pick], dc[pick]

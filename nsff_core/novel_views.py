@@ -24,6 +24,7 @@ from nsff_core.progress import Progress, silent
 from nsff_core.rays import ndc_to_world, pixel_centres, project
 from nsff_core.scene_data import SceneMeta
 from nsff_core.sources import SourceFrames, ViewTexture
+from nsff_core.subject.layer import composite
 
 _ALPHA_MIN = 1e-4  # samples more transparent than this are not splatted (they add nothing visible)
 
@@ -94,8 +95,15 @@ def render_frame(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
 
     def textured(rays):
         out = model.render_mode(rays, field_t, mode, layers=texture.cfg.surface_band)
-        return {"rgb": texture.shade(rays, out), "depth": out["depth"]}
+        return {"rgb": texture.shade(rays, out), "depth": out["depth"], "z": _view_depth(model, c2w, rays, out["depth"])}
     return _by_chunks(model, c2w, intr, chunk, textured)
+
+
+def _view_depth(model: NSFFModel, c2w: torch.Tensor, rays, s: torch.Tensor) -> torch.Tensor:
+    """The view-axis depth [R] (normalised world units) of camera c2w [4, 4] of the points at s [R] (NDC) along
+    its rays."""
+    X = ndc_to_world(rays.origins + s[:, None] * rays.directions, model.meta.ndc)
+    return -((X - c2w[:3, 3]) @ c2w[:3, :3])[:, 2]
 
 
 @torch.no_grad()
@@ -162,17 +170,27 @@ def frame_interval(times: np.ndarray, t: float) -> tuple[int, float]:
 @torch.no_grad()
 def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time: float, mode: str = "full",
                 chunk: int = 4096, sources: SourceFrames | None = None) -> np.ndarray:
-    """One view: c2w_world [4, 4] in the frame of the scene's transforms.json, time in [0, 1].
+    """One view: c2w_world [4, 4] in the frame of the scene's transforms.json, time in [0, 1] -> [H, W, 3] float
+    in [0, 1], as `render_at` renders it."""
+    c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=model.c2w.device)
+    return render_at(model, c2w, intr, time, mode, chunk, sources).cpu().numpy()
 
-    Returns [H, W, 3] float in [0, 1]: the blended render (full), the static field alone (static: dynamic
-    objects removed), the dynamic field alone (dynamic), or disparity 1 - s (depth: near bright). With `sources`
-    (the run's `SourceFrames`) the colours of full, static and dynamic are drawn from the source frames where
-    they see the surface (a textured render), the fields' elsewhere."""
+
+@torch.no_grad()
+def render_at(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, mode: str = "full",
+              chunk: int = 4096, sources: SourceFrames | None = None) -> torch.Tensor:
+    """One view at the normalised camera c2w [4, 4], time in [0, 1] -> [H, W, 3] in [0, 1]: the blended render
+    (full), the static field alone (static: dynamic objects removed), the dynamic field alone (dynamic), or
+    disparity 1 - s (depth: near bright). With `sources` (the run's `SourceFrames`) the colours of full, static
+    and dynamic are drawn from the source frames where they see the surface (a textured render), the fields'
+    elsewhere; where the sources have a subject layer, a full render is the static textured render with the
+    subject drawn from its own frame over it (the fields' dynamic content, which smears the subject along the
+    rays that saw it, is not drawn)."""
     if mode not in RENDER_MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(RENDER_MODES)}")
-    dev = model.c2w.device
-    c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=dev)
     n, r = frame_interval(model.meta.times, time)
+    if mode == "full" and sources is not None and sources.subject_layer is not None:
+        return _with_subject(model, c2w, intr, time, n, chunk, sources)
     if mode == "static":
         r = 0.0  # the static field does not change with time
     texture = ViewTexture(sources, c2w, intr.height, n, r) if sources is not None and mode != "depth" else None
@@ -182,7 +200,17 @@ def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time:
         img = (1 - out["depth"])[..., None].expand(-1, -1, 3) if mode == "depth" else out["rgb"]
     else:
         img = render_splatted(model, c2w, intr, n, r, mode, chunk, texture)
-    return img.clamp(0, 1).cpu().numpy()
+    return img.clamp(0, 1)
+
+
+def _with_subject(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, n: int, chunk: int,
+                  sources: SourceFrames) -> torch.Tensor:
+    """The static textured render of the view with the subject layer at `time` over it -> [H, W, 3]."""
+    texture = ViewTexture(sources, c2w, intr.height, n, 0.0)
+    base = render_frame(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]), "static", chunk, texture)
+    layer = sources.subject_layer
+    rgb, alpha, depth = layer.draw(c2w, intr, time, full=sources.has_full_for(intr.height))
+    return composite(base["rgb"], base["z"], rgb, alpha, depth, layer.cfg.occlusion_tolerance).clamp(0, 1)
 
 
 @dataclass

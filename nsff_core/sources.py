@@ -12,6 +12,8 @@ Written once when training ends (`write_sources`; `ensure_sources` writes them f
                                    blur [H, W] float16: the blur kernel's spread at each pixel (pixels; absent
                                    without a kernel)
     run/sources/moment/            the frozen moment's coloured points for a shot designer (`moment`)
+    run/sources/subject/           the subject layer: each moving subject's silhouette and placed depth per frame
+                                   (`subject.layer`)
 The images and masks are hard links to the scene's where the filesystem allows (else copies), so a run renders
 from its own folder on any host, as its checkpoints do.
 
@@ -34,7 +36,7 @@ import torch
 
 from nsff_core import rendering as vr
 from nsff_core import texturing as tx
-from nsff_core.config import Config, TextureConfig
+from nsff_core.config import Config, SubjectConfig, TextureConfig
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
 from nsff_core.model import NSFFModel
@@ -42,6 +44,7 @@ from nsff_core.moment import MOMENT, Carry, write_moment
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres, world_to_ndc
 from nsff_core.scene_data import SceneMeta
+from nsff_core.subject.layer import SubjectLayer, bake_subject
 
 SOURCES = "sources"  # the folder in a run
 # a neighbour frame's view of a moving point weighs as a view this much further off in angle (radians): its
@@ -98,7 +101,8 @@ def frame_blur(model: NSFFModel, j: int, chunk: int = 16384) -> np.ndarray | Non
 
 
 def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, cfg: TextureConfig,
-                  untrained: list[int] = (), progress: Progress = silent) -> Path:
+                  untrained: list[int] = (), progress: Progress = silent, subject: SubjectConfig | None = None
+                  ) -> Path:
     """Render every frame's depth (and blur) map at the model's step and gather the frames' images and masks into
     run_dir/sources (replacing an older set whole, never leaving half of one). `untrained`: frames held out of
     training, whose blur embedding was never fitted: they get the trained frames' median blur."""
@@ -138,6 +142,8 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
         "size": [model.meta.frame_intrinsics[0].width, model.meta.frame_intrinsics[0].height],
         "full_size": full if full and any(f.get("full_file_path") for f in frames) else None,
         "typical_depth": float(np.median(depth_medians)) if depth_medians else 1.0})
+    progress("sources", 0.98, "the subject's placement in every frame")
+    _bake_subject(tmp, model, subject or SubjectConfig())
     progress("sources", 0.99, "the frozen moments, for the shot designer")
     _write_moment(tmp, model, cfg)
     final = replace_folder(tmp, run_dir / SOURCES)
@@ -159,17 +165,24 @@ def ensure_sources(run_dir: str | Path, model: NSFFModel, progress: Progress = s
     """The run's source frames, written first from the scene it was trained on (run.json) when they are missing or
     older than the model (a run trained before textured renders existed, or resumed since)."""
     run_dir = Path(run_dir)
-    cfg = texture_config(run_dir)
+    cfg, subject = texture_config(run_dir), subject_config(run_dir)
     if sources_state(run_dir, model) != "ready":
         scene = Path(read_json(run_dir / "run.json")["scene"])
         if not (scene / "transforms.json").is_file():
             raise SourcesError(f"{run_dir} has no source frames for its step {model.step} and its scene {scene} is "
                                "not here to make them from: render with the fields' colours only (--field-only), or "
                                "give the run its scene back")
-        write_sources(model, scene, run_dir, cfg, _held_out(run_dir, model), progress)
-    elif not (run_dir / SOURCES / MOMENT / "moment.json").is_file():  # sources written before frozen moments
-        _write_moment(run_dir / SOURCES, model, cfg)
-    return SourceFrames(run_dir, model, cfg, exclude)
+        write_sources(model, scene, run_dir, cfg, _held_out(run_dir, model), progress, subject)
+    else:
+        if not SubjectLayer.baked(run_dir / SOURCES):  # sources written before subject layers
+            _bake_subject(run_dir / SOURCES, model, subject)
+        if not (run_dir / SOURCES / MOMENT / "moment.json").is_file():  # sources written before frozen moments
+            _write_moment(run_dir / SOURCES, model, cfg)
+    return SourceFrames(run_dir, model, cfg, exclude, subject)
+
+
+def _bake_subject(folder: Path, model: NSFFModel, cfg: SubjectConfig) -> Path:
+    return bake_subject(folder, model.c2w.double().cpu().numpy(), model.meta.frame_intrinsics, cfg)
 
 
 def _write_moment(folder: Path, model: NSFFModel, cfg: TextureConfig) -> Path:
@@ -204,9 +217,17 @@ def scene_flow_carry(model: NSFFModel, chunk: int = 65536) -> Carry:
     return carry
 
 
-def texture_config(run_dir: str | Path) -> TextureConfig:
+def _run_config(run_dir: str | Path) -> Config:
     p = Path(run_dir) / "config.json"
-    return Config.load(p).texture if p.is_file() else TextureConfig()
+    return Config.load(p) if p.is_file() else Config()
+
+
+def texture_config(run_dir: str | Path) -> TextureConfig:
+    return _run_config(run_dir).texture
+
+
+def subject_config(run_dir: str | Path) -> SubjectConfig:
+    return _run_config(run_dir).subject
 
 
 def _held_out(run_dir: Path, model: NSFFModel) -> list[int]:
@@ -249,10 +270,11 @@ class Gathered:
 class SourceFrames:
     """A run's source frames (run/sources), read lazily and kept in a small cache: a long shot over a long clip
     touches each frame a few views in a row. `exclude`: frames never to take colour from (a frame's own
-    held-out score must not see the frame)."""
+    held-out score must not see the frame). `subject_layer`: the run's subject layer where it has one and its
+    config (`subject`, the run's own when None) draws it; else None."""
 
     def __init__(self, run_dir: str | Path, model: NSFFModel, cfg: TextureConfig | None = None,
-                 exclude: list[int] = ()):
+                 exclude: list[int] = (), subject: SubjectConfig | None = None):
         self.folder = Path(run_dir) / SOURCES
         if sources_state(run_dir, model) != "ready":
             raise SourcesError(f"{run_dir} has no source frames for step {model.step}: `ensure_sources` makes them")
@@ -264,6 +286,9 @@ class SourceFrames:
         self.full_size = self.info.get("full_size")
         self.usable = [j for j in range(len(self.meta.names)) if j not in set(exclude)]
         self._maps, self._images = _Cache(64), _Cache(16)
+        subject = subject or subject_config(run_dir)
+        self.subject_layer = (SubjectLayer(self.folder, model.c2w, self.meta.frame_intrinsics, subject, exclude)
+                              if subject.layer and SubjectLayer.present(self.folder) else None)
 
     def _frame_maps(self, j: int) -> tuple[torch.Tensor, torch.Tensor]:
         name = self.meta.names[j]

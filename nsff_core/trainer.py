@@ -292,7 +292,7 @@ class Trainer:
         self.model.eval()
         try:
             return write_sources(self.model, self.scene_dir, self.run_dir, self.cfg.texture, self.held_out,
-                                 self.progress)
+                                 self.progress, self.cfg.subject)
         finally:
             self.model.train()
 
@@ -301,15 +301,18 @@ class Trainer:
         fields' own under "field_only" (`evaluation.score_held_out`); None when none are held out."""
         if not self.held_out:
             return None
-        from nsff_core.evaluation import score_held_out
+        from nsff_core.evaluation import score_held_out, subject_sweep
         from nsff_core.sources import SourceFrames, sources_state
 
         self.model.eval()
-        sources = (SourceFrames(self.run_dir, self.model, self.cfg.texture, exclude=self.held_out)
+        sources = (SourceFrames(self.run_dir, self.model, self.cfg.texture, exclude=self.held_out,
+                                subject=self.cfg.subject)
                    if sources_state(self.run_dir, self.model) == "ready" else None)
         with torch.no_grad():
             quality = {"step": self.step, **score_held_out(self.model, self.data, self.held_out, self.progress,
                                                            sources)}
+            if sources is not None:  # the held-out frames score captured views; a shot sweeps between them
+                quality["subject_sweep"] = subject_sweep(self.model, sources)
         self.model.train()
         write_json(self.run_dir / "run.json", {**read_json(self.run_dir / "run.json"), "quality": quality})
         return quality

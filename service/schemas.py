@@ -89,6 +89,10 @@ class Quality(BaseModel):
     textured: bool = Field(False, description="the figures are the textured render's (colours drawn from the "
                            "clip's other frames), as every render is by default")
     field_only: dict[str, Any] | None = Field(None, description="the same figures for the fields' own colours")
+    subject_sweep: dict[str, Any] | None = Field(
+        None, description="how solid the moving subject is along a frozen bullet sweep (the held-out frames score "
+        "captured views only): views, coverage (the share where it is drawn whole), opacity, and a warning when "
+        "it is not; null without a moving subject")
 
 
 class SceneView(_ResourceView):

@@ -99,7 +99,9 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
                 assert time.monotonic() < deadline, scene
                 time.sleep(0.5)
             running_again_s = time.time() - lost_at
-            scene = wait_for(c, f"/v1/scenes/{sid}", {"ready", "failed"}, 240)
+            # a hang backstop: 240 s was short of a slower 2-core machine's last 110 steps, sources and scores
+            # beside the other test process
+            scene = wait_for(c, f"/v1/scenes/{sid}", {"ready", "failed"}, 480)
             assert scene["state"] == "ready", (scene["error"], (root / f"{other}.log").read_text()[-3000:])
             assert scene["train"]["steps"] == 150 and "stopped responding" in scene["last_attempt_error"]
 

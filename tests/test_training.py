@@ -21,7 +21,7 @@ from nsff_core.checkpoints import is_checkpoint
 from nsff_core.config import Config, apply_overrides, preset, resolve_schedule
 from nsff_core.evaluation import score_held_out
 from nsff_core.metrics import psnr
-from nsff_core.novel_views import load_trained_model, render_frame, render_image, render_splatted
+from nsff_core.novel_views import load_trained_model, render_at, render_frame, render_image, render_splatted
 from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.scene_data import SceneMeta
@@ -96,8 +96,10 @@ def test_a_time_budget_ends_with_the_final_learning_rate(tiny, tmp_path):
     """The lr schedule is fitted to the budget from the measured step rate, and refitted as the rate changes:
     here the kernel switches on after 15 steps and makes every later step slower."""
     _, scene = tiny
-    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=15", "train.log_every=1", "train.steps=1000000")
-    # 24 s: beside 50 clients of bench/load.py this 2-core machine made 26 steps in it (the kernel from step 15)
+    # a quarter of the preset's rays a step: the test is of the schedule, and a slower 2-core machine made only 17
+    # steps of the full batch in its 24 s (1.5 s a step, 3.9 s with the kernel), where it needs over 20
+    cfg = tiny_config("rfct-cpu", "model.kernel.start_step=15", "train.log_every=1", "train.steps=1000000",
+                      f"train.rays={preset('rfct-cpu').train.rays // 4}")
     seen = []
     result = Trainer(scene, tmp_path / "run", cfg, progress=lambda *a: seen.append(a)).train(minutes=0.4, finish=False)
     # progress is the share of the budget, never going back, and names no step total (it is refitted)
@@ -151,8 +153,9 @@ def test_held_out_frames_are_never_trained_on_and_are_scored(tiny, tmp_path):
     assert field["psnr_moving"] is not None and field["psnr_moving"] != pytest.approx(field["psnr"], abs=1e-3)
     sources = SourceFrames(tmp_path / "run", model, exclude=[5])
     assert 5 not in sources.usable and q["textured"] is True
-    textured = render_frame(model, model.c2w[5], model.meta.intrinsics, t5,
-                            texture=ViewTexture(sources, model.c2w[5], model.meta.intrinsics.height, 5))["rgb"]
+    layer = sources.subject_layer  # the shot's own render: the subject drawn from frames 4 or 6, never 5
+    assert layer is None or 5 not in layer.usable
+    textured = render_at(model, model.c2w[5], model.meta.intrinsics, float(model.meta.times[5]), sources=sources)
     assert q["psnr"] == pytest.approx(psnr(textured.clamp(0, 1), trainer.data.images[5]), abs=0.05)
     assert q["psnr"] != pytest.approx(field["psnr"], abs=1e-3)
     with pytest.raises(ValueError, match="must not be sources"):
@@ -280,6 +283,32 @@ def test_splatting_meets_the_frame_renders_at_its_ends(trained):
         assert psnr(s0.clamp(0, 1), plain0.clamp(0, 1)) > 30, samples
         assert psnr(s1.clamp(0, 1), plain1.clamp(0, 1)) > 30, samples
         assert psnr(mid.clamp(0, 1), plain0.clamp(0, 1)) > 20 and not torch.allclose(mid, s0, atol=1e-4)
+
+
+def test_the_subject_layer_draws_the_movers_from_their_own_frame(tiny, trained):
+    """Training baked a subject layer beside the sources; at a training camera and time it draws the movers from
+    that frame (their pixels there), so the render's movers are nearer the truth than the textured render's
+    without it, and a view between two cameras at a time between frames still draws them."""
+    from nsff_core.config import SubjectConfig
+    from nsff_core.images import read_rgb
+    from nsff_core.novel_views import render_view
+
+    model = load_trained_model(trained)
+    with_layer, without = SourceFrames(trained, model), SourceFrames(trained, model, subject=SubjectConfig(layer=False))
+    assert with_layer.subject_layer is not None and without.subject_layer is None
+    meta, n = model.meta, 5
+    movers = np.load(tiny[0] / "train" / "gt" / f"{n:05d}.npz")["dynamic"]
+    truth = read_rgb(tiny[1] / "images" / f"{meta.names[n]}.png") / 255.0
+    cam = meta.world_cameras()[n]
+    drawn = render_view(model, cam, meta.intrinsics, float(meta.times[n]), sources=with_layer)
+    plain = render_view(model, cam, meta.intrinsics, float(meta.times[n]), sources=without)
+    p = lambda img: -10 * np.log10(((img - truth) ** 2)[movers].mean())  # noqa: E731
+    assert p(drawn) > p(plain) + 1, (p(drawn), p(plain))
+    between = (meta.world_cameras()[n] + meta.world_cameras()[n + 1]) / 2
+    t = float(meta.times[n] + meta.times[n + 1]) / 2
+    c2w = torch.tensor(meta.normalize(between), dtype=torch.float32)
+    alpha = with_layer.subject_layer.draw(c2w, meta.intrinsics, t)[1]
+    assert (alpha > 0.5).sum() > 0.5 * movers.sum()
 
 
 def test_textured_renders_draw_the_frames_colours(tiny, trained):

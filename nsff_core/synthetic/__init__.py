@@ -1,7 +1,7 @@
 """Procedural bullet-time captures with exact ground truth (tests, benchmarks, the demo)."""
-from nsff_core.synthetic.config import SyntheticConfig
+from nsff_core.synthetic.config import STUDIO, SyntheticConfig
 
-__all__ = ["SyntheticConfig", "generate"]
+__all__ = ["STUDIO", "SyntheticConfig", "generate"]
 
 
 def __getattr__(name: str):

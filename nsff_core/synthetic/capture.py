@@ -31,11 +31,9 @@ from nsff_core.images import write_mask, write_mp4, write_rgb
 from nsff_core.progress import Progress, silent
 from nsff_core.synthetic.config import SyntheticConfig
 from nsff_core.synthetic.scene import (
-    SceneSet, default_set, flow_between, geometry, intersect, linear_to_srgb, render, shade,
+    SceneSet, flow_between, geometry, intersect, linear_to_srgb, render, scene_set, shade,
 )
 
-
-TARGET = np.array([0.0, 0.0, -5.0])
 
 
 def intrinsics(cfg: SyntheticConfig) -> Intrinsics:
@@ -46,9 +44,10 @@ def intrinsics(cfg: SyntheticConfig) -> Intrinsics:
 def arc_pose(cfg: SyntheticConfig, theta_deg: float, lift: float = 0.0) -> np.ndarray:
     """Camera on the capture arc at azimuth theta (degrees), height bobbing gently; `lift` raises it."""
     th = np.radians(theta_deg)
+    target = np.array(scene_set(cfg.set).target)
     y = 0.25 * np.sin(2 * th / np.radians(cfg.arc_degrees / 2)) + lift + 0.2
-    eye = TARGET + cfg.radius * np.array([np.sin(th), 0.0, np.cos(th)]) + np.array([0.0, y, 0.0])
-    return look_at(eye, TARGET + np.array([0.0, 0.1 * y, 0.0]))
+    eye = target + cfg.radius * np.array([np.sin(th), 0.0, np.cos(th)]) + np.array([0.0, y, 0.0])
+    return look_at(eye, target + np.array([0.0, 0.1 * y, 0.0]))
 
 
 def frame_theta(cfg: SyntheticConfig, i: float) -> float:
@@ -138,7 +137,7 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
         raise FileExistsError(f"{out} already holds a synthetic capture; choose another folder")
     say = progress
     workers = (os.cpu_count() or 1) if workers is None else workers
-    scene = default_set(cfg.texture_detail)
+    scene = scene_set(cfg.set, cfg.texture_detail)
     intr = intrinsics(cfg)
     rng = np.random.default_rng(cfg.seed)
     N = cfg.frames

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# the sets a capture can film (synthetic.scene.scene_set): "room", movers in front of and behind the point the
+# cameras look at; "studio", a subject near that point standing on the floor, which it leaves for a jump
+SETS = ("room", "studio")
+
 
 @dataclass(frozen=True)
 class SyntheticConfig:
@@ -23,3 +27,12 @@ class SyntheticConfig:
     shake_degrees: float = 0.6  # camera rotation over one exposure in the blurred variant
     texture_detail: float = 1.0  # texture frequency scale (below 1: smoother, for quick tests)
     seed: int = 0
+    set: str = "room"  # one of SETS
+
+    def __post_init__(self):
+        if self.set not in SETS:
+            raise ValueError(f"unknown synthetic set {self.set!r}; choose one of {', '.join(SETS)}")
+
+
+# a capture as a studio films one: a 100-degree arc around a subject at the point the cameras look at
+STUDIO = SyntheticConfig(set="studio", arc_degrees=100.0)

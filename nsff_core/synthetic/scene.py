@@ -70,15 +70,20 @@ class Sphere:
     amplitude: tuple[float, float, float] = (0.0, 0.0, 0.0)
     freq: tuple[float, float, float] = (0.0, 0.0, 0.0)
     phase: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # a jump (start, end, height): between the normalised times start and end the centre rises on a parabola,
+    # `height` at the middle
+    jump: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @property
     def dynamic(self) -> bool:
-        return any(a != 0 for a in self.amplitude)
+        return any(a != 0 for a in self.amplitude) or self.jump[2] != 0
 
     def center_at(self, t: float) -> np.ndarray:
         """Centre [3] at normalised time t in [0, 1]."""
         c, a = np.array(self.center), np.array(self.amplitude)
-        return c + a * np.sin(2 * np.pi * (np.array(self.freq) * t + np.array(self.phase)))
+        start, end, height = self.jump
+        up = 4 * height * (t - start) * (end - t) / (end - start) ** 2 if start < t < end else 0.0
+        return c + a * np.sin(2 * np.pi * (np.array(self.freq) * t + np.array(self.phase))) + np.array([0, up, 0])
 
 
 @dataclass(frozen=True)
@@ -87,6 +92,7 @@ class SceneSet:
     spheres: tuple[Sphere, ...]
     light: tuple[float, float, float] = (0.4, 0.8, 0.45)
     seed: int = 7
+    target: tuple[float, float, float] = (0.0, 0.0, -5.0)  # the point the capture's cameras circle and look at
 
     def is_dynamic(self, obj_id: np.ndarray) -> np.ndarray:
         """Object ids [...] -> bool [...]; id -1 is background (nothing hit)."""
@@ -115,6 +121,34 @@ def default_set(texture_detail: float = 1.0) -> SceneSet:
         planes = tuple(replace(p, texture_scale=p.texture_scale * texture_detail) for p in planes)
         spheres = tuple(replace(s, texture_scale=s.texture_scale * texture_detail) for s in spheres)
     return SceneSet(planes, spheres)
+
+
+def studio_set(texture_detail: float = 1.0) -> SceneSet:
+    """A set as a studio films it: the cameras circle (0, -0.7, -5), where a subject stands on the floor, sways
+    and jumps (off the floor for a fifth of the clip); walls behind and on either side, static spheres behind."""
+    planes = (
+        Plane((0.0, 0.0, 1.0), -11.0, (0.85, 0.75, 0.55), 1.3),  # back wall, z = -11
+        Plane((0.0, 1.0, 0.0), -1.6, (0.45, 0.6, 0.8), 1.6),  # floor, y = -1.6
+        Plane((1.0, 0.0, 0.0), -7.0, (0.75, 0.8, 0.6), 1.4),  # left wall, x = -7
+        Plane((-1.0, 0.0, 0.0), -7.0, (0.8, 0.6, 0.65), 1.4),  # right wall, x = 7
+    )
+    spheres = (
+        Sphere((-2.0, -1.0, -7.5), 0.6, (0.9, 0.35, 0.3), 3.0),
+        Sphere((2.2, -0.9, -7.0), 0.7, (0.35, 0.8, 0.4), 2.5),
+        Sphere((0.0, 0.8, -8.5), 0.8, (0.7, 0.5, 0.9), 2.5),
+        # the subject, standing on the floor (its centre 0.55 above it): sways right and back, jumps once
+        Sphere((0.0, -1.05, -5.0), 0.55, (1.0, 0.85, 0.2), 4.0, (0.5, 0.0, 0.0), (0.5, 0.0, 0.0), (0.0, 0.0, 0.0),
+               (0.45, 0.65, 0.6)),
+    )
+    if texture_detail != 1.0:
+        planes = tuple(replace(p, texture_scale=p.texture_scale * texture_detail) for p in planes)
+        spheres = tuple(replace(s, texture_scale=s.texture_scale * texture_detail) for s in spheres)
+    return SceneSet(planes, spheres, target=(0.0, -0.7, -5.0))
+
+
+def scene_set(name: str, texture_detail: float = 1.0) -> SceneSet:
+    """The set called `name` (synthetic.config.SETS)."""
+    return {"room": default_set, "studio": studio_set}[name](texture_detail)
 
 
 @dataclass

@@ -62,9 +62,13 @@ function qualityReport(q, prepared) {
   const noModel = POINTS_PRIORS.includes(prepared?.depth_prior) ? '. Prepared without a depth model: one would ' +
     'sharpen the moving subject; the server\'s administrator adds one to the worker hosts\' model store ' +
     '(`bullettime models` prints the command), and the scene is then uploaded again' : '';
+  const s = q.subject_sweep;
+  const sweep = s ? `. The subject along a frozen sweep: drawn whole in ${Math.round(100 * s.coverage)}% of ` +
+    `${s.views} views, opacity ${s.opacity.toFixed(2)}${s.warning ? ` (warning: ${s.warning})` : ''}` : '';
   return h('p', { class: 'quality', id: 'quality' },
     `Quality on ${q.names.length} ${frames} of your clip left out of training` +
-    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}${noModel}`);
+    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}${sweep}` +
+    noModel);
 }
 
 export function sceneView(main, sceneId, authLost) {
