@@ -1,7 +1,7 @@
 """Is the subject in every frame of the shot? The subject layer (issue 46) against the textured and field-only
 renders of the same run:
 
-    .venv/bin/python bench/subject_layer.py train --scene-set room|studio [--minutes 6] [--seed 0] [--preset P]
+    .venv/bin/python bench/subject_layer.py train --scene-set room|studio [--minutes 6 | --steps N] [--seed 0] [--preset P]
     .venv/bin/python bench/subject_layer.py eval RUN [RUN ...] --scene-set room|studio [--sheet]
     .venv/bin/python bench/subject_layer.py frozen RUN --out sheet.png [--time 0.5]   # any run, a real clip's too
 
@@ -152,7 +152,7 @@ def train(a) -> Path:
     cfg = apply_overrides(preset(name), [*SYNTHETIC_RUN, "train.preview_every=1000000000", f"train.seed={a.seed}"])
     run = OUT / f"{a.scene_set}_{name}_seed{a.seed}_{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.perf_counter()
-    result = Trainer(scenes["sharp"], run, cfg).train(minutes=a.minutes)
+    result = Trainer(scenes["sharp"], run, cfg).train(steps=a.steps or None, minutes=None if a.steps else a.minutes)
     print(f"{run}: {result.step} steps in {time.perf_counter() - t0:.0f} s", flush=True)
     return run
 
@@ -196,6 +196,7 @@ def main() -> int:
     t = sub.add_parser("train")
     t.add_argument("--scene-set", choices=SETS, required=True)
     t.add_argument("--minutes", type=float, default=6.0)
+    t.add_argument("--steps", type=int, default=0, help="train this many steps instead of --minutes")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--preset", default="")
     t.add_argument("--sheet", action="store_true")

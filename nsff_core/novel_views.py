@@ -95,7 +95,8 @@ def render_frame(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, field_t:
 
     def textured(rays):
         out = model.render_mode(rays, field_t, mode, layers=texture.cfg.surface_band)
-        return {"rgb": texture.shade(rays, out), "depth": out["depth"], "z": _view_depth(model, c2w, rays, out["depth"])}
+        return {"rgb": texture.shade(rays, out), "depth": out["depth"],
+                "z": _view_depth(model, c2w, rays, out["depth"])}
     return _by_chunks(model, c2w, intr, chunk, textured)
 
 
