@@ -34,7 +34,7 @@ import numpy as np
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
-from nsff_core.subject.layer import SUBJECT
+from nsff_core.subject.layer import SUBJECT, lift_pixels
 
 MOMENT = "moment"  # the folder in a run's sources
 MAGIC = b"BTM1"
@@ -53,9 +53,7 @@ Carry = Callable[[np.ndarray, int, int, float], np.ndarray]
 def lift(depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Pixel centres lifted to 3D: depth [H, W] along the camera's -z axis (OpenGL), c2w [4, 4] -> points [H, W, 3]
     in c2w's frame."""
-    uv = pixel_grid(intr.width, intr.height)
-    cam = np.stack([(uv[..., 0] - intr.cx) / intr.fx * depth, -(uv[..., 1] - intr.cy) / intr.fy * depth, -depth], -1)
-    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+    return lift_pixels(pixel_grid(intr.width, intr.height), depth, c2w, intr)
 
 
 def depth_edges(depth: np.ndarray, tolerance: float = EDGE_TOLERANCE) -> np.ndarray:
