@@ -199,7 +199,9 @@ class TrainConfig:
     mining_fraction: float = 0.25  # share of rays drawn from motion-mask pixels ...
     mining_steps: int = 30000  # ... during the first this many steps
     chunk: int = 4096  # rays per forward pass when rendering images
-    amp: bool = False  # bf16 autocast of the field MLPs (CPU and CUDA)
+    # bf16 autocast of the field MLPs: "auto" where the device does bf16 in hardware, "bf16" always, "off" never
+    # (`nsff_core.precision`: emulated bf16 is many times slower than float32)
+    amp: str = "off"
     # torch.compile the fields for training (inductor: Triton kernels on CUDA, C++ on CPU); off by default: on
     # the project's CPU it did not pay (docs/speed.md, stop 16), on a GPU it has not been measured
     compile: bool = False
@@ -213,6 +215,10 @@ class TrainConfig:
     keep_checkpoints: int = 2  # the newest this many are kept
     preview_every: int = 5000  # steps between preview renders (previews/)
     preview_height: int = 72  # pixels on the preview's shorter side (its height for a landscape clip)
+
+    def __post_init__(self):
+        if isinstance(self.amp, bool):  # configs saved before amp had modes: true was the CPU presets' speed choice
+            self.amp = "auto" if self.amp else "off"
 
 
 @dataclass
@@ -351,8 +357,9 @@ def _nsff_cpu() -> Config:
                  # smeared faint density along every ray (static-only renders 3.5 dB worse in a trial)
                  model=ModelConfig(static=small, dynamic=dataclasses.replace(small), samples=32, sigma_noise=0.1,
                                    kernel=KernelConfig(points=3, start_step=300, width=32)),
-                 # bf16 autocast: 1.7x faster steps on this CPU (AMX), the same PSNR after 600 steps in a trial
-                 train=TrainConfig(steps=3000, rays=256, lr=5e-3, lr_final=5e-4, mining_steps=1000, amp=True,
+                 # bf16 autocast where the CPU does bf16 in hardware: 1.7x faster steps on an AMX CPU, the same PSNR
+                 # after 600 steps in a trial; float32 elsewhere (`nsff_core.precision`)
+                 train=TrainConfig(steps=3000, rays=256, lr=5e-3, lr_final=5e-4, mining_steps=1000, amp="auto",
                                    checkpoint_every=250, preview_every=1000, log_every=10))
     cfg.loss.data_decay_steps = 1500
     cfg.loss.pho_share_step = 1500
@@ -482,6 +489,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "loss.pho_neighbours": ("sum", "mean"),
     "loss.ds_window_unit": ("ndc", "samples"),
     "loss.blurred_terms": ("all", "color"),
+    "train.amp": ("auto", "bf16", "off"),
 }
 
 

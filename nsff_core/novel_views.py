@@ -20,6 +20,7 @@ from nsff_core.checkpoints import latest_checkpoint, load_checkpoint
 from nsff_core.config import RENDER_MODES, Config
 from nsff_core.images import read_rgb, write_mp4, write_rgb
 from nsff_core.model import NSFFModel
+from nsff_core.precision import use_bf16
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import ndc_to_world, pixel_centres, project
 from nsff_core.scene_data import SceneMeta
@@ -58,7 +59,7 @@ def load_trained_model(run_dir: str | Path, device: str | torch.device = "cpu",
     model = NSFFModel(cfg.model, SceneMeta.from_json(state["scene_meta"])).to(
         pick_device(device) if isinstance(device, str) else device)
     model.load_state_dict(state["model"])
-    model.amp = cfg.train.amp
+    model.amp = use_bf16(cfg.train.amp, model.c2w.device)
     model.step = int(state["step"])
     return model.eval()
 

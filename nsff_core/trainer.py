@@ -33,6 +33,7 @@ from nsff_core.images import write_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.novel_views import pick_device, render_image
 from nsff_core.objective import total_loss
+from nsff_core.precision import use_bf16
 from nsff_core.progress import Progress, silent
 from nsff_core.scene_data import SceneData, SceneMeta
 
@@ -141,7 +142,7 @@ class Trainer:
             np.random.seed(self.cfg.train.seed)
             random.seed(self.cfg.train.seed)
         self.model = NSFFModel(self.cfg.model, self.data.meta).to(self.device)
-        self.model.amp = self.cfg.train.amp
+        self.model.amp = use_bf16(self.cfg.train.amp, self.device)
         if self.cfg.train.compile:
             self.model.compile_fields()
         # fused: one kernel for all parameters; the default per-tensor loop took 174 ms a step for the 18.6 M

@@ -420,10 +420,15 @@ def test_scene_cameras_round_trip_to_the_world_frame(tiny):
 
 
 def test_mixed_precision_step(tiny, tmp_path):
-    """bf16 autocast trains: finite losses, float32 weights."""
+    """bf16 autocast (forced: "auto" is float32 on a CPU without bf16 in hardware) trains: the MLPs compute in
+    bf16, the losses are finite, the weights stay float32."""
     _, scene = tiny
-    tr = Trainer(scene, tmp_path / "run", tiny_config("rfct-cpu", "train.amp=true", "model.kernel.start_step=0"))
+    tr = Trainer(scene, tmp_path / "run", tiny_config("rfct-cpu", "train.amp=bf16", "model.kernel.start_step=0"))
+    seen = []
+    hook = tr.model.static.register_forward_hook(lambda mod, inp, out: seen.append(out.sigma.dtype))
     rows = [tr.train_step() for _ in range(3)]
+    hook.remove()
+    assert tr.model.amp and torch.bfloat16 in seen
     assert all(np.isfinite(r["loss"]) for r in rows)
     assert all(p.dtype == torch.float32 for p in tr.model.parameters())
 
@@ -434,7 +439,7 @@ def test_compiled_fields_train_as_the_eager_ones(tiny, tmp_path):
     """`train.compile` (torch.compile of the fields) gives the eager run's losses, and its checkpoint loads
     into an eager model. Float32 and no density noise: the compiled kernels' own RNG and bf16 rounding differ."""
     _, scene = tiny
-    cfg = tiny_config("rfct-fast", "train.amp=false", "model.sigma_noise=0", "model.kernel.start_step=0",
+    cfg = tiny_config("rfct-fast", "train.amp=off", "model.sigma_noise=0", "model.kernel.start_step=0",
                       "model.proposal.start_step=2", "train.steps=4", "train.log_every=1")
     Trainer(scene, tmp_path / "eager", cfg).train(finish=False)
     compiled = Trainer(scene, tmp_path / "compiled", apply_overrides(cfg, ["train.compile=true"]))
