@@ -4,7 +4,6 @@ not set, and local worker processes (restarted if they die). In production each 
 from __future__ import annotations
 
 import logging
-import math
 import os
 import signal
 import subprocess
@@ -74,7 +73,7 @@ def _serve_http(app_settings, host: str, port: int, limits, sock=None) -> None:
     from service.connections import server_config
 
     config = server_config(create_app(app_settings), host, port, limits, app_settings.keep_alive_s,
-                           GRACEFUL_SHUTDOWN_S)
+                           GRACEFUL_SHUTDOWN_S, app_settings.trusted_proxies)
     uvicorn.Server(config).run(sockets=[sock] if sock is not None else None)
 
 
@@ -85,10 +84,8 @@ def _serve_processes(app_settings, host: str, port: int, limits, n: int) -> int:
     import multiprocessing
     import uvicorn
 
-    from service.connections import Limits
-
     sock = uvicorn.Config(None, host=host, port=port).bind_socket()
-    share = Limits(math.ceil(limits.max_connections / n), math.ceil(limits.max_per_client / n), limits.head_timeout_s)
+    share = limits.shared(n)
     ctx = multiprocessing.get_context("spawn")  # a fresh interpreter each: no threads or locks copied by fork
     procs = [ctx.Process(target=_serve_http, args=(app_settings, host, port, share, sock), name=f"api-{i}")
              for i in range(n)]
@@ -168,7 +165,8 @@ def serve(host: str, port: int, storage: str, workers: int, queues: str) -> int:
         n = max(api.http_processes, 1)
         print(f"API on http://{host}:{port} (docs at /docs){f', {n} processes' if n > 1 else ''}; storage "
               f"{storage}", flush=True)
-        limits = Limits(api.max_connections, api.max_connections_per_client, api.head_timeout_s)
+        limits = Limits(api.max_connections, api.max_connections_per_client, api.head_timeout_s,
+                        api.max_header_line_bytes, api.max_head_bytes)
         if n == 1:
             _serve_http(api, host, port, limits)
         elif _serve_processes(api, host, port, limits, n):

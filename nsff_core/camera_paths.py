@@ -24,7 +24,9 @@ from nsff_core.cameras import Intrinsics, view_camera
 from nsff_core.files import read_json, write_json
 
 MAX_RENDER_SIZE = 4096
-MAX_FPS = 240.0  # a shot's frame rate; beyond it a 'seconds' figure means nothing to a player
+# a shot's frame rate: below one frame a second it is a slide show (and 1e-308 made the encoder fail), beyond 240
+# a 'seconds' figure means nothing to a player
+MIN_FPS, MAX_FPS = 1.0, 240.0
 ORTHONORMAL_TOL = 1e-3
 ASPECT_TOL = 0.01
 
@@ -57,8 +59,9 @@ class CameraPath:
             raise ValueError(f"c2w must be [F, 4, 4] with F >= 1, got {c2w.shape}")
         if fov.shape != (len(c2w),) or times.shape != (len(c2w),):
             raise ValueError(f"fov_deg {fov.shape} and times {times.shape} must both be [{len(c2w)}]")
-        if int(self.width) < 1 or int(self.height) < 1 or not float(self.fps) > 0:
-            raise ValueError(f"need a positive size and fps, got {self.width}x{self.height} at {self.fps} fps")
+        if int(self.width) < 1 or int(self.height) < 1 or not MIN_FPS <= float(self.fps) <= MAX_FPS:
+            raise ValueError(f"need a positive size and {MIN_FPS:g} to {MAX_FPS:g} fps, got {self.width}x"
+                             f"{self.height} at {self.fps} fps")
         for a in (c2w, fov, times):
             a.setflags(write=False)  # frozen means frozen: no one edits a path in place behind its owner's back
         object.__setattr__(self, "width", int(self.width))
@@ -181,8 +184,8 @@ def parse_camera_path(d: dict, *, default_time: float | None = None) -> CameraPa
         raise CameraPathError("camera_type", f"{d['camera_type']!r} is not supported; only 'perspective' renders")
     width, height = _size(d, "render_width"), _size(d, "render_height")
     fps = _finite(d, "fps", "fps", "give the frame rate as a positive number")
-    if not 0 < fps <= MAX_FPS:
-        raise CameraPathError("fps", f"must be positive and at most {MAX_FPS:g}, got {fps:g}")
+    if not MIN_FPS <= fps <= MAX_FPS:
+        raise CameraPathError("fps", f"must be from {MIN_FPS:g} to {MAX_FPS:g} frames a second, got {fps:g}")
     if default_time is not None and not (math.isfinite(default_time) and 0.0 <= default_time <= 1.0):
         raise ValueError(f"default_time must be in [0, 1], got {default_time}")
 

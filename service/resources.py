@@ -118,8 +118,9 @@ def creating(ctx: Context, caller: Caller, key: str | None, fp: str, rid: str,
 
 def usage(ctx: Context, caller: Caller) -> dict:
     s = ctx.settings
+    active, under_way = ctx.records.active_jobs(caller.tenant)
     return {"stored_bytes": ctx.records.stored_bytes(caller.tenant), "quota_bytes": s.storage_quota_bytes or None,
-            "active_jobs": ctx.records.active_jobs(caller.tenant), "max_active_jobs": s.max_active_jobs}
+            "active_jobs": active, "requests_under_way": under_way, "max_active_jobs": s.max_active_jobs}
 
 
 def parse_cursor(cursor: str | None) -> int | None:

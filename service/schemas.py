@@ -128,7 +128,9 @@ class UsageView(BaseModel):
                               "runs, shots (a stage's files are counted when it ends)")
     quota_bytes: int | None = Field(description="the most they may keep; a new upload past it is refused (413) "
                                     "until you delete scenes. null: no quota")
-    active_jobs: int = Field(description="your scenes and renders queued or running")
+    active_jobs: int = Field(description="the slots of max_active_jobs you hold: your scenes and renders queued or "
+                             "running, and your uploads and render requests under way")
+    requests_under_way: int = Field(description="of active_jobs, the uploads and render requests still arriving")
     max_active_jobs: int
 
 

@@ -29,6 +29,14 @@ class ApiSettings:
     # ended is answered 408 and the connection closed
     head_timeout_s: float = setting(10.0, "BULLETTIME_HEAD_TIMEOUT_S")
     keep_alive_s: float = setting(5.0, "BULLETTIME_KEEP_ALIVE_S")
+    # the addresses of reverse proxies whose X-Forwarded-For / -Proto the API believes (comma-separated IPs or
+    # networks, "*" for any): the client address the failed-auth throttle counts by. None by default: a client
+    # could otherwise name any address it likes (behind a proxy on this host, set 127.0.0.1)
+    trusted_proxies: str = setting("", "BULLETTIME_TRUSTED_PROXIES")
+    # the longest header line and request head (line and headers) accepted; past either, 431 and the connection
+    # closed, counted before the head is parsed
+    max_header_line_bytes: int = setting(16 * 1024, "BULLETTIME_MAX_HEADER_LINE_BYTES")
+    max_head_bytes: int = setting(64 * 1024, "BULLETTIME_MAX_HEAD_BYTES")
     # API processes sharing the listening socket (`bullettime serve`): one event loop is one core, so a host with
     # more cores answers more by running more; the connection limits above are split between them
     http_processes: int = setting(1, "BULLETTIME_HTTP_PROCESSES")

@@ -554,7 +554,8 @@ def test_the_storage_quota_refuses_uploads_until_scenes_are_deleted(tmp_path, sm
         with s.client(key) as c:
             first, second = (c.post("/v1/scenes", content=clip).json()["id"] for _ in range(2))
             assert c.get("/v1/usage").json() == {"stored_bytes": 2 * len(clip), "quota_bytes": quota,
-                                                 "active_jobs": 2, "max_active_jobs": 10}
+                                                 "active_jobs": 2, "requests_under_way": 0,
+                                                 "max_active_jobs": 10}
             r = c.post("/v1/scenes", content=clip)  # announced by its Content-Length: refused before the body
             error(r, 413, "storage_quota_exceeded")
             assert f"keep {2 * len(clip)} bytes" in r.json()["error"]["message"]
@@ -657,7 +658,11 @@ def test_what_a_careless_client_sends_gets_the_documented_answer(stack, keys, sc
         path = {"camera_type": "perspective", "render_width": 32, "render_height": 18, "fps": 1e308,
                 "camera_path": [{"camera_to_world": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1], "fov": 50}]}
         r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"camera_path": path})
-        assert "at most 240" in error(r, 422, "invalid_camera_path")["message"]
+        assert "from 1 to 240 frames a second" in error(r, 422, "invalid_camera_path")["message"]
+        r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"camera_path": {**path, "fps": 1e-308}})
+        assert "from 1 to 240 frames a second" in error(r, 422, "invalid_camera_path")["message"]
+        r = c.post(f"/v1/scenes/{scene['id']}/renders", json={"preset": {"name": "bullet", "fps": 1e-308}})
+        error(r, 422, "invalid_request")
         # a 405 names every method the path takes
         r = c.put("/v1/scenes")
         error(r, 405, "method_not_allowed")
@@ -675,3 +680,10 @@ def test_what_a_careless_client_sends_gets_the_documented_answer(stack, keys, sc
     r = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "evil\r\nroot"], env=stack.env,
                        cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and "control character" in r.stderr
+    # a 5,000-character name would swamp every listing: refused, a 100-character one made
+    r = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "n" * 5000], env=stack.env,
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and "5000 characters long; use at most 100" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "bullettime.cli", "keys", "create", "m" * 100], env=stack.env,
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -202,6 +202,46 @@ def test_a_failed_scene_says_why_and_cannot_be_rendered(stack, tmp_path):
         assert "camera does not move" in r.json()["error"]["message"]
 
 
+def _no_server_path(text: str, stack: Stack) -> None:
+    """Nothing of the server's own in a message: its folders (the stack's root, /tmp), a raw OS error."""
+    for leak in (str(stack.root), str(stack.storage), "/tmp/", "/root/", "Errno", "Traceback"):
+        assert leak not in text, (leak, text)
+
+
+def test_no_error_a_client_sees_names_a_server_path(stack, tmp_path):
+    """Failed prepares (a file that is no video, a camera that does not move), the render queued behind one and
+    refused requests (4xx bodies): each message is the project's own sentence, without a server path."""
+    key, _ = stack.create_key("careless")
+    fake = tmp_path / "holiday.mp4"
+    fake.write_text("this is a shopping list, not a video\n")
+    seen = []
+    with stack.client(key) as c:
+        for clip in (fake, write_static_clip(tmp_path / "static.mp4")):
+            r = upload(c, clip)
+            assert r.status_code == 202, r.text
+            sid = r.json()["id"]
+            waiting = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "frames": 4}})
+            scene = wait_for(c, f"/v1/scenes/{sid}", {"failed", "ready"}, 120, stack)
+            assert scene["state"] == "failed", scene
+            seen.append(scene["error"]["message"])
+            if waiting.status_code == 202:  # queued behind the scene: failed with it
+                render = wait_for(c, f"/v1/renders/{waiting.json()['id']}", {"failed"}, 60, stack)
+                assert render["error"]["code"] == "scene_failed"
+                seen.append(render["error"]["message"])
+            else:
+                seen.append(waiting.json()["error"]["message"])
+        assert "holiday.mp4" in seen[0]  # the file named by its own name, not where the server keeps it
+        bad = [c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": {"fps": 1e-308}}),
+               c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "fps": 1e-308}}),
+               c.get("/v1/scenes/scn_0000000000000000"), c.get("/v1/renders/rnd_0000000000000000/video.mp4"),
+               c.post("/v1/scenes", content=b"", headers={"Content-Type": "video/mp4"}),
+               c.post("/v1/scenes", content=b"PK\x03\x04broken", headers={"Content-Type": "application/zip"})]
+    assert all(400 <= r.status_code < 500 for r in bad), [(r.status_code, r.text) for r in bad]
+    seen += [r.json()["error"]["message"] for r in bad]
+    for message in seen:
+        _no_server_path(message, stack)
+
+
 def test_cancel_during_training_stops_it_and_frees_the_worker(stack, small_clip, tmp_path):
     key, _ = stack.create_key("impatient")
     with stack.client(key) as c:

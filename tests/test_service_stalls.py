@@ -4,6 +4,7 @@ asked from an address of its own (as a load balancer's checks come) and must ans
 from __future__ import annotations
 
 import json
+import re
 import select
 import socket
 import statistics
@@ -119,6 +120,51 @@ def test_json_shape_is_counted_across_chunks():
     assert (empty.keys, empty.depth) == (0, 0)
 
 
+def test_head_size_is_counted_across_chunks():
+    from service.connections import HeadSize
+
+    h = HeadSize(max_line=20, max_head=50)
+    assert h.feed(b"GET / HTTP/1.1\r\nHost: x\r") == 24  # a 16-byte line and 8 bytes of the next
+    assert h.feed(b"\n\r\nBODY") == 3  # the blank line split across chunks; the body is not the head's
+    h.reset()
+    assert h.feed(b"GET / HTTP/1.1\r\nX-A: ") == 21 and h.feed(b"1234567890123456") is None  # its line at 21
+    h.reset()
+    assert h.feed(b"GET / HTTP/1.1\r\nX-A: 1\r\nX-B: 1\r\nX-C: 1\r\nX-D: 1\r\n") == 48
+    assert h.feed(b"X-E: 1\r\n") is None  # every line short, the head 56 bytes
+    h.reset()
+    assert h.feed(b"GET / HTTP/1.1\r\nX-Long: " + b"a" * 30 + b"\r\nX-B: 1\r\n") is None  # a long line inside
+    h.reset()
+    assert h.feed(b"GET /" + b"u" * 30 + b" HTTP/1.1\r\n") == 46  # the request line: bounded by the head's cap
+
+
+def test_one_huge_header_is_refused_before_it_is_read(stack):
+    """A request head with a 64 MB header line, no key needed: answered 431 once past the line cap (16 KB), long
+    before the 64 MB are sent, while /healthz answers at once (it once stalled 4.2 s a header); a head of many
+    short lines past 64 KB is refused as well, and a head under both caps is served."""
+    with Health(stack.url) as health:
+        answers = []
+        for head in (b"X-Long: " + b"a" * 64_000_000, b"".join(b"X-Many-%06d: %s\r\n" % (k, b"b" * 80)
+                                                               for k in range(700))):
+            s = _connect(stack.port, "127.0.0.1")
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+            sent = 0
+            try:
+                for k in range(0, len(head), 1 << 16):
+                    s.sendall(head[k:k + (1 << 16)])
+                    sent += min(1 << 16, len(head) - k)
+                s.sendall(b"\r\n\r\n")
+            except OSError:  # refused and closed while sending
+                pass
+            answers.append((_answer(s), sent))
+            s.close()
+    health.check("a 64 MB header line and a 77 KB head were sent")
+    for answer, sent in answers:
+        assert answer.startswith(b"HTTP/1.1 431") and b"headers_too_large" in answer, answer[:200]
+    assert answers[0][1] < 16_000_000, answers[0][1]  # cut off long before the whole line was sent
+    with httpx.Client(base_url=stack.url) as c:
+        assert c.get("/healthz", headers={"X-Fine": "c" * 8000}).status_code == 200
+
+
 def test_held_connections_neither_exhaust_the_server_nor_stay(stack):
     """1,000 connections from 10 addresses that send nothing, half a head, or a header line every 0.5 s: the
     ones over an address's cap are refused at once (503), the rest get a 408 within the head deadline, and
@@ -156,6 +202,24 @@ def test_held_connections_neither_exhaust_the_server_nor_stay(stack):
     assert b"too_many_connections" in next(a for a in answers if a.startswith(b"HTTP/1.1 503"))
     log = stack.log("api")
     assert "Too many open files" not in log and log.count("refused") < 10  # once per interval, not per connection
+    spans = [float(x) for x in re.findall(r"refused \d+ connection\(s\) over the limits over (\d+) s", log)]
+    assert spans and max(spans) <= 60, spans  # the seconds the refusals came over, not since the process began
+
+
+def test_malformed_requests_are_logged_once_an_interval(stack):
+    """300 requests no parser can read: each answered 400, and the log has a line an interval saying how many
+    (it once had one line a request: 30,000 in 15 s)."""
+    before = (stack.root / "api.log").read_text(errors="replace").count("malformed HTTP request")
+    for _ in range(300):
+        s = _connect(stack.port, "127.0.0.1")
+        s.sendall(b"\x16\x03\x01 not http at all\r\n\r\n")
+        assert _answer(s).startswith(b"HTTP/1.1 400")
+        s.close()
+    time.sleep(0.5)
+    log = (stack.root / "api.log").read_text(errors="replace")
+    assert "Invalid HTTP request received" not in log
+    counted = [int(n) for n in re.findall(r"(\d+) malformed HTTP request\(s\) answered 400", log)]
+    assert 1 <= len(counted) - before <= 3 and sum(counted) <= 300, counted
 
 
 def test_big_bodies_of_small_keys_are_refused_before_parsing(stack):
@@ -219,14 +283,21 @@ def test_a_dripped_body_is_cut_at_its_deadline(stack):
 
 
 def test_a_dripped_upload_is_cut_and_gives_its_slot_back(stack, small_clip):
-    """An upload arriving at 20 bytes a second is cut once past its grace (408), and its job slot (the tenant
-    may have one job at a time here) is free for the next upload."""
+    """An upload arriving at 20 bytes a second holds the tenant's one job slot (GET /v1/usage says so) until it
+    is cut once past its grace (408); then the slot is free for the next upload."""
     key, _ = stack.create_key("slow-uploader")
     head = (f"POST /v1/scenes HTTP/1.1\r\nHost: x\r\nX-API-Key: {key}\r\nContent-Type: video/mp4\r\n"
             f"Content-Length: {small_clip.stat().st_size}\r\n\r\n").encode()
-    answer, _ = _drip(stack.port, head, b"\0" * 10, 0.5, 60)
+    with ThreadPoolExecutor(1) as pool, httpx.Client(base_url=stack.url, headers={"X-API-Key": key}) as c:
+        dripping = pool.submit(_drip, stack.port, head, b"\0" * 10, 0.5, 60)
+        time.sleep(1.0)
+        usage = c.get("/v1/usage").json()
+        assert (usage["active_jobs"], usage["requests_under_way"], usage["max_active_jobs"]) == (1, 1, 1), usage
+        assert c.post("/v1/scenes", content=b"\0" * 100, headers={"Content-Type": "video/mp4"}).status_code == 429
+        answer, _ = dripping.result()
     assert answer.startswith(b"HTTP/1.1 408") and b"bytes a second" in answer, answer
     with httpx.Client(base_url=stack.url, headers={"X-API-Key": key}, timeout=60) as c:
+        assert c.get("/v1/usage").json()["active_jobs"] == 0
         r = c.post("/v1/scenes", content=small_clip.read_bytes(), headers={"Content-Type": "video/mp4"})
         assert r.status_code == 202, r.text
 
@@ -265,3 +336,14 @@ def test_failed_authentication_window_slides(stack):
     assert 1 <= throttled.value.reset_s <= window_s
     time.sleep(max(0.0, started + window_s + 0.3 - time.time()))
     assert records.authorize("bt_guess", client=client, max_failures=limit, window_s=window_s)[0] is None
+
+
+def test_a_forwarded_for_header_is_not_believed_by_default(stack):
+    """No proxy is trusted unless BULLETTIME_TRUSTED_PROXIES names it: a guesser on the server's own host
+    (127.0.0.1, which uvicorn trusts by default) rotating X-Forwarded-For is still one address, and throttled.
+    (Last in the module: 127.0.0.1 stays throttled for a minute after it.)"""
+    with httpx.Client(base_url=stack.url) as guesser:
+        codes = [guesser.get("/v1/scenes", headers={"X-API-Key": f"bt_rotating{k}",
+                                                     "X-Forwarded-For": f"203.0.113.{k % 250 + 1}"}).status_code
+                 for k in range(AUTH_FAILURES + 5)]
+    assert codes.count(401) <= AUTH_FAILURES and codes[-5:] == [429] * 5, codes

@@ -22,6 +22,7 @@ from pathlib import Path
 from rq import get_current_job
 
 from worker import archives, queue
+from worker.failures import internal, log_failure, without_paths
 from worker.records import ACTIVE, Records
 from worker.settings import Settings
 from worker.specs import RenderSpec, SceneSpec
@@ -153,6 +154,9 @@ def _measure(ctx: _Context, rec: dict | None) -> None:
 
 
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
+    """Fail the resource with an error the user can act on (its message without the server's paths)."""
+    log_failure(kind, rid, f"{code}: {message}")
+    message = without_paths(message)
     rec = ctx.records.transition(kind, rid, "failed", only_from=ACTIVE[kind], error={"code": code, "message": message})
     _measure(ctx, rec)
     if rec is not None and kind == "scene":
@@ -361,7 +365,7 @@ def render_job(render_id: str) -> str:
                     for f in result.frames:
                         z.write(f, f"frames/{f.name}")
                 os.replace(tmp_zip, work / "frames.zip")
-            except (CameraPathError, FileNotFoundError, ValueError) as e:
+            except (CameraPathError, ValueError) as e:
                 shutil.rmtree(work, ignore_errors=True)
                 _fail(ctx, "render", render_id, "render_failed", str(e))
                 return "failed: render_failed"
@@ -400,14 +404,16 @@ def on_stage_failure(job, connection, exc_type, exc_value, tb) -> None:
         return
     why = {"AbandonedJobError": "its worker stopped responding (killed or lost)",
            "JobTimeoutException": "it ran past its stage time limit",
-           "WorkHorseKilled": f"its process was killed ({exc_value}; out of memory?)"}.get(name, f"{name}: {exc_value}")
+           "WorkHorseKilled": f"its process was killed ({exc_value}; out of memory?)"}.get(name, "an internal error")
+    log_failure(kind, rid, f"{stage} attempt: {name}: {exc_value}")
     if job.retries_left:
         records.transition(kind, rid, only_from=active, last_attempt_error=f"{stage} attempt failed: {why}; retrying")
         return
     code = {"AbandonedJobError": "worker_lost", "JobTimeoutException": "timeout",
             "WorkHorseKilled": "worker_lost"}.get(name, "internal_error")
-    rec = records.transition(kind, rid, "failed", only_from=active, error={
-        "code": code, "message": f"{stage} failed and no retry is left: {why}"})
+    message = f"{internal(stage)}; no retry is left" if code == "internal_error" else \
+        f"{stage} failed and no retry is left: {why}"
+    rec = records.transition(kind, rid, "failed", only_from=active, error={"code": code, "message": message})
     if rec is not None and kind == "scene":
         fail_waiting_renders(records, rid, why)
 

@@ -37,20 +37,27 @@ def _loop(stop: threading.Event, every_s: float, name: str, work) -> None:
             log.warning("%s failed: %s", name, e)
         except Exception:
             log.exception("%s failed", name)
-        stop.wait(max(every_s - (time.monotonic() - t0), 0.5))
+        stop.wait(max(every_s - (time.monotonic() - t0), min(every_s, 0.5)))
 
 
 def start(conn: redis.Redis, reap_every_s: float, allow_private_webhooks: bool = False,
-          deliver_every_s: float = 1.0) -> tuple[list[threading.Thread], threading.Event]:
-    """Two daemon threads, so a slow webhook receiver never delays re-queuing a dead worker's job."""
+          deliver_every_s: float = 0.25) -> tuple[list[threading.Thread], threading.Event]:
+    """Two daemon threads, so webhook deliveries never delay re-queuing a dead worker's job; the deliveries
+    themselves run in the dispatcher's pool (`webhooks.Dispatcher`), so the due ones are handed over every
+    `deliver_every_s` however long a receiver takes."""
     stop = threading.Event()
-    secret_of = Records(conn).webhook_secret
+    dispatcher = webhooks.Dispatcher(conn, Records(conn).webhook_secret, allow_private_webhooks)
+
+    def deliver_until_stopped() -> None:
+        try:
+            _loop(stop, deliver_every_s, "webhooks", dispatcher.dispatch_due)
+        finally:
+            dispatcher.close()
+
     threads = [
         threading.Thread(target=_loop, args=(stop, reap_every_s, "re-queue", lambda: requeue_abandoned(conn)),
                          name="bullettime-requeue", daemon=True),
-        threading.Thread(target=_loop, args=(stop, deliver_every_s, "webhooks",
-                                             lambda: webhooks.dispatch_due(conn, secret_of, allow_private_webhooks)),
-                         name="bullettime-webhooks", daemon=True)]
+        threading.Thread(target=deliver_until_stopped, name="bullettime-webhooks", daemon=True)]
     for t in threads:
         t.start()
     return threads, stop

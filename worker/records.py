@@ -59,6 +59,7 @@ return n
 
 
 SLOT = "slot:"  # an active-set member held for an upload under way, not yet a job
+MAX_NAME_CHARS = 100  # a key's name and its tenant's: shown in listings, logs and the page
 
 
 def _stored_key(tenant: str) -> str:
@@ -159,6 +160,8 @@ class Records:
         Without `tenant` the key gets a new tenant of its own name; joining an existing tenant (and seeing
         its scenes) takes naming it."""
         for what, text in (("name", name), ("tenant", tenant or "")):
+            if len(text) > MAX_NAME_CHARS:
+                raise ValueError(f"the key's {what} is {len(text)} characters long; use at most {MAX_NAME_CHARS}")
             if any(not c.isprintable() for c in text) or text != text.strip():
                 raise ValueError(f"the key's {what} {text!r} has a control character (a line break, a tab) or "
                                  "leading or trailing spaces: it would break logs and listings; use printable text")
@@ -295,9 +298,17 @@ class Records:
         n = int(self.r.eval(_RESERVE, 2, _active_key(tenant), _slots_key(tenant), limit, slot, time.time(), ttl_s))
         return (slot, n) if n >= 0 else (None, -n - 1)
 
-    def active_jobs(self, tenant: str) -> int:
-        """The tenant's scenes and renders queued or running (slots reserved for uploads under way left out)."""
-        return sum(1 for m in self.r.smembers(_active_key(tenant)) if not m.startswith(SLOT.encode()))
+    def active_jobs(self, tenant: str) -> tuple[int, int]:
+        """(all the tenant's slots held: its scenes and renders queued or running and its requests under way,
+        uploads included; of them, the requests under way). What `reserve_slot` counts against the limit, less
+        the slots that have lapsed."""
+        with self.r.pipeline() as p:
+            p.smembers(_active_key(tenant))
+            p.zrangebyscore(_slots_key(tenant), "-inf", time.time())
+            members, lapsed = p.execute()
+        held = members - set(lapsed)
+        under_way = sum(1 for m in held if m.startswith(SLOT.encode()))
+        return len(held), under_way
 
     def release_slot(self, tenant: str, slot: str) -> None:
         """Give a reserved slot back (nothing happens once `create` has made it a job's)."""

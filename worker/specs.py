@@ -8,7 +8,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from nsff_core.camera_paths import MAX_FPS
+from nsff_core.camera_paths import MAX_FPS, MIN_FPS
 from nsff_core.config import RENDER_MODES, TRAINING_PRESETS
 from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions
 from nsff_core.shots import OUTPUT_SIZES, SHOT_PRESETS, Shot
@@ -80,7 +80,7 @@ class PresetSpec(BaseModel):
 
     name: ShotName = Shot.name
     frames: int = Field(Shot.frames, ge=1, le=2000, description="frames of the shot (replay: the captured frames)")
-    fps: float = Field(Shot.fps, gt=0, le=MAX_FPS)
+    fps: float = Field(Shot.fps, ge=MIN_FPS, le=MAX_FPS)
     time: float = Field(Shot.time, ge=0, le=1, description="the frozen moment (bullet, spiral) or the start (slowmo)")
     time_end: float | None = Field(None, ge=0, le=1, description="slowmo: the moment reached at the end")
     extend: float = Field(Shot.extend, ge=0, le=1, description="bullet, slowmo: how far the sweep goes past the "

@@ -1,5 +1,6 @@
 """Webhook deliveries: queued in Redis on every state change, POSTed with an HMAC-SHA256 signature, retried
-with exponential backoff. Any process may run `dispatch_due` (the API does, in its maintenance loop).
+with exponential backoff, concurrently across receivers. Any process may run a `Dispatcher` (the API does, in its
+maintenance loop).
 
 Signature header: `BulletTime-Signature: t=<unix seconds>,v1=<hex HMAC-SHA256(secret, "<t>." + body)>`, the
 secret being the tenant's webhook secret printed by `bullettime keys create`. Receivers should recompute it
@@ -14,11 +15,13 @@ import json
 import logging
 import secrets
 import socket
+import threading
 import time
 import urllib.error
 import urllib.parse
 import urllib.request
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import redis
 
@@ -94,33 +97,77 @@ def _post(url: str, body: bytes, signature: str, timeout_s: float) -> int:
         return e.code
 
 
-def dispatch_due(conn: redis.Redis, secret_of: Callable[[str], str | None], allow_private: bool = False,
-                 timeout_s: float = 5.0, batch: int = 20) -> int:
-    """Deliver the deliveries that are due, signed with `secret_of(tenant)`; returns how many were attempted."""
-    due = conn.zrangebyscore(P + "hooks", "-inf", time.time(), start=0, num=batch)
-    done = 0
-    for raw_id in due:
-        if not conn.zrem(P + "hooks", raw_id):  # another dispatcher took it
-            continue
-        did = raw_id.decode()
+def _receiver(url: str) -> str:
+    """Who receives a delivery: its URL's scheme, host and port (one studio's endpoint)."""
+    p = urllib.parse.urlsplit(url)
+    return f"{p.scheme}://{p.netloc}"
+
+
+class Dispatcher:
+    """Delivers the due deliveries, signed with `secret_of(tenant)`, concurrently across receivers (at most
+    `workers` at once) and one at a time, in the order they fell due, for each receiver: a receiver that never
+    answers holds only its own deliveries, for `timeout_s` each. A delivery is claimed (taken off the schedule)
+    as its attempt starts, so several dispatchers (API processes) share the work and none is lost in a queue."""
+
+    def __init__(self, conn: redis.Redis, secret_of: Callable[[str], str | None], allow_private: bool = False,
+                 timeout_s: float = 5.0, workers: int = 16):
+        self.conn, self.secret_of, self.allow_private, self.timeout_s = conn, secret_of, allow_private, timeout_s
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="bullettime-webhook")
+        self._busy: set[str] = set()
+        self._lock = threading.Lock()
+
+    def dispatch_due(self, batch: int = 500) -> int:
+        """Hand the due deliveries of receivers not busy to the pool (returns at once); how many were handed."""
+        due = self.conn.zrangebyscore(P + "hooks", "-inf", time.time(), start=0, num=batch)
+        ids = [raw_id.decode() for raw_id in due]
+        groups: dict[str, list[str]] = {}
+        for did, raw in zip(ids, self.conn.mget([P + f"hook:{did}" for did in ids]) if ids else ()):
+            if raw is None:  # delivered or given up by another dispatcher meanwhile
+                continue
+            groups.setdefault(_receiver(json.loads(raw)["url"]), []).append(did)
+        handed = 0
+        for receiver, ids in groups.items():
+            with self._lock:
+                if receiver in self._busy:
+                    continue
+                self._busy.add(receiver)
+            self._pool.submit(self._deliver_all, receiver, ids)
+            handed += len(ids)
+        return handed
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def _deliver_all(self, receiver: str, ids: list[str]) -> None:
+        try:
+            for did in ids:
+                if self.conn.zrem(P + "hooks", did):  # else another dispatcher took it
+                    self._deliver(did)
+        except Exception:
+            log.exception("webhook deliveries to %s failed", receiver)
+        finally:
+            with self._lock:
+                self._busy.discard(receiver)
+
+    def _deliver(self, did: str) -> None:
+        conn = self.conn
         raw = conn.get(P + f"hook:{did}")
         if raw is None:
-            continue
+            return
         d = json.loads(raw)
         d["attempt"] += 1
         body = json.dumps(d["payload"], sort_keys=True).encode()
-        secret = secret_of(d["tenant"]) or ""
-        problem = url_problem(d["url"], allow_private)  # again at delivery: DNS may have changed
+        secret = self.secret_of(d["tenant"]) or ""
+        problem = url_problem(d["url"], self.allow_private)  # again at delivery: DNS may have changed
         if problem:
             ok, d["last"], d["attempt"] = False, f"refused: {problem}", MAX_ATTEMPTS
         else:
             try:
-                status = _post(d["url"], body, sign(secret, body, int(time.time())), timeout_s)
+                status = _post(d["url"], body, sign(secret, body, int(time.time())), self.timeout_s)
                 ok = 200 <= status < 300
                 d["last"] = f"HTTP {status}"
             except (urllib.error.URLError, OSError, ValueError) as e:
                 ok, d["last"] = False, f"{type(e).__name__}: {e}"
-        done += 1
         if ok:
             conn.delete(P + f"hook:{did}")
         elif d["attempt"] >= MAX_ATTEMPTS:
@@ -135,4 +182,3 @@ def dispatch_due(conn: redis.Redis, secret_of: Callable[[str], str | None], allo
                 p.set(P + f"hook:{did}", json.dumps(d))
                 p.zadd(P + "hooks", {did: time.time() + BACKOFF_S[d["attempt"] - 1]})
                 p.execute()
-    return done

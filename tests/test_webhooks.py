@@ -1,0 +1,76 @@
+"""Webhook deliveries against a real redis-server and real HTTP receivers: one receiver that never answers
+holds only its own deliveries (issue 48: it once held every tenant's for 5 s a delivery)."""
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+
+from worker import maintenance, webhooks
+from worker.connection import EmbeddedRedis, connect
+
+pytestmark = pytest.mark.service
+
+
+class Receiver:
+    """An endpoint that answers 200 and notes when each delivery's payload arrived."""
+
+    def __init__(self):
+        self.arrived: list[tuple[float, dict]] = []
+        outer = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self):
+                body = self.rfile.read(int(self.headers["Content-Length"]))
+                outer.arrived.append((time.time(), json.loads(body)))
+                self.send_response(200)
+                self.end_headers()
+
+            def log_message(self, *a):
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+
+@pytest.fixture
+def conn(tmp_path):
+    server = EmbeddedRedis(tmp_path / "redis")
+    c = connect(server.url)
+    yield c
+    c.close()
+    server.stop()
+
+
+def test_a_receiver_that_never_answers_holds_only_its_own(conn):
+    hung = socket.socket()  # accepts (the kernel's backlog) and never answers a byte
+    hung.bind(("127.0.0.2", 0))
+    hung.listen(16)
+    hung_url = f"http://127.0.0.2:{hung.getsockname()[1]}/hook"
+    good = Receiver()
+    threads, stop = maintenance.start(conn, reap_every_s=60, allow_private_webhooks=True)
+    try:
+        for k in range(3):
+            webhooks.enqueue(conn, hung_url, "slow-studio", {"event": "scene.ready", "n": k})
+        time.sleep(0.5)  # the hung receiver's deliveries are under way
+        sent = time.time()
+        for k in range(3):
+            webhooks.enqueue(conn, good.url, "other-studio", {"event": "scene.ready", "n": k})
+        deadline = time.monotonic() + 10
+        while len(good.arrived) < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=10)
+        hung.close()
+        good.server.shutdown()
+    assert [p["n"] for _, p in good.arrived] == [0, 1, 2]  # each receiver's in the order they fell due
+    late = max(t for t, _ in good.arrived) - sent
+    print(f"the other studio's 3 deliveries arrived {late:.2f} s after they fell due")
+    assert late < 1.0, late
