@@ -45,6 +45,18 @@ def test_real_clip_registers_most_frames(clip, tmp_path):
 
 
 @pytest.mark.slow
+def test_twelve_frames_of_skate_at_144_px_are_placed(tmp_path):
+    """Few frames at a small working size (`bullettime prepare skate.mp4 --max-frames 12 --height 144`): once 7 of
+    12 placed, three runs of three, when COLMAP read the frames at 144 px and mapped again only after a split."""
+    prepare(shared_data("clips/skate.mp4"), tmp_path / "scene",
+            PrepareOptions(selection=FrameSelection(max_frames=12, height=144)))
+    p = read_json(tmp_path / "scene" / "report.json")["poses"]
+    print("skate, 12 frames at 144 px:", {k: p[k] for k in ("registered", "total", "registered_by_colmap",
+                                                             "mapping_attempts")})
+    assert p["total"] == 12 and p["registered"] >= 11, p
+
+
+@pytest.mark.slow
 def test_a_panning_clip_is_placed_by_tracking_colmaps_points(tmp_path):
     """DAVIS tennis: a camera panning after the player, low parallax, blur. COLMAP places fewer than half of its
     frames; flow tracking places the rest, and the motion masks find the player (its true masks)."""

@@ -208,12 +208,13 @@ def _no_server_path(text: str, stack: Stack) -> None:
         assert leak not in text, (leak, text)
 
 
-def test_no_error_a_client_sees_names_a_server_path(stack, tmp_path):
-    """Failed prepares (a file that is no video, a camera that does not move), the render queued behind one and
+def test_no_error_a_client_sees_names_a_server_path(stack, small_clip, tmp_path):
+    """Failed prepares (a clip of 4 frames, a camera that does not move), the render queued behind one and
     refused requests (4xx bodies): each message is the project's own sentence, without a server path."""
+    from nsff_core.images import write_mp4
+
     key, _ = stack.create_key("careless")
-    fake = tmp_path / "holiday.mp4"
-    fake.write_text("this is a shopping list, not a video\n")
+    fake = write_mp4(tmp_path / "holiday.mp4", [np.full((64, 64, 3), 40 * i, np.uint8) for i in range(4)], fps=10)
     seen = []
     with stack.client(key) as c:
         for clip in (fake, write_static_clip(tmp_path / "static.mp4")):
@@ -230,7 +231,7 @@ def test_no_error_a_client_sees_names_a_server_path(stack, tmp_path):
                 seen.append(render["error"]["message"])
             else:
                 seen.append(waiting.json()["error"]["message"])
-        assert "holiday.mp4" in seen[0]  # the file named by its own name, not where the server keeps it
+        assert "4 frames" in seen[0], seen[0]
         bad = [c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": {"fps": 1e-308}}),
                c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "fps": 1e-308}}),
                c.get("/v1/scenes/scn_0000000000000000"), c.get("/v1/renders/rnd_0000000000000000/video.mp4"),
@@ -238,6 +239,7 @@ def test_no_error_a_client_sees_names_a_server_path(stack, tmp_path):
                c.post("/v1/scenes", content=b"PK\x03\x04broken", headers={"Content-Type": "application/zip"})]
     assert all(400 <= r.status_code < 500 for r in bad), [(r.status_code, r.text) for r in bad]
     seen += [r.json()["error"]["message"] for r in bad]
+    print("\n".join(seen))
     for message in seen:
         _no_server_path(message, stack)
 

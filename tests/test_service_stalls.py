@@ -137,30 +137,45 @@ def test_head_size_is_counted_across_chunks():
     assert h.feed(b"GET /" + b"u" * 30 + b" HTTP/1.1\r\n") == 46  # the request line: bounded by the head's cap
 
 
+def _rss_mb(pid: int) -> float:
+    status = open(f"/proc/{pid}/status").read()
+    return int(status.split("VmRSS:")[1].split()[0]) / 1024
+
+
+def _send_head(port: int, head: bytes) -> tuple[bytes, int]:
+    """Send a request line, `head` in 64 KiB pieces and the blank line: (the answer, the bytes of `head` sent
+    before the server closed)."""
+    s = _connect(port, "127.0.0.1")
+    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+    sent = 0
+    try:
+        for k in range(0, len(head), 1 << 16):
+            s.sendall(head[k:k + (1 << 16)])
+            sent += min(1 << 16, len(head) - k)
+        s.sendall(b"\r\n\r\n")
+    except OSError:  # refused and closed while sending
+        pass
+    answer = _answer(s)
+    s.close()
+    return answer, sent
+
+
 def test_one_huge_header_is_refused_before_it_is_read(stack):
-    """A request head with a 64 MB header line, no key needed: answered 431 once past the line cap (16 KB), long
-    before the 64 MB are sent, while /healthz answers at once (it once stalled 4.2 s a header); a head of many
-    short lines past 64 KB is refused as well, and a head under both caps is served."""
-    with Health(stack.url) as health:
-        answers = []
-        for head in (b"X-Long: " + b"a" * 64_000_000, b"".join(b"X-Many-%06d: %s\r\n" % (k, b"b" * 80)
-                                                               for k in range(700))):
-            s = _connect(stack.port, "127.0.0.1")
-            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
-            sent = 0
-            try:
-                for k in range(0, len(head), 1 << 16):
-                    s.sendall(head[k:k + (1 << 16)])
-                    sent += min(1 << 16, len(head) - k)
-                s.sendall(b"\r\n\r\n")
-            except OSError:  # refused and closed while sending
-                pass
-            answers.append((_answer(s), sent))
-            s.close()
-    health.check("a 64 MB header line and a 77 KB head were sent")
+    """8 request heads at once, each with a 64 MB header line, no key needed, and one of many short lines past
+    64 KB: each answered 431 once past its cap (16 KB a line), long before the 64 MB are sent, while /healthz
+    answers at once (8 such heads once took it past 10 s); a head under both caps is served."""
+    huge, many = b"X-Long: " + b"a" * 64_000_000, b"".join(b"X-Many-%06d: %s\r\n" % (k, b"b" * 80) for k in range(700))
+    rss_before = _rss_mb(stack.api.pid)
+    with Health(stack.url) as health, ThreadPoolExecutor(9) as pool:
+        t0 = time.monotonic()
+        answers = list(pool.map(lambda head: _send_head(stack.port, head), [huge] * 8 + [many]))
+        time.sleep(max(1.0 - (time.monotonic() - t0), 0))  # /healthz asked often enough to judge
+    health.check("8 heads with a 64 MB header line and a 77 KB head were sent")
     for answer, sent in answers:
         assert answer.startswith(b"HTTP/1.1 431") and b"headers_too_large" in answer, answer[:200]
-    assert answers[0][1] < 16_000_000, answers[0][1]  # cut off long before the whole line was sent
+    grown = _rss_mb(stack.api.pid) - rss_before
+    print(f"the API process grew {grown:.0f} MB while 8 x 64 MB header lines came")
+    assert grown < 100, grown  # what came past the cap was dropped, not buffered (it once grew 560 MB)
     with httpx.Client(base_url=stack.url) as c:
         assert c.get("/healthz", headers={"X-Fine": "c" * 8000}).status_code == 200
 

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     import pycolmap
 
 STAGE = "poses"
-MAPPING_TRIES = 3  # incremental mapping runs, while it splits the clip into several models
+MAPPING_TRIES = 3  # incremental mapping runs, while its largest model lacks frames
 # COLMAP reads the frames at the clip's own size up to this height, never below the working size: SIFT on small
 # working frames finds too few features (a 160x90 test clip prepared at 48 px high: 2-3 of 16 frames mapped, all 16
 # at 90), and finer features place the cameras more precisely; above it extraction and matching cost more on a CPU
@@ -101,13 +101,14 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     report = _MappingProgress(progress, len(names))
     for seed in range(MAPPING_TRIES):  # noqa: B007 - the last seed is the number of attempts, less one
         # the mapper is not fully deterministic across threads: a clip it once split into several small
-        # models (a test clip did, 4 of 16 frames in the largest) is mapped again from another start; a split
-        # whose largest model already holds every frame (skate: all 31, beside a stray 4-frame model without
-        # points) is kept, not mapped twice more
+        # models (a test clip did, 4 of 16 frames in the largest), or whose one model left frames out (skate's
+        # 12 frames at 144 px: 7 placed, three runs of three, when only splits were mapped again), is mapped
+        # again from another start; a model that already holds every frame (skate: all 31, beside a stray
+        # 4-frame model without points) is kept, not mapped twice more
         attempt = _map(db, image_dir, sparse / f"try{seed}", seed, report.start(seed))
         if _registered(attempt) > _registered(models):
             models = attempt
-        if len(attempt) <= 1 or _registered(models) == len(names):
+        if _registered(models) == len(names):
             break
     if not models:
         raise PrepareError(STAGE, "sfm_failed", "COLMAP could not build any model: no two frames matched "
