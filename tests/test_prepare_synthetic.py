@@ -1,9 +1,15 @@
 """`prepare` on the synthetic clip given as video only: every figure against the exact ground truth."""
+import dataclasses
+
 import numpy as np
+import pytest
 
 from nsff_core.files import read_json, read_ply
 from nsff_core.images import read_mask, read_rgb
+from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.prepare.quality import against_synthetic
+from nsff_core.synthetic import generate
+from nsff_core.synthetic.config import STUDIO, SyntheticConfig
 
 
 def test_poses_flow_depth_masks_against_ground_truth(synthetic_scene, synthetic):
@@ -11,13 +17,31 @@ def test_poses_flow_depth_masks_against_ground_truth(synthetic_scene, synthetic)
     q = against_synthetic(scene, synthetic)
     print("synthetic prepare figures:", q)
     assert q["registered_fraction"] >= 0.95
-    # 0.04-0.06 deg and 0.1% of the extent in three runs at this size (0.015-0.036 deg at 512x288, alone and
-    # beside two busy cores): a bound well under the 0.17-0.38 deg an earlier report saw
-    assert q["rotation_deg_mean"] <= 0.15
+    # at 256x144 COLMAP's runs spread: 0.04-0.17 deg in 5 runs (stop 51; 0.04-0.06 in three an earlier stop);
+    # the 0.15 bound is held at 512x288 below
+    assert q["rotation_deg_mean"] <= 0.2
     assert q["centre_rel_mean"] <= 0.005
     assert q["flow_epe_px"] < 1.0
     assert q["depth_disparity_corr"] > 0.5
     assert q["mask_iou"] > 0.4
+
+
+@pytest.mark.parametrize("clip", [
+    dataclasses.replace(STUDIO, width=512, height=288),  # a subject on a floor, a 100-degree arc around it
+    SyntheticConfig(width=512, height=288),  # the room: movers off the look-at point, a 40-degree arc
+], ids=["studio-100deg", "room-40deg"])
+def test_poses_within_a_tenth_of_a_degree_and_a_half(clip, tmp_path):
+    """Two scenes and arcs at 512x288, 36 frames each (studio 0.038-0.055 deg, room 0.020-0.021 in three runs;
+    with COLMAP's radial term left free on these distortion-free clips it traded against the focal length:
+    0.19-0.25 deg on the studio at 384x216, 0.14-0.20 with it at 0)."""
+    generate(tmp_path / "capture", dataclasses.replace(clip, blur_subframes=0, orbit_frames=2))
+    prepare(tmp_path / "capture" / "clip.mp4", tmp_path / "scene", PrepareOptions())
+    q = against_synthetic(tmp_path / "scene", tmp_path / "capture")
+    print(f"{clip.set} 512x288, {clip.arc_degrees:g}-degree arc:",
+          {k: q[k] for k in ("registered_fraction", "rotation_deg_mean", "centre_rel_mean")})
+    assert q["registered_fraction"] >= 0.95
+    assert q["rotation_deg_mean"] <= 0.15
+    assert q["centre_rel_mean"] <= 0.005
 
 
 def test_scene_layout_and_transforms(synthetic_scene):

@@ -27,6 +27,10 @@ MAPPING_TRIES = 3  # incremental mapping runs, while its largest model lacks fra
 # at 90), and finer features place the cameras more precisely; above it extraction and matching cost more on a CPU
 # for precision a working size of a few hundred pixels cannot show
 SFM_MAX_HEIGHT = 720
+# a radial distortion term is kept only where it lowers the mean reprojection error by more than this share: on
+# distortion-free synthetic clips COLMAP's k1 came out 0.03-0.05 and traded against the focal length (4-7% off
+# on a 100-degree arc), which turned every rotation by 0.19-0.25 degree
+DISTORTION_GAIN = 0.05
 
 
 @dataclass
@@ -118,8 +122,32 @@ def run_sfm(image_dir: Path, mask_dir: Path | None, workdir: Path, names: list[s
     best = sparse / "best"
     best.mkdir(exist_ok=True)
     rec.write(best)
+    rec = _without_unneeded_distortion(rec, best)
     progress(1.0, f"{rec.num_reg_images()} of {len(names)} frames registered")
     return _result(rec, len(models), seed + 1)
+
+
+def _without_unneeded_distortion(rec: pycolmap.Reconstruction, folder: Path) -> pycolmap.Reconstruction:
+    """The model adjusted again with its radial term at 0, where that costs at most DISTORTION_GAIN of its mean
+    reprojection error (else the model as it was). `folder` holds the model as written (a copy is read from it)."""
+    import pycolmap
+
+    cams = list(rec.cameras.values())
+    if len(cams) != 1 or cams[0].model.name != "SIMPLE_RADIAL" or cams[0].params[3] == 0:
+        return rec
+    trial = pycolmap.Reconstruction()
+    trial.read(folder)
+    cam = next(iter(trial.cameras.values()))
+    params = cam.params.copy()
+    params[3] = 0.0
+    cam.params = params
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_extra_params = False
+    pycolmap.bundle_adjustment(trial, options)
+    if trial.compute_mean_reprojection_error() > (1 + DISTORTION_GAIN) * rec.compute_mean_reprojection_error():
+        return rec
+    trial.write(folder)
+    return trial
 
 
 class _MappingProgress:
