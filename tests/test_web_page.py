@@ -302,6 +302,7 @@ def test_bad_key_rejected_upload_and_failed_job_say_why(stack, page, tmp_path, s
     page.locator("input[name=clip]").set_input_files(str(write_static_clip(tmp_path / "static.mp4")))
     page.get_by_role("button", name="Upload").click()
     expect(page).to_have_url(re.compile(r"#/scenes/scn_"), timeout=30_000)
+    expect(page.get_by_role("heading", name="static", exact=True)).to_be_visible()  # unnamed: its file's name
     expect(page.locator(".title-row .badge")).to_have_text("failed", timeout=120_000)
     failure = page.locator("#scene-status [role=alert]")
     expect(failure).to_contain_text("Preparing the clip failed")

@@ -25,7 +25,7 @@ function number(name, props = {}) {
 function uploadCard() {
   const file = h('input', { type: 'file', name: 'clip', required: true,
     accept: 'video/*,.mp4,.mov,.mkv,.webm,.avi,.zip,application/zip' });
-  const name = h('input', { type: 'text', name: 'name', maxlength: 200, placeholder: 'take 1' });
+  const name = h('input', { type: 'text', name: 'name', maxlength: 200, placeholder: 'the clip\'s file name' });
   const options = {
     max_frames: number('max_frames', { step: 1, placeholder: 'about 30' }),
     height: number('height', { step: 1 }),
@@ -62,7 +62,8 @@ function uploadCard() {
     e.preventDefault();
     const f = file.files[0];
     if (!f) return;
-    const query = { name: name.value.trim() };
+    // an unnamed scene is titled by its clip's file name (without the extension), not by its raw id
+    const query = { name: name.value.trim() || f.name.replace(/\.[^.]*$/, '').trim().slice(0, name.maxLength) };
     for (const [k, input] of Object.entries(options)) query[k] = input.value.trim();
     button.disabled = true;
     alert.hidden = true;
