@@ -213,6 +213,7 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     with stack.client(key) as c:
         usage = c.get("/v1/usage").json()
     expect(page.locator("#usage")).to_contain_text(f"of {usage['max_active_jobs']} jobs queued or running")
+    expect(page.locator("#usage")).to_contain_text("of 50.0 GiB stored")  # the README's unit for its 50 GiB quota
     stored = int(page.locator("#usage").get_attribute("data-stored"))
     assert stored > 0 and abs(stored - usage["stored_bytes"]) <= 0.05 * usage["stored_bytes"], (stored, usage)
     shots(page, "scene-list")

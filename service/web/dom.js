@@ -38,11 +38,12 @@ export function when(t) {
   return t ? new Date(t * 1000).toLocaleString() : '';
 }
 
+// binary units, as the README and the server's settings state sizes (a 50 GiB quota, a 2 GiB upload)
 export function bytes(n) {
   if (!n && n !== 0) return '';
-  const u = ['B', 'KB', 'MB', 'GB'];
+  const u = ['B', 'KiB', 'MiB', 'GiB', 'TiB'];
   let i = 0;
-  while (n >= 1000 && i < u.length - 1) { n /= 1000; i++; }
+  while (n >= 1024 && i < u.length - 1) { n /= 1024; i++; }
   return `${n.toFixed(i ? 1 : 0)} ${u[i]}`;
 }
 
