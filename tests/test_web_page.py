@@ -130,6 +130,10 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
         drops = [(a, b) for a, b in zip(values, values[1:]) if b < a]
         assert not drops, f"{label} went backwards: {drops[:5]}"
     assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
+    # the missing depth model is told once, in the prepare report's warnings (whose sentence names the command
+    # twice); the depth prior's row and the quality line told it again, the command with it
+    text = page.locator("main").inner_text()
+    assert text.count("no depth model was installed") == 1 and text.count("`bullettime models`") == 2, text
     # the preview says its size and is enlarged by whole pixels, at most 4x (not stretched to the column)
     natural, shown = page.locator("#preview").evaluate("img => [img.naturalWidth, img.getBoundingClientRect().width]")
     assert shown in (natural * k for k in (1, 2, 3, 4)), (natural, shown)

@@ -13,9 +13,8 @@ function depthPrior(p) {
   if (!p.depth_prior) return '';
   const took = p.depth_prior_s !== undefined && p.depth_prior_s !== null ? ` (${p.depth_prior_s.toFixed(1)} s)` : '';
   if (!POINTS_PRIORS.includes(p.depth_prior)) return `the depth model ${p.depth_prior}${took}`;
-  return `the scene's 3D points only${took}: no depth model is installed on this server, so the moving subject's ` +
-    'depth is a guess and it may fade in views far from the camera; the server\'s administrator adds one with ' +
-    '`bullettime models` on the worker hosts (Depth Anything V2 Small is free for commercial use)';
+  return `the scene's 3D points only${took}: no depth model is installed on this server (what that costs, and ` +
+    'how to add one, is in the warnings below)';
 }
 
 function prepareReport(p, state) {
@@ -55,20 +54,16 @@ function figures(q) {
   return parts.join(' · ');
 }
 
-function qualityReport(q, prepared) {
+function qualityReport(q) {
   if (!q) return null;
   const frames = q.names.length === 1 ? 'frame' : 'frames';
   const field = q.textured && q.field_only ? ` (the trained fields' own colours: ${figures(q.field_only)})` : '';
-  const noModel = POINTS_PRIORS.includes(prepared?.depth_prior) ? '. Prepared without a depth model: one would ' +
-    'sharpen the moving subject; the server\'s administrator adds one to the worker hosts\' model store ' +
-    '(`bullettime models` prints the command), and the scene is then uploaded again' : '';
   const s = q.subject_sweep;
   const sweep = s ? `. The subject along a frozen sweep: drawn whole in ${Math.round(100 * s.coverage)}% of ` +
     `${s.views} views, opacity ${s.opacity.toFixed(2)}${s.warning ? ` (warning: ${s.warning})` : ''}` : '';
   return h('p', { class: 'quality', id: 'quality' },
     `Quality on ${q.names.length} ${frames} of your clip left out of training` +
-    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}${sweep}` +
-    noModel);
+    `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}${sweep}`);
 }
 
 export function sceneView(main, sceneId, authLost) {
@@ -119,7 +114,7 @@ export function sceneView(main, sceneId, authLost) {
         h('button', { type: 'button', class: 'danger', onclick: () => act('delete') }, 'Delete'));
       replace(status,
         h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
-        progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality, scene.prepare));
+        progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
       replace(report, prepareReport(scene.prepare, scene.state));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;
