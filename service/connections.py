@@ -22,7 +22,6 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-
 log = logging.getLogger("bullettime.api")
 
 # fds the process keeps for itself beside its clients' connections: Redis, files being read and written, pipes
@@ -94,13 +93,14 @@ class HeadSize:
         """How many bytes of `data` belong to the head (all, or up to its blank line); None past a limit."""
         end = (self._tail + data).find(b"\r\n\r\n")
         n = len(data) if end < 0 else end + 4 - len(self._tail)
-        self._tail = (self._tail + data[:n])[-3:]
+        head = data[:n]
+        self._tail = (self._tail + head)[-3:]
         self.head += n
-        for piece in data[:n].split(b"\n")[:-1]:  # the lines that end in this chunk
+        for piece in head.split(b"\n")[:-1]:  # the lines that end in this chunk
             if self.lines and self.line + len(piece) > self.max_line:
                 return None
             self.line, self.lines = 0, self.lines + 1
-        self.line += len(data[:n]) - (data[:n].rfind(b"\n") + 1)
+        self.line += n - (head.rfind(b"\n") + 1)
         return n if self.head <= self.max_head and (not self.lines or self.line <= self.max_line) else None
 
 

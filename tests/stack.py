@@ -3,13 +3,16 @@ and `bullettime worker` processes, all as subprocesses talking over TCP, with ke
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import resource
 import signal
 import subprocess
 import sys
+import threading
 import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import httpx
@@ -140,3 +143,31 @@ def moment_times(frame_times: list[float]) -> list[float]:
     between = [a + k / (BETWEEN + 1) * (b - a) for a, b in zip(frame_times, frame_times[1:])
                for k in range(1, BETWEEN + 1)]
     return sorted(frame_times + between)
+
+
+class Receiver:
+    """A webhook endpoint on 127.0.0.1: each delivery's (headers, body) in `calls` and when it arrived in `times`;
+    answers 200, or 500 to the first delivery when `fail_first` (to be retried)."""
+
+    def __init__(self, fail_first: bool = False):
+        self.calls: list = []  # (headers, body)
+        self.times: list[float] = []
+        outer = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self):
+                body = self.rfile.read(int(self.headers["Content-Length"]))
+                outer.times.append(time.time())
+                outer.calls.append((self.headers, body))  # case-insensitive lookup
+                self.send_response(500 if fail_first and len(outer.calls) == 1 else 200)
+                self.end_headers()
+
+            def log_message(self, *a):
+                pass
+
+        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
+        threading.Thread(target=self.server.serve_forever, daemon=True).start()
+
+    def events(self) -> list[str]:
+        return [json.loads(b)["event"] for _, b in self.calls]

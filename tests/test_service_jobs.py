@@ -6,45 +6,18 @@ from __future__ import annotations
 import io
 import json
 import struct
-import threading
 import time
 import zipfile
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 import pytest
 from rq import Worker
 from rq.job import Job, JobStatus
 
-from tests.stack import Stack, moment_times, probe_video, upload, wait_for, write_static_clip
+from tests.stack import Receiver, Stack, moment_times, probe_video, upload, wait_for, write_static_clip
 from worker import webhooks
 
 pytestmark = [pytest.mark.service, pytest.mark.long]
-
-
-class Receiver:
-    """A webhook endpoint that answers 500 to the first delivery (to be retried) and 200 after."""
-
-    def __init__(self):
-        self.calls: list = []  # (headers, body)
-        outer = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self):
-                body = self.rfile.read(int(self.headers["Content-Length"]))
-                outer.calls.append((self.headers, body))  # case-insensitive lookup
-                self.send_response(500 if len(outer.calls) == 1 else 200)
-                self.end_headers()
-
-            def log_message(self, *a):
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
-
-    def events(self) -> list[str]:
-        return [json.loads(b)["event"] for _, b in self.calls]
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +66,7 @@ def check_moment(c, scene: dict, cams: dict) -> None:
 
 def test_upload_train_render_download(stack, small_clip, tmp_path):
     key, hook_secret = stack.create_key("studio")
-    hooks = Receiver()
+    hooks = Receiver(fail_first=True)
     with stack.client(key) as c:
         r = upload(c, small_clip, name="e2e", train_steps=60, webhook_url=hooks.url,
                    config=["train.preview_every=20", "train.checkpoint_every=20", "train.holdout_min_frames=10"])

@@ -4,38 +4,15 @@ from __future__ import annotations
 
 import json
 import socket
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
+from tests.stack import Receiver
 from worker import maintenance, webhooks
 from worker.connection import EmbeddedRedis, connect
 
 pytestmark = pytest.mark.service
-
-
-class Receiver:
-    """An endpoint that answers 200 and notes when each delivery's payload arrived."""
-
-    def __init__(self):
-        self.arrived: list[tuple[float, dict]] = []
-        outer = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self):
-                body = self.rfile.read(int(self.headers["Content-Length"]))
-                outer.arrived.append((time.time(), json.loads(body)))
-                self.send_response(200)
-                self.end_headers()
-
-            def log_message(self, *a):
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.server.server_port}/hook"
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
 
 
 @pytest.fixture
@@ -62,7 +39,7 @@ def test_a_receiver_that_never_answers_holds_only_its_own(conn):
         for k in range(3):
             webhooks.enqueue(conn, good.url, "other-studio", {"event": "scene.ready", "n": k})
         deadline = time.monotonic() + 10
-        while len(good.arrived) < 3 and time.monotonic() < deadline:
+        while len(good.calls) < 3 and time.monotonic() < deadline:
             time.sleep(0.02)
     finally:
         stop.set()
@@ -70,7 +47,7 @@ def test_a_receiver_that_never_answers_holds_only_its_own(conn):
             t.join(timeout=10)
         hung.close()
         good.server.shutdown()
-    assert [p["n"] for _, p in good.arrived] == [0, 1, 2]  # each receiver's in the order they fell due
-    late = max(t for t, _ in good.arrived) - sent
+    assert [json.loads(b)["n"] for _, b in good.calls] == [0, 1, 2]  # each receiver's in the order they fell due
+    late = max(good.times) - sent
     print(f"the other studio's 3 deliveries arrived {late:.2f} s after they fell due")
     assert late < 1.0, late

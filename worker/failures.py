@@ -1,11 +1,8 @@
 """What a client is told of a failed job: a code and sentences of the project's own, never a server path nor a
-raw exception's text. The full text goes to the worker's log (`log_failure`) for the operator."""
+raw exception's text. The full text goes to the worker's log (worker/jobs.py logs it) for the operator."""
 from __future__ import annotations
 
-import logging
 import re
-
-log = logging.getLogger("bullettime.jobs")
 
 # an absolute path of two or more parts (/tmp/x, /srv/renders/rnd_1/work/.video.mp4), not inside a URL (after
 # "//" or a host), nor a ratio ("1/2"), nor one of the API's own routes (/v1/...)
@@ -22,6 +19,3 @@ def internal(stage: str) -> str:
     return (f"{stage} failed on an internal error (the worker's log has it); retry, and if it fails again "
             "report the id")
 
-
-def log_failure(kind: str, rid: str, what: str) -> None:
-    log.warning("%s %s failed: %s", kind, rid, what)

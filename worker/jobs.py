@@ -22,7 +22,7 @@ from pathlib import Path
 from rq import get_current_job
 
 from worker import archives, queue
-from worker.failures import internal, log_failure, without_paths
+from worker.failures import internal, without_paths
 from worker.records import ACTIVE, Records
 from worker.settings import Settings
 from worker.specs import RenderSpec, SceneSpec
@@ -155,7 +155,7 @@ def _measure(ctx: _Context, rec: dict | None) -> None:
 
 def _fail(ctx: _Context, kind: str, rid: str, code: str, message: str) -> None:
     """Fail the resource with an error the user can act on (its message without the server's paths)."""
-    log_failure(kind, rid, f"{code}: {message}")
+    log.warning("%s %s failed: %s: %s", kind, rid, code, message)
     message = without_paths(message)
     rec = ctx.records.transition(kind, rid, "failed", only_from=ACTIVE[kind], error={"code": code, "message": message})
     _measure(ctx, rec)
@@ -405,7 +405,7 @@ def on_stage_failure(job, connection, exc_type, exc_value, tb) -> None:
     why = {"AbandonedJobError": "its worker stopped responding (killed or lost)",
            "JobTimeoutException": "it ran past its stage time limit",
            "WorkHorseKilled": f"its process was killed ({exc_value}; out of memory?)"}.get(name, "an internal error")
-    log_failure(kind, rid, f"{stage} attempt: {name}: {exc_value}")
+    log.warning("%s %s failed: %s attempt: %s: %s", kind, rid, stage, name, exc_value)
     if job.retries_left:
         records.transition(kind, rid, only_from=active, last_attempt_error=f"{stage} attempt failed: {why}; retrying")
         return

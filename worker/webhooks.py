@@ -126,13 +126,13 @@ class Dispatcher:
                 continue
             groups.setdefault(_receiver(json.loads(raw)["url"]), []).append(did)
         handed = 0
-        for receiver, ids in groups.items():
+        for receiver, theirs in groups.items():
             with self._lock:
                 if receiver in self._busy:
                     continue
                 self._busy.add(receiver)
-            self._pool.submit(self._deliver_all, receiver, ids)
-            handed += len(ids)
+            self._pool.submit(self._deliver_all, receiver, theirs)
+            handed += len(theirs)
         return handed
 
     def close(self) -> None:
