@@ -12,13 +12,14 @@ from bullettime.bars import Bar
 
 
 def _prepare_options(a):
-    from nsff_core.prepare.options import FrameSelection, PrepareOptions
+    from nsff_core.prepare.options import FrameSelection, PrepareOptions, SubjectBox
 
     sel = FrameSelection(fps=a.fps, start=a.start, end=a.end, max_frames=a.max_frames,
                          height=None if a.height == 0 else a.height,
                          **({"target_frames": None} if a.all_frames else {}))
     return PrepareOptions(selection=sel, camera_model=a.camera_model, matching=a.matching,
-                          flow_weights=a.flow_weights, depth_model=a.depth_model, force=a.force)
+                          flow_weights=a.flow_weights, depth_model=a.depth_model, force=a.force,
+                          subject_box=SubjectBox.parse(a.subject_box) if a.subject_box else None)
 
 
 def cmd_prepare(a) -> int:
@@ -51,6 +52,14 @@ def _print_prepare_summary(report: dict, out) -> None:
         print(f"  failed to register: {', '.join(p['failed_frames'])}")
     print(f"  flow: {report['flow']['method']}; depth prior: {report['depth_prior']['source']}; "
           f"moving pixels: {100 * report['motion_masks']['masked_fraction']:.1f}%")
+    subject = report.get("subject", {})
+    if subject.get("seed") in ("box", "fixation"):
+        how = "your box" if subject["seed"] == "box" else "where the cameras aim"
+        print(f"  the subject: found from {how} (frame {subject['seed_frame']}), "
+              f"{100 * subject['subject_fraction']:.1f}% of the pixels; silhouettes in {Path(out) / 'subject'}")
+    elif subject:
+        print(f"  the subject: not found ({subject['why_none']}); the moving pixels stand for it "
+              "(--subject-box marks it)")
     print(f"  took {report['timings_s']['total']:.1f} s; report: {Path(out) / 'report.json'}")
     for w in report["warnings"]:
         print(f"  warning: {w}")
@@ -354,6 +363,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="monocular depth model of the depth prior: auto (the best in the local model store, "
                          "`bullettime models`; the SfM points without one), none (the SfM points), a model's name in "
                          "the store, or the path of a Hugging Face model folder or a TorchScript .pt file")
+    pr.add_argument("--subject-box", metavar="TIME,X0,Y0,X1,Y1",
+                    help="a box around the subject: the frame nearest TIME seconds, its corners as fractions of the "
+                         "frame (e.g. 1.5,0.3,0.2,0.7,0.95); without it the subject is found where the cameras aim")
     pr.add_argument("--force", action="store_true", help="replace a non-empty --out folder")
     pr.set_defaults(func=cmd_prepare)
 

@@ -34,7 +34,8 @@ import numpy as np
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
-from nsff_core.subject.layer import SUBJECT, lift_pixels
+from nsff_core.subject.layer import SUBJECT
+from nsff_core.subject.placement import lift_pixels
 
 MOMENT = "moment"  # the folder in a run's sources
 MAGIC = b"BTM1"

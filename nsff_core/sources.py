@@ -5,7 +5,9 @@ Written once when training ends (`write_sources`; `ensure_sources` writes them f
                                    scene's typical depth
     run/sources/images/NAME.png    each frame at the working size (the scene's images/)
     run/sources/images_full/NAME.png  each frame at the clip's own size, where prepare kept one larger than that
-    run/sources/masks/NAME.png     its motion mask
+    run/sources/masks/NAME.png     its motion mask, with the subject's silhouette where prepare found one: what
+                                   is not the static scene in that frame
+    run/sources/subject_masks/NAME.png  the subject's silhouette (the scene's subject/), where prepare found one
     run/sources/maps/NAME.npz      depth [H, W] float16: the view-axis depth (normalised world units) of the run's
                                    own render of the frame at its camera and time (the surface,
                                    `rendering.surface_depth`): what every later render tests visibility against;
@@ -38,13 +40,13 @@ from nsff_core import rendering as vr
 from nsff_core import texturing as tx
 from nsff_core.config import Config, SubjectConfig, TextureConfig
 from nsff_core.files import read_json, replace_folder, write_json
-from nsff_core.images import grow_mask, read_mask, read_rgb
+from nsff_core.images import grow_mask, read_mask, read_rgb, write_mask
 from nsff_core.model import NSFFModel
 from nsff_core.moment import MOMENT, Carry, write_moment
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres, world_to_ndc
 from nsff_core.scene_data import SceneMeta
-from nsff_core.subject.layer import SubjectLayer, bake_subject
+from nsff_core.subject.layer import SILHOUETTES, SubjectLayer, bake_subject
 
 SOURCES = "sources"  # the folder in a run
 # a neighbour frame's view of a moving point weighs as a view this much further off in angle (radians): its
@@ -121,7 +123,12 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
         _link(scene_dir / f["file_path"], tmp / "images" / f"{names[j]}.png")
         if f.get("full_file_path"):
             _link(scene_dir / f["full_file_path"], tmp / "images_full" / f"{names[j]}.png")
-        _link(scene_dir / f["mask_path"], tmp / "masks" / f"{names[j]}.png")
+        if f.get("subject_mask_path"):  # the subject, moving or not, is never the static scene's colour
+            _link(scene_dir / f["subject_mask_path"], tmp / SILHOUETTES / f"{names[j]}.png")
+            write_mask(tmp / "masks" / f"{names[j]}.png",
+                       read_mask(scene_dir / f["mask_path"]) | read_mask(scene_dir / f["subject_mask_path"]))
+        else:
+            _link(scene_dir / f["mask_path"], tmp / "masks" / f"{names[j]}.png")
         depth, blur = frame_depth(model, j, cfg.surface_band), frame_blur(model, j)
         maps = {"depth": depth.astype(np.float16)}
         if blur is not None:

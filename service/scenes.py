@@ -15,6 +15,7 @@ from service.schemas import SceneOptions
 from service.uploads import Upload
 from worker import queue
 from worker.records import ACTIVE, new_id
+from nsff_core.prepare.options import SUBJECT_SHEET, SUBJECT_STAGE
 from worker.specs import PresetSpec
 from worker.storage import moment_key, prepared_key, upload_key
 
@@ -214,6 +215,26 @@ def moment(ctx: Context, caller: Caller, sid: str, time: float) -> Moment:
     return Moment(keys, sizes, frame["time"], index["static"]["points"] + frame["points"])
 
 
+def subject_sheet(ctx: Context, caller: Caller, sid: str) -> Stored:
+    """What prepare took as the subject: six frames with its silhouette tinted."""
+    rec = get(ctx, caller, sid)
+    if rec["state"] in ("queued", "preparing"):
+        raise _not_prepared(rec)
+
+    def missing() -> ApiError:
+        why = (rec.get("prepare") or {}).get("subject", {}).get("why_none", "it was prepared before subjects were")
+        return ApiError(404, "no_subject", f"scene {sid} has no subject of its own ({why}): its moving pixels stand "
+                        "for it; to mark it, upload the clip again with subject_box=TIME,X0,Y0,X1,Y1")
+
+    if not _has_subject(rec):
+        raise missing()
+    return Stored(f"{prepared_key(sid)}/{SUBJECT_STAGE}/{SUBJECT_SHEET}", missing)
+
+
+def _has_subject(rec: dict) -> bool:
+    return (rec.get("prepare") or {}).get("subject", {}).get("seed", "none") != "none"
+
+
 def preview_file(ctx: Context, caller: Caller, sid: str) -> Stored:
     """The training preview, whose key the train stage records once the preview is stored."""
     key = get(ctx, caller, sid).get("preview")
@@ -233,6 +254,8 @@ def view(rec: dict) -> dict:
     if rec.get("prepare"):  # recorded when the prepared scene was stored
         links["cameras"] = f"/v1/scenes/{sid}/cameras"
         links["points"] = f"/v1/scenes/{sid}/points.ply"
+        if _has_subject(rec):
+            links["subject"] = f"/v1/scenes/{sid}/subject.jpg"
     if rec["state"] == "ready":
         links["moment"] = f"/v1/scenes/{sid}/moment"
     if rec.get("preview"):

@@ -23,6 +23,15 @@ def test_synthetic_then_prepare_from_the_command_line(tmp_path):
     r = _run("prepare", str(tmp_path / "cap" / "train"), "--out", str(tmp_path / "scene"))
     assert r.returncode == 1 and "--force" in r.stderr
     assert (tmp_path / "scene" / "transforms.json").read_bytes() == before
+    # the studio's box around the subject; a malformed one says what it should be, before any work
+    r = _run("prepare", str(tmp_path / "cap" / "train"), "--out", str(tmp_path / "boxed"),
+             "--subject-box", "0.1,0.2,0.1,0.8,0.9")  # frames at 30 a second (assumed)
+    assert r.returncode == 0, r.stderr
+    assert "the subject: found from your box (frame 3)" in r.stdout, r.stdout
+    assert (tmp_path / "boxed" / "subject" / "sheet.jpg").stat().st_size > 0
+    r = _run("prepare", str(tmp_path / "cap" / "train"), "--out", str(tmp_path / "bad"), "--subject-box", "0.3,0.9")
+    assert r.returncode == 1 and "not five numbers" in r.stderr and "TIME,X0,Y0,X1,Y1" in r.stderr
+    assert not (tmp_path / "bad" / "report.json").exists()
 
 
 def test_path_presets_and_train_errors_from_the_command_line(tmp_path):

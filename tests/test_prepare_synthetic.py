@@ -42,6 +42,15 @@ def test_poses_within_a_tenth_of_a_degree_and_a_half(clip, tmp_path):
     assert q["registered_fraction"] >= 0.95
     assert q["rotation_deg_mean"] <= 0.15
     assert q["centre_rel_mean"] <= 0.005
+    found = read_json(tmp_path / "scene" / "report.json")["subject"]
+    print("the subject:", found, {k: v for k, v in q.items() if k.startswith("subject")})
+    if clip.set == "studio":  # found where the cameras aim, though it moves only while it jumps
+        assert found["seed"] == "fixation" and found["on_fixation"] >= 0.6
+        assert q["subject_iou_median"] >= 0.7 and q["subject_iou_min"] >= 0.3
+        # and placed: the depth prior inside it within 10% of the truth (the classical prior had none there)
+        assert found["placed"]["frames"] >= 30 and q["subject_depth_error_median"] <= 0.1
+    else:  # its movers cross the look-at point: none is the subject the capture circles
+        assert found["seed"] == "none" and "subject_iou_median" not in q
 
 
 def test_scene_layout_and_transforms(synthetic_scene):
@@ -73,7 +82,7 @@ def test_report_records_what_was_done(synthetic_scene):
     scene, report = synthetic_scene
     saved = read_json(scene / "report.json")
     assert saved["status"] == "done"
-    for stage in ("frames", "initial_masks", "poses", "flow", "depth", "motion_masks", "bounds", "write"):
+    for stage in ("frames", "initial_masks", "poses", "flow", "depth", "motion_masks", "subject", "bounds", "write"):
         assert stage in saved["timings_s"]
     assert saved["depth_prior"]["source"] == "sfm-points"
     assert saved["flow"]["method"] == "opencv-dis"

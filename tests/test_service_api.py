@@ -166,6 +166,11 @@ def test_bad_uploads(stack, keys, small_clip, tmp_path):
         for q in ("start=inf", "end=inf", "train_minutes=nan", "fps=-inf"):  # not stored as null
             body = error(c.post(f"/v1/scenes?{q}", content=small_clip.read_bytes()), 422, "invalid_request")
             assert body["field"] == q.split("=")[0], body
+        for box, says in (("1,0.5,0.2,0.4,0.9", "x0 < x1"), ("1,0.1,0.2", "not five numbers"),
+                          ("1,0.1,0.2,0.5,inf", "not five numbers")):
+            body = error(c.post("/v1/scenes", params={"subject_box": box}, content=small_clip.read_bytes()), 422,
+                         "invalid_request")
+            assert body["field"] == "subject_box" and says in body["message"] and "TIME,X0,Y0,X1,Y1" in body["message"]
         body = error(c.post("/v1/scenes?config=loss.dy=nan", content=small_clip.read_bytes()), 422, "invalid_request")
         assert body["field"] == "config" and "finite" in body["message"]
         body = error(c.post("/v1/scenes?config=loss.nope=1", content=small_clip.read_bytes()), 422, "invalid_request")

@@ -9,6 +9,7 @@ import struct
 import time
 import zipfile
 
+import cv2
 import numpy as np
 import pytest
 from rq import Worker
@@ -68,7 +69,8 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
     key, hook_secret = stack.create_key("studio")
     hooks = Receiver(fail_first=True)
     with stack.client(key) as c:
-        r = upload(c, small_clip, name="e2e", train_steps=60, webhook_url=hooks.url,
+        # the studio's box around its subject: on the frame nearest 0.6 s, the left half of the frame
+        r = upload(c, small_clip, name="e2e", train_steps=60, webhook_url=hooks.url, subject_box="0.6,0,0,0.5,1",
                    config=["train.preview_every=20", "train.checkpoint_every=20", "train.holdout_min_frames=10"])
         assert r.status_code == 202, r.text
         sid = r.json()["id"]
@@ -91,6 +93,11 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         # of the textured render, as renders are; the fields' own colours beside it
         assert q["textured"] is True and 5 < q["field_only"]["psnr"] < 60 and q["field_only"]["psnr"] != q["psnr"]
         assert scene["prepare"]["working_size"] == scene["prepare"]["source_size"] == [160, 90]
+        # taken from the box (12 frames a second: frame 7 is filmed at 0.58 s), shown as six frames in a sheet
+        assert scene["prepare"]["subject"]["seed"] == "box" and scene["prepare"]["subject"]["seed_frame"] == 7
+        sheet = c.get(scene["links"]["subject"])
+        assert sheet.status_code == 200 and sheet.headers["content-type"] == "image/jpeg"
+        assert cv2.imdecode(np.frombuffer(sheet.content, np.uint8), cv2.IMREAD_COLOR).shape == (180, 480, 3)
         assert png_size(c.get(scene["links"]["preview"]).content)[0] > 0
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         assert len(cams["frames"]) == 16 and "transform_matrix" in cams["frames"][0]

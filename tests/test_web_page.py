@@ -118,6 +118,13 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(report).to_contain_text("16 of 16")
     expect(report).to_contain_text("Depth prior")
     expect(report).to_contain_text("the scene's 3D points only")  # the tests' model store is empty
+    expect(report).to_contain_text("The subject")  # what prepare took as it, and the frames showing it
+    if "The subjectnot found" in report.inner_text().replace("\n", ""):
+        expect(page.locator("#subject-sheet")).to_have_count(0)
+        expect(report).to_contain_text("subject_box=TIME,X0,Y0,X1,Y1")
+    else:
+        expect(page.locator("#subject-sheet")).to_be_visible()
+        assert page.locator("#subject-sheet").evaluate("img => img.complete && img.naturalWidth") == 3 * 160
     shots(page, "training")
     expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)

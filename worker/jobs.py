@@ -237,7 +237,9 @@ def prepare_job(scene_id: str) -> str:
                "flow": result["flow"]["method"], "depth_prior": result["depth_prior"]["source"],
                "depth_prior_s": result["depth_prior"]["seconds"],
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"],
-               "working_size": result["source"]["working_size"], "source_size": result["source"]["source_size"]}
+               "working_size": result["source"]["working_size"], "source_size": result["source"]["source_size"],
+               "subject": {k: result["subject"][k] for k in ("seed", "seed_frame", "subject_fraction", "why_none")
+                           if k in result["subject"]}}
     budget = _train_budget_s(ctx.settings, scene)
     rec = ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
                                  prepare=summary,

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from nsff_core.camera_paths import MAX_FPS, MIN_FPS
 from nsff_core.config import RENDER_MODES, TRAINING_PRESETS
-from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions
+from nsff_core.prepare.errors import PrepareError
+from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions, SubjectBox
 from nsff_core.shots import OUTPUT_SIZES, SHOT_PRESETS, Shot
 
 # the choices are nsff_core's own lists
@@ -37,11 +38,25 @@ class SceneSpec(BaseModel):
     height: int = Field(FrameSelection.height, ge=0, le=4320,
                         description="working height in pixels; 0 keeps the source size")
     camera_model: Literal[CAMERA_MODELS] = PrepareOptions.camera_model
+    subject_box: str | None = Field(None, max_length=200, examples=["1.5,0.3,0.2,0.7,0.95"],
+                                    description=SubjectBox.__doc__.split("\n\n")[0].replace("\n", " ").replace(
+                                        "    ", "") + " Without it the subject is found where the cameras aim, if "
+                                    "they circle it.")
     preset: TrainPreset | None = Field(None, description="training preset (default: the server's)")
     train_minutes: float | None = Field(None, gt=0, le=24 * 60, description="training wall time")
     train_steps: int | None = Field(None, ge=1, le=1_000_000, description="train this many steps instead")
     config: list[str] = Field(default_factory=list, max_length=50,
                               description="training config overrides KEY=VALUE, e.g. loss.dy=0.02 (repeatable)")
+
+    @field_validator("subject_box")
+    @classmethod
+    def _box(cls, v: str | None) -> str | None:
+        if v is not None:
+            try:
+                SubjectBox.parse(v)
+            except PrepareError as e:
+                raise ValueError(f"{e.cause} -- {e.hint}") from None
+        return v
 
     @model_validator(mode="after")
     def _check(self):
@@ -58,7 +73,8 @@ class SceneSpec(BaseModel):
         """nsff_core's options for preparing the clip; `force`: a retried attempt's leftovers are redone."""
         return PrepareOptions(selection=FrameSelection(fps=self.fps, start=self.start, end=self.end,
                                                        max_frames=self.max_frames, height=self.height or None),
-                              camera_model=self.camera_model, force=True)
+                              camera_model=self.camera_model,
+                              subject_box=SubjectBox.parse(self.subject_box) if self.subject_box else None, force=True)
 
     def training_length(self, default_minutes: float) -> tuple[int | None, float | None]:
         """(steps, minutes): a number of steps when one was asked, else a wall time (the server's default)."""

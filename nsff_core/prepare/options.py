@@ -2,6 +2,7 @@
 nothing heavy imported, so the API and the command line derive their choices and defaults from them."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from nsff_core.prepare.errors import PrepareError
@@ -40,6 +41,53 @@ class FrameSelection:
                                "choose an end time later than the start time")
 
 
+SUBJECT_STAGE = "subject"  # the stage a bad subject box fails in, and the scene's folder of its silhouettes
+SUBJECT_SHEET = "sheet.jpg"  # in that folder: what was taken as the subject, for the studio to look at
+SUBJECT_BOX_HINT = ("give TIME,X0,Y0,X1,Y1: seconds into the clip, then the box's top-left and bottom-right corners "
+                    "as fractions of the frame's width and height, e.g. 1.5,0.3,0.2,0.7,0.95")
+
+
+@dataclass(frozen=True)
+class SubjectBox:
+    """The studio's box around its subject: "TIME,X0,Y0,X1,Y1", the frame filmed nearest TIME seconds into the
+    clip, the box's top-left (X0, Y0) and bottom-right (X1, Y1) corners as fractions of its width and height.
+
+    Fractions, so the box holds at any working size."""
+
+    time: float
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+
+    @staticmethod
+    def parse(text: str) -> "SubjectBox":
+        """ "TIME,X0,Y0,X1,Y1" -> a checked box; PrepareError says what is wrong."""
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != 5 or not all(math.isfinite(v) for v in values):
+            raise PrepareError(SUBJECT_STAGE, "bad_option", f"the subject box {text!r} is not five numbers",
+                               SUBJECT_BOX_HINT)
+        box = SubjectBox(*values)
+        box.validate()
+        return box
+
+    def validate(self) -> None:
+        corners = (self.x0, self.y0, self.x1, self.y1)
+        if self.time < 0 or not all(0.0 <= c <= 1.0 for c in corners) or self.x1 <= self.x0 or self.y1 <= self.y0:
+            raise PrepareError(SUBJECT_STAGE, "bad_option",
+                               f"the subject box {self.time},{self.x0},{self.y0},{self.x1},{self.y1} is not a "
+                               "time of at least 0 s and corners x0 < x1, y0 < y1 between 0 and 1",
+                               SUBJECT_BOX_HINT)
+
+    def pixels(self, width: int, height: int) -> tuple[int, int, int, int]:
+        """(x0, y0, x1, y1) in pixels of a `width` x `height` frame, at least 2 px a side."""
+        x0, y0 = int(self.x0 * width), int(self.y0 * height)
+        return x0, y0, max(x0 + 2, int(round(self.x1 * width))), max(y0 + 2, int(round(self.y1 * height)))
+
+
 @dataclass(frozen=True)
 class PrepareOptions:
     selection: FrameSelection = field(default_factory=FrameSelection)
@@ -58,3 +106,5 @@ class PrepareOptions:
     min_registered: float = 0.6  # fail when COLMAP registers less than this fraction of the frames
     min_camera_motion_px: float = 1.0
     force: bool = False  # replace an existing, non-empty output folder
+    # the subject's silhouettes (`subject.segment`): the studio's box, else found where the cameras aim
+    subject_box: SubjectBox | None = None

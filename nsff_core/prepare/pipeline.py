@@ -10,6 +10,9 @@ Scene folder written:
     flow/NNNNN.npz         flow_fwd (to the next frame), flow_bwd (to the previous), float16 [H, W, 2], with
                            fwd_valid / bwd_valid consistency masks (False where there is no neighbour)
     masks/NNNNN.png        motion masks (255 = moving)
+    subject/NNNNN.png      the subject's silhouettes (255 = subject; `subject_mask_path`), where one was found: the
+                           studio's box or what the cameras aim at, carried along the clip (`subject.segment`;
+                           report.json `subject` says how), and sheet.jpg: six frames with it tinted
     depth/NNNNN.npy        depth prior, float32 [H, W], view-axis depth in world units; NaN where there is none
                            (the classical prior, made from static points, has none inside the motion masks)
     sparse/points3D.ply    the static 3D points (COLMAP's, or triangulated with known poses)
@@ -43,10 +46,17 @@ from nsff_core.prepare.masks import (
     agreed_motion, clean_mask, depth_from_flow, fundamental_from_flow, fundamental_from_poses, motion_evidence,
     rigid_flow,
 )
-from nsff_core.prepare.options import DEPTH_AUTO, DEPTH_NONE, FRAMES_STAGE, PrepareOptions
+from nsff_core.prepare.options import (
+    DEPTH_AUTO, DEPTH_NONE, FRAMES_STAGE, SUBJECT_SHEET, SUBJECT_STAGE, PrepareOptions,
+)
 from nsff_core.prepare.register import Registration, register_by_flow
 from nsff_core.prepare.sfm import run_sfm, sfm_size, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
+from nsff_core.config import SubjectConfig
+from nsff_core.subject.placement import place_frames
+from nsff_core.subject.segment import segment
+from nsff_core.subject.segment import sheet as segment_sheet
+from nsff_core.subject.shape import bulge
 
 
 @dataclass
@@ -150,6 +160,8 @@ def _check_disk(out: Path, frames: int, width: int, height: int, full: list[int]
 
 
 def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
+    if opt.subject_box is not None:
+        opt.subject_box.validate()
     kind = _input_kind(inp)
     say = run.progress
     flow_est = make_estimator(opt.flow_weights)
@@ -188,6 +200,52 @@ def _prepare(inp: Path, out: Path, opt: PrepareOptions, run: _Run) -> dict:
     else:
         cap = _known_poses(posed, out, flow_est, run)
     return _common_stages(cap, out, opt, flow_est, run, kind)
+
+
+def _subject_masks(cap: Capture, images: list[np.ndarray], pairs: list[FlowPair], motion: list[np.ndarray],
+                   opt: PrepareOptions, run: _Run) -> np.ndarray | None:
+    """The subject's silhouettes [N, H, W] bool (`subject.segment`), or None where no subject is found; what found
+    them goes into the report."""
+    n = len(images)
+    box = None
+    if opt.subject_box is not None:
+        stamps = np.array([f.timestamp for f in cap.frames])
+        k = int(np.argmin(np.abs(stamps - opt.subject_box.time)))
+        step = float(np.median(np.diff(stamps))) if n > 1 else 0.0
+        if abs(stamps[k] - opt.subject_box.time) > max(step, 1e-6):
+            raise PrepareError(SUBJECT_STAGE, "bad_option",
+                               f"the subject box is at {opt.subject_box.time:g} s, outside the frames kept "
+                               f"({stamps[0]:.2f}-{stamps[-1]:.2f} s)",
+                               "give a time inside the part of the clip being prepared")
+        h, w = images[k].shape[:2]
+        box = (k, opt.subject_box.pixels(w, h))
+    to_previous = [pairs[k - 1].bwd if k > 0 else None for k in range(n)]
+    to_next = [pairs[k].fwd if k < n - 1 else None for k in range(n)]
+    masks, found = segment(images, np.stack(cap.c2w), cap.intrinsics, motion, to_previous, to_next, box,
+                           opt.mask_dilate_px)
+    run.report[SUBJECT_STAGE] = found
+    run.progress(SUBJECT_STAGE, 0.92, "the subject: " + (f"found from the {found['seed']}" if masks is not None
+                                                         else found["why_none"]))
+    return masks
+
+
+def _place_subject(cap: Capture, subject: np.ndarray, depths: list[np.ndarray], run: _Run) -> None:
+    """The depth prior inside the subject's silhouettes [N, H, W] from where the capture places it
+    (`subject.placement`: its track, the cameras' fixation, its contact with the ground, its size; a bulge
+    within), in `depths` [N] [H, W] in place: left to themselves the fields put the subject on the wall behind it
+    (docs/subject.md), and a prior of the static scene has nothing to say there."""
+    static = np.stack([np.where(np.isfinite(d) & ~m, d, 0.0) for d, m in zip(depths, subject)])
+    placed = place_frames(subject.astype(np.int16), static, np.stack(cap.c2w), cap.intrinsics,
+                          np.asarray(cap.times, dtype=np.float64), SubjectConfig())
+    cues = {}
+    for k, m in enumerate(subject):
+        p = placed[k].get(1)
+        if p is None or not np.isfinite(p["depth"]):
+            continue
+        depths[k][m] = p["depth"] - bulge(m, p["depth"], cap.intrinsics[k].fx)[m]
+        cues[p["cue"]] = cues.get(p["cue"], 0) + 1
+    run.report[SUBJECT_STAGE]["placed"] = {"frames": sum(cues.values()), "by_cue": cues}
+    run.report["depth_prior"]["inside_subject"] = "its placement"
 
 
 def _ordinal(k: int) -> str:
@@ -447,12 +505,14 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
                                      "seconds": round(time.perf_counter() - t_depth, 3)}
 
     with run.stage("motion_masks"):
-        masked = []
+        masked, masks_kept = [], []
         for k in range(n):
             m = clean_mask(_frame_motion(k, cap, pairs, depths[k], opt), opt.mask_dilate_px)
             write_mask(out / "masks" / f"{names[k]}.png", m)
+            masks_kept.append(m)
             if mono is None:  # interpolated from static points, the prior gives a mover the depth behind it
-                np.save(out / "depth" / f"{names[k]}.npy", np.where(m, np.nan, depths[k]).astype(np.float32))
+                depths[k] = np.where(m, np.nan, depths[k]).astype(np.float32)
+                np.save(out / "depth" / f"{names[k]}.npy", depths[k])
             masked.append(m.mean())
             say("motion_masks", 0.8 + 0.1 * (k + 1) / n, f"motion mask {k + 1}/{n}")
         run.report["motion_masks"] = {"method": "epipolar+rigid-flow+three-view",
@@ -465,6 +525,17 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
                 "depth model tells it: on a BulletTime server, ask its administrator to add one to the worker "
                 "hosts' model store (`bullettime models` there prints the command for each), then upload the clip "
                 "again; on your own machine, run `bullettime models` and prepare again")
+
+    with run.stage(SUBJECT_STAGE):
+        subject = _subject_masks(cap, images, pairs, masks_kept, opt, run)
+        if subject is not None:
+            for k in range(n):
+                write_mask(out / SUBJECT_STAGE / f"{names[k]}.png", subject[k])
+            write_rgb(out / SUBJECT_STAGE / SUBJECT_SHEET, segment_sheet(images, subject))
+            if mono is None:  # a learned prior has the subject's own depth; the classical one has none there
+                _place_subject(cap, subject, depths, run)
+                for k in range(n):
+                    np.save(out / "depth" / f"{names[k]}.npy", depths[k])
 
     with run.stage("bounds"):
         if cap.bounds is not None:
@@ -487,6 +558,8 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
                      "timestamp": float(f.timestamp), "near": near_far[k][0], "far": near_far[k][1],
                      "flow_path": f"flow/{names[k]}.npz", "mask_path": f"masks/{names[k]}.png",
                      "depth_file_path": f"depth/{names[k]}.npy"}
+            if subject is not None:
+                entry["subject_mask_path"] = f"{SUBJECT_STAGE}/{names[k]}.png"
             if f.source_name:
                 entry["source_name"] = f.source_name
             if f.full is not None:  # the frame at the clip's own size: what textured renders above the working

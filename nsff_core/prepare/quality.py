@@ -20,7 +20,8 @@ def scene_poses(scene: str | Path) -> tuple[np.ndarray, list[dict]]:
 
 
 def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
-    """Poses, flow, depth prior and motion masks of `scene` (prepared from the synthetic clip) vs ground truth.
+    """Poses, flow, depth prior, motion masks and subject silhouettes of `scene` (prepared from the synthetic
+    clip) vs ground truth (the movers' masks).
 
     Frames are matched by source frame index. Flow EPE is over pixels the scene marks consistent; depth
     correlation is Pearson after scale-shift alignment of the prior's disparity to the true disparity, where the
@@ -32,7 +33,7 @@ def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
     idx = [f["frame_index"] for f in frames]
     gt = np.array([gt_all[i]["transform_matrix"] for i in idx])
     out = {"registered_fraction": len(idx) / len(gt_all), **pose_errors(est, gt)}
-    epe, corr, ious = [], [], []
+    epe, corr, ious, subject, placed = [], [], [], [], []
     for k, (f, i) in enumerate(zip(frames, idx)):
         g = np.load(synthetic / "train" / "gt" / f"{i:05d}.npz")
         fl = np.load(scene / f["flow_path"])
@@ -42,6 +43,19 @@ def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
         known = np.isfinite(d)  # the classical prior leaves the movers out
         corr.append(aligned_correlation(1.0 / d, 1.0 / g["depth"], known))
         ious.append(iou(read_mask(scene / f["mask_path"]), g["dynamic"]))
+        if f.get("subject_mask_path"):
+            m = read_mask(scene / f["subject_mask_path"])
+            subject.append(iou(m, g["dynamic"]))
+            # the prior's depth on the subject against the truth, in the scale its static pixels give (poses
+            # from the video alone have their own scale)
+            on, off = m & g["dynamic"] & known, ~m & ~g["dynamic"] & known
+            if on.sum() >= 10 and off.sum() >= 10:
+                scale = np.median(d[off] / g["depth"][off])
+                placed.append(abs(float(np.median(d[on] / g["depth"][on]) / scale) - 1.0))
     out.update(flow_epe_px=float(np.mean(epe)), depth_disparity_corr=float(np.mean(corr)),
                mask_iou=float(np.mean(ious)), mask_iou_min=float(np.min(ious)))
+    if subject:  # the subject's silhouettes, where prepare found one
+        out.update(subject_iou_median=float(np.median(subject)), subject_iou_min=float(np.min(subject)))
+    if placed:  # and its depth in the prior, where prepare placed it
+        out["subject_depth_error_median"] = float(np.median(placed))
     return out

@@ -1,6 +1,7 @@
 """A run's subject layer: baked once beside its sources, drawn into any view at any time.
 
-Baked (`bake_subject`, from the sources' motion masks, depth maps and cameras) into sources/subject/:
+Baked (`bake_subject`, from the subject's silhouettes prepare found, else the sources' motion masks, with the
+depth maps and cameras) into sources/subject/:
     subject.json     per frame, each subject there: its id, area, every placement cue with its spread, the depth
                      chosen (smoothed over time), the cue that weighed most, its centroid in 3D (normalised world)
     NAME.npz         alpha [H, W] float16 (the subjects' soft silhouettes), depth [H, W] float16 (view-axis,
@@ -30,6 +31,7 @@ from nsff_core.subject.masks import subject_masks
 from nsff_core.subject.shape import bulge
 
 SUBJECT = "subject"  # the folder in a run's sources
+SILHOUETTES = "subject_masks"  # the sources' folder of prepare's subject silhouettes (`subject.segment`), if any
 
 
 def soft_alpha(mask: np.ndarray, feather_px: float) -> np.ndarray:
@@ -44,83 +46,18 @@ def soft_alpha(mask: np.ndarray, feather_px: float) -> np.ndarray:
     return np.clip(0.5 + sd / (2 * feather_px), 0.0, 1.0).astype(np.float32)
 
 
-def lift_pixels(uv: np.ndarray, depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """Pixels uv [..., 2] at view-axis depths [...] of camera c2w [4, 4] (OpenGL) -> world points [..., 3]."""
-    cam = np.stack([(uv[..., 0] - intr.cx) / intr.fx * depth, -(uv[..., 1] - intr.cy) / intr.fy * depth, -depth], -1)
-    return cam @ c2w[:3, :3].T + c2w[:3, 3]
-
-
-def _ray(c2w: np.ndarray, intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
-    return lift_pixels(uv, np.float64(1.0), c2w, intr) - c2w[:3, 3]
-
-
-def place_frames(labels: np.ndarray, depths: np.ndarray, c2w: np.ndarray, intrinsics: list[Intrinsics],
-                 times: np.ndarray, cfg: SubjectConfig) -> dict[int, dict[int, dict]]:
-    """Every subject's placement in every frame it is in: labels [N, H, W] (`subject_masks`), the frames' depth
-    maps [N, H, W], cameras c2w [N, 4, 4], intrinsics, times [N] -> {frame: {id: {cues, depth, spread, cue, area,
-    centroid_px}}}; depth nan where no cue holds."""
-    N = len(labels)
-    out: dict[int, dict[int, dict]] = {n: {} for n in range(N)}
-    ids = sorted(set(np.unique(labels).tolist()) - {0})
-    for k in ids:
-        present = [n for n in range(N) if (labels[n] == k).any()]
-        cues, cent = {}, {}
-        for n in present:
-            ys, xs = np.nonzero(labels[n] == k)
-            cent[n] = np.array([xs.mean() + 0.5, ys.mean() + 0.5])
-        for n in present:
-            m = labels[n] == k
-            window = [j for j in range(n - cfg.window, n + cfg.window + 1) if j in cent]
-            found = []
-            noise = pl.CENTROID_PX / intrinsics[n].fx
-            found.append(pl.track_cue(c2w[window], np.stack([_ray(c2w[j], intrinsics[j], cent[j]) for j in window]),
-                                      times[window], window.index(n), noise))
-            near = [j for j in range(n - cfg.window, n + cfg.window + 1) if 0 <= j < N]
-            # a camera aims at its subject to within a quarter of the subject's size
-            aim = 0.25 * np.sqrt(m.sum() / np.pi) / intrinsics[n].fx
-            found.append(pl.fixation_cue(c2w[near], near.index(n), lambda X, n=n, m=m: _on(X, c2w[n], intrinsics[n], m),
-                                         aim))
-            found.append(pl.contact_cue(m, depths[n]))
-            found.append(pl.field_cue(m, depths[n]))
-            cues[n] = pl.plausible([c for c in found if c is not None], pl.background_depth(m, depths[n]))
-        first = {n: pl.combine(cues[n]) for n in present}
-        d = np.array([first[n].depth if first[n] else np.nan for n in present])
-        s = np.array([first[n].spread if first[n] else np.nan for n in present])
-        sizes = np.array([np.sqrt((labels[n] == k).sum()) for n in present])
-        for n, size_cue in zip(present, pl.size_cues(d, s, sizes)):
-            if size_cue is not None:
-                cues[n].append(size_cue)
-        combined = {n: pl.combine(cues[n]) for n in present}
-        d = np.array([combined[n].depth if combined[n] else np.nan for n in present])
-        s = np.array([combined[n].spread if combined[n] else np.nan for n in present])
-        smoothed = pl.smooth(d, s, cfg.smooth_window)
-        for i, n in enumerate(present):
-            out[n][k] = {"cues": [c.to_json() for c in cues[n]], "depth": float(smoothed[i]),
-                         "spread": float(s[i]), "cue": combined[n].name if combined[n] else None,
-                         "area": int((labels[n] == k).sum()), "centroid_px": cent[n].tolist()}
-    return out
-
-
-def _on(X: np.ndarray, c2w: np.ndarray, intr: Intrinsics, mask: np.ndarray) -> bool:
-    """Whether world point X [3] projects inside mask [H, W] of camera c2w."""
-    p = (X - c2w[:3, 3]) @ c2w[:3, :3]
-    if p[2] >= 0:
-        return False
-    u, v = intr.fx * p[0] / -p[2] + intr.cx, intr.fy * -p[1] / -p[2] + intr.cy
-    x, y = int(np.floor(u)), int(np.floor(v))
-    return 0 <= x < mask.shape[1] and 0 <= y < mask.shape[0] and bool(mask[y, x])
-
-
 def bake_subject(sources: str | Path, c2w: np.ndarray, intrinsics: list[Intrinsics], cfg: SubjectConfig) -> Path:
     """Bake sources/subject (replaced whole) from a sources folder (`sources.write_sources`: its masks, depth
     maps, sources.json) and the frames' normalised cameras c2w [N, 4, 4]."""
     sources = Path(sources)
     info = read_json(sources / "sources.json")
     names, times = info["names"], np.asarray(info["times"], dtype=np.float64)
-    masks = np.stack([read_mask(sources / "masks" / f"{n}.png") for n in names])
     depths = np.stack([np.load(sources / "maps" / f"{n}.npz")["depth"].astype(np.float32) for n in names])
-    labels = subject_masks(masks, cfg.min_fraction)
-    placed = place_frames(labels, depths, c2w, intrinsics, times, cfg)
+    if (sources / SILHOUETTES).is_dir():  # prepare found the subject (`subject.segment`): it is subject 1
+        labels = np.stack([read_mask(sources / SILHOUETTES / f"{n}.png") for n in names]).astype(np.int16)
+    else:
+        labels = subject_masks(np.stack([read_mask(sources / "masks" / f"{n}.png") for n in names]), cfg.min_fraction)
+    placed = pl.place_frames(labels, depths, c2w, intrinsics, times, cfg)
     tmp = sources / f".{SUBJECT}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -141,7 +78,7 @@ def bake_subject(sources: str | Path, c2w: np.ndarray, intrinsics: list[Intrinsi
             d = np.where(ring, p["depth"], d)  # the soft edge outside the outline at the outline's depth
             nearer = (a > 0) & ((label == 0) | (d < np.where(depth > 0, depth, np.inf)))
             depth[nearer], alpha[nearer], label[nearer] = d[nearer], a[nearer], k
-            centre = lift_pixels(np.array(p["centroid_px"]), np.float64(p["depth"]), c2w[n], intr)
+            centre = pl.lift_pixels(np.array(p["centroid_px"]), np.float64(p["depth"]), c2w[n], intr)
             subjects.append({"id": k, **p, "centroid": centre.tolist()})
         np.savez(tmp / f"{name}.npz", alpha=alpha.astype(np.float16), depth=depth.astype(np.float16), label=label)
         frames.append({"name": name, "time": float(times[n]), "subjects": subjects})
@@ -209,7 +146,7 @@ class SubjectLayer:
                 if k in there:
                     offset[label == k] = share * (there[k] - c)
         c2w_m = self.c2w[m].double().cpu().numpy()
-        points = lift_pixels(pixel_grid(src.width, src.height), depth.astype(np.float64), c2w_m, src) + offset
+        points = pl.lift_pixels(pixel_grid(src.width, src.height), depth.astype(np.float64), c2w_m, src) + offset
         X = torch.from_numpy(points.reshape(1, -1, 3)).float().to(self.device)
         row = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], device=self.device)
         uv, z = tx.project_into(X, c2w[None].float(), row)

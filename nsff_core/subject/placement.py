@@ -21,6 +21,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from nsff_core.cameras import Intrinsics
+from nsff_core.config import SubjectConfig
 from nsff_core.images import grow_mask
 
 OUTLIER = 3.0  # a cue further than this many (combined) spreads from the frame's weighted median is dropped
@@ -214,3 +216,79 @@ def smooth(depths: np.ndarray, spreads: np.ndarray, window: int) -> np.ndarray:
             w = 1.0 / s[keep] ** 2
             out[n] = float((w * d[keep]).sum() / w.sum())
     return out
+
+
+def lift_pixels(uv: np.ndarray, depth: np.ndarray, c2w: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """Pixels uv [..., 2] at view-axis depths [...] of camera c2w [4, 4] (OpenGL) -> world points [..., 3]."""
+    cam = np.stack([(uv[..., 0] - intr.cx) / intr.fx * depth, -(uv[..., 1] - intr.cy) / intr.fy * depth, -depth], -1)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def ray_through(c2w: np.ndarray, intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
+    """The world direction [3] (not unit) of the ray of camera c2w [4, 4] through pixel uv [2]."""
+    return lift_pixels(uv, np.float64(1.0), c2w, intr) - c2w[:3, 3]
+
+
+def place_frames(labels: np.ndarray, depths: np.ndarray, c2w: np.ndarray, intrinsics: list[Intrinsics],
+                 times: np.ndarray, cfg: SubjectConfig) -> dict[int, dict[int, dict]]:
+    """Every subject's placement in every frame it is in: labels [N, H, W] (`subject_masks`), the frames' depth
+    maps [N, H, W], cameras c2w [N, 4, 4], intrinsics, times [N] -> {frame: {id: {cues, depth, spread, cue, area,
+    centroid_px}}}; depth nan where no cue holds."""
+    N = len(labels)
+    out: dict[int, dict[int, dict]] = {n: {} for n in range(N)}
+    ids = sorted(set(np.unique(labels).tolist()) - {0})
+    for k in ids:
+        present = [n for n in range(N) if (labels[n] == k).any()]
+        cues, cent = {}, {}
+        for n in present:
+            ys, xs = np.nonzero(labels[n] == k)
+            cent[n] = np.array([xs.mean() + 0.5, ys.mean() + 0.5])
+        for n in present:
+            m = labels[n] == k
+            window = [j for j in range(n - cfg.window, n + cfg.window + 1) if j in cent]
+            found = []
+            noise = CENTROID_PX / intrinsics[n].fx
+            found.append(track_cue(c2w[window], np.stack([ray_through(c2w[j], intrinsics[j], cent[j]) for j in window]),
+                                      times[window], window.index(n), noise))
+            near = [j for j in range(n - cfg.window, n + cfg.window + 1) if 0 <= j < N]
+            # a camera aims at its subject to within a quarter of the subject's size
+            aim = 0.25 * np.sqrt(m.sum() / np.pi) / intrinsics[n].fx
+            found.append(fixation_cue(c2w[near], near.index(n), lambda X, n=n, m=m: on_mask(X, c2w[n], intrinsics[n], m),
+                                         aim))
+            found.append(contact_cue(m, depths[n]))
+            found.append(field_cue(m, depths[n]))
+            cues[n] = plausible([c for c in found if c is not None], background_depth(m, depths[n]))
+        first = {n: combine(cues[n]) for n in present}
+        d = np.array([first[n].depth if first[n] else np.nan for n in present])
+        s = np.array([first[n].spread if first[n] else np.nan for n in present])
+        sizes = np.array([np.sqrt((labels[n] == k).sum()) for n in present])
+        for n, size_cue in zip(present, size_cues(d, s, sizes)):
+            if size_cue is not None:
+                cues[n].append(size_cue)
+        combined = {n: combine(cues[n]) for n in present}
+        d = np.array([combined[n].depth if combined[n] else np.nan for n in present])
+        s = np.array([combined[n].spread if combined[n] else np.nan for n in present])
+        smoothed = smooth(d, s, cfg.smooth_window)
+        for i, n in enumerate(present):
+            out[n][k] = {"cues": [c.to_json() for c in cues[n]], "depth": float(smoothed[i]),
+                         "spread": float(s[i]), "cue": combined[n].name if combined[n] else None,
+                         "area": int((labels[n] == k).sum()), "centroid_px": cent[n].tolist()}
+    return out
+
+
+def project(X: np.ndarray, c2w: np.ndarray, intr: Intrinsics) -> np.ndarray | None:
+    """World point X [3] -> its pixel (u, v) in camera c2w [4, 4] (OpenGL; pixel centres at +0.5), None behind
+    it."""
+    p = (X - c2w[:3, 3]) @ c2w[:3, :3]
+    if p[2] >= 0:
+        return None
+    return np.array([intr.fx * p[0] / -p[2] + intr.cx, intr.fy * -p[1] / -p[2] + intr.cy])
+
+
+def on_mask(X: np.ndarray, c2w: np.ndarray, intr: Intrinsics, mask: np.ndarray) -> bool:
+    """Whether world point X [3] projects inside mask [H, W] of camera c2w."""
+    uv = project(X, c2w, intr)
+    if uv is None:
+        return False
+    x, y = int(np.floor(uv[0])), int(np.floor(uv[1]))
+    return 0 <= x < mask.shape[1] and 0 <= y < mask.shape[0] and bool(mask[y, x])

@@ -111,6 +111,13 @@ def get_moment(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerD
         "Cache-Control": "private, max-age=3600"})  # a ready run's moments never change
 
 
+@router.get("/{scene_id}/subject.jpg", summary="what prepare took as the subject: six frames, its silhouette tinted",
+            response_class=FileResponse, responses=errors(404, 409))
+def get_subject(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
+    return stored_file(ctx.storage, scenes.subject_sheet(ctx, caller, scene_id), request, "image/jpeg",
+                       headers={"Cache-Control": "private, max-age=3600"})
+
+
 @router.get("/{scene_id}/preview.png", summary="the latest training preview", response_class=FileResponse)
 def get_preview(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
     return stored_file(ctx.storage, scenes.preview_file(ctx, caller, scene_id), request, "image/png",

@@ -17,7 +17,24 @@ function depthPrior(p) {
     'how to add one, is in the warnings below)';
 }
 
-function prepareReport(p, state) {
+function subjectFound(s) {
+  if (!s) return '';
+  if (s.seed === 'none') return `not found (${s.why_none}): the moving pixels stand for it; to mark it, upload ` +
+    'the clip again with a subject box (subject_box=TIME,X0,Y0,X1,Y1)';
+  const how = s.seed === 'box' ? 'from your box' : 'where the cameras aim';
+  return `found ${how} (frame ${s.seed_frame}), ${(100 * s.subject_fraction).toFixed(1)}% of the pixels: ` +
+    'check it in the frames below';
+}
+
+function subjectSheet(links) {
+  if (!links?.subject) return null;
+  return h('figure', { class: 'subject-sheet' },
+    h('img', { src: links.subject, id: 'subject-sheet', alt: 'six frames of the clip with what was taken as the ' +
+      'subject tinted magenta' }),
+    h('figcaption', {}, 'What was taken as the subject (tinted): the shot draws it from these frames'));
+}
+
+function prepareReport(p, state, links) {
   if (!p && state === 'failed') return h('p', {}, 'None: the clip could not be prepared (the reason is above).');
   if (!p && state === 'canceled') return h('p', {}, 'None: the scene was canceled before its clip was prepared.');
   if (!p) return h('p', {}, 'Known once the clip is prepared.');
@@ -30,9 +47,11 @@ function prepareReport(p, state) {
     ['Optical flow', p.flow ?? ''],
     ['Depth prior', depthPrior(p)],
     ['Moving pixels (motion masks)', p.masked_fraction === undefined ? '' : `${(100 * p.masked_fraction).toFixed(1)}%`],
+    ['The subject', subjectFound(p.subject)],
   ];
   return h('div', {},
     h('dl', { class: 'report' }, rows.map(([k, v]) => [h('dt', {}, k), h('dd', {}, String(v))])),
+    subjectSheet(links),
     p.warnings?.length ? h('ul', { class: 'warnings', 'aria-label': 'prepare warnings' },
       p.warnings.map((w) => h('li', {}, w))) : null);
 }
@@ -115,7 +134,7 @@ export function sceneView(main, sceneId, authLost) {
       replace(status,
         h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
         progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
-      replace(report, prepareReport(scene.prepare, scene.state));
+      replace(report, prepareReport(scene.prepare, scene.state, scene.links));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;
         previewImg.src = `${scene.links.preview}?t=${previewAt}`; // the media cookie authorises it
