@@ -146,17 +146,17 @@ def quality_line(q: dict) -> str:
 
 def _load_path(a, model, sources=None):
     """The camera path to render: a studio's JSON, or a preset built from the run's own cameras; at the size --size
-    asks for (the clip's own where the run's sources hold its frames at that size)."""
+    asks for (`shots.size_asked`: by default the clip's own for a preset, where the run's sources hold its frames
+    at that size)."""
     from nsff_core.camera_paths import read_camera_path
-    from nsff_core.shots import output_size, shot_path
+    from nsff_core.shots import output_size, shot_path, size_asked
 
     meta = model.meta
     cp = read_camera_path(a.path) if a.path else shot_path(_shot(a), meta.world_cameras(), meta.times, meta.intrinsics)
-    if a.size:
-        source = sources.full_size if sources is not None else None
-        w, h = output_size(a.size, (cp.width, cp.height), (meta.intrinsics.width, meta.intrinsics.height), source)
-        cp = dataclasses.replace(cp, width=w, height=h)
-    return cp
+    source = sources.full_size if sources is not None else None
+    asked = size_asked(a.size, posted_path=bool(a.path), preset_sized=False)  # a preset here has no size of its own
+    w, h = output_size(asked, (cp.width, cp.height), (meta.intrinsics.width, meta.intrinsics.height), source)
+    return dataclasses.replace(cp, width=w, height=h)
 
 
 def _texture_option(p) -> None:
@@ -339,6 +339,7 @@ def _shot(a):
 def build_parser() -> argparse.ArgumentParser:
     from nsff_core.config import DEFAULT_PRESET, RENDER_MODES, TRAINING_PRESETS
     from nsff_core.prepare.options import CAMERA_MODELS, DEPTH_AUTO, FrameSelection
+    from nsff_core.shots import MAX_SOURCE_SIDE
     from nsff_core.synthetic import SyntheticConfig
     from nsff_core.synthetic.config import SETS
 
@@ -409,9 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
     re_.add_argument("--out", required=True, help="folder for frames/ and video.mp4")
     _path_options(re_, required=False)
     re_.add_argument("--mode", default=RENDER_MODES[0], choices=RENDER_MODES)
-    re_.add_argument("--size", help="working (the scene's working size, the default for a preset), source (the clip's "
-                     "own size, textured from its full-size frames: the render time grows with the pixels, e.g. 2.8x "
-                     "for 368x480 against 220x288), or WxH (even numbers)")
+    re_.add_argument("--size", help=f"source (the clip's own size, at most {MAX_SOURCE_SIDE} px on its long side, "
+                     "textured from its full-size frames: the default for a preset), working (the scene's "
+                     "working size: quicker, the render time grows with the pixels, e.g. 2.8x for 368x480 against "
+                     "220x288), or WxH (even numbers); a --path keeps its own size without it")
     _texture_option(re_)
     _samples_option(re_)
     re_.add_argument("--device", default="auto")

@@ -1,6 +1,7 @@
 """`eval`: render each view of a transforms.json at its pose, intrinsics and time, and score it."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,19 @@ def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progres
     if sources is None:
         return {**summary(shown["field"]), **names}
     return {**summary(shown["textured"]), "textured": True, "field_only": summary(shown["field"]), **names}
+
+
+@torch.no_grad()
+def render_rate(model: NSFFModel, sources: SourceFrames, frame: int = 0) -> float:
+    """Seconds a textured megapixel takes on this host: frame `frame` rendered at its camera and time as a shot
+    renders it (`novel_views.render_at`), after one small warm-up render; what a studio's estimate of a shot's
+    render time scales from (frames x width x height)."""
+    c2w, intr = model.c2w[frame], model.meta.frame_intrinsics[frame]
+    t = float(model.meta.times[frame])
+    render_at(model, c2w, intr.scaled(16, 16), t, sources=sources)  # the first call's one-off costs
+    t0 = time.perf_counter()
+    render_at(model, c2w, intr, t, sources=sources)
+    return round((time.perf_counter() - t0) / (intr.width * intr.height / 1e6), 3)
 
 
 def mean_colour_baseline(train_transforms: str | Path, views_transforms: str | Path) -> float:

@@ -35,17 +35,24 @@ class Shot:
 
 
 OUTPUT_SIZES = ("working", "source")  # named sizes a render may ask for, beside an explicit WxH
+DEFAULT_SIZE = "source"  # a shot without a size of its own (a preset without width and height): the footage's
+MAX_SOURCE_SIDE = 1080  # "source" is capped to this many pixels on its long side (the render time grows with them)
 
 
 def output_size(spec: str, asked: tuple[int, int], working: tuple[int, int], source: tuple[int, int] | None
                 ) -> tuple[int, int]:
     """The (width, height) a render is asked for by `spec`: "working" (the scene's working size), "source" (the
-    clip's own, `source`, where the run keeps its frames at that size; else the working size, which is then the
-    clip's own), "WxH" (even numbers: H.264 needs them), or "" (the path's own, `asked`)."""
+    clip's own, `source`, where the run keeps its frames at that size, else the working size, which is then the
+    clip's own; at most MAX_SOURCE_SIDE on its long side, the aspect kept, even), "WxH" (even numbers: H.264 needs
+    them), or "" (the path's own, `asked`)."""
     if not spec:
         return asked
+    if spec == "source" and source:
+        w, h = source
+        s = min(1.0, MAX_SOURCE_SIDE / max(w, h))
+        return (w, h) if s == 1.0 else (2 * round(w * s / 2), 2 * round(h * s / 2))
     if spec in OUTPUT_SIZES:
-        return tuple(source) if spec == "source" and source else tuple(working)
+        return tuple(working)
     try:
         w, h = (int(x) for x in spec.lower().split("x"))
     except ValueError:
@@ -53,6 +60,14 @@ def output_size(spec: str, asked: tuple[int, int], working: tuple[int, int], sou
     if not (16 <= w <= 8192 and 16 <= h <= 8192) or w % 2 or h % 2:
         raise ValueError(f"size {w}x{h}: width and height must be even numbers from 16 to 8192 (H.264 needs even)")
     return w, h
+
+
+def size_asked(size: str | None, posted_path: bool, preset_sized: bool) -> str:
+    """The size spec a render goes by: its own `size`, else the path's own size where the studio posted a path
+    or gave the preset a width or height, else DEFAULT_SIZE (the footage's)."""
+    if size:
+        return size
+    return "" if posted_path or preset_sized else DEFAULT_SIZE
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

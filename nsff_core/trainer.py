@@ -49,6 +49,7 @@ class TrainResult:
     stopped: str  # "done", "time", "signal" (SIGTERM / SIGINT), "stopped" (request_stop)
     checkpoint: Path
     quality: dict | None = None  # the held-out frames' scores (None: none held out, or stopped by a signal)
+    render_s_per_megapixel: float | None = None  # a textured shot's cost here (`evaluation.render_rate`)
 
 
 def parameter_groups(model: NSFFModel, base_lr: float) -> list[dict]:
@@ -278,13 +279,13 @@ class Trainer:
         finally:
             self._restore_signals(handlers)
         path = self.checkpoint()
-        quality = None
+        quality, rate = None, None
         self.model.step = self.step  # the step the weights are at, as `load_trained_model` sets it
         if finish and stopped != "signal":  # a signalled process should exit promptly
             self.preview()
             self.write_sources()
-            quality = self.score()
-        return TrainResult(self.run_dir, self.step, stopped, path, quality)
+            quality, rate = self.score()
+        return TrainResult(self.run_dir, self.step, stopped, path, quality, rate)
 
     def write_sources(self) -> Path:
         """The run's source frames at the current step (`sources.write_sources`): what its textured renders read."""
@@ -297,26 +298,30 @@ class Trainer:
         finally:
             self.model.train()
 
-    def score(self) -> dict | None:
+    def score(self) -> tuple[dict | None, float | None]:
         """Score the held-out frames at the current step into run.json ("quality"): the textured render, and the
-        fields' own under "field_only" (`evaluation.score_held_out`); None when none are held out."""
-        if not self.held_out:
-            return None
-        from nsff_core.evaluation import score_held_out, subject_sweep
+        fields' own under "field_only" (`evaluation.score_held_out`), None when none are held out; and time a
+        textured frame ("render_s_per_megapixel", `evaluation.render_rate`), None without source frames."""
+        from nsff_core.evaluation import render_rate, score_held_out, subject_sweep
         from nsff_core.sources import SourceFrames, sources_state
 
         self.model.eval()
         sources = (SourceFrames(self.run_dir, self.model, self.cfg.texture, exclude=self.held_out,
                                 subject=self.cfg.subject)
                    if sources_state(self.run_dir, self.model) == "ready" else None)
+        quality, rate = None, None
         with torch.no_grad():
-            quality = {"step": self.step, **score_held_out(self.model, self.data, self.held_out, self.progress,
-                                                           sources)}
-            if sources is not None:  # the held-out frames score captured views; a shot sweeps between them
-                quality["subject_sweep"] = subject_sweep(self.model, sources)
+            if self.held_out:
+                quality = {"step": self.step, **score_held_out(self.model, self.data, self.held_out, self.progress,
+                                                               sources)}
+                if sources is not None:  # the held-out frames score captured views; a shot sweeps between them
+                    quality["subject_sweep"] = subject_sweep(self.model, sources)
+            if sources is not None and sources.usable:
+                rate = render_rate(self.model, sources, sources.usable[0])
         self.model.train()
-        write_json(self.run_dir / "run.json", {**read_json(self.run_dir / "run.json"), "quality": quality})
-        return quality
+        write_json(self.run_dir / "run.json", {**read_json(self.run_dir / "run.json"), "quality": quality,
+                                               "render_s_per_megapixel": rate})
+        return quality, rate
 
     def _fit_schedule_to_deadline(self, since: tuple[int, float], deadline: float) -> tuple[int, float]:
         """With a time budget, set the run's length (and so its lr schedule) from the step rate measured since

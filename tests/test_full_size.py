@@ -16,7 +16,7 @@ from nsff_core.pose_eval import pose_errors
 from nsff_core.prepare.options import FrameSelection
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.prepare.quality import scene_poses
-from nsff_core.shots import output_size
+from nsff_core.shots import output_size, size_asked
 
 
 def _cli(*args: str) -> list[str]:
@@ -29,6 +29,15 @@ def test_output_sizes():
     assert output_size("source", (10, 20), (30, 40), (50, 60)) == (50, 60)
     assert output_size("source", (10, 20), (30, 40), None) == (30, 40)  # the clip was no larger than that
     assert output_size("640x360", (10, 20), (30, 40), None) == (640, 360)
+    # the clip's own size at most 1080 px on its long side, the aspect kept, even: 1920 x 0.5625 = 1080,
+    # 1080 x 0.5625 = 607.5 -> 608
+    assert output_size("source", (10, 20), (30, 40), (1920, 1080)) == (1080, 608)
+    assert output_size("source", (10, 20), (30, 40), (1080, 1920)) == (608, 1080)
+    assert output_size("source", (10, 20), (30, 40), (1080, 720)) == (1080, 720)
+    # the size a render goes by: its own, else a posted path's or a sized preset's, else the footage's
+    assert size_asked("working", True, True) == "working"
+    assert size_asked(None, True, False) == size_asked(None, False, True) == ""
+    assert size_asked(None, False, False) == "source"
     for bad in ("641x360", "big", "8x8"):
         try:
             output_size(bad, (10, 20), (30, 40), None)
@@ -67,14 +76,15 @@ def test_a_shot_at_the_clips_own_size(small_clip, tmp_path):
     assert sources["full_size"] == [160, 90]
     assert len(list((run / "sources" / "images_full").glob("*.png"))) == len(tf["frames"])
     out = tmp_path / "shot"
-    r = subprocess.run(_cli("render", str(run), "--preset", "bullet", "--frames", "3", "--size", "source",
-                            "--out", str(out)), capture_output=True, timeout=600)
+    # a preset's shot is at the clip's own size by default
+    r = subprocess.run(_cli("render", str(run), "--preset", "bullet", "--frames", "3", "--out", str(out)),
+                       capture_output=True, timeout=600)
     assert r.returncode == 0, r.stderr.decode()
     assert b"160x90, textured from the clip's frames" in r.stdout
     assert json.loads((out / "camera_path.json").read_text())["render_width"] == 160
     cap = cv2.VideoCapture(str(out / "video.mp4"))
     assert (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (160, 90)
     # the fields' own colours, on request, at the working size
-    r = subprocess.run(_cli("render", str(run), "--preset", "bullet", "--frames", "2", "--field-only",
-                            "--out", str(tmp_path / "plain")), capture_output=True, timeout=600)
+    r = subprocess.run(_cli("render", str(run), "--preset", "bullet", "--frames", "2", "--field-only", "--size",
+                            "working", "--out", str(tmp_path / "plain")), capture_output=True, timeout=600)
     assert r.returncode == 0 and b"86x48, the fields' colours only" in r.stdout, r.stderr.decode()

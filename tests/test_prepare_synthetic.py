@@ -47,8 +47,6 @@ def test_poses_within_a_tenth_of_a_degree_and_a_half(clip, tmp_path):
     if clip.set == "studio":  # found where the cameras aim, though it moves only while it jumps
         assert found["seed"] == "fixation" and found["on_fixation"] >= 0.6
         assert q["subject_iou_median"] >= 0.7 and q["subject_iou_min"] >= 0.3
-        # and placed: the depth prior inside it within 10% of the truth (the classical prior had none there)
-        assert found["placed"]["frames"] >= 30 and q["subject_depth_error_median"] <= 0.1
     else:  # its movers cross the look-at point: none is the subject the capture circles
         assert found["seed"] == "none" and "subject_iou_median" not in q
 

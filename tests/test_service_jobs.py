@@ -123,6 +123,12 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         assert render["textured"] is True and render["result"]["textured"] is True
         assert other["textured"] is False and other["result"]["textured"] is False
         assert [x["id"] for x in c.get(f"/v1/scenes/{sid}/renders").json()["items"]] == [r2.json()["id"], rid]
+        # a preset without a size of its own: the clip's own size, as the scene says it before rendering
+        assert scene["prepare"]["render_sizes"] == {"working": [160, 90], "source": [160, 90]}
+        assert scene["train"]["render_s_per_megapixel"] > 0
+        r3 = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "frames": 2}})
+        plain = wait_for(c, f"/v1/renders/{r3.json()['id']}", {"ready", "failed"}, 180, stack)
+        assert plain["state"] == "ready" and [plain["result"][k] for k in ("width", "height")] == [160, 90]
 
         video = c.get(render["links"]["video"])
         assert video.headers["content-type"] == "video/mp4"
@@ -147,9 +153,10 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         again = c.post(f"/v1/scenes/{sid}/renders", json={"camera_path": path}, headers={"Idempotency-Key": "r1"})
         assert again.status_code == 200 and again.json()["id"] == rid
 
-        # the quota counts what the stages stored: the upload, the prepared scene, the run, both shots
+        # the quota counts what the stages stored: the upload, the prepared scene, the run, the shots
         on_disk = sum(p.stat().st_size for d in (stack.storage / "scenes" / sid, stack.storage / "renders" / rid,
-                                                 stack.storage / "renders" / r2.json()["id"])
+                                                 stack.storage / "renders" / r2.json()["id"],
+                                                 stack.storage / "renders" / r3.json()["id"])
                       for p in d.rglob("*") if p.is_file())
         assert c.get("/v1/usage").json()["stored_bytes"] == on_disk > 2 * small_clip.stat().st_size
 

@@ -152,10 +152,20 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     assert page.locator("canvas.view3d").count() == 1  # WebGL came up (else a notice replaces the canvas)
     page.get_by_label("Preset", exact=True).select_option("bullet")
     page.get_by_label("Frames", exact=True).fill("8")
+    # a shot is at the clip's own size unless asked otherwise, with what it will take to render said before
+    size = page.locator("#render-size")
+    expect(size).to_have_value("source")
+    expect(size.locator("option[value=source]")).to_have_text("the clip's own size, 160×90")
+    expect(page.locator("#render-estimate")).to_contain_text("The shot, 8 frames at 160×90: about")
+    with stack.client(key) as c:
+        rate = c.get(f"/v1/scenes/{page.url.rsplit('/', 1)[-1]}").json()["train"]["render_s_per_megapixel"]
+    assert rate > 0 and float(page.locator("#render-estimate").get_attribute("data-seconds")) == pytest.approx(
+        8 * 160 * 90 / 1e6 * rate)
     page.get_by_label("Width (px)").fill("96")
     page.get_by_label("Height (px)").fill("54")
     expect(caption).to_have_attribute("data-path-cameras", "8", timeout=10_000)
     expect(caption).to_contain_text("bullet path: 8 cameras, 96×54")
+    expect(size).to_have_value("")  # the width and height typed are the size asked for
     expect(caption).to_contain_text("within the seen views")  # the sweep setting, said
     check_frozen_moment(stack, key, page, shots)
 
@@ -182,9 +192,9 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(preview).to_have_attribute("data-state", "ready", timeout=240_000)
     assert preview.locator("video").evaluate("v => new Promise(r => v.readyState >= 1 ? r([v.videoWidth, "
                                              "v.videoHeight]) : v.onloadedmetadata = () => r([v.videoWidth, "
-                                             "v.videoHeight]))") == [28, 16]  # 96x54 scaled to 16 px high, even
-    assert preview.locator("video").evaluate("v => v.getBoundingClientRect().width") <= 240  # not stretched
-    expect(preview).to_contain_text("a quick preview: a quarter of the size")
+                                             "v.videoHeight]))") == [96, 54]  # at least 160 px, at most the shot
+    assert preview.locator("video").evaluate("v => v.getBoundingClientRect().width") <= 4 * 96  # not stretched
+    expect(preview).to_contain_text("a quick preview: smaller, fewer frames and samples")
     expect(preview).not_to_contain_text("the fields' colours only")  # textured from the clip's frames by default
     page.get_by_label(re.compile("Colours from your clip's frames")).uncheck()  # the full render with the fields'
     render = page.get_by_role("button", name="Render", exact=True)

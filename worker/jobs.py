@@ -213,6 +213,7 @@ def prepare_job(scene_id: str) -> str:
         return "skipped: not queued"
     from nsff_core.prepare.errors import PrepareError
     from nsff_core.prepare.pipeline import prepare
+    from nsff_core.shots import OUTPUT_SIZES, output_size
 
     st = ctx.storage
     report = Reporter(ctx, "scene", scene_id, "preparing", "prepare")
@@ -230,7 +231,7 @@ def prepare_job(scene_id: str) -> str:
                 return f"failed: {e.code}"
     except Canceled:  # nothing pushed: the scene may be gone
         return "canceled"
-    p = result["poses"]
+    p, working = result["poses"], tuple(result["source"]["working_size"])
     summary = {"frames": p["total"], "registered": p["registered"], "pose_source": p["source"],
                "clip_frames": result["frames"]["in_range"], "stride": result["frames"]["stride"],
                "points": p.get("points", p.get("triangulated_points")),  # COLMAP's, or from known poses
@@ -239,7 +240,10 @@ def prepare_job(scene_id: str) -> str:
                "masked_fraction": result["motion_masks"]["masked_fraction"], "warnings": result["warnings"],
                "working_size": result["source"]["working_size"], "source_size": result["source"]["source_size"],
                "subject": {k: result["subject"][k] for k in ("seed", "seed_frame", "subject_fraction", "why_none")
-                           if k in result["subject"]}}
+                           if k in result["subject"]},
+               "render_sizes": {name: output_size(name, working, working, result["source"]["source_size"]
+                                                  if result["source"].get("full_size_kept") else None)
+                                for name in OUTPUT_SIZES}}
     budget = _train_budget_s(ctx.settings, scene)
     rec = ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
                                  prepare=summary,
@@ -305,7 +309,8 @@ def train_job(scene_id: str) -> str:
         return "canceled"
     rec = ctx.records.transition("scene", scene_id, "ready", only_from={"training"}, stage="done",
                                  train={"steps": result.step, "checkpoint": result.checkpoint.name,
-                                        "preset": scene["train_config"]["preset"]},
+                                        "preset": scene["train_config"]["preset"],
+                                        "render_s_per_megapixel": result.render_s_per_megapixel},
                                  quality=result.quality, **preview,
                                  progress=progress_info(1.0, f"trained {result.step} steps", 0.0))
     _measure(ctx, rec)
@@ -334,7 +339,7 @@ def render_job(render_id: str) -> str:
         return "skipped: not queued"
     from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path
     from nsff_core.novel_views import load_trained_model, render_path
-    from nsff_core.shots import output_size, shot_path
+    from nsff_core.shots import output_size, shot_path, size_asked
     from nsff_core.sources import SourceFrames, sources_state
 
     spec, st = RenderSpec.model_validate(r), ctx.storage
@@ -355,10 +360,10 @@ def render_job(render_id: str) -> str:
                 posted = path_file.exists()  # a studio's own path, kept as it was sent
                 cp = read_camera_path(path_file) if posted else \
                     shot_path(spec.preset.shot(), meta.world_cameras(), meta.times, meta.intrinsics)
-                if spec.size:
-                    w, h = output_size(spec.size, (cp.width, cp.height), (meta.intrinsics.width,
-                                       meta.intrinsics.height), sources.full_size if sources else None)
-                    cp = dataclasses.replace(cp, width=w, height=h)
+                asked = size_asked(spec.size, posted, bool(spec.preset and (spec.preset.width or spec.preset.height)))
+                w, h = output_size(asked, (cp.width, cp.height), (meta.intrinsics.width, meta.intrinsics.height),
+                                   sources.full_size if sources else None)
+                cp = dataclasses.replace(cp, width=w, height=h)
                 if not posted:
                     write_camera_path(path_file, cp)
                 result = render_path(model, cp, work, spec.mode, progress=report, sources=sources)

@@ -12,7 +12,7 @@ from nsff_core.camera_paths import MAX_FPS, MIN_FPS
 from nsff_core.config import RENDER_MODES, TRAINING_PRESETS
 from nsff_core.prepare.errors import PrepareError
 from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions, SubjectBox
-from nsff_core.shots import OUTPUT_SIZES, SHOT_PRESETS, Shot
+from nsff_core.shots import MAX_SOURCE_SIDE, OUTPUT_SIZES, SHOT_PRESETS, Shot
 
 # the choices are nsff_core's own lists
 ShotName = Literal[SHOT_PRESETS]
@@ -123,9 +123,10 @@ class RenderSpec(BaseModel):
     textured: bool = Field(True, description="draw each surface's colour from the clip's frames where they see it "
                            "(sharp); false: the trained fields' colours only (softer)")
     size: Literal[OUTPUT_SIZES] | None = Field(
-        None, description="working: the scene's working size; source: the clip's own size, textured from its "
-        "full-size frames (the render time grows with the pixels); default: the preset's width and height, or the "
-        "camera path's")
+        None, description=f"source: the clip's own size (at most {MAX_SOURCE_SIDE} px on its long side), textured from its "
+        "full-size frames; working: the scene's working size (quicker: the render time grows with the pixels). "
+        "Default: source for a preset without width and height; a preset's width and height, or a posted camera "
+        "path's render_width and render_height, where given")
 
     def frames(self) -> int | None:
         """How many frames the preset makes (None: a replay has as many as the scene, unknown here)."""

@@ -52,11 +52,8 @@ from nsff_core.prepare.options import (
 from nsff_core.prepare.register import Registration, register_by_flow
 from nsff_core.prepare.sfm import run_sfm, sfm_size, undistort_maps, undistort_points
 from nsff_core.progress import Progress, silent, sub
-from nsff_core.config import SubjectConfig
-from nsff_core.subject.placement import place_frames
 from nsff_core.subject.segment import segment
 from nsff_core.subject.segment import sheet as segment_sheet
-from nsff_core.subject.shape import bulge
 
 
 @dataclass
@@ -227,25 +224,6 @@ def _subject_masks(cap: Capture, images: list[np.ndarray], pairs: list[FlowPair]
     run.progress(SUBJECT_STAGE, 0.92, "the subject: " + (f"found from the {found['seed']}" if masks is not None
                                                          else found["why_none"]))
     return masks
-
-
-def _place_subject(cap: Capture, subject: np.ndarray, depths: list[np.ndarray], run: _Run) -> None:
-    """The depth prior inside the subject's silhouettes [N, H, W] from where the capture places it
-    (`subject.placement`: its track, the cameras' fixation, its contact with the ground, its size; a bulge
-    within), in `depths` [N] [H, W] in place: left to themselves the fields put the subject on the wall behind it
-    (docs/subject.md), and a prior of the static scene has nothing to say there."""
-    static = np.stack([np.where(np.isfinite(d) & ~m, d, 0.0) for d, m in zip(depths, subject)])
-    placed = place_frames(subject.astype(np.int16), static, np.stack(cap.c2w), cap.intrinsics,
-                          np.asarray(cap.times, dtype=np.float64), SubjectConfig())
-    cues = {}
-    for k, m in enumerate(subject):
-        p = placed[k].get(1)
-        if p is None or not np.isfinite(p["depth"]):
-            continue
-        depths[k][m] = p["depth"] - bulge(m, p["depth"], cap.intrinsics[k].fx)[m]
-        cues[p["cue"]] = cues.get(p["cue"], 0) + 1
-    run.report[SUBJECT_STAGE]["placed"] = {"frames": sum(cues.values()), "by_cue": cues}
-    run.report["depth_prior"]["inside_subject"] = "its placement"
 
 
 def _ordinal(k: int) -> str:
@@ -511,8 +489,7 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             write_mask(out / "masks" / f"{names[k]}.png", m)
             masks_kept.append(m)
             if mono is None:  # interpolated from static points, the prior gives a mover the depth behind it
-                depths[k] = np.where(m, np.nan, depths[k]).astype(np.float32)
-                np.save(out / "depth" / f"{names[k]}.npy", depths[k])
+                np.save(out / "depth" / f"{names[k]}.npy", np.where(m, np.nan, depths[k]).astype(np.float32))
             masked.append(m.mean())
             say("motion_masks", 0.8 + 0.1 * (k + 1) / n, f"motion mask {k + 1}/{n}")
         run.report["motion_masks"] = {"method": "epipolar+rigid-flow+three-view",
@@ -532,10 +509,6 @@ def _common_stages(cap: Capture, out: Path, opt: PrepareOptions, est: FlowEstima
             for k in range(n):
                 write_mask(out / SUBJECT_STAGE / f"{names[k]}.png", subject[k])
             write_rgb(out / SUBJECT_STAGE / SUBJECT_SHEET, segment_sheet(images, subject))
-            if mono is None:  # a learned prior has the subject's own depth; the classical one has none there
-                _place_subject(cap, subject, depths, run)
-                for k in range(n):
-                    np.save(out / "depth" / f"{names[k]}.npy", depths[k])
 
     with run.stage("bounds"):
         if cap.bounds is not None:

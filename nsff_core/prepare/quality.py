@@ -33,7 +33,7 @@ def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
     idx = [f["frame_index"] for f in frames]
     gt = np.array([gt_all[i]["transform_matrix"] for i in idx])
     out = {"registered_fraction": len(idx) / len(gt_all), **pose_errors(est, gt)}
-    epe, corr, ious, subject, placed = [], [], [], [], []
+    epe, corr, ious, subject = [], [], [], []
     for k, (f, i) in enumerate(zip(frames, idx)):
         g = np.load(synthetic / "train" / "gt" / f"{i:05d}.npz")
         fl = np.load(scene / f["flow_path"])
@@ -44,18 +44,9 @@ def against_synthetic(scene: str | Path, synthetic: str | Path) -> dict:
         corr.append(aligned_correlation(1.0 / d, 1.0 / g["depth"], known))
         ious.append(iou(read_mask(scene / f["mask_path"]), g["dynamic"]))
         if f.get("subject_mask_path"):
-            m = read_mask(scene / f["subject_mask_path"])
-            subject.append(iou(m, g["dynamic"]))
-            # the prior's depth on the subject against the truth, in the scale its static pixels give (poses
-            # from the video alone have their own scale)
-            on, off = m & g["dynamic"] & known, ~m & ~g["dynamic"] & known
-            if on.sum() >= 10 and off.sum() >= 10:
-                scale = np.median(d[off] / g["depth"][off])
-                placed.append(abs(float(np.median(d[on] / g["depth"][on]) / scale) - 1.0))
+            subject.append(iou(read_mask(scene / f["subject_mask_path"]), g["dynamic"]))
     out.update(flow_epe_px=float(np.mean(epe)), depth_disparity_corr=float(np.mean(corr)),
                mask_iou=float(np.mean(ious)), mask_iou_min=float(np.min(ious)))
     if subject:  # the subject's silhouettes, where prepare found one
         out.update(subject_iou_median=float(np.median(subject)), subject_iou_min=float(np.min(subject)))
-    if placed:  # and its depth in the prior, where prepare placed it
-        out["subject_depth_error_median"] = float(np.median(placed))
     return out

@@ -4,9 +4,10 @@
 // render and the full render.
 import * as THREE from './vendor/three-0.187.0.min.js';
 import { get, getBytes, getResponse } from './api.js';
-import { field, h, replace } from './dom.js';
+import { duration, field, h, replace } from './dom.js';
 
 const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
+const PREVIEW_SHORT_SIDE = 160;
 const PREVIEW_SAMPLES = 4; // ... and with this many samples a ray (rfct-fast's own: 8)
 const PRESET_HINTS = {
   bullet: 'time frozen at one moment while the camera sweeps across the views the clip saw',
@@ -37,9 +38,10 @@ function segments(points, colours) {
   return new THREE.LineSegments(g, new THREE.LineBasicMaterial({ vertexColors: true }));
 }
 
-// A preview's size: a quarter of the shot's, the aspect kept, at least 16 px, even (H.264 needs it).
+// A preview's size: a quarter of the shot's, the aspect kept, at least PREVIEW_SHORT_SIDE px on its short side
+// (smaller shows nothing to judge) but never above the shot's, even (H.264 needs it).
 function previewSize(w, ht) {
-  const s = Math.min(1, Math.max(0.25, 16 / Math.min(w, ht)));
+  const s = Math.min(1, Math.max(0.25, PREVIEW_SHORT_SIDE / Math.min(w, ht)));
   return [Math.max(16, 2 * Math.round(w * s / 2)), Math.max(16, 2 * Math.round(ht * s / 2))];
 }
 
@@ -314,13 +316,19 @@ export function shotDesigner(slot, scene, submit) {
   // how the frames are coloured and how large: the clip's own frames textured onto the trained geometry (the
   // default), or the fields' colours alone; the working size, or the clip's own (offered once the cameras say it)
   const textured = h('input', { type: 'checkbox', name: 'textured', id: 'render-textured', checked: true });
+  // the server's answer for each named size, from the prepared clip (the clip's own is capped there)
+  const sizes = scene.prepare?.render_sizes;
+  const named = (n, what) => (sizes ? `${what}, ${sizes[n][0]}×${sizes[n][1]}` : what);
   const size = h('select', { name: 'size', id: 'render-size' },
-    h('option', { value: '' }, 'the width and height above (default: the scene\'s working size)'));
+    h('option', { value: 'source', selected: true }, named('source', 'the clip\'s own size')),
+    h('option', { value: 'working' }, named('working', 'the working size (quicker)')),
+    h('option', { value: '' }, 'the width and height above (a path JSON\'s own)'));
   const sizeHint = h('small', { id: 'render-size-hint' }, '');
+  const estimate = h('small', { id: 'render-estimate' }, '');
   const renderOptions = h('fieldset', { class: 'grid' }, h('legend', {}, 'Render'),
     h('div', { class: 'field' }, h('label', { for: 'render-textured' }, textured,
       ' Colours from your clip\'s frames (sharp; untick for the trained fields\' colours alone, softer)')),
-    h('div', { class: 'field' }, h('label', { for: 'render-size' }, 'Size'), size, sizeHint));
+    h('div', { class: 'field' }, h('label', { for: 'render-size' }, 'Size'), size, sizeHint, estimate));
 
   const uploadInput = h('input', { type: 'file', accept: '.json,application/json', id: 'path-upload', hidden: true });
   const custom = h('p', { class: 'notice', hidden: true });
@@ -339,6 +347,7 @@ export function shotDesigner(slot, scene, submit) {
   let uploaded = null; // a path the user uploaded replaces the preset
   let timer = null;
   let counts = '';
+  let latest = scene;
 
   try { view = new View3D(canvas); } catch (e) {
     canvas.replaceWith(h('p', { class: 'notice' }, 'The 3D view needs WebGL, which this browser has turned off; ' +
@@ -384,7 +393,12 @@ export function shotDesigner(slot, scene, submit) {
     } catch (err) { showError(err); }
   }
 
-  function schedule() { clearTimeout(timer); timer = setTimeout(refreshPath, 200); }
+  function schedule() { clearTimeout(timer); timer = setTimeout(refreshPath, 200); showEstimate(); }
+  size.addEventListener('change', showEstimate);
+  // a width or height typed above is the size asked for; cleared, the clip's own again
+  function sizeFromInputs() { size.value = width.value || height.value ? '' : 'source'; }
+  for (const input of [width, height]) input.addEventListener('input', sizeFromInputs);
+  textured.addEventListener('change', showEstimate);
   presetControls.addEventListener('input', schedule);
   presetControls.addEventListener('change', schedule);
 
@@ -455,9 +469,10 @@ export function shotDesigner(slot, scene, submit) {
           'have camera_to_world (16 numbers)');
       }
       uploaded = cp;
+      size.value = '';
       presetControls.disabled = true;
       replace(custom, `Using ${f.name} (${cp.camera_path.length} cameras). `,
-        h('button', { type: 'button', onclick: () => { uploaded = null; custom.hidden = true; presetControls.disabled = false; refreshPath(); } },
+        h('button', { type: 'button', onclick: () => { uploaded = null; sizeFromInputs(); custom.hidden = true; presetControls.disabled = false; refreshPath(); } },
           'Back to presets'));
       custom.hidden = false;
       alert.hidden = true;
@@ -468,17 +483,38 @@ export function shotDesigner(slot, scene, submit) {
   });
 
   // A preview: the same shot at a quarter of the size, at most PREVIEW_FRAMES frames, PREVIEW_SAMPLES a ray.
+  // The shot's (width, height) as the server will size it: the size menu's, else the width and height above,
+  // else the path's own (a preset without them: the clip's own).
+  function shotSize() {
+    if (uploaded && !size.value) return [uploaded.render_width, uploaded.render_height];
+    if (size.value && sizes) return sizes[size.value];
+    const s = spec();
+    if (s.width || s.height) return [s.width || current?.render_width || scene_w, s.height || current?.render_height || scene_h];
+    return sizes ? sizes.source : [scene_w, scene_h];
+  }
+
+  // What the shot will take, from the seconds a textured megapixel took when the scene was scored
+  function showEstimate() {
+    const rate = latest.train?.render_s_per_megapixel;
+    const n = uploaded ? uploaded.camera_path.length : spec().frames;
+    const [w, ht] = shotSize();
+    estimate.dataset.seconds = rate ? String(n * w * ht / 1e6 * rate) : '';
+    estimate.textContent = rate && textured.checked ? ` The shot, ${n} frames at ${w}×${ht}: about ` +
+      `${duration(n * w * ht / 1e6 * rate)} to render (this server took ${rate.toFixed(2)} s a textured megapixel when it ` +
+      'finished training it).' : '';
+  }
+
   function previewRequest() {
     if (!uploaded) {
       const s = spec();
-      const w = s.width || scene_w, ht = s.height || scene_h;
+      const [w, ht] = shotSize();
       const [pw, ph] = previewSize(w, ht);
       return { preset: { ...s, frames: Math.min(s.frames, PREVIEW_FRAMES), width: pw, height: ph }, label: 'preview',
         samples: PREVIEW_SAMPLES };
     }
     const n = uploaded.camera_path.length, k = Math.min(n, PREVIEW_FRAMES);
     const pick = Array.from({ length: k }, (_, i) => uploaded.camera_path[Math.round(i * (n - 1) / Math.max(1, k - 1))]);
-    const [pw, ph] = previewSize(uploaded.render_width, uploaded.render_height);
+    const [pw, ph] = previewSize(...shotSize());
     return { camera_path: { ...uploaded, camera_path: pick, render_width: pw, render_height: ph }, label: 'preview',
       samples: PREVIEW_SAMPLES };
   }
@@ -498,13 +534,12 @@ export function shotDesigner(slot, scene, submit) {
       const t = await get(`/v1/scenes/${scene.id}/cameras`);
       scene_w = t.w ?? t.frames[0].w;
       scene_h = t.h ?? t.frames[0].h;
-      if (t.full_size) { // prepare kept the clip's frames at its own, larger size
-        const [fw, fh] = t.full_size;
-        const cost = (fw * fh) / (scene_w * scene_h);
-        size.append(h('option', { value: 'source' }, `the clip's own size, ${fw}×${fh}`));
+      if (sizes && sizes.source.join() !== sizes.working.join()) { // prepare kept the clip's larger frames
+        const cost = (sizes.source[0] * sizes.source[1]) / (sizes.working[0] * sizes.working[1]);
         sizeHint.textContent = `The clip's own size is sharper and takes about ${cost.toFixed(1)}× the render time ` +
-          `of the working size (${scene_w}×${scene_h}): the time grows with the pixels.`;
+          'of the working size: the time grows with the pixels.';
       }
+      showEstimate();
       const cams = capturedCameras(t);
       const points = scene.links.points ? await loadPoints(scene.links.points) : null;
       view?.setCapture(cams, points);
@@ -522,7 +557,11 @@ export function shotDesigner(slot, scene, submit) {
   return {
     setEnabled(on) { previewButton.disabled = renderButton.disabled = !on; },
     // the scene polled again: once training has ended, its frozen moment
-    update(s) { if (s.links.moment && !momentLink) { momentLink = s.links.moment; if (view?.cams) momentSoon(0); } },
+    update(s) {
+      latest = s;
+      showEstimate();
+      if (s.links.moment && !momentLink) { momentLink = s.links.moment; if (view?.cams) momentSoon(0); }
+    },
     dispose() { clearTimeout(timer); clearTimeout(momentTimer); momentSeq++; view?.dispose(); },
   };
 }

@@ -39,7 +39,7 @@ function player(r) {
     h('a', { href: r.links.frames_zip, download: `${r.id}-frames.zip` }, 'Download frames (zip of PNG)'),
     ` · ${res.frames} frames (${(res.frames / res.fps).toFixed(res.frames / res.fps < 10 ? 2 : 1)} s), ` +
     `${res.width}×${res.height}, ${res.fps} fps` +
-    (r.label === 'preview' ? ' (a quick preview: a quarter of the size, few samples)' : ''));
+    (r.label === 'preview' ? ' (a quick preview: smaller, fewer frames and samples)' : ''));
   return [video, strip, downloads];
 }
 
