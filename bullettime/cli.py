@@ -102,6 +102,7 @@ def cmd_config(a) -> int:
 
 def cmd_train(a) -> int:
     from nsff_core.config import DEFAULT_PRESET, apply_overrides, preset
+    from nsff_core.progress import TRAIN_PHASES, phased
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import RunError, Trainer
 
@@ -113,7 +114,7 @@ def cmd_train(a) -> int:
     try:
         cfg = None if a.resume else apply_overrides(preset(a.preset or DEFAULT_PRESET), a.set)
         bar = Bar("train")
-        trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=bar)
+        trainer = Trainer(a.scene, a.out, cfg, resume=a.resume, device=a.device, progress=phased(bar, TRAIN_PHASES))
         result = trainer.train(steps=a.steps, minutes=a.minutes)
     except (RunError, SceneError, ValueError) as e:
         if bar is not None:

@@ -151,10 +151,11 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
         "typical_depth": float(np.median(depth_medians)) if depth_medians else 1.0})
     progress("sources", 0.98, "the subject's placement in every frame")
     _bake_subject(tmp, model, subject or SubjectConfig())
-    progress("sources", 0.99, "the frozen moments, for the shot designer")
+    progress("sources", 1.0, f"{len(frames)} source frames ready for textured renders")
+    progress(MOMENT, 0.0, "the frozen moments, for the shot designer")
     _write_moment(tmp, model, cfg)
     final = replace_folder(tmp, run_dir / SOURCES)
-    progress("sources", 1.0, f"{len(frames)} source frames ready for textured renders")
+    progress(MOMENT, 1.0, "the frozen moments are ready")
     return final
 
 

@@ -40,9 +40,10 @@ class RenderRequest(RenderSpec):
 
 
 class Progress(BaseModel):
-    fraction: float
+    fraction: float = Field(description="a scene's: once from upload to ready over all its stages")
     message: str
-    eta_s: float | None = None
+    step: str | None = Field(None, description="the step running, in words (e.g. training, textures, scoring)")
+    eta_s: float | None = Field(None, description="seconds left in the step running")
     updated_at: float | None = None
 
 

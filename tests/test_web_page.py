@@ -109,11 +109,12 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     # the status bar sampled every 100 ms over the whole job: within a stage it never goes backwards
     page.evaluate("""() => { window.seenProgress = []; setInterval(() => {
         const p = document.querySelector('#scene-status progress');
-        if (p) window.seenProgress.push([p.getAttribute('aria-label'), p.value]); }, 100); }""")
+        const step = document.querySelector('#scene-step');
+        if (p) window.seenProgress.push([p.getAttribute('aria-label'), p.value, step.textContent]); }, 100); }""")
 
     title = page.locator(".title-row .badge")
     expect(title).to_have_text("training", timeout=240_000)
-    expect(page.get_by_role("progressbar", name="Training progress")).to_be_visible()
+    expect(page.get_by_role("progressbar", name="Scene progress")).to_be_visible()
     report = page.locator("#prepare-report")
     expect(report).to_contain_text("16 of 16")
     expect(report).to_contain_text("Depth prior")
@@ -129,13 +130,17 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)
     seen = page.evaluate("window.seenProgress")
-    by_stage: dict[str, list[float]] = {}
-    for label, value in seen:
-        by_stage.setdefault(label, []).append(value)
-    assert "Training progress" in by_stage and len(set(by_stage["Training progress"])) > 2, by_stage.keys()
-    for label, values in by_stage.items():
-        drops = [(a, b) for a, b in zip(values, values[1:]) if b < a]
-        assert not drops, f"{label} went backwards: {drops[:5]}"
+    # one bar from upload to ready that never goes backwards, each step named as it runs, in their order
+    assert {label for label, _, _ in seen} == {"Scene progress"}, {label for label, _, _ in seen}
+    values = [v for _, v, _ in seen]
+    drops = [(a, b) for a, b in zip(values, values[1:]) if b < a]
+    assert not drops and values[-1] == 100, drops[:5]
+    steps = [t.split("Stage: ")[1].split(" · ")[0] for _, _, t in seen]
+    named = list(dict.fromkeys(steps))  # in the order first shown
+    order = ["optical flow", "training", "textures", "frozen moments", "scoring", "ready"]
+    assert "training" in named and named[-1] == "ready", named
+    shown = [s for s in named if s in order]
+    assert shown == sorted(shown, key=order.index), named
     assert page.locator("#preview").evaluate("img => img.complete && img.naturalWidth > 0")
     # the missing depth model is told once, in the prepare report's warnings (whose sentence names the command
     # twice); the depth prior's row and the quality line told it again, the command with it

@@ -62,10 +62,11 @@ class _Context:
         self.storage = self.settings.open_storage()
 
 
-def progress_info(fraction: float, message: str, eta_s: float | None = None) -> dict:
-    """A record's `progress`: fraction in [0, 1], what is happening, seconds left (None: unknown), when."""
+def progress_info(fraction: float, message: str, eta_s: float | None = None, step: str | None = None) -> dict:
+    """A record's `progress`: fraction in [0, 1] (a scene's over all its stages, `SCENE_BANDS`), what is
+    happening, the step running in a studio's words, seconds left in it (None: unknown), when."""
     return {"fraction": round(min(max(fraction, 0.0), 1.0), 4), "message": message, "eta_s": eta_s,
-            "updated_at": round(time.time(), 3)}
+            "step": step, "updated_at": round(time.time(), 3)}
 
 
 # nsff_core's stage names in a studio's words, for the progress line
@@ -73,12 +74,14 @@ STAGE_WORDS = {"frames": "reading the frames", "initial_masks": "first motion ma
                "undistort": "undistorting the frames", "triangulate": "placing the scene's points",
                "flow": "optical flow", "depth": "depth prior", "motion_masks": "motion masks", "sources": "textures",
                "bounds": "scene bounds", "write": "writing the scene", "train": "training", "eval": "scoring",
-               "render": "rendering"}
+               "render": "rendering", "moment": "frozen moments", "subject": "the subject", "done": "done"}
 
 
 # a stage's nsff_core steps each count 0..1 on their own: their share of the stage's one bar (about their share of
 # its time on a 4-minute run), so the bar never jumps back when training hands over to the textures and scores
-TRAIN_PHASES = {"train": (0.0, 0.85), "sources": (0.85, 0.95), "eval": (0.95, 1.0)}
+# a scene's one progress bar from upload to ready: each stage's fraction in its share of the whole (so it never
+# drops when training starts); the shares are about the stages' times on a CPU worker
+SCENE_BANDS = {"prepare": (0.0, 0.1), "train": (0.1, 1.0)}
 
 
 class Reporter:
@@ -120,8 +123,9 @@ class Reporter:
         self.last = t
         rate = (fraction - self.f0) / max(t - self.t0, 1e-6)
         eta = round((1.0 - fraction) / rate, 1) if rate > 0 else None
-        words = STAGE_WORDS.get(step, step.replace("_", " ")).capitalize()
-        progress = progress_info(fraction, f"{words}: {message}", eta)
+        words = STAGE_WORDS.get(step, step.replace("_", " "))
+        lo, hi = SCENE_BANDS.get(self.stage, (0.0, 1.0)) if self.kind == "scene" else (0.0, 1.0)
+        progress = progress_info(lo + (hi - lo) * fraction, f"{words.capitalize()}: {message}", eta, words)
         announcing = self.announce is not None and self.announce[0].exists()
         if self.sync_folder is not None:
             self._sync(t, found, now=announcing)  # the preview in the store before the record points at it
@@ -247,7 +251,8 @@ def prepare_job(scene_id: str) -> str:
     budget = _train_budget_s(ctx.settings, scene)
     rec = ctx.records.transition("scene", scene_id, "training", only_from={"preparing"}, stage="train",
                                  prepare=summary,
-                                 progress=progress_info(0.0, "queued: waiting for a free training worker"))
+                                 progress=progress_info(SCENE_BANDS["train"][0],
+                                                        "queued: waiting for a free training worker"))
     _measure(ctx, rec)
     if rec:
         queue.enqueue_train(ctx.conn, ctx.settings, scene_id, budget)
@@ -272,6 +277,7 @@ def train_job(scene_id: str) -> str:
         (scene.get("progress") or {}).get("fraction", 0.0), "starting training"))
     from nsff_core.checkpoints import is_checkpoint, latest_checkpoint
     from nsff_core.config import Config
+    from nsff_core.progress import TRAIN_PHASES
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import PREVIEW_LATEST, RunError, Trainer
 

@@ -68,12 +68,14 @@ export function errorBox(resource) {
     h('strong', {}, `${what} failed. `), err.message || err.code, h('br'), next);
 }
 
-export function progressBlock(resource) {
+// A job's progress bar. `whole`: the bar's name when it spans all the resource's stages (a scene's, from upload
+// to ready: it never goes backwards); otherwise it is named after the stage running.
+export function progressBlock(resource, whole = null) {
   if (['failed', 'canceled'].includes(resource.state)) return null; // the error box says what happened
   const p = resource.progress || {};
   const active = resource.state !== 'ready';
   const pct = Math.round(100 * (p.fraction || 0));
-  const label = `${STAGE_WORDS[resource.stage] || resource.stage || ''} progress`;
+  const label = whole || `${STAGE_WORDS[resource.stage] || resource.stage || ''} progress`;
   return h('div', { class: 'progress-block' },
     h('progress', { max: 100, value: resource.state === 'ready' ? 100 : pct, 'aria-label': label }),
     h('p', { class: 'progress-text', 'aria-live': 'polite' },

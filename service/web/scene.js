@@ -85,6 +85,12 @@ function qualityReport(q) {
     `${q.textured ? ', textured from the other frames as your renders are' : ''}: ${figures(q)}${field}${sweep}`);
 }
 
+// The step running, in the worker's words (prepare's optical flow, training, textures, frozen moments, scoring)
+function sceneStep(scene) {
+  if (scene.state === 'ready') return 'ready';
+  return scene.progress?.step || scene.stage || '';
+}
+
 export function sceneView(main, sceneId, authLost) {
   const title = h('h1', {}, 'Scene');
   const state = h('span');
@@ -132,8 +138,8 @@ export function sceneView(main, sceneId, authLost) {
         ACTIVE.includes(scene.state) ? h('button', { type: 'button', onclick: () => act('cancel') }, 'Cancel') : null,
         h('button', { type: 'button', class: 'danger', onclick: () => act('delete') }, 'Delete'));
       replace(status,
-        h('p', {}, `Stage: ${scene.stage || ''} · created ${when(scene.created_at)}`),
-        progressBlock(scene), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
+        h('p', { id: 'scene-step' }, `Stage: ${sceneStep(scene)} · created ${when(scene.created_at)}`),
+        progressBlock(scene, 'Scene progress'), errorBox(scene), trainReport(scene.train), qualityReport(scene.quality));
       replace(report, prepareReport(scene.prepare, scene.state, scene.links));
       if (scene.links.preview && scene.progress?.updated_at !== previewAt) {
         previewAt = scene.progress?.updated_at;
