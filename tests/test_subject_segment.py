@@ -4,6 +4,7 @@ import pytest
 
 from nsff_core.cameras import Intrinsics, look_at
 from nsff_core.prepare.errors import PrepareError
+from nsff_core.prepare.masks import iou
 from nsff_core.prepare.options import SubjectBox
 from nsff_core.subject import placement as pl
 from nsff_core.subject import segment as sg
@@ -84,17 +85,13 @@ def _square_clip(n: int = 10, size: int = 20, step=(2, 1), seed: int = 0):
     return images, truth, to_previous, to_next
 
 
-def _iou(a, b) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
-
-
 def test_grabcut_seeded_by_a_box_follows_a_moving_square():
     images, truth, to_previous, to_next = _square_clip()
     ys, xs = np.nonzero(truth[4])
     seed = sg.grabcut_box(images[4], (xs.min() - 4, ys.min() - 4, xs.max() + 5, ys.max() + 5))
-    assert _iou(seed, truth[4]) >= 0.95
+    assert iou(seed, truth[4]) >= 0.95
     masks = sg.propagate(images, {4: seed}, to_previous, to_next)
-    ious = [_iou(m, t) for m, t in zip(masks, truth)]
+    ious = [iou(m, t) for m, t in zip(masks, truth)]
     assert min(ious) >= 0.9, ious
 
 
@@ -106,7 +103,7 @@ def test_a_square_that_outruns_its_flow_is_found_by_its_motion_mask():
     motion = [sg.cv2.dilate(t.astype(np.uint8), sg._disc(2)).astype(bool) for t in truth]
     masks = sg.propagate(images, {0: truth[0]}, zero, [None if f is None else np.zeros_like(f) for f in to_next],
                          motion, grown_px=2)
-    ious = [_iou(m, t) for m, t in zip(masks, truth)]
+    ious = [iou(m, t) for m, t in zip(masks, truth)]
     assert min(ious) >= 0.85, ious
 
 
@@ -134,7 +131,7 @@ def test_segment_says_why_it_found_no_subject():
     masks, found = sg.segment(images, narrow, [INTR] * 9, list(truth), to_previous, to_next,
                               (2, (xs.min() - 4, ys.min() - 4, xs.max() + 5, ys.max() + 5)))
     assert found["seed"] == "box" and found["seed_frame"] == 2
-    assert min(_iou(m, t) for m, t in zip(masks, truth)) >= 0.9
+    assert min(iou(m, t) for m, t in zip(masks, truth)) >= 0.9
 
 
 def test_subject_box_checks_and_scales():
@@ -152,8 +149,8 @@ def test_propagation_fills_each_gap_from_the_nearer_anchor():
     wrong = np.zeros_like(truth[0])
     wrong[:8, :8] = True  # an anchor elsewhere: frames nearer it take its (wrong) silhouette
     masks = sg.propagate(images, {2: truth[2], 9: wrong}, to_previous, to_next)
-    assert all(_iou(masks[k], truth[k]) >= 0.9 for k in range(0, 6))  # 0-1 before 2, 3-5 the nearer half
-    assert all(_iou(masks[k], truth[k]) < 0.2 for k in range(6, 10))
+    assert all(iou(masks[k], truth[k]) >= 0.9 for k in range(0, 6))  # 0-1 before 2, 3-5 the nearer half
+    assert all(iou(masks[k], truth[k]) < 0.2 for k in range(6, 10))
 
 
 def test_level_with_finds_the_surface_at_the_fixation_depth():

@@ -27,6 +27,8 @@ import cv2
 import numpy as np
 
 from nsff_core.cameras import Intrinsics
+from nsff_core.images import to_uint8
+from nsff_core.prepare.masks import iou
 from nsff_core.subject.masks import components, fill_holes
 from nsff_core.subject.placement import nearest_point, project, view_depth
 
@@ -81,12 +83,8 @@ def grabcut_box(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray
     x0, y0, x1, y1 = box
     mask = np.zeros(image.shape[:2], np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.grabCut(_u8(image), mask, (x0, y0, x1 - x0, y1 - y0), bgd, fgd, ITERATIONS, cv2.GC_INIT_WITH_RECT)
+    cv2.grabCut(to_uint8(image), mask, (x0, y0, x1 - x0, y1 - y0), bgd, fgd, ITERATIONS, cv2.GC_INIT_WITH_RECT)
     return _largest((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD))
-
-
-def _u8(image: np.ndarray) -> np.ndarray:
-    return image if image.dtype == np.uint8 else np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)
 
 
 def apart(flow: np.ndarray, core: np.ndarray) -> np.ndarray:
@@ -132,7 +130,7 @@ def refine(image: np.ndarray, guess: np.ndarray, votes: np.ndarray | None = None
         crop[[0, -1], :], crop[:, [0, -1]] = cv2.GC_BGD, cv2.GC_BGD
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     try:
-        cv2.grabCut(np.ascontiguousarray(_u8(image)[y0:y1, x0:x1]), crop, None, bgd, fgd, ITERATIONS,
+        cv2.grabCut(np.ascontiguousarray(to_uint8(image)[y0:y1, x0:x1]), crop, None, bgd, fgd, ITERATIONS,
                     cv2.GC_INIT_WITH_MASK)
     except cv2.error:  # one colour everywhere: nothing to model
         return guess
@@ -250,9 +248,9 @@ def _seed_at_fixation(images, motion, uv, flows) -> dict[int, np.ndarray]:
         if region is None:
             continue
         refined = refine(images[k], region, flow=flow, guard=False)
-        iou = float((refined & region).sum() / max((refined | region).sum(), 1))
-        if best is None or iou > best[0]:
-            best = (iou, k, refined)
+        agree = iou(refined, region)
+        if best is None or agree > best[0]:
+            best = (agree, k, refined)
     return {} if best is None else {best[1]: best[2]}
 
 
@@ -306,7 +304,7 @@ def sheet(images: list[np.ndarray], masks: np.ndarray, count: int = 6, columns: 
     picks = np.linspace(0, len(images) - 1, min(count, len(images))).round().astype(int)
     tiles = []
     for k in picks:
-        tile = _u8(images[k]).copy()
+        tile = to_uint8(images[k]).copy()
         m = masks[k]
         tile[m] = (0.55 * tile[m] + 0.45 * np.array([255, 64, 200])).astype(np.uint8)
         outline, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
