@@ -86,15 +86,12 @@ SCENE_BANDS = {"prepare": (0.0, 0.1), "train": (0.1, 1.0)}
 
 class Reporter:
     """The progress callback handed to nsff_core: writes {fraction, message, eta_s} into the record and the
-    job's meta at most once a second, and raises Canceled once the record is no longer in `state`. With `phases`
-    ({step: (start, end)}) each step's fraction is placed in its share of the whole; the fraction shown never
-    goes down within an attempt."""
+    job's meta at most once a second, and raises Canceled once the record is no longer in `state`; the fraction
+    shown never goes down within an attempt (a job of several steps hands it `progress.phased` fractions)."""
 
-    def __init__(self, ctx: _Context, kind: str, rid: str, state: str, stage: str, interval_s: float = 1.0,
-                 phases: dict[str, tuple[float, float]] | None = None):
+    def __init__(self, ctx: _Context, kind: str, rid: str, state: str, stage: str, interval_s: float = 1.0):
         self.ctx, self.kind, self.rid, self.state, self.stage = ctx, kind, rid, state, stage
         self.interval_s = interval_s
-        self.phases = phases or {}
         self.shown = 0.0
         self.t0 = time.monotonic()
         self.f0: float | None = None
@@ -109,9 +106,6 @@ class Reporter:
         from nsff_core.checkpoints import checkpoints
 
         t = time.monotonic()
-        if step in self.phases:
-            a, b = self.phases[step]
-            fraction = a + (b - a) * fraction
         fraction = self.shown = max(self.shown, fraction)
         if self.f0 is None:
             self.f0, self.t0 = fraction, t
@@ -277,7 +271,7 @@ def train_job(scene_id: str) -> str:
         (scene.get("progress") or {}).get("fraction", 0.0), "starting training"))
     from nsff_core.checkpoints import is_checkpoint, latest_checkpoint
     from nsff_core.config import Config
-    from nsff_core.progress import TRAIN_PHASES
+    from nsff_core.progress import TRAIN_PHASES, phased
     from nsff_core.scene_data import SceneError
     from nsff_core.trainer import PREVIEW_LATEST, RunError, Trainer
 
@@ -287,7 +281,8 @@ def train_job(scene_id: str) -> str:
     if stored and not any(is_checkpoint(k) for k in stored):
         # an attempt that died before its first checkpoint: keep it aside, start afresh
         st.move_prefix(run_prefix, f"{scene_key(scene_id)}/run.incomplete-{int(time.time())}")
-    report = Reporter(ctx, "scene", scene_id, "training", "train", phases=TRAIN_PHASES)
+    report = Reporter(ctx, "scene", scene_id, "training", "train")
+    progress = phased(report, TRAIN_PHASES)
     try:
         with st.workdir(prepared_key(scene_id), pull=True, push=False) as prepared, \
                 st.workdir(run_prefix, pull=True, push=True) as run:
@@ -295,11 +290,11 @@ def train_job(scene_id: str) -> str:
             report.announce = (run / PREVIEW_LATEST, f"{run_prefix}/{PREVIEW_LATEST}")
             try:
                 if latest_checkpoint(run) is not None:  # a retry, or a job whose worker died: go on from there
-                    trainer = Trainer(prepared, run, resume=True, device=s.device, progress=report)
+                    trainer = Trainer(prepared, run, resume=True, device=s.device, progress=progress)
                     result = trainer.train()
                 else:
                     cfg = Config.from_json(scene["train_config"])
-                    trainer = Trainer(prepared, run, cfg, device=s.device, progress=report)
+                    trainer = Trainer(prepared, run, cfg, device=s.device, progress=progress)
                     steps, minutes = spec.training_length(s.train_minutes)
                     result = trainer.train(steps=steps, minutes=minutes)
             except (SceneError, RunError, ValueError) as e:
