@@ -214,7 +214,10 @@ class TrainConfig:
     checkpoint_every: int = 1000  # steps between checkpoints (a run resumes from the latest)
     keep_checkpoints: int = 2  # the newest this many are kept
     preview_every: int = 5000  # steps between preview renders (previews/)
-    preview_height: int = 72  # pixels on the preview's shorter side (its height for a landscape clip)
+    # pixels on the preview's shorter side (its height for a landscape clip), at most the working size's: half the
+    # default working height, shown as rendered; 1.1 s at 256x144 on the 2-core CPU (3% of training at the
+    # service's 200-step interval)
+    preview_height: int = 144
 
     def __post_init__(self):
         if isinstance(self.amp, bool):  # configs saved before amp had modes: true was the CPU presets' speed choice

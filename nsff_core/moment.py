@@ -3,7 +3,8 @@
 Baked from a run's source frames (`sources`: each frame's rendered depth, its pixels, its motion mask), in the frame
 of the scene's transforms.json, as the textured renders lift the clip's pixels:
     static layer   every source frame's pixels outside its (grown) motion mask, lifted by its depth, thinned to
-                   one point per voxel of about a pixel's footprint at the scene's typical depth
+                   one point per voxel of about a pixel's footprint at the scene's typical depth; where prepare found
+                   the subject, a point any frame saw as the subject dropped (`seen_as_subject`)
     dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth (the subject
                    layer's silhouette and placed depth where the sources have one, `subject.layer`); between frames
                    n and n+1 (`BETWEEN` moments each), the nearer frame's moving points carried there by the run's
@@ -34,7 +35,7 @@ import numpy as np
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
-from nsff_core.subject.layer import SUBJECT
+from nsff_core.subject.layer import SILHOUETTES, SUBJECT
 from nsff_core.subject.placement import lift_pixels
 
 MOMENT = "moment"  # the folder in a run's sources
@@ -45,6 +46,7 @@ STATIC_POINTS = 200_000  # the static layer's cap: with a dynamic layer, a few M
 DYNAMIC_POINTS = 50_000  # one frame's cap
 EDGE_TOLERANCE = 0.05  # relative depth step to a neighbour that makes a pixel a depth edge
 VOXEL_PX = 1.5  # the static layer's voxel: this many pixels' footprint at the scene's typical depth
+SUBJECT_TOLERANCE = 0.1  # a static point this far behind a frame's subject (relative depth) is behind it, kept
 BETWEEN = 3  # moments baked between two frames: the designer's slider (steps of 0.01) finds one within 1/8 frame
 # carry(points [N, 3], n, direction +1 / -1, alpha) -> points [N, 3]: frame n's points moved the share alpha of the
 # way to frame n + direction by the scene flow (world units of transforms.json)
@@ -123,11 +125,42 @@ def smooth_depth(depth: np.ndarray, tolerance: float = EDGE_TOLERANCE) -> tuple[
     return med, ok
 
 
+def seen_as_subject(points: np.ndarray, world_c2w: np.ndarray, frame_intrinsics: list[Intrinsics],
+                    subject_depths: list[np.ndarray], tolerance: float = SUBJECT_TOLERANCE) -> np.ndarray:
+    """[P] bool: the points [P, 3] some frame saw as its subject: inside that frame's subject and not behind it
+    (view-axis depth at most (1 + tolerance) x the subject's there). subject_depths: each frame's [H, W], in the
+    points' units, inf where it has no subject. A wall point the subject passed in front of is behind it and kept;
+    a piece of the subject that a frame's mask missed (lifted into the static layer from there) lies where other
+    frames have the subject, and goes."""
+    seen = np.zeros(len(points), bool)
+    for c2w, intr, depth in zip(world_c2w, frame_intrinsics, subject_depths):
+        w2c = np.linalg.inv(c2w)
+        q = points @ w2c[:3, :3].T + w2c[:3, 3]
+        z = -q[:, 2]  # OpenGL cameras look down -z
+        front = z > 1e-9
+        u = np.floor(intr.fx * q[:, 0] / np.where(front, z, 1) + intr.cx).astype(np.int64)
+        v = np.floor(-intr.fy * q[:, 1] / np.where(front, z, 1) + intr.cy).astype(np.int64)
+        idx = np.flatnonzero(front & (u >= 0) & (v >= 0) & (u < intr.width) & (v < intr.height))
+        d = depth[v[idx], u[idx]]
+        seen[idx[np.isfinite(d) & (z[idx] <= (1 + tolerance) * d)]] = True
+    return seen
+
+
 def _frame(folder: Path, name: str):
     depth, ok = smooth_depth(np.load(folder / "maps" / f"{name}.npz")["depth"])
     rgb = read_rgb(folder / "images" / f"{name}.png")
     mask = read_mask(folder / "masks" / f"{name}.png")
     return depth, rgb, mask, ok
+
+
+def _baked_subject(folder: Path, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The subject layer's (silhouette [H, W] bool, placed view-axis depth [H, W] normalised) in a frame, None where
+    none is baked."""
+    baked = folder / SUBJECT / f"{name}.npz"
+    if not baked.is_file():
+        return None
+    layer = np.load(baked)
+    return layer["alpha"].astype(np.float32) > 0.5, layer["depth"].astype(np.float32)
 
 
 def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame_intrinsics: list[Intrinsics],
@@ -146,12 +179,20 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     # about 4x the static cap in candidates before thinning, spread evenly over the frames
     pixels = sum(i.width * i.height for i in frame_intrinsics)
     stride = max(1, int(np.ceil(np.sqrt(pixels / (4 * STATIC_POINTS)))))
-    static_pts, static_rgb, frames, moving_layers = [], [], [], []
+    static_pts, static_rgb, frames, moving_layers, subject_depths = [], [], [], [], []
+    found = (sources / SILHOUETTES).is_dir()
     for j, name in enumerate(names):
         intr = frame_intrinsics[j]
         depth, rgb, mask, ok = _frame(sources, name)
         ok &= depth < far * typical
         pts = lift(depth / scale, world_c2w[j], intr)
+        # the subject where the shots draw it: its own silhouette at its placed depth (the fields' own depth
+        # there would put it on the wall behind it); static points are tested against it only where prepare found
+        # the subject (placed where the cameras aim or boxed): movers placed from motion masks alone are too often
+        # at the wrong depth, and the wall they pass would go with them
+        baked = _baked_subject(sources, name)
+        subject_depths.append(np.where(baked[0], baked[1] / scale, np.inf) if baked and found
+                              else np.full(depth.shape, np.inf))
         keep = ok & ~grow_mask(mask, mask_dilate_px)
         sub = np.zeros_like(keep)
         sub[stride // 2::stride, stride // 2::stride] = True
@@ -159,12 +200,9 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         static_rgb.append(rgb[keep & sub])
         moving = ok & mask
         dp, dc = pts[moving], rgb[moving]
-        subject = sources / SUBJECT / f"{name}.npz"
-        if subject.is_file():  # the subject where the shots draw it: its own silhouette at its placed depth
-            baked = np.load(subject)
-            moving = baked["alpha"].astype(np.float32) > 0.5
-            dp = lift(baked["depth"].astype(np.float32) / scale, world_c2w[j], intr)[moving]
-            dc = rgb[moving]
+        if baked:
+            moving = baked[0]
+            dp, dc = lift(np.where(moving, baked[1], 0) / scale, world_c2w[j], intr)[moving], rgb[moving]
         if len(dp) > DYNAMIC_POINTS:
             pick = np.linspace(0, len(dp) - 1, DYNAMIC_POINTS).astype(np.int64)
             dp, dc = dp[pick], dc[pick]
@@ -187,6 +225,7 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     pts, rgb = np.concatenate(static_pts), np.concatenate(static_rgb)
     fx = float(np.median([i.fx for i in frame_intrinsics]))
     keep = thin_to_voxels(pts, VOXEL_PX * typical / scale / fx)
+    keep = keep[~seen_as_subject(pts[keep], world_c2w, frame_intrinsics, subject_depths)]
     if len(keep) > STATIC_POINTS:
         keep = keep[np.linspace(0, len(keep) - 1, STATIC_POINTS).astype(np.int64)]
     (tmp / "static.bin").write_bytes(encode_block(STATIC, pts[keep], rgb[keep]))

@@ -104,6 +104,9 @@ class SceneView(_ResourceView):
     prepare: dict[str, Any] | None = None
     train: dict[str, Any] | None = None
     quality: Quality | None = Field(None, description="scores of the held-out frames, once trained")
+    render_overhead_s: float | None = Field(
+        None, description="the seconds the scene's latest render spent besides its frames (starting, packing, "
+        "storing): with train.render_s_per_megapixel, what a render's estimate adds up")
 
 
 class RenderView(_ResourceView):

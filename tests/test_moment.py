@@ -7,8 +7,9 @@ import pytest
 from nsff_core.cameras import Intrinsics, look_at, project
 from nsff_core.files import write_json
 from nsff_core.images import write_mask, write_rgb
-from nsff_core.moment import (DYNAMIC, STATIC, decode_blocks, depth_edges, encode_block, lift, smooth_depth,
-                              thin_to_voxels, write_moment)
+from nsff_core.moment import (DYNAMIC, STATIC, SUBJECT_TOLERANCE, decode_blocks, depth_edges, encode_block, lift,
+                              seen_as_subject, smooth_depth, thin_to_voxels, write_moment)
+from nsff_core.subject.layer import SILHOUETTES, SUBJECT
 
 INTR = Intrinsics(fx=40.0, fy=40.0, cx=16.0, cy=12.0, width=32, height=24)
 
@@ -161,3 +162,44 @@ def test_moments_between_frames_are_the_nearer_frames_points_carried_by_the_flow
     assert between["time"] == 0.75 and (between["colours"] == at_1["colours"]).all()
     step = (at_1["points"].max(0) - at_1["points"].min(0)) / 65535
     assert np.allclose(between["points"], at_1["points"] - [0.25, 0, 0], atol=2 * step.max() + 1e-6)
+
+
+def test_seen_as_subject_by_hand():
+    """The identity camera's subject: pixels rows 8-15, cols 12-19 at depth 2. The point through pixel (14, 10)'s
+    centre is seen as the subject at depth 2, 2.1 (inside the 10% tolerance) and 1 (in front of it); kept at 3 (a
+    wall behind it), beside the square, and behind the camera."""
+    depth = np.full((INTR.height, INTR.width), np.inf)
+    depth[8:16, 12:20] = 2.0
+    ray = lift(np.ones((INTR.height, INTR.width)), np.eye(4), INTR)[10, 14]  # the pixel's ray at depth 1
+    beside = lift(np.ones((INTR.height, INTR.width)), np.eye(4), INTR)[10, 22]
+    points = np.array([2.0 * ray, 2.1 * ray, 1.0 * ray, 3.0 * ray, 2.0 * beside, -2.0 * ray])
+    assert SUBJECT_TOLERANCE == 0.1
+    assert seen_as_subject(points, np.eye(4)[None], [INTR], [depth]).tolist() == [True, True, True, False, False,
+                                                                                  False]
+
+
+def test_write_moment_drops_static_points_another_frame_saw_as_subject(tmp_path):
+    """Two cameras facing a wall at depth 4 with a subject square at depth 2 in front of it: frame 0's mask missed
+    the subject (its pixels would enter the static layer), frame 1's subject layer has it at its placed depth. No
+    static point is left on the subject; the wall around it is all kept (the same count as without the subject)."""
+    cams = [look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, -1.0])) for x in (0.0, 0.05)]
+    square = np.zeros((INTR.height, INTR.width), bool)
+    square[8:18, 10:22] = True
+    depths = [np.where(square, 2.0, 4.0)] * 2
+    _sources(tmp_path, cams, depths, [np.zeros_like(square), square], [(200, 10, 10), (10, 200, 10)])
+    (tmp_path / SUBJECT).mkdir()
+    (tmp_path / SILHOUETTES).mkdir()  # prepare found the subject (the layer's silhouettes are its)
+    np.savez(tmp_path / SUBJECT / "f1.npz", alpha=square.astype(np.float16),
+             depth=np.where(square, 2.0, np.inf).astype(np.float16), label=square.astype(np.uint8))
+    out = write_moment(tmp_path, np.array(cams), 1.0, [INTR, INTR], mask_dilate_px=0)
+    static = decode_blocks((out / "static.bin").read_bytes())[0]["points"]
+    assert (np.abs(static[:, 2] + 2.0) < 0.2).sum() == 0  # nothing left at the subject's depth
+    wall = np.abs(static[:, 2] + 4.0) < 0.2
+    assert wall.sum() > 0.5 * INTR.width * INTR.height * 0.5  # the wall kept (half the frame at least, thinned)
+    # a subject from the motion masks alone (no silhouettes from prepare), or none: frame 0's square enters the
+    # static layer; the wall is the same
+    (tmp_path / SILHOUETTES).rmdir()
+    static_before = decode_blocks((write_moment(tmp_path, np.array(cams), 1.0, [INTR, INTR], mask_dilate_px=0)
+                                   / "static.bin").read_bytes())[0]["points"]
+    assert (np.abs(static_before[:, 2] + 2.0) < 0.2).sum() > 10
+    assert (np.abs(static_before[:, 2] + 4.0) < 0.2).sum() == wall.sum()

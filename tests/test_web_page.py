@@ -5,6 +5,7 @@ a failed job. Each step's screenshot is written under $BULLETTIME_SCREENSHOTS (d
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from nsff_core.config import TRAINING_PRESETS
+from nsff_core.config import TRAINING_PRESETS, TrainConfig
 from nsff_core.prepare.options import FrameSelection
 from service.schemas import SceneOptions
 from tests.stack import Stack, moment_times, write_static_clip
@@ -146,10 +147,16 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     # twice); the depth prior's row and the quality line told it again, the command with it
     text = page.locator("main").inner_text()
     assert text.count("no depth model was installed") == 1 and text.count("`bullettime models`") == 2, text
-    # the preview says its size and is enlarged by whole pixels, at most 4x (not stretched to the column)
-    natural, shown = page.locator("#preview").evaluate("img => [img.naturalWidth, img.getBoundingClientRect().width]")
-    assert shown in (natural * k for k in (1, 2, 3, 4)), (natural, shown)
-    expect(page.locator(".preview figcaption")).to_contain_text(f"{natural}×")
+    # the preview large at the source (its short side the config's, at most the working frame's), shown as
+    # rendered, not enlarged; its caption says its size
+    natural = page.locator("#preview").evaluate("img => [img.naturalWidth, img.naturalHeight]")
+    shown = page.locator("#preview").evaluate("img => img.clientWidth")  # inside its border
+    with stack.client(key) as c:
+        cams = c.get(f"/v1/scenes/{page.url.rsplit('/', 1)[-1]}/cameras").json()
+    frame = cams.get("w") or cams["frames"][0]["w"], cams.get("h") or cams["frames"][0]["h"]
+    assert min(natural) == min(TrainConfig.preview_height, *frame), (natural, frame)
+    assert abs(shown - natural[0]) <= 1, (natural, shown)
+    expect(page.locator(".preview figcaption")).to_contain_text(f"{natural[0]}×{natural[1]}")
 
     caption = page.locator("#designer-caption")
     expect(caption).to_have_attribute("data-cameras", "16", timeout=30_000)
@@ -245,6 +252,34 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     shots(page, "scene-list")
 
 
+@pytest.mark.timed
+def test_the_render_estimate_is_within_30_percent_of_the_render(stack, page, small_clip):
+    """The estimate the designer shows before a textured render starts (its megapixels at the rate measured when
+    the scene was scored, plus the start-up and storing the scene's quick preview took) within 30% of the time from
+    the click to the render ready. Timed: the rate and the render must see the same idle machine."""
+    key, _ = stack.create_key("web-estimate")
+    sign_in(page, key)
+    page.locator("input[name=clip]").set_input_files(str(small_clip))
+    page.get_by_role("button", name="Upload").click()
+    expect(page.locator(".title-row .badge")).to_have_text("ready", timeout=240_000)
+    page.get_by_label("Frames", exact=True).fill("12")
+    page.get_by_role("button", name="Quick preview (low resolution)").click()
+    expect(page.locator("article.render").first).to_have_attribute("data-state", "ready", timeout=120_000)
+    estimate = page.locator("#render-estimate")
+    expect(estimate).to_contain_text("to start and store its last render", timeout=10_000)  # the preview's, measured
+    expect(estimate).to_contain_text("The shot, 12 frames at 160×90")
+    said = float(estimate.get_attribute("data-seconds"))
+    page.get_by_role("button", name="Render", exact=True).click()
+    expect(page.locator("article.render")).to_have_count(2)
+    card = page.locator("article.render").first
+    expect(card).to_have_attribute("data-state", "ready", timeout=120_000)
+    with stack.client(key) as c:
+        rec = c.get(f"/v1/renders/{card.get_attribute('data-render')}").json()
+    real = rec["updated_at"] - rec["created_at"]
+    print(f"estimate {said:.2f} s, render {real:.2f} s from the click to ready, the job's own {rec['result']['seconds']}")
+    assert rec["result"]["textured"] and abs(said - real) <= 0.3 * real, (said, real, rec["result"]["seconds"])
+
+
 def drawn_share(page, selector: str) -> float:
     """The share of a canvas's pixels that differ from its background (#10141b), from a screenshot of it."""
     import cv2
@@ -264,6 +299,13 @@ def check_frozen_moment(stack, key, page, shots) -> None:
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         path = c.get(f"/v1/scenes/{sid}/paths/bullet", params={"frames": 8, "width": 96, "height": 54}).json()
     times = moment_times([f["time"] for f in cams["frames"]])
+    # the page says the capture's sweep (the widest angle between two cameras' optical axes), where it holds
+    axes = [[f["transform_matrix"][r][2] for r in range(3)] for f in cams["frames"]]
+    unit = [[a / math.sqrt(sum(x * x for x in ax)) for a in ax] for ax in axes]
+    widest = max(math.degrees(math.acos(max(-1.0, min(1.0, sum(p * q for p, q in zip(a, b)))))) for a in unit
+                 for b in unit)
+    assert float(page.locator("#designer-span").get_attribute("data-degrees")) == pytest.approx(widest, abs=0.1)
+    expect(page.locator("#designer-span")).to_contain_text(f"turn {int(widest + 0.5)}° around the scene")
     nearest = lambda t: min(times, key=lambda x: abs(x - t))  # noqa: E731
     assert abs(float(status.get_attribute("data-time")) - nearest(0.5)) < 1e-4
     shots(page, "designer-moment")
@@ -282,6 +324,35 @@ def check_frozen_moment(stack, key, page, shots) -> None:
     last = json.loads(canvas.get_attribute("data-view-position"))
     centre = [path["camera_path"][-1]["camera_to_world"][k] for k in (3, 7, 11)]
     assert max(abs(a - b) for a, b in zip(last, centre)) < 1e-4 * (1 + max(map(abs, centre))), (last, centre)
+    expect(canvas).to_have_attribute("data-frusta", "shown")
+    # the flight hides the frusta and the path, and lasts as long as the shot (8 frames at 8 fps: 1 s), twice that
+    # at half speed
+    page.get_by_label("Frames per second").fill("8")
+    expect(page.locator("#designer-caption")).to_have_attribute("data-path-fps", "8", timeout=10_000)
+    for speed, seconds in (("1", 1.0), ("0.5", 2.0)):
+        page.locator("#path-fly-speed").select_option(speed)
+        canvas.evaluate("c => { delete c.dataset.flightMs; }")
+        page.locator("#path-fly").click()
+        expect(canvas).to_have_attribute("data-frusta", "hidden", timeout=5_000)
+        if speed == "1":
+            shots(page, "designer-flight")
+        expect(canvas).to_have_attribute("data-flying", "false", timeout=20_000)
+        expect(canvas).to_have_attribute("data-flight-ms", re.compile(r"\d+"))  # a whole flight, not stopped
+        ms = int(canvas.get_attribute("data-flight-ms"))
+        assert 1000 * seconds - 50 <= ms <= 1000 * seconds + 600, (speed, ms)
+        expect(canvas).to_have_attribute("data-frusta", "shown")
+    # the path's slider scrubs the flight: the view through its camera, the frusta hidden, until the overview
+    page.locator("#path-scrub").evaluate("el => { el.value = '3'; el.dispatchEvent(new Event('input', {bubbles: true})); }")
+    expect(canvas).to_have_attribute("data-view-frame", "3")
+    expect(canvas).to_have_attribute("data-frusta", "hidden")
+    seen = json.loads(canvas.get_attribute("data-view-position"))
+    centre = [path["camera_path"][3]["camera_to_world"][k] for k in (3, 7, 11)]
+    assert max(abs(a - b) for a, b in zip(seen, centre)) < 1e-4 * (1 + max(map(abs, centre))), (seen, centre)
+    expect(page.locator("#path-scrub-at")).to_contain_text("camera 4 of 8")
+    page.locator("#path-overview").click()
+    expect(canvas).to_have_attribute("data-frusta", "shown")
+    page.get_by_label("Frames per second").fill("30")  # the shot the test renders next, at the default rate
+    expect(page.locator("#designer-caption")).to_have_attribute("data-path-fps", "30", timeout=10_000)
     shots(page, "designer")
 
 

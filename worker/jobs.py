@@ -338,6 +338,7 @@ def render_job(render_id: str) -> str:
                                error=None, progress=progress_info(0.0, "starting to render"))
     if r is None:
         return "skipped: not queued"
+    began = time.monotonic()  # the job's own seconds: start-up (torch imported in this horse) to stored result
     from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path
     from nsff_core.novel_views import load_trained_model, render_path
     from nsff_core.shots import output_size, shot_path, size_asked
@@ -367,7 +368,9 @@ def render_job(render_id: str) -> str:
                 cp = dataclasses.replace(cp, width=w, height=h)
                 if not posted:
                     write_camera_path(path_file, cp)
+                frames_began = time.monotonic()
                 result = render_path(model, cp, work, spec.mode, progress=report, sources=sources)
+                frames_s = time.monotonic() - frames_began
                 tmp_zip = work / "frames.zip.tmp"
                 with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
                     for f in result.frames:
@@ -388,10 +391,14 @@ def render_job(render_id: str) -> str:
             video_bytes = (final / "video.mp4").stat().st_size
     except Canceled:
         return "canceled"
+    took = time.monotonic() - began
     _measure(ctx, ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
         "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
-        "video_bytes": video_bytes, "textured": sources is not None},
+        "video_bytes": video_bytes, "textured": sources is not None,
+        "seconds": {"frames": round(frames_s, 3), "total": round(took, 3)}},
         progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0)))
+    # what a render of this scene costs besides its frames, for the page's next estimate (`render_overhead_s`)
+    ctx.records.transition("scene", r["scene_id"], None, render_overhead_s=round(took - frames_s, 3))
     return f"rendered {len(result.frames)} frames"
 
 

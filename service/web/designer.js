@@ -146,6 +146,7 @@ class View3D {
     if (this.frusta) { this.scene.remove(this.frusta); this.frusta.geometry.dispose(); }
     const lines = cams.flatMap((c) => frustum(c.m, c.fov, c.aspect, this.size));
     this.frusta = segments(lines, lines.map(() => new THREE.Color(0x8893a5)));
+    this.frusta.visible = !this.through;
     this.scene.add(this.frusta);
     const view = cams.reduce((d, c) => d.add(new THREE.Vector3().setFromMatrixColumn(c.m, 2)), new THREE.Vector3());
     if (view.lengthSq() < 1e-12) view.set(0, 0, 1);
@@ -179,45 +180,68 @@ class View3D {
     if (this.sparse) this.sparse.visible = false;
     const still = blocks.find((b) => b.layer === 0);
     if (first && this.cams && still) this.frame(still.geometry.getAttribute('position'));
-    this.draw();
+    if (this.through) this.lookThrough(this.through.cp, this.through.i); // a scrubbed view stays where it was
+    else this.draw();
   }
 
-  // Flies the view through the path's cameras in real time (its fps), then back to the orbit view; onFrame(i)
-  // after each camera shown. A second call stops a flight under way.
-  fly(cp, onFrame, onEnd) {
-    if (this.flight) { this.land(); return; }
-    const cams = cp.camera_path, fps = cp.fps || 30, t0 = performance.now();
-    const ms = cams.map((c) => matrix(c.camera_to_world));
+  // The view through path camera i, the frusta and the path line hidden (they would cross it): what the shot's
+  // frame i will show. The orbit controls wait until land().
+  lookThrough(cp, i) {
+    const c = cp.camera_path[i];
     this.controls.enabled = false;
-    if (this.path) this.path.visible = false;
-    const step = () => {
-      const i = Math.min(cams.length - 1, Math.floor((performance.now() - t0) / 1000 * fps));
-      this.camera.matrix.copy(ms[i]);
-      this.camera.matrix.decompose(this.camera.position, this.camera.quaternion, this.camera.scale);
-      this.camera.fov = cams[i].fov ?? this.home.fov;
-      this.camera.updateProjectionMatrix();
-      this.renderer.render(this.scene, this.camera);
-      onFrame(i, this.camera.position);
-      if (i < cams.length - 1 && this.flight) this.flight.raf = requestAnimationFrame(step);
-      else this.land();
-    };
-    this.flight = { raf: requestAnimationFrame(step), onEnd };
+    this.overlays(false);
+    this.camera.matrix.copy(matrix(c.camera_to_world));
+    this.camera.matrix.decompose(this.camera.position, this.camera.quaternion, this.camera.scale);
+    this.camera.fov = c.fov ?? this.home.fov;
+    this.camera.updateProjectionMatrix();
+    this.renderer.render(this.scene, this.camera);
+    this.through = { cp, i };
   }
 
+  overlays(on) {
+    for (const o of [this.frusta, this.path]) if (o) o.visible = on;
+    this.canvas.dataset.frusta = on ? 'shown' : 'hidden';
+  }
+
+  // Flies the view through the path's cameras from camera `from`, at the shot's own pace times `speed` (each
+  // camera held for 1 / (fps * speed) s, so the flight lasts as long as the shot does at speed 1), then back to
+  // the orbit view; onFrame(i, position) after each camera shown. A second call stops a flight under way.
+  fly(cp, { from = 0, speed = 1, onFrame, onEnd } = {}) {
+    if (this.flight) { this.land(); return; }
+    const n = cp.camera_path.length, rate = (cp.fps || 30) * speed;
+    const t0 = performance.now() - from / rate * 1000;
+    let shown = -1;
+    const step = () => {
+      if (!this.flight) return;
+      const i = Math.floor((performance.now() - t0) / 1000 * rate);
+      if (i >= n) { // the last camera always shown, however slow the frames
+        if (shown !== n - 1) { this.lookThrough(cp, n - 1); onFrame?.(n - 1, this.camera.position); }
+        this.flight.done = true;
+        this.land();
+        return;
+      }
+      if (i !== shown) { this.lookThrough(cp, i); shown = i; onFrame?.(i, this.camera.position); }
+      this.flight.raf = requestAnimationFrame(step);
+    };
+    this.flight = { raf: requestAnimationFrame(step), onEnd, started: t0 + from / rate * 1000 };
+  }
+
+  // Back to the orbit view (from a flight or a look through one camera); onEnd(ms) gets the flight's length.
   land() {
-    if (!this.flight) return;
-    cancelAnimationFrame(this.flight.raf);
-    const { onEnd } = this.flight;
+    const flight = this.flight;
     this.flight = null;
+    this.through = null;
+    if (flight) cancelAnimationFrame(flight.raf);
+    if (!this.home) return;
     this.camera.position.copy(this.home.position);
     this.camera.fov = this.home.fov;
     this.camera.updateProjectionMatrix();
     this.controls.target.copy(this.home.target);
     this.controls.enabled = true;
-    if (this.path) this.path.visible = true;
+    this.overlays(true);
     this.controls.update();
     this.draw();
-    onEnd?.();
+    flight?.onEnd?.(performance.now() - flight.started, flight.done === true);
   }
 
   // The render path: a line through its centres and a frustum every few cameras, coloured by render time.
@@ -240,6 +264,7 @@ class View3D {
       cols.push(...seg.map(() => colours[i]));
     });
     this.path.add(segments(pts, cols));
+    this.path.visible = !this.through;
     this.scene.add(this.path);
     this.draw();
   }
@@ -251,6 +276,16 @@ class View3D {
     this.scene.traverse((o) => { o.geometry?.dispose(); o.material?.dispose(); });
     this.renderer.dispose();
   }
+}
+
+// The capture's sweep: the widest angle between two captured cameras' optical axes (degrees).
+function sweptDegrees(cams) {
+  const axes = cams.map((c) => new THREE.Vector3().setFromMatrixColumn(c.m, 2).normalize());
+  let widest = 0;
+  for (let i = 0; i < axes.length; i++) {
+    for (let j = i + 1; j < axes.length; j++) widest = Math.max(widest, axes[i].angleTo(axes[j]));
+  }
+  return THREE.MathUtils.radToDeg(widest);
 }
 
 // The captured cameras of a transforms.json: [{m: Matrix4 c2w, fov: vertical degrees, aspect, time}].
@@ -286,7 +321,15 @@ export function shotDesigner(slot, scene, submit) {
     'trained depth. Grey: the captured cameras. The path is coloured by time: blue at the start of the clip, green ' +
     'in the middle, red at the end.');
   const momentStatus = h('p', { class: 'caption', id: 'moment-status', 'aria-live': 'polite' }, '');
+  const span = h('p', { class: 'caption', id: 'designer-span' }, '');
   const flyButton = h('button', { type: 'button', id: 'path-fly', disabled: true }, '▶ Look through the path');
+  const flySpeed = h('select', { id: 'path-fly-speed', 'aria-label': 'Flight speed' },
+    h('option', { value: '1', selected: true }, 'at the shot\'s speed'), h('option', { value: '0.5' }, 'half speed'),
+    h('option', { value: '0.25' }, 'quarter speed'));
+  const scrub = h('input', { type: 'range', id: 'path-scrub', min: 0, max: 0, step: 1, value: 0, disabled: true,
+    'aria-label': 'Look through one camera of the path' });
+  const scrubOut = h('output', { for: 'path-scrub', id: 'path-scrub-at' }, '');
+  const overview = h('button', { type: 'button', id: 'path-overview', hidden: true }, 'Back to the overview');
   const alert = h('p', { class: 'alert', role: 'alert', id: 'designer-error', hidden: true });
 
   const preset = h('select', { name: 'preset', id: 'path-preset' },
@@ -340,7 +383,8 @@ export function shotDesigner(slot, scene, submit) {
       h('button', { type: 'button', onclick: () => uploadInput.click() }, 'Upload path JSON'), uploadInput),
     h('div', { class: 'actions' }, previewButton, renderButton));
   slot.append(h('div', { class: 'designer' }, h('div', { class: 'view-wrap' }, canvas,
-    h('div', { class: 'actions' }, flyButton, momentStatus), caption, legend), controls), alert);
+    h('div', { class: 'actions' }, flyButton, flySpeed, overview),
+    h('div', { class: 'slider flight' }, scrub, scrubOut), momentStatus, caption, span, legend), controls), alert);
 
   let view = null;
   let current = null; // the camera path shown (and posted), nerfstudio JSON
@@ -378,7 +422,16 @@ export function shotDesigner(slot, scene, submit) {
     caption.textContent = `${counts} · ${what}: ${cp.camera_path.length} cameras, ${cp.render_width}×${cp.render_height}, ` +
       `time ${Math.min(...t).toFixed(2)}–${Math.max(...t).toFixed(2)}${sweep}`;
     caption.dataset.pathCameras = cp.camera_path.length;
-    flyButton.disabled = !view;
+    caption.dataset.path = what;
+    caption.dataset.pathFps = cp.fps;
+    // a flight under way ends on the path it started; a view through one camera looks through the new path's
+    scrub.max = cp.camera_path.length - 1;
+    scrub.disabled = flyButton.disabled = !view;
+    if (view?.through && !view.flight) {
+      const i = Math.min(Number(scrub.value), cp.camera_path.length - 1);
+      view.lookThrough(cp, i);
+      at(i);
+    } else if (!view?.flight) { scrub.value = 0; scrubOut.textContent = ''; }
   }
 
   async function refreshPath() {
@@ -389,6 +442,8 @@ export function shotDesigner(slot, scene, submit) {
       const s = spec();
       const cp = await get(`/v1/scenes/${scene.id}/paths/${s.name}`, { ...s, name: undefined });
       alert.hidden = true;
+      // the same path again (a field left, a slider back): nothing redrawn, a flight under way goes on
+      if (caption.dataset.path === `${s.name} path` && JSON.stringify(cp) === JSON.stringify(current)) return;
       show(cp, `${s.name} path`);
     } catch (err) { showError(err); }
   }
@@ -439,15 +494,41 @@ export function shotDesigner(slot, scene, submit) {
   time.addEventListener('input', () => momentSoon(250));
   time.addEventListener('change', () => momentSoon(0));
 
+  // The flight at the shot's pace (or slower), from the slider's camera; the slider follows it and, dragged, shows
+  // the view through its camera. The canvas's data-flight-ms says how long the last whole flight lasted.
+  function at(i, cp = current) { // cp: the path flown (a flight keeps its own when the form changes the path)
+    scrub.value = i;
+    const t = cp.camera_path[i].render_time;
+    scrubOut.textContent = `camera ${i + 1} of ${cp.camera_path.length}, ${(i / (cp.fps || 30)).toFixed(2)} s` +
+      `${typeof t === 'number' ? `, time ${t.toFixed(2)}` : ''}`;
+    canvas.dataset.viewFrame = i;
+    canvas.dataset.viewPosition = JSON.stringify(view.camera.position.toArray());
+  }
+  function landed(ms, whole) {
+    flyButton.textContent = '▶ Look through the path';
+    canvas.dataset.flying = 'false';
+    overview.hidden = true;
+    if (whole) canvas.dataset.flightMs = Math.round(ms);
+  }
   flyButton.addEventListener('click', () => {
     if (!current || !view) return;
+    if (view.flight) { view.land(); return; }
+    const last = current.camera_path.length - 1;
+    const from = Number(scrub.value) < last ? Number(scrub.value) : 0;
     flyButton.textContent = '■ Stop';
     canvas.dataset.flying = 'true';
-    view.fly(current, (i, p) => {
-      canvas.dataset.viewFrame = i;
-      canvas.dataset.viewPosition = JSON.stringify([p.x, p.y, p.z]);
-    }, () => { flyButton.textContent = '▶ Look through the path'; canvas.dataset.flying = 'false'; });
+    overview.hidden = true;
+    const flown = current;
+    view.fly(flown, { from, speed: Number(flySpeed.value), onFrame: (i) => at(i, flown), onEnd: landed });
   });
+  scrub.addEventListener('input', () => {
+    if (!current || !view) return;
+    if (view.flight) { const f = view.flight; view.flight = null; cancelAnimationFrame(f.raf); landed(0, false); }
+    view.lookThrough(current, Number(scrub.value));
+    at(Number(scrub.value));
+    overview.hidden = false;
+  });
+  overview.addEventListener('click', () => { view?.land(); overview.hidden = true; scrubOut.textContent = ''; });
 
   function download() {
     if (!current) return;
@@ -493,15 +574,18 @@ export function shotDesigner(slot, scene, submit) {
     return sizes ? sizes.source : [scene_w, scene_h];
   }
 
-  // What the shot will take, from the seconds a textured megapixel took when the scene was scored
+  // What the shot will take: its megapixels at the seconds a textured one took when the scene was scored, plus
+  // what the scene's latest render spent besides its frames (start-up, packing, storing) once one has run
   function showEstimate() {
-    const rate = latest.train?.render_s_per_megapixel;
+    const rate = latest.train?.render_s_per_megapixel, overhead = latest.render_overhead_s;
     const n = uploaded ? uploaded.camera_path.length : spec().frames;
     const [w, ht] = shotSize();
-    estimate.dataset.seconds = rate ? String(n * w * ht / 1e6 * rate) : '';
+    const seconds = rate ? n * w * ht / 1e6 * rate + (overhead ?? 0) : null;
+    estimate.dataset.seconds = seconds === null ? '' : String(seconds);
     estimate.textContent = rate && textured.checked ? ` The shot, ${n} frames at ${w}×${ht}: about ` +
-      `${duration(n * w * ht / 1e6 * rate)} to render (this server took ${rate.toFixed(2)} s a textured megapixel when it ` +
-      'finished training it).' : '';
+      `${duration(seconds)} to render (this server took ${rate.toFixed(2)} s a textured megapixel when it ` +
+      `finished training the scene${typeof overhead === 'number' ? `, and ${overhead.toFixed(1)} s to start and ` +
+        'store its last render' : ', and takes a few seconds more to start'}).` : '';
   }
 
   function previewRequest() {
@@ -541,6 +625,11 @@ export function shotDesigner(slot, scene, submit) {
       }
       showEstimate();
       const cams = capturedCameras(t);
+      const swept = sweptDegrees(cams);
+      span.dataset.degrees = swept.toFixed(1);
+      span.textContent = `Your clip's cameras turn ${Math.round(swept)}° around the scene: the frozen moment and ` +
+        'the renders hold between the grey cameras (the presets keep to them unless swept past); beyond them the ' +
+        'scene was never seen and splays into sheets and holes.';
       const points = scene.links.points ? await loadPoints(scene.links.points) : null;
       view?.setCapture(cams, points);
       const n = points?.getAttribute('position')?.count ?? 0;

@@ -99,12 +99,9 @@ export function sceneView(main, sceneId, authLost) {
   const previewImg = h('img', { alt: 'the latest training preview: a rendered training view', id: 'preview' });
   const previewCaption = h('figcaption', {}, 'Latest training preview');
   const preview = h('figure', { class: 'preview', hidden: true }, previewImg, previewCaption);
-  previewImg.addEventListener('load', () => { // small on purpose: say so, and enlarge it by whole pixels only
-    const w = previewImg.naturalWidth, ht = previewImg.naturalHeight;
-    const scale = Math.max(1, Math.min(4, Math.floor(480 / Math.max(w, ht))));
-    previewImg.width = w * scale;
-    previewCaption.textContent = `Latest training preview: ${w}×${ht} px, rendered small so that training is ` +
-      `not slowed${scale > 1 ? `, shown ${scale}× its size` : ''}`;
+  previewImg.addEventListener('load', () => { // shown as rendered, never enlarged: a blur there is the training's
+    previewCaption.textContent = `Latest training preview: ${previewImg.naturalWidth}×${previewImg.naturalHeight} px, ` +
+      'a training view rendered by the fields as they are now';
   });
   const report = h('div', { id: 'prepare-report' });
   const designerSlot = h('section', { class: 'card', 'aria-labelledby': 'designer-title' },
