@@ -3,8 +3,10 @@
 Baked from a run's source frames (`sources`: each frame's rendered depth, its pixels, its motion mask), in the frame
 of the scene's transforms.json, as the textured renders lift the clip's pixels:
     static layer   every source frame's pixels outside its (grown) motion mask, lifted by its depth, thinned to
-                   one point per voxel of about a pixel's footprint at the scene's typical depth; where prepare found
-                   the subject, a point any frame saw as the subject dropped (`seen_as_subject`)
+                   one point per voxel of about a pixel's footprint at the scene's typical depth, then each frame's
+                   own pixels added where no point covers them from its camera (`fill_holes`: the capture's ends,
+                   seen by few frames); where prepare found the subject, a point any frame saw as the subject
+                   dropped (`seen_as_subject`)
     dynamic layer  at frame n's time: frame n's pixels inside its motion mask, lifted by its depth (the subject
                    layer's silhouette and placed depth where the sources have one, `subject.layer`); between frames
                    n and n+1 (`BETWEEN` moments each), the nearer frame's moving points carried there by the run's
@@ -46,6 +48,7 @@ STATIC_POINTS = 200_000  # the static layer's cap: with a dynamic layer, a few M
 DYNAMIC_POINTS = 50_000  # one frame's cap
 EDGE_TOLERANCE = 0.05  # relative depth step to a neighbour that makes a pixel a depth edge
 VOXEL_PX = 1.5  # the static layer's voxel: this many pixels' footprint at the scene's typical depth
+POINT_PX = 2  # the designer draws a static point 2 px wide: a frame's pixel is a hole when no point covers it so
 SUBJECT_TOLERANCE = 0.1  # a static point this far behind a frame's subject (relative depth) is behind it, kept
 BETWEEN = 3  # moments baked between two frames: the designer's slider (steps of 0.01) finds one within 1/8 frame
 # carry(points [N, 3], n, direction +1 / -1, alpha) -> points [N, 3]: frame n's points moved the share alpha of the
@@ -146,6 +149,36 @@ def seen_as_subject(points: np.ndarray, world_c2w: np.ndarray, frame_intrinsics:
     return seen
 
 
+def covered(points: np.ndarray, c2w: np.ndarray, intr: Intrinsics, px: int = POINT_PX) -> np.ndarray:
+    """[H, W] bool: the pixels a camera sees covered by points [P, 3] drawn px x px (no depth test)."""
+    w2c = np.linalg.inv(c2w)
+    q = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = -q[:, 2]
+    front = z > 1e-9
+    u = np.floor(intr.fx * q[front, 0] / z[front] + intr.cx).astype(np.int64)
+    v = np.floor(-intr.fy * q[front, 1] / z[front] + intr.cy).astype(np.int64)
+    out = np.zeros((intr.height, intr.width), bool)
+    for du in range(px):
+        for dv in range(px):
+            ok = (u + du >= 0) & (v + dv >= 0) & (u + du < intr.width) & (v + dv < intr.height)
+            out[v[ok] + dv, u[ok] + du] = True
+    return out
+
+
+def fill_holes(points: np.ndarray, colours: np.ndarray, world_c2w: np.ndarray, frame_intrinsics: list[Intrinsics],
+               usable: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """The static points [P, 3] and colours [P, 3] with each frame's own pixels added where, seen from that frame's
+    camera, no point covers them: usable[j] = (its static pixels [H, W] bool, their points [H, W, 3], colours
+    [H, W, 3]). The thinned layer is sparse where few frames saw the scene (the capture's ends); this fills it from
+    the frames that saw it, frame by frame (each sees the points the earlier ones added)."""
+    pts, cols = [points], [colours]
+    for c2w, intr, (static, lifted, rgb) in zip(world_c2w, frame_intrinsics, usable):
+        holes = static & ~covered(np.concatenate(pts), c2w, intr)
+        pts.append(lifted[holes])
+        cols.append(rgb[holes])
+    return np.concatenate(pts), np.concatenate(cols)
+
+
 def _frame(folder: Path, name: str):
     depth, ok = smooth_depth(np.load(folder / "maps" / f"{name}.npz")["depth"])
     rgb = read_rgb(folder / "images" / f"{name}.png")
@@ -179,7 +212,7 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     # about 4x the static cap in candidates before thinning, spread evenly over the frames
     pixels = sum(i.width * i.height for i in frame_intrinsics)
     stride = max(1, int(np.ceil(np.sqrt(pixels / (4 * STATIC_POINTS)))))
-    static_pts, static_rgb, frames, moving_layers, subject_depths = [], [], [], [], []
+    static_pts, static_rgb, frames, moving_layers, subject_depths, usable = [], [], [], [], [], []
     found = (sources / SILHOUETTES).is_dir()
     for j, name in enumerate(names):
         intr = frame_intrinsics[j]
@@ -198,6 +231,7 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         sub[stride // 2::stride, stride // 2::stride] = True
         static_pts.append(pts[keep & sub])
         static_rgb.append(rgb[keep & sub])
+        usable.append((keep, pts, rgb))
         moving = ok & mask
         dp, dc = pts[moving], rgb[moving]
         if baked:
@@ -225,7 +259,8 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     pts, rgb = np.concatenate(static_pts), np.concatenate(static_rgb)
     fx = float(np.median([i.fx for i in frame_intrinsics]))
     keep = thin_to_voxels(pts, VOXEL_PX * typical / scale / fx)
-    keep = keep[~seen_as_subject(pts[keep], world_c2w, frame_intrinsics, subject_depths)]
+    pts, rgb = fill_holes(pts[keep], rgb[keep], world_c2w, frame_intrinsics, usable)
+    keep = np.flatnonzero(~seen_as_subject(pts, world_c2w, frame_intrinsics, subject_depths))
     if len(keep) > STATIC_POINTS:
         keep = keep[np.linspace(0, len(keep) - 1, STATIC_POINTS).astype(np.int64)]
     (tmp / "static.bin").write_bytes(encode_block(STATIC, pts[keep], rgb[keep]))

@@ -7,8 +7,9 @@ import pytest
 from nsff_core.cameras import Intrinsics, look_at, project
 from nsff_core.files import write_json
 from nsff_core.images import write_mask, write_rgb
-from nsff_core.moment import (DYNAMIC, STATIC, SUBJECT_TOLERANCE, decode_blocks, depth_edges, encode_block, lift,
-                              seen_as_subject, smooth_depth, thin_to_voxels, write_moment)
+from nsff_core.moment import (DYNAMIC, POINT_PX, STATIC, SUBJECT_TOLERANCE, covered, decode_blocks, depth_edges,
+                              encode_block, fill_holes, lift, seen_as_subject, smooth_depth, thin_to_voxels,
+                              write_moment)
 from nsff_core.subject.layer import SILHOUETTES, SUBJECT
 
 INTR = Intrinsics(fx=40.0, fy=40.0, cx=16.0, cy=12.0, width=32, height=24)
@@ -203,3 +204,26 @@ def test_write_moment_drops_static_points_another_frame_saw_as_subject(tmp_path)
                                    / "static.bin").read_bytes())[0]["points"]
     assert (np.abs(static_before[:, 2] + 2.0) < 0.2).sum() > 10
     assert (np.abs(static_before[:, 2] + 4.0) < 0.2).sum() == wall.sum()
+
+
+def test_covered_draws_each_point_px_wide():
+    """The point through pixel (col 5, row 7) at depth 2 covers that pixel and the next one right and down (a 2 px
+    point); a point behind the camera covers nothing."""
+    at = lift(np.full((INTR.height, INTR.width), 2.0), np.eye(4), INTR)[7, 5]
+    got = covered(np.array([at, -at]), np.eye(4), INTR)
+    assert POINT_PX == 2 and sorted(zip(*np.nonzero(got))) == [(7, 5), (7, 6), (8, 5), (8, 6)]
+
+
+def test_fill_holes_adds_a_frames_own_pixels_where_nothing_covers_them():
+    """A wall at depth 2 whose left half (columns 0-15) is in the layer covers columns 0-16 from the camera (2 px
+    points): the frame adds its own pixels of columns 17-31 (15 x 24), and a second frame at the same camera, then
+    covered, adds none."""
+    wall = lift(np.full((INTR.height, INTR.width), 2.0), np.eye(4), INTR)
+    rgb = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    usable = np.ones((INTR.height, INTR.width), bool)
+    start = wall[:, :16].reshape(-1, 3)
+    pts, cols = fill_holes(start, np.zeros((len(start), 3), np.uint8), np.stack([np.eye(4)] * 2), [INTR, INTR],
+                           [(usable, wall, rgb), (usable, wall, rgb)])
+    assert len(pts) == len(cols) == len(start) + 15 * 24
+    assert np.allclose(pts[len(start):], wall[:, 17:].reshape(-1, 3))
+    assert covered(pts, np.eye(4), INTR).all()
