@@ -102,11 +102,29 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     assert page.locator("input[name=max_frames]").get_attribute("min") == str(m["minimum"])
 
     page.locator("input[name=clip]").set_input_files(str(small_clip))
+    # the subject boxed on a frame of the clip before it is uploaded: the page shows the clip from the disk
+    picker = page.locator("#subject-picker")
+    expect(picker).to_be_visible()
+    expect(picker).to_have_attribute("data-duration", re.compile(r"\d"), timeout=10_000)
+    page.locator("#subject-time").evaluate("el => { el.value = '0.5'; el.dispatchEvent(new Event('input', "
+                                           "{bubbles: true})); }")
+    expect(picker).to_have_attribute("data-shown", re.compile(r"^0\.5"), timeout=10_000)
+    frame = page.locator("#subject-canvas").bounding_box()
+    page.mouse.move(frame["x"] + 0.3 * frame["width"], frame["y"] + 0.2 * frame["height"])
+    page.mouse.down()
+    page.mouse.move(frame["x"] + 0.7 * frame["width"], frame["y"] + 0.9 * frame["height"], steps=5)
+    page.mouse.up()
+    drawn = picker.get_attribute("data-box")
+    box = [float(v) for v in drawn.split(",")]
+    assert box[0] == pytest.approx(0.5, abs=0.01) and box[1:] == pytest.approx([0.3, 0.2, 0.7, 0.9], abs=0.02), box
+    expect(page.locator("#subject-readout")).to_contain_text("Box at 0.50 s")
     page.get_by_label("Name").fill("web take")
     shots(page, "upload-chosen")
     page.get_by_role("button", name="Upload").click()
     expect(page).to_have_url(re.compile(r"#/scenes/scn_"), timeout=30_000)
     expect(page.get_by_role("heading", name="web take")).to_be_visible()
+    with stack.client(key) as c:  # the box drawn is the scene's subject_box
+        assert c.get(f"/v1/scenes/{page.url.rsplit('/', 1)[-1]}").json()["options"]["subject_box"] == drawn
     # the status bar sampled every 100 ms over the whole job: within a stage it never goes backwards
     page.evaluate("""() => { window.seenProgress = []; setInterval(() => {
         const p = document.querySelector('#scene-status progress');
@@ -121,6 +139,7 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(report).to_contain_text("Depth prior")
     expect(report).to_contain_text("the scene's 3D points only")  # the tests' model store is empty
     expect(report).to_contain_text("The subject")  # what prepare took as it, and the frames showing it
+    expect(report).to_contain_text("found from your box")
     if "The subjectnot found" in report.inner_text().replace("\n", ""):
         expect(page.locator("#subject-sheet")).to_have_count(0)
         expect(report).to_contain_text("subject_box=TIME,X0,Y0,X1,Y1")

@@ -9,8 +9,9 @@ from fastapi.staticfiles import StaticFiles
 from service.routers import ReadRouter
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
-# The page keeps the API key in localStorage: allow no script, style or connection that is not our own.
-CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; media-src 'self'; "
+# The page keeps the API key in localStorage: allow no script, style or connection that is not our own (blob: media
+# is the studio's own clip, shown from its disk to box the subject before it is uploaded).
+CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; "
        "connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'")
 
 router = ReadRouter(include_in_schema=False)

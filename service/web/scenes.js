@@ -1,6 +1,7 @@
 // #/ : upload a clip (with a real progress bar) and the tenant's scenes with their states.
 import { get, poll, upload } from './api.js';
 import { badge, bytes, field, h, replace, when } from './dom.js';
+import { subjectPicker } from './subject_box.js';
 
 // the upload's options (presets, ranges, defaults) are the API's own, read from its OpenAPI document rather
 // than copied here
@@ -39,6 +40,8 @@ function uploadCard() {
     for (const [k, input] of Object.entries(options)) if (input.type === 'number') constrain(input, schema[k]);
     options.preset.append(...(schema.preset?.enum || []).map((p) => h('option', { value: p }, p)));
   }, () => {}); // without the document the server still checks every option; only its default preset is offered
+  const picker = subjectPicker();
+  file.addEventListener('change', () => picker.choose(file.files[0]));
   const bar = h('progress', { max: 100, value: 0, 'aria-label': 'upload progress', hidden: true });
   const status = h('p', { class: 'progress-text', 'aria-live': 'polite' });
   const alert = h('p', { class: 'alert', role: 'alert', id: 'upload-error', hidden: true });
@@ -50,6 +53,7 @@ function uploadCard() {
     h('p', { class: 'hint', id: 'depth-prior-hint' }, 'The moving subject\'s depth comes from the depth model ' +
       'installed on this server\'s workers, where there is one; the scene\'s page says which depth prior was used.'),
     h('div', { class: 'row' }, field('Clip', file), field('Name', name)),
+    picker.element,
     h('details', {}, h('summary', {}, 'Options'),
       h('div', { class: 'grid' },
         field('Max frames', options.max_frames),
@@ -65,6 +69,7 @@ function uploadCard() {
     // an unnamed scene is titled by its clip's file name (without the extension), not by its raw id
     const query = { name: name.value.trim() || f.name.replace(/\.[^.]*$/, '').trim().slice(0, name.maxLength) };
     for (const [k, input] of Object.entries(options)) query[k] = input.value.trim();
+    if (picker.value()) query.subject_box = picker.value();
     button.disabled = true;
     alert.hidden = true;
     bar.hidden = false;
