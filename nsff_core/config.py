@@ -255,13 +255,12 @@ class TextureConfig:
 
 @dataclass
 class SubjectConfig:
-    """The subject layer of textured renders (`subject`): each moving subject drawn from its own frame, opaque,
-    at the depth its placement cues give, over the static textured render."""
+    """The subject layer of textured renders (`subject`): the subject prepare found drawn from its own frame,
+    opaque, at the depth its placement cues give, over the textured render."""
 
-    layer: bool = True  # textured renders draw it (and then not the fields' dynamic content, which smears it)
+    layer: bool = True  # textured renders draw it over the textured render of the fields
     window: int = 3  # frames either side whose cameras place a frame's subject (the track and fixation cues)
     smooth_window: int = 2  # frames either side its depths are smoothed over
-    min_fraction: float = 0.002  # a motion mask's component smaller than this share of the frame is a speck
     feather_px: float = 1.0  # the silhouette's soft edge, pixels either side of its outline
     edge_step: float = 0.1  # a depth step of this share between neighbouring pixels splits its mesh
     # the subject is hidden behind the static render only where that is nearer by more than this share of depth
@@ -306,8 +305,12 @@ def _moved(cls, name: str) -> tuple[str, str] | None:
     return to if to is not None and to[0] in {f.name for f in fields(cls)} else None
 
 
+# keys earlier versions saved that no longer mean anything: dropped when their configs are read
+_RETIRED = {"SubjectConfig": {"min_fraction"}}  # the motion masks' subjects, no longer drawn (stop 53)
+
+
 def _from_dict(cls, d: dict):
-    d = dict(d)
+    d = {k: v for k, v in d.items() if k not in _RETIRED.get(cls.__name__, ())}
     for name in list(d):
         if (to := _moved(cls, name)) is not None:
             d.setdefault(to[0], {})[to[1]] = d.pop(name)
@@ -479,7 +482,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "texture.surface_band": (0, 1), "texture.mask_dilate_px": (0, 64), "texture.resolution_weight": (0, 100),
     "texture.blur_px": (1e-3, 100), "texture.dynamic_thickness": (1e-4, 10), "texture.background_band": (0, 1),
     "texture.background_steps": (2, 64),
-    "subject.window": (2, 64), "subject.smooth_window": (0, 64), "subject.min_fraction": (0, 1),
+    "subject.window": (2, 64), "subject.smooth_window": (0, 64),
     "subject.feather_px": (0, 16), "subject.edge_step": (0, 10), "subject.occlusion_tolerance": (0, 10),
 }
 CHOICES: dict[str, tuple[str, ...]] = {

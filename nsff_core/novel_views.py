@@ -185,14 +185,13 @@ def render_at(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float
     (full), the static field alone (static: dynamic objects removed), the dynamic field alone (dynamic), or
     disparity 1 - s (depth: near bright). With `sources` (the run's `SourceFrames`) the colours of full, static
     and dynamic are drawn from the source frames where they see the surface (a textured render), the fields'
-    elsewhere; where the sources have a subject layer, a full render is the static textured render with the
-    subject drawn from its own frame over it (the fields' dynamic content, which smears the subject along the
-    rays that saw it, is not drawn)."""
+    elsewhere; where the sources have a subject layer, a full render is the textured render at the nearest
+    frame's time with the subject drawn from its own frame over it, at its placed depth."""
     if mode not in RENDER_MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(RENDER_MODES)}")
     n, r = frame_interval(model.meta.times, time)
     if mode == "full" and sources is not None and sources.subject_layer is not None:
-        return _with_subject(model, c2w, intr, time, n, chunk, sources)
+        return _with_subject(model, c2w, intr, time, n, r, chunk, sources)
     if mode == "static":
         r = 0.0  # the static field does not change with time
     texture = ViewTexture(sources, c2w, intr.height, n, r) if sources is not None and mode != "depth" else None
@@ -205,11 +204,16 @@ def render_at(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float
     return img.clamp(0, 1)
 
 
-def _with_subject(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, n: int, chunk: int,
-                  sources: SourceFrames) -> torch.Tensor:
-    """The static textured render of the view with the subject layer at `time` over it -> [H, W, 3]."""
+def _with_subject(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, n: int, r: float,
+                  chunk: int, sources: SourceFrames) -> torch.Tensor:
+    """The textured render of the view at the frame nearest `time` (frame n and the share r of the way to n + 1)
+    with the subject layer at `time` depth-composited over it -> [H, W, 3]. The base is the full render, static
+    and dynamic fields both: over the static one alone the whole frame lost 0.2-0.3 dB outside the subject
+    (what the dynamic field holds besides it: shadows, the other movers), and the subject's own pixels lost too
+    (docs/subject.md, stop 53)."""
+    n = n + 1 if r >= 0.5 else n
     texture = ViewTexture(sources, c2w, intr.height, n, 0.0)
-    base = render_frame(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]), "static", chunk, texture)
+    base = render_frame(model, c2w, intr, SceneMeta.field_time(model.meta.times[n]), "full", chunk, texture)
     layer = sources.subject_layer
     rgb, alpha, depth = layer.draw(c2w, intr, time, full=sources.has_full_for(intr.height))
     return composite(base["rgb"], base["z"], rgb, alpha, depth, layer.cfg.occlusion_tolerance).clamp(0, 1)

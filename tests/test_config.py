@@ -147,3 +147,14 @@ def test_configs_and_overrides_of_the_flat_encoding_keys_still_read():
         apply_overrides(preset("rfct-fast"), ["model.static.plane_scales=9"])
     with pytest.raises(ValueError, match="unknown config key"):  # the proposal never had a hash grid
         apply_overrides(preset("rfct-fast"), ["model.proposal.hash_levels=8"])
+
+
+def test_a_config_saved_with_a_retired_key_still_reads():
+    """`subject.min_fraction` (the motion masks' subjects, no longer drawn) in a run's config.json is dropped on
+    reading; any other unknown key is still refused."""
+    old = preset("rfct-fast").to_json()
+    old["subject"]["min_fraction"] = 0.002
+    assert Config.from_json(old) == preset("rfct-fast")
+    old["subject"]["min_fractions"] = 0.002
+    with pytest.raises(ValueError, match="unknown config keys"):
+        Config.from_json(old)

@@ -13,8 +13,8 @@ from nsff_core.files import write_json
 from nsff_core.images import write_mask, write_rgb
 from nsff_core.raster import grid_triangles, rasterize
 from nsff_core.subject import placement as pl
-from nsff_core.subject.layer import SubjectLayer, bake_subject, composite, soft_alpha
-from nsff_core.subject.masks import fill_holes, subject_masks
+from nsff_core.subject.layer import SILHOUETTES, SubjectLayer, bake_subject, composite, soft_alpha
+from nsff_core.subject.masks import components, fill_holes
 from nsff_core.subject.shape import bulge
 
 
@@ -152,19 +152,21 @@ def test_size_constancy_gives_depth_from_apparent_size():
     assert cues[2].spread == pytest.approx(pl.MIN_SPREAD * 8.0)
 
 
-def test_subject_masks_fill_holes_drop_specks_and_keep_one_id():
-    masks = np.zeros((6, 40, 60), bool)
-    for n in range(6):
-        masks[n, 10:20, 5 + 3 * n:15 + 3 * n] = True
-        masks[n, 14:16, 9 + 3 * n:11 + 3 * n] = False  # a hole where its texture is flat
-    masks[2, 30:35, 40:45] = True  # a blob in one frame only
-    masks[4, 2, 50] = True  # a speck
-    labels = subject_masks(masks, min_fraction=0.001)
-    assert [sorted(np.unique(l).tolist()) for l in labels] == [[0, 1]] * 6
-    assert all((labels[n] > 0).sum() == 100 for n in range(6))
+def test_fill_holes_and_components():
+    """A ring's hole is filled (a region touching the border is not); components come largest first, those under
+    the area dropped."""
     ring = np.ones((5, 5), bool)
     ring[2, 2] = False
     assert fill_holes(ring).all()
+    open_ring = ring.copy()
+    open_ring[2, 0] = open_ring[2, 1] = False  # a channel from the hole to the border
+    assert not fill_holes(open_ring)[2, 2]
+    m = np.zeros((10, 10), bool)
+    m[0:3, 0:3] = True  # 9 px
+    m[6:10, 5:10] = True  # 20 px
+    m[0, 9] = True  # a speck
+    parts = components(m, 2)
+    assert [int(p.sum()) for p in parts] == [20, 9]
 
 
 def test_soft_alpha_and_composite():
@@ -195,7 +197,7 @@ def _sphere_view(c2w, intr):
 
 
 def test_a_spheres_layer_baked_from_its_cameras_is_reproduced_at_a_new_pose(tmp_path):
-    """Cameras on an arc around a sphere, each with its exact silhouette as the motion mask and a wall's depth
+    """Cameras on an arc around a sphere, each with its exact silhouette as prepare's subject and a wall's depth
     behind (the fields' error: the subject put on the wall): the baked placement finds the sphere's centre
     depth (the cameras' rays through its centroids meet there), and the layer drawn at a pose between two
     captured ones covers the sphere's true silhouette there (IoU > 0.9) with the sphere's front at the right
@@ -207,6 +209,7 @@ def test_a_spheres_layer_baked_from_its_cameras_is_reproduced_at_a_new_pose(tmp_
     for k, c2w in enumerate(cams):
         hit, z = _sphere_view(c2w, intr)
         write_mask(tmp_path / "masks" / f"{names[k]}.png", hit)
+        write_mask(tmp_path / SILHOUETTES / f"{names[k]}.png", hit)  # prepare found the sphere as the subject
         rgb = np.zeros((H, W, 3))
         rgb[hit] = [0.9, 0.2, 0.1]
         write_rgb(tmp_path / "images" / f"{names[k]}.png", rgb)
@@ -227,14 +230,19 @@ def test_a_spheres_layer_baked_from_its_cameras_is_reproduced_at_a_new_pose(tmp_
     assert rgb[centre].tolist() == pytest.approx([0.9, 0.2, 0.1], abs=0.01)
 
 
-def test_a_clip_without_a_moving_subject_has_no_subject_layer(tmp_path):
+@pytest.mark.parametrize("moving", [False, True])
+def test_without_the_subject_prepare_found_there_is_no_subject_layer(tmp_path, moving):
+    """A clip without a moving subject, or with movers in its motion masks that prepare did not take as the
+    subject (no silhouettes): the layer is baked empty and textured renders draw as they did without it."""
     W, H = 32, 24
     intr = Intrinsics(30.0, 30.0, W / 2, H / 2, W, H)
     cams = _ring_of_cameras(SPHERE, n=5)
     names = [f"{k:03d}" for k in range(5)]
     (tmp_path / "maps").mkdir()
+    mover = np.zeros((H, W), bool)
+    mover[8:16, 10:20] = moving
     for name in names:
-        write_mask(tmp_path / "masks" / f"{name}.png", np.zeros((H, W), bool))
+        write_mask(tmp_path / "masks" / f"{name}.png", mover)
         np.savez(tmp_path / "maps" / f"{name}.npz", depth=np.full((H, W), 5.0, np.float16))
     write_json(tmp_path / "sources.json", {"step": 1, "names": names, "times": np.linspace(0, 1, 5).tolist()})
     bake_subject(tmp_path, cams, [intr] * 5, SubjectConfig())

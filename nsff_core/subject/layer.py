@@ -1,7 +1,7 @@
 """A run's subject layer: baked once beside its sources, drawn into any view at any time.
 
-Baked (`bake_subject`, from the subject's silhouettes prepare found, else the sources' motion masks, with the
-depth maps and cameras) into sources/subject/:
+Baked (`bake_subject`, from the subject's silhouettes prepare found, with the depth maps and cameras; without
+them no subject) into sources/subject/:
     subject.json     per frame, each subject there: its id, area, every placement cue with its spread, the depth
                      chosen (smoothed over time), the cue that weighed most, its centroid in 3D (normalised world)
     NAME.npz         alpha [H, W] float16 (the subjects' soft silhouettes), depth [H, W] float16 (view-axis,
@@ -27,7 +27,6 @@ from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.raster import grid_triangles, rasterize
 from nsff_core.subject import placement as pl
-from nsff_core.subject.masks import subject_masks
 from nsff_core.subject.shape import bulge
 
 SUBJECT = "subject"  # the folder in a run's sources
@@ -53,10 +52,12 @@ def bake_subject(sources: str | Path, c2w: np.ndarray, intrinsics: list[Intrinsi
     info = read_json(sources / "sources.json")
     names, times = info["names"], np.asarray(info["times"], dtype=np.float64)
     depths = np.stack([np.load(sources / "maps" / f"{n}.npz")["depth"].astype(np.float32) for n in names])
-    if (sources / SILHOUETTES).is_dir():  # prepare found the subject (`subject.segment`): it is subject 1
-        labels = np.stack([read_mask(sources / SILHOUETTES / f"{n}.png") for n in names]).astype(np.int16)
-    else:
-        labels = subject_masks(np.stack([read_mask(sources / "masks" / f"{n}.png") for n in names]), cfg.min_fraction)
+    # prepare found the subject (`subject.segment`): it is subject 1. Without it, no layer: movers taken from the
+    # motion masks alone were placed 65% off their depth on the room set and cost the whole frame 0.75 dB
+    # (docs/subject.md, stop 53); the textured render draws them from the fields, as before
+    found = (sources / SILHOUETTES).is_dir()
+    labels = np.stack([read_mask(sources / SILHOUETTES / f"{n}.png") if found else np.zeros(d.shape, bool)
+                       for n, d in zip(names, depths)]).astype(np.int16)
     placed = pl.place_frames(labels, depths, c2w, intrinsics, times, cfg)
     tmp = sources / f".{SUBJECT}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)

@@ -231,7 +231,7 @@ def ray_through(c2w: np.ndarray, intr: Intrinsics, uv: np.ndarray) -> np.ndarray
 
 def place_frames(labels: np.ndarray, depths: np.ndarray, c2w: np.ndarray, intrinsics: list[Intrinsics],
                  times: np.ndarray, cfg: SubjectConfig) -> dict[int, dict[int, dict]]:
-    """Every subject's placement in every frame it is in: labels [N, H, W] (`subject_masks`), the frames' depth
+    """Every subject's placement in every frame it is in: labels [N, H, W] (0: none, k: subject k), the frames' depth
     maps [N, H, W], cameras c2w [N, 4, 4], intrinsics, times [N] -> {frame: {id: {cues, depth, spread, cue, area,
     centroid_px}}}; depth nan where no cue holds."""
     N = len(labels)

@@ -12,7 +12,7 @@ capture circles, and by the studio's say:
                most faithfully is the seed. The result is the subject only when the point projects into its
                silhouette (grown by a third of its size) in at least ON_FIXATION of the frames: a mover that merely
                crosses the look-at point is not what the capture circles.
-    none       neither: the subject layer takes prepare's motion masks (`masks.subject_masks`)
+    none       neither: no subject layer; textured renders draw the movers from the fields, as before
 
 Each frame's guess is the neighbour's silhouette warped by the flow between them; GrabCut then decides a band
 around the guess's outline (its core kept, the far background fixed), with the frame's motion mask as a vote
