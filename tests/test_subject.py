@@ -39,7 +39,8 @@ def test_the_moving_subject_is_in_the_held_out_views(tmp_path):
     prepare(tmp_path / "capture" / "train", tmp_path / "scene", PrepareOptions(selection=FrameSelection(height=None)))
     cfg = apply_overrides(preset("rfct-fast"), ["train.steps=900", "train.preview_every=1000000",
                                                  "train.checkpoint_every=1000000"])
-    result = Trainer(tmp_path / "scene", tmp_path / "run", cfg).train()
+    # the run's finish (textured sources, frozen moments, scores) is not what this test looks at: tests/test_training
+    result = Trainer(tmp_path / "scene", tmp_path / "run", cfg).train(finish=False)
     # it learns: the loss falls, and the held-out views are well above the mean colour's
     assert result.step == 900 and result.stopped == "done"
     log = read_log(tmp_path / "run")

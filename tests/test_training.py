@@ -183,7 +183,7 @@ def test_resume_continues_exactly(tiny, tmp_path, name):
 
 def test_a_run_is_never_overwritten(tiny, tmp_path):
     _, scene = tiny
-    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=1")).train()
+    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=1")).train(finish=False)
     with pytest.raises(RunError, match="--resume"):
         Trainer(scene, tmp_path / "run", tiny_config())
     with pytest.raises(RunError, match="not a run"):
@@ -196,7 +196,8 @@ def test_a_run_resumes_on_a_copy_of_its_scene_elsewhere(tiny, tmp_path):
     """A worker on another host resumes on its own copy of the scene: the same transforms.json is the same
     scene; another scene's is refused."""
     _, scene = tiny
-    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=2", "train.checkpoint_every=1")).train()
+    Trainer(scene, tmp_path / "run", tiny_config("nsff-cpu", "train.steps=2", "train.checkpoint_every=1")).train(
+        finish=False)
     copy = shutil.copytree(scene, tmp_path / "elsewhere" / "scene")
     assert Trainer(copy, tmp_path / "run", resume=True).scene_dir == copy
     t = json.loads((copy / "transforms.json").read_text())
