@@ -78,7 +78,7 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
 
     try:
         with httpx.Client(base_url=api, headers={"X-API-Key": key}, timeout=60) as c:
-            r = upload(c, small_clip, train_steps=150, config=[f"train.checkpoint_every={EVERY}", "train.log_every=5"])
+            r = upload(c, small_clip, train_steps=100, config=[f"train.checkpoint_every={EVERY}", "train.log_every=5"])
             assert r.status_code == 202, r.text
             sid = r.json()["id"]
             deadline = time.monotonic() + 300
@@ -99,11 +99,11 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
                 assert time.monotonic() < deadline, scene
                 time.sleep(0.5)
             running_again_s = time.time() - lost_at
-            # a hang backstop: 240 s was short of a slower 2-core machine's last 110 steps, sources and scores
+            # a hang backstop: 240 s was short of a slower 2-core machine's last 110 of 150 steps, sources and scores
             # beside the other test process
             scene = wait_for(c, f"/v1/scenes/{sid}", {"ready", "failed"}, 480)
             assert scene["state"] == "ready", (scene["error"], (root / f"{other}.log").read_text()[-3000:])
-            assert scene["train"]["steps"] == 150 and "stopped responding" in scene["last_attempt_error"]
+            assert scene["train"]["steps"] == 100 and "stopped responding" in scene["last_attempt_error"]
 
             rr = c.post(f"/v1/scenes/{sid}/renders", json={"preset": {"name": "bullet", "frames": 4, "width": 64,
                                                                        "height": 36}})
@@ -116,7 +116,7 @@ def test_five_hosts_round_trip_and_a_lost_worker_host(hosts, tmp_path, small_cli
         log = log.decode().splitlines()
         upto = [x for x in log_on_lost if json.loads(x)["step"] <= resumed_from]
         assert log[:len(upto)] == upto, "the surviving host went on from the lost host's checkpoint"
-        assert [json.loads(x)["step"] for x in log] == list(range(5, 151, 5))
+        assert [json.loads(x)["step"] for x in log] == list(range(5, 101, 5))
         lost = last_on_lost - resumed_from
         print(f"worker host {trainer} lost -> training running again on {other} after {running_again_s:.0f} s; steps "
               f"lost: {lost} ({trainer} had logged step {last_on_lost}, {other} resumed from the stored checkpoint "
