@@ -186,6 +186,15 @@ def _frame(folder: Path, name: str):
     return depth, rgb, mask, ok
 
 
+def _grown_depth(depth: np.ndarray, px: int) -> np.ndarray:
+    """A subject's depth [H, W] (inf off it) grown by px pixels, each new pixel at its nearest neighbour's
+    (the smallest) depth: the silhouette grown as the static layer's mask is, for the pixels its outline misses."""
+    if px <= 0:
+        return depth
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.erode(depth.astype(np.float32), disc, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+
+
 def _baked_subject(folder: Path, name: str) -> tuple[np.ndarray, np.ndarray] | None:
     """The subject layer's (silhouette [H, W] bool, placed view-axis depth [H, W] normalised) in a frame, None where
     none is baked."""
@@ -224,8 +233,8 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         # the subject (placed where the cameras aim or boxed): movers placed from motion masks alone are too often
         # at the wrong depth, and the wall they pass would go with them
         baked = _baked_subject(sources, name)
-        subject_depths.append(np.where(baked[0], baked[1] / scale, np.inf) if baked and found
-                              else np.full(depth.shape, np.inf))
+        subject_depths.append(_grown_depth(np.where(baked[0], baked[1] / scale, np.inf), mask_dilate_px)
+                              if baked and found else np.full(depth.shape, np.inf))
         keep = ok & ~grow_mask(mask, mask_dilate_px)
         sub = np.zeros_like(keep)
         sub[stride // 2::stride, stride // 2::stride] = True

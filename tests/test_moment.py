@@ -227,3 +227,17 @@ def test_fill_holes_adds_a_frames_own_pixels_where_nothing_covers_them():
     assert len(pts) == len(cols) == len(start) + 15 * 24
     assert np.allclose(pts[len(start):], wall[:, 17:].reshape(-1, 3))
     assert covered(pts, np.eye(4), INTR).all()
+
+
+def test_the_subjects_depth_grown_by_a_pixel_takes_its_neighbours():
+    """Grown by 1 px (a 3x3 disc: the four neighbours), a one-pixel subject at depth 2 spreads to its four
+    neighbours, not the diagonals; where two subjects' growth meets, the nearer (smaller) depth wins."""
+    from nsff_core.moment import _grown_depth
+
+    d = np.full((9, 9), np.inf, np.float32)
+    d[4, 4] = 2.0
+    d[4, 6] = 3.0
+    g = _grown_depth(d, 1)
+    assert g[3, 4] == g[5, 4] == g[4, 3] == 2.0 and g[4, 5] == 2.0  # (4, 5) neighbours both: the nearer
+    assert np.isinf(g[3, 3]) and g[4, 7] == 3.0 and g[3, 6] == 3.0
+    assert _grown_depth(d, 0) is d
