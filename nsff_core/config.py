@@ -263,7 +263,7 @@ class SubjectConfig:
     smooth_window: int = 2  # frames either side its depths are smoothed over
     feather_px: float = 1.0  # the silhouette's soft edge, pixels either side of its outline
     edge_step: float = 0.1  # a depth step of this share between neighbouring pixels splits its mesh
-    # the subject is hidden behind the static render only where that is nearer by more than this share of depth
+    # the subject is hidden behind the textured render only where that is nearer by more than this share of depth
     occlusion_tolerance: float = 0.1
 
 
@@ -440,6 +440,8 @@ def apply_overrides(cfg: Config, assignments: list[str]) -> Config:
             obj = getattr(obj, p)
         if (to := _moved(type(obj), parts[-1])) is not None:  # an earlier version's key
             parts, obj = [*parts[:-1], *to], getattr(obj, to[0])
+        if parts[-1] in _RETIRED.get(type(obj).__name__, ()):  # means nothing now: a stored scene's list still runs
+            continue
         name = parts[-1]
         if name not in {f.name for f in fields(obj)}:
             valid = ", ".join(f.name for f in fields(obj))

@@ -129,14 +129,16 @@ def smooth_depth(depth: np.ndarray, tolerance: float = EDGE_TOLERANCE) -> tuple[
 
 
 def seen_as_subject(points: np.ndarray, world_c2w: np.ndarray, frame_intrinsics: list[Intrinsics],
-                    subject_depths: list[np.ndarray], tolerance: float = SUBJECT_TOLERANCE) -> np.ndarray:
+                    subject_depths: list[np.ndarray | None], tolerance: float = SUBJECT_TOLERANCE) -> np.ndarray:
     """[P] bool: the points [P, 3] some frame saw as its subject: inside that frame's subject and not behind it
     (view-axis depth at most (1 + tolerance) x the subject's there). subject_depths: each frame's [H, W], in the
-    points' units, inf where it has no subject. A wall point the subject passed in front of is behind it and kept;
+    points' units, inf where it has no subject (None: none in the frame). A wall point the subject passed in front of is behind it and kept;
     a piece of the subject that a frame's mask missed (lifted into the static layer from there) lies where other
     frames have the subject, and goes."""
     seen = np.zeros(len(points), bool)
     for c2w, intr, depth in zip(world_c2w, frame_intrinsics, subject_depths):
+        if depth is None:  # no subject in that frame
+            continue
         w2c = np.linalg.inv(c2w)
         q = points @ w2c[:3, :3].T + w2c[:3, 3]
         z = -q[:, 2]  # OpenGL cameras look down -z
@@ -168,13 +170,13 @@ def covered(points: np.ndarray, c2w: np.ndarray, intr: Intrinsics, px: int = POI
 def fill_holes(points: np.ndarray, colours: np.ndarray, world_c2w: np.ndarray, frame_intrinsics: list[Intrinsics],
                usable: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """The static points [P, 3] and colours [P, 3] with each frame's own pixels added where, seen from that frame's
-    camera, no point covers them: usable[j] = (its static pixels [H, W] bool, their points [H, W, 3], colours
-    [H, W, 3]). The thinned layer is sparse where few frames saw the scene (the capture's ends); this fills it from
-    the frames that saw it, frame by frame (each sees the points the earlier ones added)."""
+    camera, no point covers them: usable[j] = (its static pixels [H, W] bool, its depth [H, W] in the points'
+    units, colours [H, W, 3]). The thinned layer is sparse where few frames saw the scene (the capture's ends);
+    this fills it from the frames that saw it, frame by frame (each sees the points the earlier ones added)."""
     pts, cols = [points], [colours]
-    for c2w, intr, (static, lifted, rgb) in zip(world_c2w, frame_intrinsics, usable):
+    for c2w, intr, (static, depth, rgb) in zip(world_c2w, frame_intrinsics, usable):
         holes = static & ~covered(np.concatenate(pts), c2w, intr)
-        pts.append(lifted[holes])
+        pts.append(lift_pixels(pixel_grid(intr.width, intr.height)[holes], depth[holes], c2w, intr))
         cols.append(rgb[holes])
     return np.concatenate(pts), np.concatenate(cols)
 
@@ -233,17 +235,18 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
         # the subject (placed where the cameras aim or boxed): movers placed from motion masks alone are too often
         # at the wrong depth, and the wall they pass would go with them
         baked = _baked_subject(sources, name)
+        baked = baked if found else None  # a layer baked without prepare's silhouettes holds no subject
         subject_depths.append(_grown_depth(np.where(baked[0], baked[1] / scale, np.inf), mask_dilate_px)
-                              if baked and found else np.full(depth.shape, np.inf))
+                              if baked else None)
         keep = ok & ~grow_mask(mask, mask_dilate_px)
         sub = np.zeros_like(keep)
         sub[stride // 2::stride, stride // 2::stride] = True
         static_pts.append(pts[keep & sub])
         static_rgb.append(rgb[keep & sub])
-        usable.append((keep, pts, rgb))
+        usable.append((keep, (depth / scale).astype(np.float32), rgb))
         moving = ok & mask
         dp, dc = pts[moving], rgb[moving]
-        if baked:
+        if baked is not None:
             moving = baked[0]
             dp, dc = lift(np.where(moving, baked[1], 0) / scale, world_c2w[j], intr)[moving], rgb[moving]
         if len(dp) > DYNAMIC_POINTS:
@@ -269,7 +272,8 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     fx = float(np.median([i.fx for i in frame_intrinsics]))
     keep = thin_to_voxels(pts, VOXEL_PX * typical / scale / fx)
     pts, rgb = fill_holes(pts[keep], rgb[keep], world_c2w, frame_intrinsics, usable)
-    keep = np.flatnonzero(~seen_as_subject(pts, world_c2w, frame_intrinsics, subject_depths))
+    keep = np.flatnonzero(~seen_as_subject(pts, world_c2w, frame_intrinsics, subject_depths) if found
+                          else np.ones(len(pts), bool))
     if len(keep) > STATIC_POINTS:
         keep = keep[np.linspace(0, len(keep) - 1, STATIC_POINTS).astype(np.int64)]
     (tmp / "static.bin").write_bytes(encode_block(STATIC, pts[keep], rgb[keep]))

@@ -14,8 +14,8 @@ Written once when training ends (`write_sources`; `ensure_sources` writes them f
                                    blur [H, W] float16: the blur kernel's spread at each pixel (pixels; absent
                                    without a kernel)
     run/sources/moment/            the frozen moment's coloured points for a shot designer (`moment`)
-    run/sources/subject/           the subject layer: each moving subject's silhouette and placed depth per frame
-                                   (`subject.layer`)
+    run/sources/subject/           the subject layer: the subject's silhouette (prepare's) and placed depth per
+                                   frame (`subject.layer`)
 The images and masks are hard links to the scene's where the filesystem allows (else copies), so a run renders
 from its own folder on any host, as its checkpoints do.
 

@@ -158,3 +158,9 @@ def test_a_config_saved_with_a_retired_key_still_reads():
     old["subject"]["min_fractions"] = 0.002
     with pytest.raises(ValueError, match="unknown config keys"):
         Config.from_json(old)
+
+
+def test_an_override_of_a_retired_key_is_ignored():
+    """A stored scene's override list written when `subject.min_fraction` meant something still applies."""
+    cfg = apply_overrides(preset("rfct-fast"), ["subject.min_fraction=0.01", "loss.dy=0.02"])
+    assert cfg.loss.dy == 0.02 and dataclasses.replace(cfg, loss=preset("rfct-fast").loss) == preset("rfct-fast")

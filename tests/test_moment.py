@@ -204,6 +204,11 @@ def test_write_moment_drops_static_points_another_frame_saw_as_subject(tmp_path)
                                    / "static.bin").read_bytes())[0]["points"]
     assert (np.abs(static_before[:, 2] + 2.0) < 0.2).sum() > 10
     assert (np.abs(static_before[:, 2] + 4.0) < 0.2).sum() == wall.sum()
+    # and frame 1's moving layer is its motion-mask pixels again (a layer baked without silhouettes has no subject)
+    np.savez(tmp_path / SUBJECT / "f1.npz", alpha=np.zeros_like(square, np.float16),
+             depth=np.full(square.shape, np.inf, np.float16), label=np.zeros_like(square, np.uint8))
+    out = write_moment(tmp_path, np.array(cams), 1.0, [INTR, INTR], mask_dilate_px=0)
+    assert len(decode_blocks((out / "dynamic" / "f1.bin").read_bytes())[0]["points"]) > 0.5 * square.sum()
 
 
 def test_covered_draws_each_point_px_wide():
@@ -222,8 +227,9 @@ def test_fill_holes_adds_a_frames_own_pixels_where_nothing_covers_them():
     rgb = np.zeros((INTR.height, INTR.width, 3), np.uint8)
     usable = np.ones((INTR.height, INTR.width), bool)
     start = wall[:, :16].reshape(-1, 3)
+    depth = np.full((INTR.height, INTR.width), 2.0)
     pts, cols = fill_holes(start, np.zeros((len(start), 3), np.uint8), np.stack([np.eye(4)] * 2), [INTR, INTR],
-                           [(usable, wall, rgb), (usable, wall, rgb)])
+                           [(usable, depth, rgb), (usable, depth, rgb)])
     assert len(pts) == len(cols) == len(start) + 15 * 24
     assert np.allclose(pts[len(start):], wall[:, 17:].reshape(-1, 3))
     assert covered(pts, np.eye(4), INTR).all()

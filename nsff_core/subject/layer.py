@@ -109,8 +109,10 @@ class SubjectLayer:
 
     @staticmethod
     def present(sources: str | Path) -> bool:
-        """Whether the sources' baked layer has a subject (a clip without movers renders as it did without)."""
-        return SubjectLayer.baked(sources) and bool(read_json(Path(sources) / SUBJECT / "subject.json")["subjects"])
+        """Whether the sources' baked layer has the subject prepare found (a clip without one renders as it did
+        without layers; so does a run whose layer was baked from motion masks, before stop 53)."""
+        return (SubjectLayer.baked(sources) and (Path(sources) / SILHOUETTES).is_dir()
+                and bool(read_json(Path(sources) / SUBJECT / "subject.json")["subjects"]))
 
     def _centroids(self, n: int) -> dict[int, np.ndarray]:
         return {s["id"]: np.array(s["centroid"]) for s in self.info["frames"][n]["subjects"]}

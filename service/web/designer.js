@@ -223,25 +223,27 @@ class View3D {
       if (i !== shown) { this.lookThrough(cp, i); shown = i; onFrame?.(i, this.camera.position); }
       this.flight.raf = requestAnimationFrame(step);
     };
-    this.flight = { raf: requestAnimationFrame(step), onEnd, started: t0 + from / rate * 1000 };
+    this.flight = { raf: requestAnimationFrame(step), onEnd, from, started: t0 + from / rate * 1000 };
   }
 
-  // Back to the orbit view (from a flight or a look through one camera); onEnd(ms) gets the flight's length.
+  // Back to the orbit view (from a flight or a look through one camera); onEnd(ms, whole) gets the flight's
+  // length and whether it flew the whole path.
   land() {
     const flight = this.flight;
     this.flight = null;
     this.through = null;
     if (flight) cancelAnimationFrame(flight.raf);
-    if (!this.home) return;
-    this.camera.position.copy(this.home.position);
-    this.camera.fov = this.home.fov;
-    this.camera.updateProjectionMatrix();
-    this.controls.target.copy(this.home.target);
+    if (this.home) { // before the capture is framed there is no overview to go back to
+      this.camera.position.copy(this.home.position);
+      this.camera.fov = this.home.fov;
+      this.camera.updateProjectionMatrix();
+      this.controls.target.copy(this.home.target);
+      this.controls.update();
+    }
     this.controls.enabled = true;
     this.overlays(true);
-    this.controls.update();
     this.draw();
-    flight?.onEnd?.(performance.now() - flight.started, flight.done === true);
+    flight?.onEnd?.(performance.now() - flight.started, flight.done === true && flight.from === 0);
   }
 
   // The render path: a line through its centres and a frustum every few cameras, coloured by render time.

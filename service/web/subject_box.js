@@ -4,8 +4,8 @@
 import { h } from './dom.js';
 
 const VIDEO = /\.(mp4|mov|m4v|mkv|webm|avi)$/i; // the upload's video types, for a file the browser gives no type
-const MIN_SIDE = 0.02;
-const STAGE = [640, 360]; // the largest the frame is shown, px // a box narrower than this share of the frame is a click, not a box
+const MIN_SIDE = 0.02; // a box narrower than this share of the frame is a click, not a box
+const STAGE = [640, 360]; // the largest the frame is shown, px
 
 export function subjectPicker() {
   const video = h('video', { muted: true, playsinline: true, preload: 'auto', id: 'subject-video',
@@ -53,6 +53,7 @@ export function subjectPicker() {
     return [Math.min(1, Math.max(0, (e.clientX - r.left) / r.width)), Math.min(1, Math.max(0, (e.clientY - r.top) / r.height))];
   };
   overlay.addEventListener('pointerdown', (e) => {
+    if (video.seeking || video.readyState < 2) return; // the frame shown must be the one the box is for
     drag = fraction(e);
     overlay.setPointerCapture(e.pointerId);
   });
@@ -70,6 +71,7 @@ export function subjectPicker() {
     draw();
     say();
   });
+  overlay.addEventListener('pointercancel', () => { drag = null; draw(); });
   // the box belongs to its frame: moving to another moment clears it
   time.addEventListener('input', () => { video.currentTime = Number(time.value); box = null; draw(); say(); });
   clear.addEventListener('click', () => { box = null; draw(); say(); });
