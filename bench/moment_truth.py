@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from nsff_core.cameras import Intrinsics  # noqa: E402
+from nsff_core.cameras import Intrinsics, project  # noqa: E402
 from nsff_core.files import read_json  # noqa: E402
 from nsff_core.moment import MOMENT, POINT_PX, covered, decode_blocks, write_moment  # noqa: E402
 from nsff_core.novel_views import load_trained_model  # noqa: E402
@@ -48,12 +48,9 @@ def on_truth(points: np.ndarray, intr: Intrinsics, c2ws: list[np.ndarray], gts: 
     """([P] on some frame's true surface, [P] on some frame's true mover)."""
     surface, mover = np.zeros(len(points), bool), np.zeros(len(points), bool)
     for c2w, gt in zip(c2ws, gts):
-        w2c = np.linalg.inv(c2w)
-        q = points @ w2c[:3, :3].T + w2c[:3, 3]
-        z = -q[:, 2]
+        uv, z = project(points, c2w, intr.matrix())
         front = z > 1e-9
-        u = np.floor(intr.fx * q[:, 0] / np.where(front, z, 1) + intr.cx).astype(np.int64)
-        v = np.floor(-intr.fy * q[:, 1] / np.where(front, z, 1) + intr.cy).astype(np.int64)
+        u, v = np.floor(np.where(front[:, None], uv, -1.0)).astype(np.int64).T
         idx = np.flatnonzero(front & (u >= 0) & (v >= 0) & (u < intr.width) & (v < intr.height))
         d = gt["depth"][v[idx], u[idx]]
         near = np.abs(z[idx] - d) < SURFACE * d

@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nsff_core.cameras import Intrinsics, pixel_grid
+from nsff_core.cameras import Intrinsics, pixel_grid, project
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
 from nsff_core.subject.layer import SILHOUETTES, SUBJECT
@@ -128,42 +128,43 @@ def smooth_depth(depth: np.ndarray, tolerance: float = EDGE_TOLERANCE) -> tuple[
     return med, ok
 
 
+def _pixels(points: np.ndarray, c2w: np.ndarray, intr: Intrinsics
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points [P, 3] seen by camera c2w -> (column [P], row [P] of the pixel each falls in, view-axis depth [P],
+    in front of the camera [P] bool; a point behind it falls at (-1, -1), off the image)."""
+    uv, z = project(points, c2w, intr.matrix())
+    front = z > 1e-9
+    col, row = np.floor(np.where(front[:, None], uv, -1.0)).astype(np.int64).T
+    return col, row, z, front
+
+
 def seen_as_subject(points: np.ndarray, world_c2w: np.ndarray, frame_intrinsics: list[Intrinsics],
                     subject_depths: list[np.ndarray | None], tolerance: float = SUBJECT_TOLERANCE) -> np.ndarray:
     """[P] bool: the points [P, 3] some frame saw as its subject: inside that frame's subject and not behind it
     (view-axis depth at most (1 + tolerance) x the subject's there). subject_depths: each frame's [H, W], in the
-    points' units, inf where it has no subject (None: none in the frame). A wall point the subject passed in front of is behind it and kept;
-    a piece of the subject that a frame's mask missed (lifted into the static layer from there) lies where other
-    frames have the subject, and goes."""
+    points' units, inf where it has no subject (None: none in the frame). A wall point the subject passed in front
+    of is behind it and kept; a piece of the subject that a frame's mask missed (lifted into the static layer from
+    there) lies where other frames have the subject, and goes."""
     seen = np.zeros(len(points), bool)
     for c2w, intr, depth in zip(world_c2w, frame_intrinsics, subject_depths):
         if depth is None:  # no subject in that frame
             continue
-        w2c = np.linalg.inv(c2w)
-        q = points @ w2c[:3, :3].T + w2c[:3, 3]
-        z = -q[:, 2]  # OpenGL cameras look down -z
-        front = z > 1e-9
-        u = np.floor(intr.fx * q[:, 0] / np.where(front, z, 1) + intr.cx).astype(np.int64)
-        v = np.floor(-intr.fy * q[:, 1] / np.where(front, z, 1) + intr.cy).astype(np.int64)
-        idx = np.flatnonzero(front & (u >= 0) & (v >= 0) & (u < intr.width) & (v < intr.height))
-        d = depth[v[idx], u[idx]]
+        col, row, z, _ = _pixels(points, c2w, intr)
+        idx = np.flatnonzero((col >= 0) & (row >= 0) & (col < intr.width) & (row < intr.height))
+        d = depth[row[idx], col[idx]]
         seen[idx[np.isfinite(d) & (z[idx] <= (1 + tolerance) * d)]] = True
     return seen
 
 
 def covered(points: np.ndarray, c2w: np.ndarray, intr: Intrinsics, px: int = POINT_PX) -> np.ndarray:
     """[H, W] bool: the pixels a camera sees covered by points [P, 3] drawn px x px (no depth test)."""
-    w2c = np.linalg.inv(c2w)
-    q = points @ w2c[:3, :3].T + w2c[:3, 3]
-    z = -q[:, 2]
-    front = z > 1e-9
-    u = np.floor(intr.fx * q[front, 0] / z[front] + intr.cx).astype(np.int64)
-    v = np.floor(-intr.fy * q[front, 1] / z[front] + intr.cy).astype(np.int64)
+    col, row, _, front = _pixels(points, c2w, intr)
+    col, row = col[front], row[front]
     out = np.zeros((intr.height, intr.width), bool)
     for du in range(px):
         for dv in range(px):
-            ok = (u + du >= 0) & (v + dv >= 0) & (u + du < intr.width) & (v + dv < intr.height)
-            out[v[ok] + dv, u[ok] + du] = True
+            ok = (col + du >= 0) & (row + dv >= 0) & (col + du < intr.width) & (row + dv < intr.height)
+            out[row[ok] + dv, col[ok] + du] = True
     return out
 
 
@@ -272,8 +273,7 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     fx = float(np.median([i.fx for i in frame_intrinsics]))
     keep = thin_to_voxels(pts, VOXEL_PX * typical / scale / fx)
     pts, rgb = fill_holes(pts[keep], rgb[keep], world_c2w, frame_intrinsics, usable)
-    keep = np.flatnonzero(~seen_as_subject(pts, world_c2w, frame_intrinsics, subject_depths) if found
-                          else np.ones(len(pts), bool))
+    keep = np.flatnonzero(~seen_as_subject(pts, world_c2w, frame_intrinsics, subject_depths))
     if len(keep) > STATIC_POINTS:
         keep = keep[np.linspace(0, len(keep) - 1, STATIC_POINTS).astype(np.int64)]
     (tmp / "static.bin").write_bytes(encode_block(STATIC, pts[keep], rgb[keep]))
