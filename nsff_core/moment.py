@@ -49,7 +49,8 @@ DYNAMIC_POINTS = 50_000  # one frame's cap
 EDGE_TOLERANCE = 0.05  # relative depth step to a neighbour that makes a pixel a depth edge
 VOXEL_PX = 1.5  # the static layer's voxel: this many pixels' footprint at the scene's typical depth
 POINT_PX = 2  # the designer draws a static point 2 px wide: a frame's pixel is a hole when no point covers it so
-SUBJECT_TOLERANCE = 0.1  # a static point this far behind a frame's subject (relative depth) is behind it, kept
+SUBJECT_TOLERANCE = 0.2  # a static point this far behind a frame's subject (relative depth) is behind it, kept: the
+# placement is 15-20% off in its worst frames (docs/designer.md)
 BETWEEN = 3  # moments baked between two frames: the designer's slider (steps of 0.01) finds one within 1/8 frame
 # carry(points [N, 3], n, direction +1 / -1, alpha) -> points [N, 3]: frame n's points moved the share alpha of the
 # way to frame n + direction by the scene flow (world units of transforms.json)
@@ -190,12 +191,14 @@ def _frame(folder: Path, name: str):
 
 
 def _grown_depth(depth: np.ndarray, px: int) -> np.ndarray:
-    """A subject's depth [H, W] (inf off it) grown by px pixels, each new pixel at its nearest neighbour's
-    (the smallest) depth: the silhouette grown as the static layer's mask is, for the pixels its outline misses."""
+    """A subject's depth [H, W] (inf off it) grown by px pixels, each new pixel at the smallest depth within px of
+    it: the silhouette grown as the static layer's mask is, for the pixels its outline misses. Its own pixels keep
+    their depth (the smallest nearby would put the edges of a rounded subject in front of themselves)."""
     if px <= 0:
         return depth
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
-    return cv2.erode(depth.astype(np.float32), disc, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    grown = cv2.erode(depth.astype(np.float32), disc, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    return np.where(np.isfinite(depth), depth, grown)
 
 
 def _baked_subject(folder: Path, name: str) -> tuple[np.ndarray, np.ndarray] | None:

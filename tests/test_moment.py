@@ -167,16 +167,16 @@ def test_moments_between_frames_are_the_nearer_frames_points_carried_by_the_flow
 
 def test_seen_as_subject_by_hand():
     """The identity camera's subject: pixels rows 8-15, cols 12-19 at depth 2. The point through pixel (14, 10)'s
-    centre is seen as the subject at depth 2, 2.1 (inside the 10% tolerance) and 1 (in front of it); kept at 3 (a
-    wall behind it), beside the square, and behind the camera."""
+    centre is seen as the subject at depth 2, 2.3 (inside the 20% tolerance) and 1 (in front of it); kept at 2.5 and
+    3 (a wall behind it), beside the square, and behind the camera."""
     depth = np.full((INTR.height, INTR.width), np.inf)
     depth[8:16, 12:20] = 2.0
     ray = lift(np.ones((INTR.height, INTR.width)), np.eye(4), INTR)[10, 14]  # the pixel's ray at depth 1
     beside = lift(np.ones((INTR.height, INTR.width)), np.eye(4), INTR)[10, 22]
-    points = np.array([2.0 * ray, 2.1 * ray, 1.0 * ray, 3.0 * ray, 2.0 * beside, -2.0 * ray])
-    assert SUBJECT_TOLERANCE == 0.1
+    points = np.array([2.0 * ray, 2.3 * ray, 1.0 * ray, 2.5 * ray, 3.0 * ray, 2.0 * beside, -2.0 * ray])
+    assert SUBJECT_TOLERANCE == 0.2
     assert seen_as_subject(points, np.eye(4)[None], [INTR], [depth]).tolist() == [True, True, True, False, False,
-                                                                                  False]
+                                                                                  False, False]
 
 
 def test_write_moment_drops_static_points_another_frame_saw_as_subject(tmp_path):
@@ -237,7 +237,8 @@ def test_fill_holes_adds_a_frames_own_pixels_where_nothing_covers_them():
 
 def test_the_subjects_depth_grown_by_a_pixel_takes_its_neighbours():
     """Grown by 1 px (a 3x3 disc: the four neighbours), a one-pixel subject at depth 2 spreads to its four
-    neighbours, not the diagonals; where two subjects' growth meets, the nearer (smaller) depth wins."""
+    neighbours, not the diagonals; where two subjects' growth meets, the nearer (smaller) depth wins; the subject's
+    own pixels keep theirs."""
     from nsff_core.moment import _grown_depth
 
     d = np.full((9, 9), np.inf, np.float32)
@@ -247,3 +248,6 @@ def test_the_subjects_depth_grown_by_a_pixel_takes_its_neighbours():
     assert g[3, 4] == g[5, 4] == g[4, 3] == 2.0 and g[4, 5] == 2.0  # (4, 5) neighbours both: the nearer
     assert np.isinf(g[3, 3]) and g[4, 7] == 3.0 and g[3, 6] == 3.0
     assert _grown_depth(d, 0) is d
+    d[2, 2], d[2, 3] = 2.0, 2.5  # a subject's own pixel keeps its depth beside a nearer one of it
+    g = _grown_depth(d, 1)
+    assert g[2, 3] == 2.5 and g[2, 4] == 2.5 and g[1, 3] == 2.5 and g[2, 1] == 2.0

@@ -168,9 +168,16 @@ def test_everything_sigkilled_mid_training_and_restarted_finishes_from_the_check
                     p.wait(60)
 
 
+def _link(fd: Path) -> str:
+    try:
+        return os.readlink(fd)
+    except FileNotFoundError:  # closed between the listing and the read
+        return ""
+
+
 def _sockets(pid: int) -> int:
     return sum(1 for fd in Path(f"/proc/{pid}/fd").iterdir()
-               if os.readlink(fd).startswith("socket:")) if _alive(pid) else 0
+               if _link(fd).startswith("socket:")) if _alive(pid) else 0
 
 
 def test_api_processes_share_the_port_and_stop_together(tmp_path):
