@@ -166,6 +166,15 @@ def _texture_option(p) -> None:
                         "textures every surface the frames see)")
 
 
+def _renderer_option(p) -> None:
+    from nsff_core.config import RENDERERS
+
+    p.add_argument("--renderer", default=RENDERERS[0], choices=RENDERERS,
+                   help="how a textured full render is drawn: rasterised from the run's baked geometry (10-20x "
+                        "faster), ray-marched through the trained fields (the reference), or auto (the default): "
+                        "rasterised where the run has the subject prepare found, else ray-marched")
+
+
 def _samples_option(p) -> None:
     p.add_argument("--samples", type=int, default=0,
                    help="samples a ray, 4 to 256 (default: the run's own, 8 for rfct-fast): fewer renders a "
@@ -193,7 +202,7 @@ def _sources(a, model, bar):
 
 def cmd_render(a) -> int:
     from nsff_core.camera_paths import CameraPathError, write_camera_path
-    from nsff_core.novel_views import load_trained_model, render_path
+    from nsff_core.novel_views import load_trained_model, render_path, shot_renderer
     from nsff_core.sources import SourcesError
 
     out = Path(a.out)
@@ -213,9 +222,10 @@ def cmd_render(a) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     write_camera_path(out / "camera_path.json", cp)
-    result = render_path(model, cp, out, a.mode, progress=bar, sources=sources)
+    result = render_path(model, cp, out, a.mode, progress=bar, sources=sources, renderer=a.renderer)
     bar.close()
-    how = "the fields' colours only" if sources is None else "textured from the clip's frames"
+    how = "the fields' colours only" if sources is None else \
+        f"textured from the clip's frames, {shot_renderer(a.renderer, a.mode, sources)}"
     print(f"rendered {len(result.frames)} frames ({a.mode}, {cp.width}x{cp.height}, {how}) to {out / 'frames'}; "
           f"video {result.video}")
     return 0
@@ -416,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "working size: quicker, the render time grows with the pixels, e.g. 2.8x for 368x480 against "
                      "220x288), or WxH (even numbers); a --path keeps its own size without it")
     _texture_option(re_)
+    _renderer_option(re_)
     _samples_option(re_)
     re_.add_argument("--device", default="auto")
     re_.add_argument("--force", action="store_true", help="replace a non-empty --out folder")

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from nsff_core.cameras import Intrinsics
+from nsff_core.config import RENDERERS
 from nsff_core.files import read_json
 from nsff_core.images import read_rgb, write_rgb
 from nsff_core.metrics import image_metrics, load_lpips
@@ -110,15 +111,15 @@ def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progres
 
 
 @torch.no_grad()
-def render_rate(model: NSFFModel, sources: SourceFrames, frame: int = 0) -> float:
+def render_rate(model: NSFFModel, sources: SourceFrames, frame: int = 0, renderer: str = RENDERERS[0]) -> float:
     """Seconds a textured megapixel takes on this host: frame `frame` rendered at its camera and time as a shot
-    renders it (`novel_views.render_at`), after one small warm-up render; what a studio's estimate of a shot's
-    render time scales from (frames x width x height)."""
+    renders it (`novel_views.render_at`, the shots' renderer), after one small warm-up render; what a studio's
+    estimate of a shot's render time scales from (frames x width x height)."""
     c2w, intr = model.c2w[frame], model.meta.frame_intrinsics[frame]
     t = float(model.meta.times[frame])
-    render_at(model, c2w, intr.scaled(16, 16), t, sources=sources)  # the first call's one-off costs
+    render_at(model, c2w, intr.scaled(16, 16), t, sources=sources, renderer=renderer)  # the one-off costs
     t0 = time.perf_counter()
-    render_at(model, c2w, intr, t, sources=sources)
+    render_at(model, c2w, intr, t, sources=sources, renderer=renderer)
     return round((time.perf_counter() - t0) / (intr.width * intr.height / 1e6), 3)
 
 

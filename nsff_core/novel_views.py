@@ -15,9 +15,10 @@ import numpy as np
 import torch
 
 from nsff_core import rendering as vr
+from nsff_core.baked_render import BakedRenderer
 from nsff_core.cameras import Intrinsics
 from nsff_core.checkpoints import latest_checkpoint, load_checkpoint
-from nsff_core.config import RENDER_MODES, Config
+from nsff_core.config import RENDER_MODES, RENDERERS, Config
 from nsff_core.images import read_rgb, write_mp4, write_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.precision import use_bf16
@@ -171,24 +172,28 @@ def frame_interval(times: np.ndarray, t: float) -> tuple[int, float]:
 
 @torch.no_grad()
 def render_view(model: NSFFModel, c2w_world: np.ndarray, intr: Intrinsics, time: float, mode: str = "full",
-                chunk: int = 4096, sources: SourceFrames | None = None) -> np.ndarray:
+                chunk: int = 4096, sources: SourceFrames | None = None, renderer: str = "ray-marched") -> np.ndarray:
     """One view: c2w_world [4, 4] in the frame of the scene's transforms.json, time in [0, 1] -> [H, W, 3] float
     in [0, 1], as `render_at` renders it."""
     c2w = torch.tensor(model.meta.normalize(c2w_world), dtype=torch.float32, device=model.c2w.device)
-    return render_at(model, c2w, intr, time, mode, chunk, sources).cpu().numpy()
+    return render_at(model, c2w, intr, time, mode, chunk, sources, renderer).cpu().numpy()
 
 
 @torch.no_grad()
 def render_at(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, mode: str = "full",
-              chunk: int = 4096, sources: SourceFrames | None = None) -> torch.Tensor:
+              chunk: int = 4096, sources: SourceFrames | None = None, renderer: str = "ray-marched") -> torch.Tensor:
     """One view at the normalised camera c2w [4, 4], time in [0, 1] -> [H, W, 3] in [0, 1]: the blended render
     (full), the static field alone (static: dynamic objects removed), the dynamic field alone (dynamic), or
     disparity 1 - s (depth: near bright). With `sources` (the run's `SourceFrames`) the colours of full, static
     and dynamic are drawn from the source frames where they see the surface (a textured render), the fields'
     elsewhere; where the sources have a subject layer, a full render is the textured render at the nearest
-    frame's time with the subject drawn from its own frame over it, at its placed depth."""
+    frame's time with the subject drawn from its own frame over it, at its placed depth. `renderer` (RENDERERS, as
+    `shot_renderer` resolves it): rasterised draws a textured full render from the run's baked geometry instead of
+    the fields (`baked_render`)."""
     if mode not in RENDER_MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(RENDER_MODES)}")
+    if shot_renderer(renderer, mode, sources) == "rasterised":
+        return BakedRenderer.of(sources).render(c2w, intr, time)["rgb"]
     n, r = frame_interval(model.meta.times, time)
     if mode == "full" and sources is not None and sources.subject_layer is not None:
         return _with_subject(model, c2w, intr, time, n, r, chunk, sources)
@@ -202,6 +207,20 @@ def render_at(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float
     else:
         img = render_splatted(model, c2w, intr, n, r, mode, chunk, texture)
     return img.clamp(0, 1)
+
+
+def shot_renderer(renderer: str, mode: str, sources: SourceFrames | None) -> str:
+    """The renderer (one of RENDERERS) a render asked for with `renderer` is drawn by: a field-only render and
+    the static, dynamic and depth modes are ray-marched; auto is rasterised where the sources have a subject
+    layer (without one the movers are placed by the fields' depth, and drawn solid there cost 0.9-1.3 dB against
+    the ray-marched render's softer ones on the room set)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"unknown renderer {renderer!r}; choose one of {', '.join(RENDERERS)}")
+    if mode != "full" or sources is None:
+        return "ray-marched"
+    if renderer == "auto":
+        return "rasterised" if sources.subject_layer is not None else "ray-marched"
+    return renderer
 
 
 def _with_subject(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, n: int, r: float,
@@ -226,13 +245,15 @@ class PathRender:
 
 
 def render_path(model: NSFFModel, path, out_dir: str | Path, mode: str = "full", chunk: int = 4096,
-                progress: Progress = silent, sources: SourceFrames | None = None) -> PathRender:
+                progress: Progress = silent, sources: SourceFrames | None = None,
+                renderer: str = RENDERERS[0]) -> PathRender:
     """Render a `camera_paths.CameraPath` into out_dir/frames/NNNNN.png and out_dir/video.mp4 (H.264), textured
-    from `sources` when given (`render_view`)."""
+    from `sources` when given, by `renderer` (`render_view`)."""
     out_dir = Path(out_dir)
     frames = []
     for i in range(len(path)):
-        img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk, sources)
+        img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk, sources,
+                          renderer)
         p = out_dir / "frames" / f"{i:05d}.png"
         write_rgb(p, img)
         frames.append(p)

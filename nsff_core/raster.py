@@ -12,6 +12,7 @@ import torch
 # a triangle spanning more pixels than this on a side is not drawn: at that magnification a depth map's 1-pixel
 # quad is a stretched sheet across a depth step the mesh split missed, not a surface seen closer
 MAX_TRIANGLE_PX = 8
+_CHUNK = 1 << 22  # candidate pixels `rasterize` tries at once (bounds its memory: ~40 bytes each)
 
 
 def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) -> torch.Tensor:
@@ -28,9 +29,10 @@ def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) ->
     return faces[keep]
 
 
-def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, width: int, height: int,
-              max_px: int = MAX_TRIANGLE_PX) -> tuple[torch.Tensor, torch.Tensor]:
-    """Draw triangles with a z-buffer. verts [V, 3]: (u, v) pixel coordinates and z the view-axis depth (> 0 in
+def rasterize_reference(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, width: int, height: int,
+                        max_px: int = MAX_TRIANGLE_PX) -> tuple[torch.Tensor, torch.Tensor]:
+    """Draw triangles with a z-buffer, the plain way: every triangle tried at every offset of the largest one's
+    box (`rasterize` gives the same images faster). verts [V, 3]: (u, v) pixel coordinates and z the view-axis depth (> 0 in
     front of the camera); faces [T, 3] indices into verts; attrs [V, C] per-vertex values.
     -> (image [H, W, C]: the nearest triangle's interpolated attributes, 0 where none; z [H, W]: its depth, inf
     where none). Triangles behind the camera or larger than `max_px` pixels on a side are skipped."""
@@ -79,3 +81,77 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
         t, pix, z, w = t[win], pix[win], z[win], w[win]
         image[pix] = z[:, None] * (w[..., None] * attr_z[t]).sum(1)
     return image.reshape(height, width, C), zbuf.reshape(height, width)
+
+
+def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, width: int, height: int,
+              max_px: int = MAX_TRIANGLE_PX, priority: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`rasterize_reference`'s images (same arguments, same result), faster: every pixel of every triangle's box
+    tried at once (a depth map's mesh has small triangles: few pixels each), each triangle's edge functions set up
+    once, and the covered pixels found for the z-buffer kept for the attributes' pass. `priority` [T] (long, >= 0;
+    optional): a triangle of lower priority hides one of higher at a pixel whatever their depths, as if each
+    priority were drawn in turn into the pixels the earlier left empty."""
+    dev, C = verts.device, attrs.shape[1]
+    image = torch.zeros(height * width, C, device=dev, dtype=attrs.dtype)
+    tri = verts[faces]
+    in_front = (tri[..., 2] > 1e-9).all(1)
+    lo = torch.floor(tri[..., :2].min(1).values - 0.5).long() + 1
+    hi = torch.floor(tri[..., :2].max(1).values - 0.5).long()
+    span = (hi - lo).max(1).values
+    keep = in_front & (span < max_px) & (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width) & (lo[:, 1] < height)
+    # each box cut to the image (no pixel outside it is drawn): its pixels need no test of the image's bounds
+    lo = torch.maximum(lo, torch.zeros_like(lo))
+    hi = torch.minimum(hi, torch.tensor([width - 1, height - 1], device=dev))
+    order = torch.nonzero(keep).squeeze(1)
+    tri, lo, hi, faces = tri[order], lo[order], hi[order], faces[order]
+    if not len(faces):
+        return image.reshape(height, width, C), torch.full((height, width), float("inf"), device=dev,
+                                                           dtype=verts.dtype)
+    # the depth test's key: the depth, behind every depth of a lower priority (float64: exact for depths < 1e6)
+    rank = priority[order].double() * 1e6 if priority is not None else None
+    zbuf = torch.full((height * width,), float("inf"), device=dev, dtype=torch.float64)
+    (x0, y0), (x1, y1), (x2, y2) = tri[:, 0, :2].T, tri[:, 1, :2].T, tri[:, 2, :2].T
+    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    ok_area = area.abs() > 1e-12
+    area = torch.where(ok_area, area, torch.ones_like(area))
+    # w0 = a0 + b0 cx + c0 cy (the edge function of the edge 1-2 over the signed area), likewise w1 (edge 2-0)
+    a0, b0, c0 = (x1 * y2 - x2 * y1) / area, (y1 - y2) / area, (x2 - x1) / area
+    a1, b1, c1 = (x2 * y0 - x0 * y2) / area, (y2 - y0) / area, (x0 - x2) / area
+    inv_z = 1.0 / tri[..., 2]
+    # every pixel of every triangle's box at once (no loop over offsets), in chunks of at most CHUNK candidates
+    size = (hi - lo + 1).clamp_min(0)
+    counts = torch.where(ok_area, size[:, 0] * size[:, 1], torch.zeros_like(size[:, 0]))
+    ends = torch.cumsum(counts, 0)
+    found, first = [], 0
+    while first < len(counts):
+        before = int(ends[first] - counts[first])  # the candidates of the triangles before this chunk
+        last = max(int(torch.searchsorted(ends, before + _CHUNK, right=True)), first + 1)
+        n = counts[first:last]
+        t = torch.repeat_interleave(torch.arange(first, last, device=dev), n)
+        local = torch.arange(len(t), device=dev) - torch.repeat_interleave(ends[first:last] - n - before, n)
+        w_box = size[t, 0]
+        px, py = lo[t, 0] + local % w_box, lo[t, 1] + local // w_box
+        cx, cy = px.to(tri.dtype) + 0.5, py.to(tri.dtype) + 0.5
+        w0 = a0[t] + b0[t] * cx + c0[t] * cy
+        w1 = a1[t] + b1[t] * cx + c1[t] * cy
+        inside = (w0 >= 0) & (w1 >= 0) & (1.0 - w0 - w1 >= 0)
+        t, px, py, w0, w1 = t[inside], px[inside], py[inside], w0[inside], w1[inside]
+        z = 1.0 / (w0 * inv_z[t, 0] + w1 * inv_z[t, 1] + (1.0 - w0 - w1) * inv_z[t, 2])
+        key = z.double() if rank is None else z.double() + rank[t]
+        pix = py * width + px
+        zbuf.scatter_reduce_(0, pix, key, "amin")
+        found.append((t, pix, key))
+        first = last
+    t, pix, key = (torch.cat(x) for x in zip(*found))
+    win = key <= zbuf[pix]
+    t, pix = t[win], pix[win]
+    # the winners' barycentric weights and depths again: fewer than the candidates kept
+    cx, cy = (pix % width).to(tri.dtype) + 0.5, (pix // width).to(tri.dtype) + 0.5
+    w0 = a0[t] + b0[t] * cx + c0[t] * cy
+    w1 = a1[t] + b1[t] * cx + c1[t] * cy
+    w = torch.stack([w0, w1, 1.0 - w0 - w1], -1)
+    z = 1.0 / (w * inv_z[t]).sum(-1)
+    attr_z = attrs[faces[t]] * inv_z[t][..., None]  # [n, 3, C]
+    image[pix] = z[:, None] * (w[..., None] * attr_z).sum(1)
+    depth = torch.full((height * width,), float("inf"), device=dev, dtype=verts.dtype)
+    depth[pix] = z
+    return image.reshape(height, width, C), depth.reshape(height, width)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import os
 import shutil
 import time
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +37,7 @@ import torch
 
 from nsff_core import rendering as vr
 from nsff_core import texturing as tx
+from nsff_core.cache import LRUCache
 from nsff_core.config import Config, SubjectConfig, TextureConfig
 from nsff_core.files import read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb, write_mask
@@ -243,23 +243,6 @@ def _held_out(run_dir: Path, model: NSFFModel) -> list[int]:
     return [model.meta.names.index(n) for n in names if n in model.meta.names]
 
 
-class _Cache(OrderedDict):
-    """The most recently used `size` entries."""
-
-    def __init__(self, size: int):
-        super().__init__()
-        self.size = size
-
-    def get_or(self, key, make):
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        value = self[key] = make()
-        while len(self) > self.size:
-            self.popitem(last=False)
-        return value
-
-
 @dataclass
 class Gathered:
     """K source frames' tensors for one view: frames [K] indices, c2w [K, 4, 4] (normalised), intr [K, 4] (fx, fy,
@@ -293,7 +276,8 @@ class SourceFrames:
         self.width, self.height = self.info["size"]
         self.full_size = self.info.get("full_size")
         self.usable = [j for j in range(len(self.meta.names)) if j not in set(exclude)]
-        self._maps, self._images = _Cache(64), _Cache(16)
+        self._maps, self._images = LRUCache(64), LRUCache(16)
+        self.baked = None  # the renderer of their baked geometry, made when first asked for (`baked_render`)
         subject = subject or subject_config(run_dir)
         self.subject_layer = (SubjectLayer(self.folder, model.c2w, self.meta.frame_intrinsics, subject, exclude)
                               if subject.layer and SubjectLayer.present(self.folder) else None)
@@ -352,13 +336,15 @@ class ViewTexture:
     f's time takes frame f's colour where f sees its point and the layer is one thin surface
     (`texturing.thickness_weight`); what f does not confirm (static content the dynamic field holds, ghosts of a
     mover smeared along the rays that saw it) takes the static sources' colour where their depth surfaces cross
-    the ray near it, outside f's motion mask."""
+    the ray near it, outside f's motion mask. `candidates`: how many of the nearest sources its static content
+    may come from (the texture config's by default)."""
 
-    def __init__(self, sources: SourceFrames, c2w: torch.Tensor, height: int, n: int, r: float = 0.0):
+    def __init__(self, sources: SourceFrames, c2w: torch.Tensor, height: int, n: int, r: float = 0.0,
+                 candidates: int | None = None):
         self.src, self.cfg, self.n = sources, sources.cfg, n
         self.eye = c2w[:3, 3]
         full = sources.has_full_for(height)
-        nearest = sources.nearest(c2w, self.cfg.candidates)
+        nearest = sources.nearest(c2w, candidates or self.cfg.candidates)
         self.static = sources.gather(nearest, full)
         # the background behind a dynamic layer is looked for in the nearest few: each costs a lookup per depth
         self.background = sources.gather(nearest[:self.cfg.blend + 1], full)

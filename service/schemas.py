@@ -116,6 +116,7 @@ class RenderView(_ResourceView):
     label: str | None = None
     samples: int | None = Field(None, description="samples a ray, when the request chose them")
     textured: bool = Field(True, description="colours drawn from the clip's frames (false: the fields' own)")
+    renderer: str | None = Field(None, description="rasterised or ray-marched: how a textured shot is drawn")
     size: str | None = Field(None, description="working or source, when the request chose a named size")
     preset: dict[str, Any] | None = None
     frames: int | None = None

@@ -345,6 +345,44 @@ def test_textured_renders_draw_the_frames_colours(tiny, trained):
     assert psnr(s0.clamp(0, 1), at_n.clamp(0, 1)) > 30
 
 
+def test_the_rasterised_render_draws_what_the_ray_marched_one_does(tiny, trained):
+    """The shots' default renderer, drawn from the run's baked geometry (no field queried), against the ray-marched
+    textured render it stands in for: at a training camera and time it is far nearer that frame than the fields'
+    own render; at the capture's held-out views (other angles, the same times) it is near the ray-marched render
+    and as near the truth; render_path writes its frames."""
+    from nsff_core.camera_paths import CameraPath
+    from nsff_core.evaluation import read_views
+    from nsff_core.images import read_rgb
+    from nsff_core.novel_views import render_path, render_view
+
+    model = load_trained_model(trained)
+    src, meta, n = SourceFrames(trained, model), model.meta, 5
+    cam, t = meta.world_cameras()[n], float(meta.times[n])
+    truth = torch.from_numpy(read_rgb(tiny[1] / "images" / f"{meta.names[n]}.png") / 255.0).float()
+    field = torch.from_numpy(render_view(model, cam, meta.intrinsics, t))
+    drawn = torch.from_numpy(render_view(model, cam, meta.intrinsics, t, sources=src, renderer="rasterised"))
+    print(f"at training camera {n}: rasterised {psnr(drawn, truth):.2f} dB, field-only {psnr(field, truth):.2f}")
+    assert psnr(drawn, truth) > psnr(field, truth) + 3
+    rows = []
+    for v in read_views(tiny[0] / "held_out" / "transforms.json"):
+        ref = torch.from_numpy(v["image"]).float()
+        marched = torch.from_numpy(render_view(model, v["c2w"], v["intrinsics"], v["time"], sources=src))
+        raster = torch.from_numpy(render_view(model, v["c2w"], v["intrinsics"], v["time"], sources=src,
+                                              renderer="rasterised"))
+        rows.append((psnr(raster, ref), psnr(marched, ref), psnr(raster, marched)))
+    raster, marched, between = np.mean(rows, 0)
+    print(f"held-out views: rasterised {raster:.2f} dB, ray-marched {marched:.2f}, between them {between:.2f}")
+    assert raster > marched - 1.0 and between > 18  # 16.4, 16.1, 20.7 on this 150-step run
+    intr = meta.intrinsics
+    fov = np.degrees(2 * np.arctan(intr.height / 2 / intr.fy))
+    path = CameraPath(intr.width, intr.height, 2, meta.world_cameras()[[2, 6]], [fov, fov], meta.times[[2, 6]])
+    shot = render_path(model, path, trained.parent / "raster_shot", sources=src)
+    assert len(shot.frames) == 2 and shot.video.stat().st_size > 0
+    alone = render_view(model, path.c2w[1], path.intrinsics(1), float(path.times[1]), sources=src,
+                        renderer="rasterised")
+    assert psnr(torch.from_numpy(read_rgb(shot.frames[1]) / 255.0).float(), torch.from_numpy(alone).float()) > 40
+
+
 def test_render_modes(trained):
     from nsff_core.novel_views import render_view
 

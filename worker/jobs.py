@@ -340,7 +340,7 @@ def render_job(render_id: str) -> str:
         return "skipped: not queued"
     began = time.monotonic()  # the job's own seconds: start-up (torch imported in this horse) to stored result
     from nsff_core.camera_paths import CameraPathError, read_camera_path, write_camera_path
-    from nsff_core.novel_views import load_trained_model, render_path
+    from nsff_core.novel_views import load_trained_model, render_path, shot_renderer
     from nsff_core.shots import output_size, shot_path, size_asked
     from nsff_core.sources import SourceFrames, sources_state
 
@@ -369,7 +369,8 @@ def render_job(render_id: str) -> str:
                 if not posted:
                     write_camera_path(path_file, cp)
                 frames_began = time.monotonic()
-                result = render_path(model, cp, work, spec.mode, progress=report, sources=sources)
+                result = render_path(model, cp, work, spec.mode, progress=report, sources=sources,
+                                     renderer=spec.renderer)
                 frames_s = time.monotonic() - frames_began
                 tmp_zip = work / "frames.zip.tmp"
                 with zipfile.ZipFile(tmp_zip, "w", zipfile.ZIP_STORED) as z:  # PNGs are compressed already
@@ -395,6 +396,7 @@ def render_job(render_id: str) -> str:
     _measure(ctx, ctx.records.transition("render", render_id, "ready", only_from={"rendering"}, stage="done", result={
         "frames": len(result.frames), "width": cp.width, "height": cp.height, "fps": cp.fps,
         "video_bytes": video_bytes, "textured": sources is not None,
+        "renderer": shot_renderer(spec.renderer, spec.mode, sources),
         "seconds": {"frames": round(frames_s, 3), "total": round(took, 3)}},
         progress=progress_info(1.0, f"rendered {len(result.frames)} frames", 0.0)))
     # what a render of this scene costs besides its frames, for the page's next estimate (`render_overhead_s`)

@@ -9,7 +9,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from nsff_core.camera_paths import MAX_FPS, MIN_FPS
-from nsff_core.config import RENDER_MODES, TRAINING_PRESETS
+from nsff_core.config import RENDER_MODES, RENDERERS, TRAINING_PRESETS
 from nsff_core.prepare.errors import PrepareError
 from nsff_core.prepare.options import CAMERA_MODELS, FrameSelection, PrepareOptions, SubjectBox
 from nsff_core.shots import MAX_SOURCE_SIDE, OUTPUT_SIZES, SHOT_PRESETS, Shot
@@ -122,6 +122,11 @@ class RenderSpec(BaseModel):
                                 "8 for rfct-fast): fewer renders a quicker preview, more a cleaner final shot")
     textured: bool = Field(True, description="draw each surface's colour from the clip's frames where they see it "
                            "(sharp); false: the trained fields' colours only (softer)")
+    renderer: Literal[RENDERERS] = Field(
+        RENDERERS[0], description="how a textured shot is drawn: rasterised from the run's baked geometry (its "
+        "frames' depth maps and the subject layer; 10-20x faster), ray-marched through the trained fields (the "
+        "reference), or auto: rasterised where the scene has the subject prepare found, else ray-marched. The "
+        "static and dynamic modes and field-only shots are always ray-marched")
     size: Literal[OUTPUT_SIZES] | None = Field(
         None, description=f"source: the clip's own size (at most {MAX_SOURCE_SIDE} px on its long side), textured from its "
         "full-size frames; working: the scene's working size (quicker: the render time grows with the pixels). "

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from nsff_core import texturing as tx
+from nsff_core.cache import LRUCache
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.config import SubjectConfig
 from nsff_core.files import read_json, replace_folder, write_json
@@ -102,6 +103,7 @@ class SubjectLayer:
         self.times = np.array([f["time"] for f in self.info["frames"]])
         self.usable = np.array([j for j in range(len(self.names)) if j not in set(exclude)])
         self.device = c2w.device
+        self._meshes = LRUCache(8)  # (frame, full) -> its subject's mesh: a shot's views share their frames
 
     @staticmethod
     def baked(sources: str | Path) -> bool:
@@ -117,6 +119,32 @@ class SubjectLayer:
     def _centroids(self, n: int) -> dict[int, np.ndarray]:
         return {s["id"]: np.array(s["centroid"]) for s in self.info["frames"][n]["subjects"]}
 
+    def _frame_mesh(self, m: int, full: bool) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor]:
+        """Frame m's subject as a mesh: its pixels' points [P, 3] (world, normalised, float64) at their placed
+        depths, their subject labels [P], colours and alpha [P, 4], faces [T, 3] into them; `full`: at the clip's
+        own size (its detail, the working size's shape), where the sources have it."""
+        baked = np.load(self.folder / SUBJECT / f"{self.names[m]}.npz")
+        alpha, depth = baked["alpha"].astype(np.float32), baked["depth"].astype(np.float32)
+        label = baked["label"]
+        src = self.intrinsics[m]
+        folder = "images_full" if full and (self.folder / "images_full").is_dir() else "images"
+        rgb = read_rgb(self.folder / folder / f"{self.names[m]}.png").astype(np.float32) / 255.0
+        if rgb.shape[:2] != alpha.shape:
+            H, W = rgb.shape[:2]
+            alpha = cv2.resize(alpha, (W, H), interpolation=cv2.INTER_LINEAR)
+            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
+            label = cv2.resize(label, (W, H), interpolation=cv2.INTER_NEAREST)
+            src = src.scaled(W, H)
+        valid = alpha > 0
+        faces = grid_triangles(torch.from_numpy(valid), torch.from_numpy(depth), self.cfg.edge_step)
+        keep = np.flatnonzero(valid)  # only the subject's pixels: the faces renumbered onto them
+        renumber = torch.full((valid.size,), -1, dtype=torch.long)
+        renumber[torch.from_numpy(keep)] = torch.arange(len(keep))
+        points = pl.lift_pixels(pixel_grid(src.width, src.height), depth.astype(np.float64),
+                                self.c2w[m].double().cpu().numpy(), src).reshape(-1, 3)[keep]
+        attrs = torch.cat([torch.from_numpy(rgb.reshape(-1, 3)[keep]), torch.from_numpy(alpha.reshape(-1, 1)[keep])], 1)
+        return points, label.reshape(-1)[keep], attrs.to(self.device), renumber[faces].to(self.device)
+
     def draw(self, c2w: torch.Tensor, intr: Intrinsics, time: float, full: bool = False
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The subject layer of the view c2w [4, 4] (normalised) with camera `intr` at `time` -> (rgb [H, W, 3],
@@ -130,34 +158,19 @@ class SubjectLayer:
         j = i + (1 if t > times[m] else -1)
         other = int(usable[j]) if 0 <= j < len(usable) else m
         share = abs(t - times[m]) / abs(times[other] - times[m]) if other != m and t != times[m] else 0.0
-        baked = np.load(self.folder / SUBJECT / f"{self.names[m]}.npz")
-        alpha, depth = baked["alpha"].astype(np.float32), baked["depth"].astype(np.float32)
-        label = baked["label"]
-        src = self.intrinsics[m]
-        folder = "images_full" if full and (self.folder / "images_full").is_dir() else "images"
-        rgb = read_rgb(self.folder / folder / f"{self.names[m]}.png").astype(np.float32) / 255.0
-        if rgb.shape[:2] != alpha.shape:  # the mesh at the clip's own size: its detail, the working size's shape
-            H, W = rgb.shape[:2]
-            alpha = cv2.resize(alpha, (W, H), interpolation=cv2.INTER_LINEAR)
-            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
-            label = cv2.resize(label, (W, H), interpolation=cv2.INTER_NEAREST)
-            src = src.scaled(W, H)
-        offset = np.zeros(label.shape + (3,))
+        points, label, attrs, faces = self._meshes.get_or((m, full), lambda: self._frame_mesh(m, full))
         if share > 0:  # carried toward the neighbouring frame along each subject's centroid track
+            offset = np.zeros(points.shape)
             here, there = self._centroids(m), self._centroids(other)
             for k, c in here.items():
                 if k in there:
                     offset[label == k] = share * (there[k] - c)
-        c2w_m = self.c2w[m].double().cpu().numpy()
-        points = pl.lift_pixels(pixel_grid(src.width, src.height), depth.astype(np.float64), c2w_m, src) + offset
-        X = torch.from_numpy(points.reshape(1, -1, 3)).float().to(self.device)
+            points = points + offset
+        X = torch.from_numpy(points[None]).float().to(self.device)
         row = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], device=self.device)
         uv, z = tx.project_into(X, c2w[None].float(), row)
-        valid = torch.from_numpy(alpha > 0).to(self.device)
-        faces = grid_triangles(valid, torch.from_numpy(depth).to(self.device), self.cfg.edge_step)
-        attrs = torch.cat([torch.from_numpy(rgb.reshape(-1, 3)), torch.from_numpy(alpha.reshape(-1, 1))], 1)
         verts = torch.cat([uv[0], z[0, :, None]], 1)
-        image, zbuf = rasterize(verts, faces, attrs.to(self.device), intr.width, intr.height)
+        image, zbuf = rasterize(verts, faces, attrs, intr.width, intr.height)
         return image[..., :3], image[..., 3], zbuf
 
 

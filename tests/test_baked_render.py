@@ -1,0 +1,90 @@
+"""The rasterised render's parts (issue 49) against numbers worked by hand or computed independently: the fast
+rasteriser against the plain reference, pull-push hole filling, lifting pixels, the rasteriser's priorities (which
+frame's mesh gives a pixel its surface). The render of a trained run is tested in tests/test_training.py."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from nsff_core.baked_render import lift, pull_push
+from nsff_core.cameras import Intrinsics, look_at
+from nsff_core.raster import grid_triangles, rasterize, rasterize_reference
+from nsff_core.texturing import project_into
+
+INTR = Intrinsics(fx=40.0, fy=40.0, cx=24.0, cy=16.0, width=48, height=32)
+
+
+def _row(intr: Intrinsics) -> torch.Tensor:
+    return torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], dtype=torch.float64)
+
+
+def test_the_fast_rasteriser_draws_what_the_reference_does():
+    """A bumpy depth map's mesh (split at its steps) seen from a camera beside it, at twice the size (triangles of
+    1-4 px), and a few large random triangles over it: the same image and depths from both."""
+    rng = np.random.default_rng(3)
+    depth = 2.0 + 0.3 * np.sin(np.arange(32)[:, None] / 3.0) * np.cos(np.arange(48)[None] / 5.0)
+    depth[10:20, 15:30] -= 0.8  # a box in front: a depth step the mesh splits at
+    d = torch.from_numpy(depth)
+    c2w = torch.from_numpy(np.eye(4))
+    points = lift(d, c2w, INTR)
+    faces = grid_triangles(torch.ones(32, 48, dtype=torch.bool), d, 0.1)
+    view = torch.from_numpy(look_at(np.array([0.4, 0.1, 0.3]), np.array([0.0, 0.0, -2.0])))
+    big = Intrinsics(fx=80.0, fy=80.0, cx=48.0, cy=32.0, width=96, height=64)
+    uv, z = project_into(points[None], view[None], _row(big))
+    verts = torch.cat([uv[0], z[0, :, None]], 1)
+    extra = torch.from_numpy(np.c_[rng.uniform(0, 96, (9, 1)), rng.uniform(0, 64, (9, 1)), rng.uniform(1, 3, (9, 1))])
+    verts = torch.cat([verts, extra])
+    faces = torch.cat([faces, torch.arange(len(points), len(points) + 9).reshape(3, 3)])
+    attrs = torch.from_numpy(rng.uniform(0, 1, (len(verts), 3)))
+    fast, fast_z = rasterize(verts, faces, attrs, 96, 64)
+    ref, ref_z = rasterize_reference(verts, faces, attrs, 96, 64)
+    assert torch.isfinite(ref_z).sum() > 3000
+    assert torch.equal(torch.isfinite(fast_z), torch.isfinite(ref_z))
+    drawn = torch.isfinite(ref_z)
+    assert torch.allclose(fast_z[drawn], ref_z[drawn], atol=1e-12)
+    # where two triangles meet at a pixel at one depth either may give it: the same value along a shared edge
+    assert torch.allclose(fast[drawn], ref[drawn], atol=1e-9)
+
+
+def test_pull_push_fills_holes_from_around_them():
+    """A 2x2 image with one hole: the hole takes the mean of the other three (the one coarser level), the known
+    pixels keep theirs. A single known pixel in a 4x4 image colours all of it. A weight of 1 everywhere changes
+    nothing."""
+    rgb = torch.tensor([[[0.9, 0, 0], [0, 0.6, 0]], [[0, 0, 0.3], [1.0, 1.0, 1.0]]])
+    w = torch.tensor([[1.0, 1.0], [1.0, 0.0]])
+    out = pull_push(rgb, w)
+    assert torch.allclose(out[1, 1], torch.tensor([0.3, 0.2, 0.1]))
+    assert torch.allclose(out[w > 0], rgb[w > 0])
+    one = torch.zeros(4, 4, 3)
+    one[2, 1] = torch.tensor([0.2, 0.4, 0.8])
+    mask = torch.zeros(4, 4)
+    mask[2, 1] = 1
+    assert torch.allclose(pull_push(one, mask), torch.tensor([0.2, 0.4, 0.8]).expand(4, 4, 3))
+    full = torch.rand(5, 7, 3)
+    assert torch.allclose(pull_push(full, torch.ones(5, 7)), full)
+
+
+def test_lifted_pixels_project_back_to_their_centres():
+    """Pixel centres lifted at their depths from a turned camera land where the pinhole puts them: back at the
+    centres at those depths; the identity camera's pixel (col 30, row 4) at depth 2 is ((30.5 - 24) / 40 * 2,
+    -(4.5 - 16) / 40 * 2, -2)."""
+    depth = torch.rand(32, 48, dtype=torch.float64) + 1.0
+    c2w = torch.from_numpy(look_at(np.array([1.0, 0.5, 2.0]), np.array([0.0, 0.0, -1.0])))
+    uv, z = project_into(lift(depth, c2w, INTR)[None], c2w[None], _row(INTR))
+    v, u = torch.meshgrid(torch.arange(32), torch.arange(48), indexing="ij")
+    assert torch.allclose(uv[0], torch.stack([u, v], -1).reshape(-1, 2).double() + 0.5, atol=1e-9)
+    assert torch.allclose(z[0], depth.reshape(-1), atol=1e-12)
+    flat = lift(torch.full((32, 48), 2.0, dtype=torch.float64), torch.eye(4, dtype=torch.float64), INTR)
+    assert torch.allclose(flat[4 * 48 + 30], torch.tensor([0.325, 0.575, -2.0], dtype=torch.float64))
+
+
+def test_a_lower_priority_hides_a_higher_one_whatever_their_depths():
+    """Two triangles over the same pixels, the far one (depth 3) of priority 0, the near one (depth 1) of
+    priority 1: the far one is drawn where both are, the near one where only it is; without priorities the near
+    one wins."""
+    verts = torch.tensor([[0, 0, 3], [4, 0, 3], [0, 4, 3], [0, 0, 1], [8, 0, 1], [0, 8, 1]], dtype=torch.float64)
+    faces, attrs = torch.tensor([[0, 1, 2], [3, 4, 5]]), torch.tensor([[3.0]] * 3 + [[1.0]] * 3, dtype=torch.float64)
+    img, z = rasterize(verts, faces, attrs, 8, 8, priority=torch.tensor([0, 1]))
+    assert z[1, 1] == 3 and img[1, 1, 0] == 3 and z[5, 1] == 1 and img[5, 1, 0] == 1
+    img, z = rasterize(verts, faces, attrs, 8, 8)
+    assert z[1, 1] == 1 and img[1, 1, 0] == 1
