@@ -170,9 +170,9 @@ def _renderer_option(p) -> None:
     from nsff_core.config import RENDERERS
 
     p.add_argument("--renderer", default=RENDERERS[0], choices=RENDERERS,
-                   help="how a textured full render is drawn: rasterised from the run's baked geometry (10-20x "
-                        "faster), ray-marched through the trained fields (the reference), or auto (the default): "
-                        "rasterised where the run has the subject prepare found, else ray-marched")
+                   help="how a textured full render is drawn: rasterised from the run's baked geometry (the "
+                        "default: 20-30x faster, the moving subject drawn from its own frames) or ray-marched "
+                        "through the trained fields (the reference)")
 
 
 def _samples_option(p) -> None:

@@ -417,10 +417,10 @@ TRAINING_PRESETS = {
 DEFAULT_PRESET = "rfct-fast"  # the service's, the workers' and the command line's when none is named
 # what a render may show: the full blend, either field alone, or the full render's depth
 RENDER_MODES = ("full", "static", "dynamic", "depth")
-# how a textured full render is drawn: rasterised from the run's baked geometry (`baked_render`) or ray-marched
-# through the fields (the reference it is measured against); auto, the shots' default: rasterised where the run
-# has a subject layer (its pictures match the ray-marched ones there), else ray-marched (docs/baked.md)
-RENDERERS = ("auto", "rasterised", "ray-marched")
+# how a textured full render is drawn: rasterised from the run's baked geometry (`baked_render`, the shots'
+# default: it keeps the movers the ray-marched render loses, docs/baked.md) or ray-marched through the fields (the
+# reference it is measured against)
+RENDERERS = ("rasterised", "ray-marched")
 
 
 def preset(name: str) -> Config:

@@ -211,16 +211,10 @@ def render_at(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float
 
 def shot_renderer(renderer: str, mode: str, sources: SourceFrames | None) -> str:
     """The renderer (one of RENDERERS) a render asked for with `renderer` is drawn by: a field-only render and
-    the static, dynamic and depth modes are ray-marched; auto is rasterised where the sources have a subject
-    layer (without one the movers are placed by the fields' depth, and drawn solid there cost 0.9-1.3 dB against
-    the ray-marched render's softer ones on the room set)."""
+    the static, dynamic and depth modes are ray-marched whatever was asked."""
     if renderer not in RENDERERS:
         raise ValueError(f"unknown renderer {renderer!r}; choose one of {', '.join(RENDERERS)}")
-    if mode != "full" or sources is None:
-        return "ray-marched"
-    if renderer == "auto":
-        return "rasterised" if sources.subject_layer is not None else "ray-marched"
-    return renderer
+    return renderer if mode == "full" and sources is not None else "ray-marched"
 
 
 def _with_subject(model: NSFFModel, c2w: torch.Tensor, intr: Intrinsics, time: float, n: int, r: float,

@@ -124,9 +124,9 @@ class RenderSpec(BaseModel):
                            "(sharp); false: the trained fields' colours only (softer)")
     renderer: Literal[RENDERERS] = Field(
         RENDERERS[0], description="how a textured shot is drawn: rasterised from the run's baked geometry (its "
-        "frames' depth maps and the subject layer; 10-20x faster), ray-marched through the trained fields (the "
-        "reference), or auto: rasterised where the scene has the subject prepare found, else ray-marched. The "
-        "static and dynamic modes and field-only shots are always ray-marched")
+        "frames' depth maps, the moving subject drawn from its own frames; 20-30x faster) or ray-marched through "
+        "the trained fields (the reference). The static and dynamic modes and field-only shots are always "
+        "ray-marched")
     size: Literal[OUTPUT_SIZES] | None = Field(
         None, description=f"source: the clip's own size (at most {MAX_SOURCE_SIDE} px on its long side), textured from its "
         "full-size frames; working: the scene's working size (quicker: the render time grows with the pixels). "
