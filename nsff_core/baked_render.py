@@ -104,7 +104,7 @@ class BakedRenderer:
         if part == "static":
             valid = ~torch.from_numpy(grow_mask(moving.cpu().numpy(), src.cfg.mask_dilate_px)).to(depth.device)
         else:  # the subject layer draws its subject: its pixels here are at the fields' depth, on the wall
-            valid = moving & ~self._subject(j)
+            valid = moving & ~self._subject(j, depth)
         valid &= torch.isfinite(depth) & (depth > 0)
         intr = src.meta.frame_intrinsics[j]
         colours = g.images[0]
@@ -113,13 +113,14 @@ class BakedRenderer:
         return FrameMesh(lift(depth, src.model.c2w[j], intr), colours.permute(1, 2, 0).reshape(-1, 3),
                          grid_triangles(valid, depth, self.edge_step))
 
-    def _subject(self, j: int) -> torch.Tensor:
-        """[H, W] bool: frame j's subject, as its layer draws it (none without a layer)."""
-        layer, depth = self.src.subject_layer, self.src.gather([j]).depth[0, 0]
+    def _subject(self, j: int, like: torch.Tensor) -> torch.Tensor:
+        """Frame j's subject as its layer draws it, a bool map shaped and placed as `like` [H, W] (none without a
+        layer)."""
+        layer = self.src.subject_layer
         if layer is None:
-            return torch.zeros_like(depth, dtype=torch.bool)
+            return torch.zeros_like(like, dtype=torch.bool)
         alpha = np.load(layer.folder / SUBJECT / f"{self.src.meta.names[j]}.npz")["alpha"]
-        return torch.from_numpy(alpha.astype(np.float32) > 0).to(depth.device)
+        return torch.from_numpy(alpha.astype(np.float32) > 0).to(like.device)
 
     def nearest_in_time(self, time: float) -> int:
         """The usable source frame nearest `time` (a held-out frame's time takes its neighbour's movers)."""
