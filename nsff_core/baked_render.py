@@ -26,18 +26,13 @@ import torch.nn.functional as F
 
 from nsff_core.cache import LRUCache
 from nsff_core.cameras import Intrinsics
-from nsff_core.images import grow_mask
+from nsff_core.frame_meshes import CANDIDATES, EDGE_STEP, MESHES, moving_pixels, static_pixels
 from nsff_core.raster import grid_triangles, rasterize
 from nsff_core.rays import camera_rays, pixel_centres
 from nsff_core.sources import SourceFrames, ViewTexture
 from nsff_core.subject.layer import SUBJECT, composite
 from nsff_core import texturing as tx
 
-MESHES = 4  # source frames whose static meshes a view is drawn from: the nearest in viewing direction
-EDGE_STEP = 0.1  # a depth step of this share between neighbouring pixels splits a frame's mesh
-# the sources a static surface point's colour may come from: the nearest 4, where the ray-marched render looks
-# among 8 (on the studio set 4 were 0.04 dB nearer the truth held out, 0.3 in the orbit, and 1.5x faster)
-CANDIDATES = 4
 
 
 def lift(depth: torch.Tensor, c2w: torch.Tensor, intr: Intrinsics) -> torch.Tensor:
@@ -101,11 +96,8 @@ class BakedRenderer:
         src = self.src
         g = src.gather([j])
         depth, moving = g.depth[0, 0], g.aux[0, 2] > 0.5
-        if part == "static":
-            valid = ~torch.from_numpy(grow_mask(moving.cpu().numpy(), src.cfg.mask_dilate_px)).to(depth.device)
-        else:  # the subject layer draws its subject: its pixels here are at the fields' depth, on the wall
-            valid = moving & ~self._subject(j, depth)
-        valid &= torch.isfinite(depth) & (depth > 0)
+        valid = (static_pixels(depth, moving, src.cfg.mask_dilate_px) if part == "static" else
+                 moving_pixels(depth, moving, self._subject(j, depth)))
         intr = src.meta.frame_intrinsics[j]
         colours = g.images[0]
         if colours.shape[-2:] != (intr.height, intr.width):

@@ -54,6 +54,12 @@ def grow_mask(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), disc).astype(bool)
 
 
+def static_weight(moving: np.ndarray, dilate_px: int) -> np.ndarray:
+    """The weight a static point may take its colour from a frame with motion mask moving [H, W] (bool): 0 inside
+    the mask grown by dilate_px, fading to 1 over a 3 px box outside it (no seam) -> float32 [H, W]."""
+    return 1.0 - cv2.blur(grow_mask(moving, dilate_px).astype(np.float32), (3, 3))
+
+
 def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float, crf: int = 18) -> Path:
     """Encode RGB frames (all the same even size) as H.264 yuv420p with +faststart, via imageio-ffmpeg.
 

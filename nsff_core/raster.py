@@ -15,18 +15,28 @@ MAX_TRIANGLE_PX = 8
 _CHUNK = 1 << 22  # candidate pixels `rasterize` tries at once (bounds its memory: ~40 bytes each)
 
 
-def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) -> torch.Tensor:
-    """The mesh of a depth map's pixels: each 2x2 block of pixel centres makes two triangles, kept where all three
-    corners are `valid` [H, W] (bool) and their depths [H, W] (> 0) differ by at most `max_step` of the smallest
-    (a depth edge splits the mesh). -> faces [T, 3] (long): indices into the flattened H * W pixels."""
-    H, W = valid.shape
-    idx = torch.arange(H * W, device=valid.device).reshape(H, W)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]  # top-left, top-right, bottom-left, -right
-    faces = torch.cat([torch.stack([a, b, c], -1).reshape(-1, 3), torch.stack([b, d, c], -1).reshape(-1, 3)])
+def grid_faces(height: int, width: int, device=None) -> torch.Tensor:
+    """Every triangle of a height x width grid of pixel centres: each 2x2 block (top-left a, top-right b,
+    bottom-left c, bottom-right d) makes (a, b, c) and (b, d, c); all the first kind row by row, then all the
+    second -> faces [2 (H - 1) (W - 1), 3] (long): indices into the flattened H * W pixels."""
+    idx = torch.arange(height * width, device=device).reshape(height, width)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    return torch.cat([torch.stack([a, b, c], -1).reshape(-1, 3), torch.stack([b, d, c], -1).reshape(-1, 3)])
+
+
+def grid_kept(valid: torch.Tensor, depth: torch.Tensor, max_step: float) -> torch.Tensor:
+    """Which of `grid_faces` a depth map's mesh keeps: those whose three corners are all `valid` [H, W] (bool) and
+    whose depths [H, W] (> 0) differ by at most `max_step` of the smallest (a depth edge splits the mesh)
+    -> [2 (H - 1) (W - 1)] bool."""
+    faces = grid_faces(*valid.shape, device=valid.device)
     v, z = valid.reshape(-1), depth.reshape(-1)
     zf = z[faces]
-    keep = v[faces].all(1) & (zf.min(1).values > 0) & (zf.max(1).values <= (1 + max_step) * zf.min(1).values)
-    return faces[keep]
+    return v[faces].all(1) & (zf.min(1).values > 0) & (zf.max(1).values <= (1 + max_step) * zf.min(1).values)
+
+
+def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) -> torch.Tensor:
+    """The mesh of a depth map's pixels: the `grid_faces` that `grid_kept` keeps -> faces [T, 3] (long)."""
+    return grid_faces(*valid.shape, device=valid.device)[grid_kept(valid, depth, max_step)]
 
 
 def rasterize_reference(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, width: int, height: int,

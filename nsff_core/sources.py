@@ -14,6 +14,7 @@ Written once when training ends (`write_sources`; `ensure_sources` writes them f
                                    blur [H, W] float16: the blur kernel's spread at each pixel (pixels; absent
                                    without a kernel)
     run/sources/moment/            the frozen moment's coloured points for a shot designer (`moment`)
+    run/sources/live/              the baked geometry as the page's live player draws it (`live_scene`)
     run/sources/subject/           the subject layer: the subject's silhouette (prepare's) and placed depth per
                                    frame (`subject.layer`)
 The images and masks are hard links to the scene's where the filesystem allows (else copies), so a run renders
@@ -31,7 +32,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -40,8 +40,9 @@ from nsff_core import texturing as tx
 from nsff_core.cache import LRUCache
 from nsff_core.config import Config, SubjectConfig, TextureConfig
 from nsff_core.files import read_json, replace_folder, write_json
-from nsff_core.images import grow_mask, read_mask, read_rgb, write_mask
+from nsff_core.images import read_mask, read_rgb, static_weight, write_mask
 from nsff_core.model import NSFFModel
+from nsff_core.live_scene import LIVE, write_live
 from nsff_core.moment import MOMENT, Carry, write_moment
 from nsff_core.progress import Progress, silent
 from nsff_core.rays import NDCRays, ndc_to_world, pixel_centres, world_to_ndc
@@ -154,6 +155,7 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
     progress("sources", 1.0, f"{len(frames)} source frames ready for textured renders")
     progress(MOMENT, 0.0, "the frozen moments, for the shot designer")
     _write_moment(tmp, model, cfg)
+    _write_live(tmp, model, cfg, subject or SubjectConfig())
     final = replace_folder(tmp, run_dir / SOURCES)
     progress(MOMENT, 1.0, "the frozen moments are ready")
     return final
@@ -186,6 +188,8 @@ def ensure_sources(run_dir: str | Path, model: NSFFModel, progress: Progress = s
             _bake_subject(run_dir / SOURCES, model, subject)
         if not (run_dir / SOURCES / MOMENT / "moment.json").is_file():  # sources written before frozen moments
             _write_moment(run_dir / SOURCES, model, cfg)
+        if not (run_dir / SOURCES / LIVE / "live.json").is_file():  # sources written before the live player
+            _write_live(run_dir / SOURCES, model, cfg, subject)
     return SourceFrames(run_dir, model, cfg, exclude, subject)
 
 
@@ -197,6 +201,12 @@ def _write_moment(folder: Path, model: NSFFModel, cfg: TextureConfig) -> Path:
     meta = model.meta
     return write_moment(folder, meta.world_cameras(), float(meta.normalization["scale"]), meta.frame_intrinsics,
                         cfg.mask_dilate_px, carry=scene_flow_carry(model))
+
+
+def _write_live(folder: Path, model: NSFFModel, cfg: TextureConfig, subject: SubjectConfig) -> Path:
+    meta = model.meta
+    return write_live(folder, meta.world_cameras(), np.asarray(meta.normalization["average_pose"]),
+                      float(meta.normalization["scale"]), meta.frame_intrinsics, cfg, subject, meta.ndc.near)
 
 
 def scene_flow_carry(model: NSFFModel, chunk: int = 65536) -> Carry:
@@ -287,9 +297,7 @@ class SourceFrames:
         maps = np.load(self.folder / "maps" / f"{name}.npz")
         depth = maps["depth"].astype(np.float32)
         moving = read_mask(self.folder / "masks" / f"{name}.png")
-        grown = grow_mask(moving, self.cfg.mask_dilate_px)
-        # a soft edge (3 px box) so a static point's weight fades in as it leaves the mask: no seam
-        static_ok = 1.0 - cv2.blur(grown.astype(np.float32), (3, 3))
+        static_ok = static_weight(moving, self.cfg.mask_dilate_px)
         blur = maps["blur"].astype(np.float32) if "blur" in maps else np.zeros_like(depth)
         sharp = tx.sharpness(torch.from_numpy(blur), self.cfg.blur_px).numpy()
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(self.device)  # noqa: E731

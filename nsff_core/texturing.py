@@ -20,7 +20,8 @@ from nsff_core.rays import pinhole
 # one in the ULR ranking by this many radians of penalty (far past pi), so where fewer sources than the blend's
 # k are at hand it weighs ~1% of even a distant visible one: it neither colours the point nor lowers its
 # confidence
-_HIDDEN_PENALTY = 100.0
+HIDDEN_PENALTY = 100.0
+INSIDE_RAMP_PX = 2.0  # a source's view of a point fades out over this many pixels to its image's border
 
 
 def project_into(X: torch.Tensor, c2w: torch.Tensor, intr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,7 +42,7 @@ def sample_maps(maps: torch.Tensor, uv: torch.Tensor, width: int, height: int, m
     return out[..., 0].permute(0, 2, 1)
 
 
-def inside_weight(uv: torch.Tensor, width: int, height: int, ramp_px: float = 2.0) -> torch.Tensor:
+def inside_weight(uv: torch.Tensor, width: int, height: int, ramp_px: float = INSIDE_RAMP_PX) -> torch.Tensor:
     """1 well inside a W x H image, falling linearly to 0 over `ramp_px` pixels to its border: uv [K, R, 2] ->
     [K, R]."""
     u, v = uv.unbind(-1)
@@ -113,11 +114,11 @@ def resolution_penalty(X: torch.Tensor, eye: torch.Tensor, centres: torch.Tensor
 
 def ulr_weights(penalty: torch.Tensor, sees: torch.Tensor, k: int) -> torch.Tensor:
     """Unstructured lumigraph blending weights [K, R] from each source's penalty [K, R] (>= 0) and how surely it
-    sees the point, sees [K, R] in [0, 1]: a hidden source's penalty is raised by `_HIDDEN_PENALTY` (1 - sees),
+    sees the point, sees [K, R] in [0, 1]: a hidden source's penalty is raised by `HIDDEN_PENALTY` (1 - sees),
     the (k + 1)-th smallest penalty p_t is the threshold, and w = max(0, 1 - p / p_t) / p (each weight 0 where
     the ranking changes, so the blend has no seam). With K <= k sources there is no (k + 1)-th: every source
     weighs 1 / p. Not normalised."""
-    p = (penalty + _HIDDEN_PENALTY * (1.0 - sees)).clamp_min(1e-6)
+    p = (penalty + HIDDEN_PENALTY * (1.0 - sees)).clamp_min(1e-6)
     if p.shape[0] <= k:
         return 1.0 / p
     threshold = torch.kthvalue(p, k + 1, dim=0).values

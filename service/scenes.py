@@ -17,7 +17,7 @@ from worker import queue
 from worker.records import ACTIVE, new_id
 from nsff_core.prepare.options import SUBJECT_SHEET, SUBJECT_STAGE
 from worker.specs import PresetSpec
-from worker.storage import moment_key, prepared_key, upload_key
+from worker.storage import live_key, moment_key, prepared_key, upload_key
 
 
 def check_options(ctx: Context, opts: SceneOptions) -> dict:
@@ -215,6 +215,36 @@ def moment(ctx: Context, caller: Caller, sid: str, time: float) -> Moment:
     return Moment(keys, sizes, frame["time"], index["static"]["points"] + frame["points"])
 
 
+class Live(NamedTuple):
+    """The live player's data to send: its index (nsff_core.live_scene's live.json) and its frames' stored blocks."""
+
+    index: dict
+    keys: list[str]
+    sizes: list[int]
+
+
+def live(ctx: Context, caller: Caller, sid: str) -> Live:
+    """What the page's live player draws: the run's baked geometry, every source frame's block in the index's
+    order, each checked against the size the index states."""
+    rec = get(ctx, caller, sid)
+
+    def missing(why: str) -> ApiError:
+        return ApiError(404, "no_live", f"scene {sid} {why}")
+
+    if rec["state"] != "ready":
+        raise missing(f"is {rec['state']}: its live view is made when training ends; poll the scene")
+    folder = live_key(sid)
+    try:
+        index = json.loads(ctx.storage.read_bytes(f"{folder}/live.json"))
+    except FileNotFoundError:
+        raise missing("was trained before the live view was made: upload it again to play it live") from None
+    keys = [f"{folder}/{f['file']}" for f in index["frames"]]
+    sizes = [ctx.storage.size(k) for k in keys]
+    if sizes != [f["bytes"] for f in index["frames"]]:
+        raise missing("has lost part of its live view: upload it again to play it live")
+    return Live(index, keys, sizes)
+
+
 def subject_sheet(ctx: Context, caller: Caller, sid: str) -> Stored:
     """What prepare took as the subject: six frames with its silhouette tinted."""
     rec = get(ctx, caller, sid)
@@ -258,6 +288,7 @@ def view(rec: dict) -> dict:
             links["subject"] = f"/v1/scenes/{sid}/subject.jpg"
     if rec["state"] == "ready":
         links["moment"] = f"/v1/scenes/{sid}/moment"
+        links["live"] = f"/v1/scenes/{sid}/live.json"
     if rec.get("preview"):
         links["preview"] = f"/v1/scenes/{sid}/preview.png"
     return public(rec) | {"links": links}

@@ -383,6 +383,54 @@ def test_the_rasterised_render_draws_what_the_ray_marched_one_does(tiny, trained
     assert psnr(torch.from_numpy(read_rgb(shot.frames[1]) / 255.0).float(), torch.from_numpy(alone).float()) > 40
 
 
+def test_the_live_views_data_holds_the_rasterised_renders_meshes(trained):
+    """Training wrote the page's live view beside the sources: each frame's block holds the very faces the
+    rasterised render's static and moving meshes keep, and its depths, lifted with the frame's camera in the
+    scene's own frame, land where the render's normalised points do once taken back to that frame; its subject
+    box holds the subject layer's pixels at their placed depth."""
+    from nsff_core.baked_render import BakedRenderer
+    from nsff_core.files import read_json
+    from nsff_core.live_scene import decode_frame
+    from nsff_core.raster import grid_faces
+
+    model = load_trained_model(trained)
+    src, meta = SourceFrames(trained, model), model.meta
+    renderer = BakedRenderer.of(src)
+    index = read_json(trained / "sources" / "live" / "live.json")
+    assert [f["name"] for f in index["frames"]] == meta.names and index["meshes"] == 4
+    scale, pose = meta.normalization["scale"], np.asarray(meta.normalization["average_pose"])
+    with_subject = 0
+    for j in (0, 5, len(meta.names) - 1):
+        f = index["frames"][j]
+        block = decode_frame((trained / "sources" / "live" / f["file"]).read_bytes())
+        assert len((trained / "sources" / "live" / f["file"]).read_bytes()) == f["bytes"]
+        faces = grid_faces(block["height"], block["width"])
+        for part in ("static", "moving"):
+            assert torch.equal(faces[torch.from_numpy(block[part])], renderer._mesh(j, part).faces), (j, part)
+        c2w = np.asarray(f["c2w"]).reshape(4, 4)
+        assert np.allclose(c2w, meta.world_cameras()[j], atol=1e-9)
+        v, u = np.divmod(np.arange(block["width"] * block["height"]), block["width"])
+        d = block["depth"].reshape(-1)
+        cam = np.stack([(u + 0.5 - f["cx"]) / f["fx"] * d, -(v + 0.5 - f["cy"]) / f["fy"] * d, -d, np.ones_like(d)])
+        world = (c2w @ cam)[:3].T
+        mesh = renderer._mesh(j, "static").points.double().numpy()
+        expected = (pose @ np.c_[mesh / scale, np.ones(len(mesh))].T)[:3].T
+        used = np.unique(renderer._mesh(j, "static").faces.numpy())
+        err = np.linalg.norm(world[used] - expected[used], axis=1) / np.linalg.norm(expected[used] - c2w[:3, 3], axis=1)
+        assert err.max() < 2e-3, err.max()  # f16 depths: 1e-3 relative
+        baked = np.load(trained / "sources" / "subject" / f"{meta.names[j]}.npz")
+        alpha = baked["alpha"].astype(np.float32)
+        assert (block["subject"] is not None) == (src.subject_layer is not None and bool((alpha > 0).any()))
+        if block["subject"] is not None:
+            with_subject += 1
+            x0, y0, w, h = block["subject"]["box"]
+            assert (alpha[y0:y0 + h, x0:x0 + w] > 0).sum() == (alpha > 0).sum()  # the box holds all of it
+            on = alpha[y0:y0 + h, x0:x0 + w] > 0
+            assert np.allclose(block["subject"]["depth"][on], baked["depth"][y0:y0 + h, x0:x0 + w][on] / scale,
+                               rtol=2e-3)
+    print(f"frames with a subject in the live view: {with_subject} of 3")
+
+
 def test_render_modes(trained):
     from nsff_core.novel_views import render_view
 

@@ -45,6 +45,11 @@ def moment_key(scene_id: str) -> str:
     return f"{run_key(scene_id)}/sources/moment"
 
 
+def live_key(scene_id: str) -> str:
+    """A trained run's baked geometry for the page's live player (nsff_core.live_scene: run/sources/live)."""
+    return f"{run_key(scene_id)}/sources/live"
+
+
 def render_key(render_id: str) -> str:
     return f"renders/{render_id}"
 

@@ -111,6 +111,30 @@ def get_moment(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerD
         "Cache-Control": "private, max-age=3600"})  # a ready run's moments never change
 
 
+LIVE_TYPE = "application/vnd.bullettime.live"
+LIVE_RESPONSE = {200: {"description": "every source frame's block back to back, in live.json's order (each: b'BTL1', "
+                       "u32 width W, u32 height H, u32 flags (1: a subject), u32 JPEG bytes J; f16 view-axis depth "
+                       "[H, W]; the static and moving meshes' kept grid triangles as bits; with a subject its box, "
+                       "placed depth, alpha, label and kept triangles; the frame's JPEG; each part zero-padded to 4 "
+                       "bytes), in the cameras' frame", "content": {LIVE_TYPE: {"schema": {"type": "string",
+                                                                                             "format": "binary"}}}}}
+
+
+@router.get("/{scene_id}/live.json", summary="the live view's index: the frames' cameras, times and blocks' sizes",
+            responses=errors(404))
+def get_live_index(scene_id: SceneId, ctx: CtxDep, caller: CallerDep):
+    live = scenes.live(ctx, caller, scene_id)
+    return live.index | {"links": {"frames": f"{UPLOAD_PATH}/{scene_id}/live.bin"}}
+
+
+@router.get("/{scene_id}/live.bin", summary="the scene's baked geometry and frames, for the designer's live view",
+            response_class=Response, responses=LIVE_RESPONSE | errors(404))
+def get_live_frames(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):
+    live = scenes.live(ctx, caller, scene_id)
+    return stored_files(ctx.storage, live.keys, live.sizes, request, LIVE_TYPE,
+                        headers={"Cache-Control": "private, max-age=3600"})  # a ready run's never change
+
+
 @router.get("/{scene_id}/subject.jpg", summary="what prepare took as the subject: six frames, its silhouette tinted",
             response_class=FileResponse, responses=errors(404, 409))
 def get_subject(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerDep):

@@ -5,6 +5,7 @@
 import * as THREE from './vendor/three-0.187.0.min.js';
 import { get, getBytes, getResponse } from './api.js';
 import { duration, field, h, replace } from './dom.js';
+import { LiveScene, parseLive } from './live_view.js';
 
 const PREVIEW_FRAMES = 16; // a preview renders at most this many frames at a quarter of the size
 const PREVIEW_SHORT_SIDE = 160;
@@ -111,7 +112,31 @@ class View3D {
     this.draw();
   }
 
-  draw() { this.renderer.render(this.scene, this.camera); }
+  draw() {
+    if (this.through && this.live) this.lookThrough(this.through.cp, this.through.i);
+    else this.renderer.render(this.scene, this.camera);
+  }
+
+  // The scene's live view (live_view.js): from now on a view through a path camera is drawn from it, textured
+  // as the render draws it, instead of the frozen moment's points.
+  setLive(live) {
+    this.live = live;
+    if (this.through) this.lookThrough(this.through.cp, this.through.i);
+  }
+
+  // The live picture's size: the shot's, fitted into the canvas's drawing buffer (never larger than the shot).
+  liveSize(cp) {
+    const w = cp.render_width, ht = cp.render_height, b = this.renderer.getDrawingBufferSize(new THREE.Vector2());
+    const s = Math.min(1, b.x / w, b.y / ht);
+    return [Math.max(2, Math.round(w * s)), Math.max(2, Math.round(ht * s))];
+  }
+
+  // The live view through c2w (Matrix4) with vertical fov (degrees) at time t, shown in the canvas.
+  drawLive(c2w, fov, t, cp) {
+    const [w, ht] = this.liveSize(cp);
+    this.live.show(this.live.render(c2w, fov, t, w, ht));
+    this.liveDraws = (this.liveDraws || 0) + 1;
+  }
 
   // Captured cameras (grey frustums) and the scene's sparse points; frames the view on them (`frame`).
   setCapture(cams, points) {
@@ -194,8 +219,22 @@ class View3D {
     this.camera.matrix.decompose(this.camera.position, this.camera.quaternion, this.camera.scale);
     this.camera.fov = c.fov ?? this.home.fov;
     this.camera.updateProjectionMatrix();
-    this.renderer.render(this.scene, this.camera);
     this.through = { cp, i };
+    if (this.live) this.drawLive(this.camera.matrix, this.camera.fov, c.render_time ?? 0.5, cp);
+    else this.renderer.render(this.scene, this.camera);
+  }
+
+  // The live view between path cameras i and i + 1, the share f of the way (position and time linear, the
+  // rotation spherical): a flight drawn at every animation frame, not only at the shot's own frames.
+  drawBetween(cp, i, f) {
+    const a = cp.camera_path[i], b = cp.camera_path[Math.min(i + 1, cp.camera_path.length - 1)];
+    const [pa, qa, pb, qb, s] = [new THREE.Vector3(), new THREE.Quaternion(), new THREE.Vector3(),
+      new THREE.Quaternion(), new THREE.Vector3()];
+    matrix(a.camera_to_world).decompose(pa, qa, s);
+    matrix(b.camera_to_world).decompose(pb, qb, s);
+    const m = new THREE.Matrix4().compose(pa.lerp(pb, f), qa.slerp(qb, f), new THREE.Vector3(1, 1, 1));
+    const fov = (a.fov ?? this.home.fov) * (1 - f) + (b.fov ?? this.home.fov) * f;
+    this.drawLive(m, fov, (a.render_time ?? 0.5) * (1 - f) + (b.render_time ?? 0.5) * f, cp);
   }
 
   overlays(on) {
@@ -205,7 +244,8 @@ class View3D {
 
   // Flies the view through the path's cameras from camera `from`, at the shot's own pace times `speed` (each
   // camera held for 1 / (fps * speed) s, so the flight lasts as long as the shot does at speed 1), then back to
-  // the orbit view; onFrame(i, position) after each camera shown. A second call stops a flight under way.
+  // the orbit view; onFrame(i, position) after each camera shown. With the live view every animation frame is
+  // drawn, between the cameras too. A second call stops a flight under way.
   fly(cp, { from = 0, speed = 1, onFrame, onEnd } = {}) {
     if (this.flight) { this.land(); return; }
     const n = cp.camera_path.length, rate = (cp.fps || 30) * speed;
@@ -221,8 +261,10 @@ class View3D {
         return;
       }
       if (i !== shown) { this.lookThrough(cp, i); shown = i; onFrame?.(i, this.camera.position); }
+      else if (this.live) this.drawBetween(cp, i, (performance.now() - t0) / 1000 * rate - i);
       this.flight.raf = requestAnimationFrame(step);
     };
+    this.liveDraws = 0;
     this.flight = { raf: requestAnimationFrame(step), onEnd, from, started: t0 + from / rate * 1000 };
   }
 
@@ -243,7 +285,7 @@ class View3D {
     this.controls.enabled = true;
     this.overlays(true);
     this.draw();
-    flight?.onEnd?.(performance.now() - flight.started, flight.done === true && flight.from === 0);
+    flight?.onEnd?.(performance.now() - flight.started, flight.done === true && flight.from === 0, this.liveDraws);
   }
 
   // The render path: a line through its centres and a frustum every few cameras, coloured by render time.
@@ -273,6 +315,7 @@ class View3D {
 
   dispose() {
     this.land();
+    this.live?.dispose();
     this.resize.disconnect();
     this.controls.dispose();
     this.scene.traverse((o) => { o.geometry?.dispose(); o.material?.dispose(); });
@@ -332,6 +375,8 @@ export function shotDesigner(slot, scene, submit) {
     'aria-label': 'Look through one camera of the path' });
   const scrubOut = h('output', { for: 'path-scrub', id: 'path-scrub-at' }, '');
   const overview = h('button', { type: 'button', id: 'path-overview', hidden: true }, 'Back to the overview');
+  const saveView = h('button', { type: 'button', id: 'view-save', hidden: true }, 'Save this view (PNG, the shot\'s size)');
+  const liveStatus = h('p', { class: 'caption', id: 'live-status', 'aria-live': 'polite' }, '');
   const alert = h('p', { class: 'alert', role: 'alert', id: 'designer-error', hidden: true });
 
   const preset = h('select', { name: 'preset', id: 'path-preset' },
@@ -385,8 +430,9 @@ export function shotDesigner(slot, scene, submit) {
       h('button', { type: 'button', onclick: () => uploadInput.click() }, 'Upload path JSON'), uploadInput),
     h('div', { class: 'actions' }, previewButton, renderButton));
   slot.append(h('div', { class: 'designer' }, h('div', { class: 'view-wrap' }, canvas,
-    h('div', { class: 'actions' }, flyButton, flySpeed, overview),
-    h('div', { class: 'slider flight' }, scrub, scrubOut), momentStatus, caption, span, legend), controls), alert);
+    h('div', { class: 'actions' }, flyButton, flySpeed, overview, saveView),
+    h('div', { class: 'slider flight' }, scrub, scrubOut), liveStatus, momentStatus, caption, span, legend), controls),
+  alert);
 
   let view = null;
   let current = null; // the camera path shown (and posted), nerfstudio JSON
@@ -506,11 +552,16 @@ export function shotDesigner(slot, scene, submit) {
     canvas.dataset.viewFrame = i;
     canvas.dataset.viewPosition = JSON.stringify(view.camera.position.toArray());
   }
-  function landed(ms, whole) {
+  function landed(ms, whole, draws) {
     flyButton.textContent = '▶ Look through the path';
     canvas.dataset.flying = 'false';
-    overview.hidden = true;
+    overview.hidden = saveView.hidden = true;
     if (whole) canvas.dataset.flightMs = Math.round(ms);
+    if (whole && view.live && draws) { // the frames the page drew a second while flying: what a studio sees
+      const fps = draws / (ms / 1000);
+      canvas.dataset.liveFps = fps.toFixed(1);
+      liveStatus.textContent = `${liveText} · played live at ${Math.round(fps)} frames a second`;
+    }
   }
   flyButton.addEventListener('click', () => {
     if (!current || !view) return;
@@ -529,8 +580,54 @@ export function shotDesigner(slot, scene, submit) {
     view.lookThrough(current, Number(scrub.value));
     at(Number(scrub.value));
     overview.hidden = false;
+    saveView.hidden = !view.live;
   });
-  overview.addEventListener('click', () => { view?.land(); overview.hidden = true; scrubOut.textContent = ''; });
+  overview.addEventListener('click', () => {
+    view?.land();
+    overview.hidden = saveView.hidden = true;
+    scrubOut.textContent = '';
+  });
+
+  // The view through the slider's camera at the shot's own size, as a PNG: what the render will give for it.
+  saveView.addEventListener('click', () => {
+    if (!current || !view?.live) return;
+    const i = Number(scrub.value), c = current.camera_path[i], w = current.render_width, ht = current.render_height;
+    const out = view.live.render(matrix(c.camera_to_world), c.fov ?? view.home.fov, c.render_time ?? 0.5, w, ht);
+    const rgba = view.live.pixels(out);
+    view.draw(); // the canvas's own picture again
+    const pic = h('canvas', { width: w, height: ht });
+    pic.getContext('2d').putImageData(new ImageData(new Uint8ClampedArray(rgba.buffer), w, ht), 0, 0);
+    pic.toBlob((blob) => {
+      const a = h('a', { href: URL.createObjectURL(blob), download: `${scene.name || scene.id}-camera-${i + 1}.png` });
+      a.click();
+      setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+    }, 'image/png');
+  });
+
+  // The live view: the run's baked geometry and frames (once, when training has ended), drawn whenever the view
+  // looks through the path. Its status says what was sent and how long it took to come up.
+  let liveLink = scene.links.live, liveText = '', liveAsked = false;
+  async function loadLive() {
+    if (!view || !liveLink || liveAsked) return;
+    liveAsked = true;
+    const t0 = performance.now();
+    liveStatus.textContent = 'Loading the live view…';
+    try {
+      const index = await get(liveLink);
+      const data = await getBytes(index.links.frames);
+      const live = await new LiveScene(index, parseLive(index, data), view.renderer).ready();
+      view.setLive(live);
+      const [w, ht] = index.size;
+      liveText = `Live view: ${index.frames.length} frames at ${w}×${ht}, ${(data.byteLength / 1e6).toFixed(1)} MB, ` +
+        `ready in ${((performance.now() - t0) / 1000).toFixed(1)} s; look through the path to see the shot as it ` +
+        'will render';
+      liveStatus.textContent = liveText;
+      Object.assign(liveStatus.dataset, { frames: index.frames.length, bytes: data.byteLength, ready: 'true' });
+    } catch (err) {
+      liveStatus.textContent = `The live view could not be loaded (${err.message}); the frozen moment's points stand ` +
+        'in for it';
+    }
+  }
 
   function download() {
     if (!current) return;
@@ -639,6 +736,7 @@ export function shotDesigner(slot, scene, submit) {
       caption.dataset.cameras = cams.length;
       caption.dataset.points = n;
       caption.textContent = counts;
+      loadLive();
       if (momentLink) momentSoon(0);
       else momentStatus.textContent = 'The scene frozen in 3D appears here once training has finished.';
       await refreshPath();
@@ -652,6 +750,7 @@ export function shotDesigner(slot, scene, submit) {
       latest = s;
       showEstimate();
       if (s.links.moment && !momentLink) { momentLink = s.links.moment; if (view?.cams) momentSoon(0); }
+      if (s.links.live && !liveLink) { liveLink = s.links.live; if (view?.cams) loadLive(); }
     },
     dispose() { clearTimeout(timer); clearTimeout(momentTimer); momentSeq++; view?.dispose(); },
   };
