@@ -65,6 +65,29 @@ def check_moment(c, scene: dict, cams: dict) -> None:
     assert head.status_code == 200 and int(head.headers["content-length"]) == len(r.content)
 
 
+def check_live(c, scene: dict, cams: dict) -> None:
+    """The live view's data: its index names every frame with the cameras' own poses and times and states each
+    block's size, which live.bin sends back to back (the whole size in its Content-Length, also for a HEAD)."""
+    from nsff_core.live_scene import decode_frame
+
+    index = c.get(scene["links"]["live"])
+    assert index.status_code == 200, index.text
+    index = index.json()
+    assert [f["time"] for f in index["frames"]] == pytest.approx([f["time"] for f in cams["frames"]])
+    for f, cam in zip(index["frames"], cams["frames"]):
+        assert np.allclose(np.reshape(f["c2w"], (4, 4)), cam["transform_matrix"], atol=1e-5)
+    r = c.get(index["links"]["frames"])
+    assert r.status_code == 200 and r.headers["content-type"] == "application/vnd.bullettime.live"
+    assert len(r.content) == index["bytes"] == sum(f["bytes"] for f in index["frames"]) == int(r.headers["content-length"])
+    at = 0
+    for f in index["frames"]:
+        block = decode_frame(r.content[at:at + f["bytes"]])
+        assert (block["width"], block["height"]) == tuple(index["size"]) and block["static"].any()
+        at += f["bytes"]
+    head = c.head(index["links"]["frames"])
+    assert head.status_code == 200 and int(head.headers["content-length"]) == index["bytes"]
+
+
 def test_upload_train_render_download(stack, small_clip, tmp_path):
     key, hook_secret = stack.create_key("studio")
     hooks = Receiver(fail_first=True)
@@ -80,6 +103,8 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
             if (scene["state"], scene["stage"]) not in seen:  # no frozen moment before training has ended
                 r = c.get(f"/v1/scenes/{sid}/moment")
                 assert r.status_code == 404 and r.json()["error"]["code"] == "no_moment", r.text
+                r = c.get(f"/v1/scenes/{sid}/live.bin")
+                assert r.status_code == 404 and r.json()["error"]["code"] == "no_live", r.text
             seen.add((scene["state"], scene["stage"]))
             assert time.monotonic() < deadline, scene
             time.sleep(0.2)
@@ -102,8 +127,10 @@ def test_upload_train_render_download(stack, small_clip, tmp_path):
         cams = c.get(f"/v1/scenes/{sid}/cameras").json()
         assert len(cams["frames"]) == 16 and "transform_matrix" in cams["frames"][0]
         check_moment(c, scene, cams)
+        check_live(c, scene, cams)
         with stack.client(stack.create_key("moment-neighbour")[0]) as other:
-            assert other.get(scene["links"]["moment"]).status_code == 404
+            for link in (scene["links"]["moment"], scene["links"]["live"], f"/v1/scenes/{sid}/live.bin"):
+                assert other.get(link).status_code == 404, link
 
         # a path designed from the preset, posted back; and a preset by name: many renders per scene
         path = c.get(f"/v1/scenes/{sid}/paths/bullet", params={"frames": 8, "width": 96, "height": 54}).json()

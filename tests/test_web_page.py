@@ -226,6 +226,7 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
                                              "v.videoHeight]))") == [96, 54]  # at least 160 px, at most the shot
     assert preview.locator("video").evaluate("v => v.getBoundingClientRect().width") <= 4 * 96  # not stretched
     expect(preview).to_contain_text("a quick preview: smaller, fewer frames and samples")
+    check_live_view(stack, key, page, shots, preview.get_attribute("data-render"))
     expect(preview).not_to_contain_text("the fields' colours only")  # textured from the clip's frames by default
     page.get_by_label(re.compile("Colours from your clip's frames")).uncheck()  # the full render with the fields'
     render = page.get_by_role("button", name="Render", exact=True)
@@ -373,6 +374,58 @@ def check_frozen_moment(stack, key, page, shots) -> None:
     page.get_by_label("Frames per second").fill("30")  # the shot the test renders next, at the default rate
     expect(page.locator("#designer-caption")).to_have_attribute("data-path-fps", "30", timeout=10_000)
     shots(page, "designer")
+
+
+def check_live_view(stack, key, page, shots, preview_id: str) -> None:
+    """The designer plays the shot live from the run's baked geometry (WebGL): looking through each path camera it
+    draws what the rasterised render drew for that camera (its view saved at the shot's size against the quick
+    preview's frame of the same path: 25 dB or more over the path, none below 23; two rasterisers part at a few
+    triangle edges of this clip's fine texture), and a flight through the path is drawn at 15 frames a second or
+    more, as the page itself measures."""
+    import cv2
+    import numpy as np
+
+    from nsff_core.metrics import psnr
+
+    status = page.locator("#live-status")
+    expect(status).to_have_attribute("data-ready", "true", timeout=30_000)
+    with stack.client(key) as c:
+        rec = c.get(f"/v1/renders/{preview_id}").json()
+        assert rec["result"]["renderer"] == "rasterised", rec["result"]
+        index = c.get(f"/v1/scenes/{rec['scene_id']}/live.json").json()
+        frames = [cv2.imdecode(np.frombuffer(c.get(f"/v1/renders/{preview_id}/frames/{i}.png").content, np.uint8),
+                               cv2.IMREAD_COLOR) for i in range(8)]
+    assert int(status.get_attribute("data-bytes")) == index["bytes"]
+    expect(status).to_contain_text(f"{len(index['frames'])} frames at 160×90")
+    scrub = page.locator("#path-scrub")
+    between = []
+    for i, rendered in enumerate(frames):
+        scrub.evaluate(f"el => {{ el.value = '{i}'; el.dispatchEvent(new Event('input', {{bubbles: true}})); }}")
+        with page.expect_download() as dl:
+            page.locator("#view-save").click()
+        drawn = cv2.imread(dl.value.path(), cv2.IMREAD_COLOR)
+        assert drawn.shape == rendered.shape == (54, 96, 3), (drawn.shape, rendered.shape)
+        between.append(float(psnr(drawn / 255.0, rendered / 255.0)))
+    print("live view against the rendered frames, path cameras 1-8: " + ", ".join(f"{b:.2f}" for b in between) +
+          f" dB (mean {np.mean(between):.2f})")
+    assert np.mean(between) >= 25 and min(between) >= 23, between
+    shots(page, "designer-live")
+    page.locator("#path-overview").click()
+    # the flight at a camera every 1/4 s: drawn at every animation frame, between the cameras too
+    page.get_by_label("Frames per second").fill("4")
+    caption = page.locator("#designer-caption")
+    expect(caption).to_have_attribute("data-path-fps", "4", timeout=10_000)
+    canvas = page.locator("canvas.view3d")
+    scrub.evaluate("el => { el.value = '7'; }")  # from the last camera a flight starts at the first
+    canvas.evaluate("c => { delete c.dataset.liveFps; }")
+    page.locator("#path-fly").click()
+    expect(canvas).to_have_attribute("data-flying", "false", timeout=20_000)
+    fps = float(canvas.get_attribute("data-live-fps"))
+    print(f"live flight at 96x54: {fps} frames a second")
+    assert fps >= 15, fps
+    expect(status).to_contain_text("played live at")
+    page.get_by_label("Frames per second").fill("30")  # the shot the test renders next
+    expect(caption).to_have_attribute("data-path-fps", "30", timeout=10_000)
 
 
 def check_players_fit(stack, key, page, shots) -> None:

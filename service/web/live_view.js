@@ -3,8 +3,9 @@
 // /v1/scenes/{id}/live.json and live.bin). A view at time t through camera c2w:
 //   static   the static meshes of the MESHES frames nearest the view in viewing direction, the nearest drawn first
 //            and the others only into its holes (the stencil); each a frame's pixel grid lifted by its depth in
-//            the vertex shader, each fragment's surface point recoloured from the nearest frames that see it with
-//            unstructured-lumigraph weights (ViewTexture.colour_static), its mesh's own colour where none does
+//            the vertex shader, coloured by the frame's own pixels; then each static pixel's surface point (from
+//            the depth buffer) recoloured from the nearest frames that see it with unstructured-lumigraph weights
+//            (ViewTexture.colour_static), its mesh's own colour where none does
 //   movers   the moving mesh of the frame nearest t, in the same depth buffer
 //   holes    filled by pull-push (the render's `pull_push`): a pyramid of weighted means, then each level's holes
 //            take the next coarser level's colour
@@ -64,32 +65,17 @@ export function gridIndex(bits, w, h) {
   return Uint32Array.from(out);
 }
 
+// A mesh's vertices, lifted and coloured once on the CPU (`lifted`): in software WebGL a texture read a vertex
+// made the meshes 5x slower. The subject's carry their alpha and label: shifted toward the neighbouring frame.
 const MESH_VS = `
-uniform sampler2D depthMap;
-uniform sampler2D colourMap;
-uniform sampler2D subjectMap;
-uniform mat4 frameC2w;
-uniform vec4 intr;
-uniform vec2 boxOrigin;
+in vec4 rgba;
+in float label;
 uniform float depthScale;
-uniform bool isSubject;
 uniform vec3 shift[${MAX_LABELS}];
 out vec4 vColour;
-out vec3 vWorld;
 void main() {
-  ivec2 px = ivec2(position.xy);
-  ivec2 full = px + ivec2(boxOrigin);
-  float d = texelFetch(depthMap, px, 0).r;
-  vec2 uv = vec2(full) + 0.5;
-  vec4 world = frameC2w * vec4((uv.x - intr.z) / intr.x * d, -(uv.y - intr.w) / intr.y * d, -d, 1.0);
-  vColour = vec4(texelFetch(colourMap, full, 0).rgb, 1.0);
-  if (isSubject) {
-    vec4 s = texelFetch(subjectMap, px, 0);
-    vColour.a = s.r;
-    world.xyz += shift[int(round(s.g * 255.0)) % ${MAX_LABELS}];
-  }
-  vWorld = world.xyz;
-  vec4 view = viewMatrix * world;
+  vColour = rgba;
+  vec4 view = viewMatrix * vec4(position + shift[int(label) % ${MAX_LABELS}], 1.0);
   // scaled toward the eye: the same pixel, a depth depthScale times its own (the subject's occlusion tolerance)
   gl_Position = projectionMatrix * vec4(view.xyz * depthScale, 1.0);
 }`;
@@ -113,8 +99,23 @@ const candidate = (k) => `
     p[${k}] = max(atan(length(cross(a, b)), dot(a, b)) + resWeight * max(0.0, length(b) / max(length(a), 1e-9) - 1.0)
       + hidden * (1.0 - sees[${k}]), 1e-6);
   }`;
+// A mesh's fragments: its own colour; alpha 1 on a static mesh, 0.5 on a moving one (so the recolouring pass
+// knows which pixels are static), the subject's own alpha on the subject's.
 const MESH_FS = `
-uniform bool recolour;
+uniform float flag;
+uniform bool isSubject;
+in vec4 vColour;
+out vec4 colour;
+void main() { colour = isSubject ? vColour : vec4(vColour.rgb, flag); }`;
+// The static pixels recoloured, once each (as the render recolours its z-buffer's static pixels): each pixel's
+// surface point X from the depth buffer, looked up in the candidate frames; out: (colour, 1) where a mesh drew,
+// (0, 0, 0, 0) in the holes, for pull-push.
+const RECOLOUR_FS = `
+uniform sampler2D surface;
+uniform sampler2D surfaceDepth;
+uniform mat4 invProjection;
+uniform mat4 viewC2w;
+uniform vec2 outSize;
 ${[0, 1, 2, 3].map((k) => `uniform sampler2D candImage${k};\nuniform sampler2D candDepth${k};\nuniform sampler2D candAux${k};`).join('\n')}
 uniform mat4 candW2c[${CANDIDATES}];
 uniform vec4 candIntr[${CANDIDATES}];
@@ -124,13 +125,14 @@ uniform int blend;
 uniform vec3 eye;
 uniform vec2 srcSize;
 uniform float tolerance, near, resWeight, hidden, ramp;
-in vec4 vColour;
-in vec3 vWorld;
 out vec4 colour;
 void main() {
-  colour = vColour;
-  if (!recolour) return;
-  vec3 X = vWorld;
+  ivec2 px = ivec2(gl_FragCoord.xy);
+  vec4 own = texelFetch(surface, px, 0);
+  if (own.a < 0.75) { colour = own.a > 0.25 ? vec4(own.rgb, 1.0) : vec4(0.0); return; }
+  vec4 ndc = vec4(gl_FragCoord.xy / outSize * 2.0 - 1.0, texelFetch(surfaceDepth, px, 0).r * 2.0 - 1.0, 1.0);
+  vec4 view = invProjection * ndc;
+  vec3 X = (viewC2w * vec4(view.xyz / view.w, 1.0)).xyz;
   float sees[${CANDIDATES}], sharp[${CANDIDATES}], p[${CANDIDATES}];
   vec3 cols[${CANDIDATES}];
   ${[0, 1, 2, 3].map(candidate).join('')}
@@ -155,8 +157,7 @@ void main() {
   }
   // blend_sources: the colour of the weight that sees the point, trusted as far as that share goes
   float conf = total > 0.0 ? seenWeight / total : 0.0;
-  vec3 tex = sum / max(seenWeight, 1e-12);
-  colour = vec4(conf * tex + (1.0 - conf) * vColour.rgb, 1.0);
+  colour = vec4(conf * sum / max(seenWeight, 1e-12) + (1.0 - conf) * own.rgb, 1.0);
 }`;
 const QUAD_VS = `void main() { gl_Position = vec4(position.xy, 0.0, 1.0); }`;
 const PULL_FS = `
@@ -227,6 +228,31 @@ function dataTexture(data, w, h, format, type) {
   return t;
 }
 
+// f16 bits -> numbers, by table
+const HALF = (() => {
+  const t = new Float32Array(65536);
+  for (let h = 0; h < 65536; h++) {
+    const sign = h >> 15 ? -1 : 1, e = (h >> 10) & 31, m = h & 1023;
+    t[h] = e === 0 ? sign * m * 2 ** -24 : e === 31 ? (m ? NaN : sign * Infinity) : sign * (1 + m / 1024) * 2 ** (e - 15);
+  }
+  return t;
+})();
+
+// A w x h block of a frame's pixels (its top-left at x0, y0) lifted by their view-axis depths (f16 bits) through
+// the frame's camera: world positions [w h 3] (the render's `lift`: pixel centres, OpenGL axes).
+export function lifted(depth, w, h, c2w, f, x0 = 0, y0 = 0) {
+  const e = c2w.elements, out = new Float32Array(3 * w * h); // column-major
+  for (let r = 0, k = 0; r < h; r++) {
+    for (let c = 0; c < w; c++, k++) {
+      const d = HALF[depth[k]], x = (x0 + c + 0.5 - f.cx) / f.fx * d, y = -(y0 + r + 0.5 - f.cy) / f.fy * d, z = -d;
+      out[3 * k] = e[0] * x + e[4] * y + e[8] * z + e[12];
+      out[3 * k + 1] = e[1] * x + e[5] * y + e[9] * z + e[13];
+      out[3 * k + 2] = e[2] * x + e[6] * y + e[10] * z + e[14];
+    }
+  }
+  return out;
+}
+
 const angle = (a, b) => Math.atan2(new THREE.Vector3().crossVectors(a, b).length(), a.dot(b));
 
 export class LiveScene {
@@ -240,7 +266,6 @@ export class LiveScene {
     const gl = renderer.getContext();
     this.type = gl.getExtension('EXT_color_buffer_float') || gl.getExtension('EXT_color_buffer_half_float')
       ? THREE.HalfFloatType : THREE.UnsignedByteType;
-    this.grids = new Map(); // "w x h" -> the grid's vertices (col, row, 0)
     this.gpu = new Map(); // frame index -> its textures and meshes, made when first drawn
     this.camera = new THREE.PerspectiveCamera();
     this.camera.matrixAutoUpdate = false;
@@ -264,6 +289,9 @@ export class LiveScene {
       for (const name of ['candImage', 'candDepth', 'candAux']) this.ulr[`${name}${k}`] = { value: null };
     }
     this.materials = {
+      recolour: shader(RECOLOUR_FS, { ...this.ulr, surface: { value: null }, surfaceDepth: { value: null },
+        invProjection: { value: new THREE.Matrix4() }, viewC2w: { value: new THREE.Matrix4() },
+        outSize: { value: new THREE.Vector2() } }),
       pull: shader(PULL_FS, { src: { value: null }, srcSize: { value: new THREE.Vector2() } }),
       push: shader(PUSH_FS, { level: { value: null }, coarse: { value: null }, size: { value: new THREE.Vector2() },
         coarsest: { value: false } }),
@@ -277,22 +305,18 @@ export class LiveScene {
   async ready() {
     this.images = await Promise.all(this.frames.map((f) => createImageBitmap(new Blob([f.jpeg], { type: 'image/jpeg' }),
       { imageOrientation: 'none', premultiplyAlpha: 'none', colorSpaceConversion: 'none' })));
+    const [w, h] = this.index.size, canvas = new OffscreenCanvas(w, h);
+    const ctx = canvas.getContext('2d', { willReadFrequently: true });
+    this.rgba = this.images.map((b) => { ctx.drawImage(b, 0, 0); return new Uint8Array(ctx.getImageData(0, 0, w, h).data.buffer); });
     return this;
   }
 
-  grid(w, h) {
-    const key = `${w}x${h}`;
-    if (!this.grids.has(key)) {
-      const p = new Float32Array(3 * w * h);
-      for (let r = 0, k = 0; r < h; r++) for (let c = 0; c < w; c++, k += 3) { p[k] = c; p[k + 1] = r; }
-      this.grids.set(key, new THREE.BufferAttribute(p, 3));
-    }
-    return this.grids.get(key);
-  }
-
-  mesh(position, bits, w, h, uniforms) {
+  // A mesh of a w x h pixel block: positions [w h 3], colours rgba [w h 4] (u8), labels [w h], kept-face bits.
+  mesh(positions, rgba, labels, bits, w, h, uniforms) {
     const g = new THREE.BufferGeometry();
-    g.setAttribute('position', position);
+    g.setAttribute('position', new THREE.BufferAttribute(positions, 3));
+    g.setAttribute('rgba', new THREE.BufferAttribute(rgba, 4, true));
+    g.setAttribute('label', new THREE.BufferAttribute(labels, 1));
     g.setIndex(new THREE.BufferAttribute(gridIndex(bits, w, h), 1));
     const m = new THREE.Mesh(g, new THREE.ShaderMaterial({ glslVersion: THREE.GLSL3, vertexShader: MESH_VS,
       fragmentShader: MESH_FS, uniforms, side: THREE.DoubleSide }));
@@ -314,26 +338,25 @@ export class LiveScene {
     for (let k = 0; k < f.w * f.h; k++) { weights[4 * k] = f.weight[k]; weights[4 * k + 1] = f.sharp[k]; }
     const aux = dataTexture(weights, f.w, f.h, THREE.RGBAFormat, THREE.UnsignedByteType);
     aux.minFilter = aux.magFilter = THREE.LinearFilter;
-    const base = (recolour = false) => ({ ...this.ulr, recolour: { value: recolour },
-      depthMap: { value: depth }, colourMap: { value: colour }, subjectMap: { value: null },
-      frameC2w: { value: this.cams[j] }, intr: { value: new THREE.Vector4(f.fx, f.fy, f.cx, f.cy) },
-      boxOrigin: { value: new THREE.Vector2() }, depthScale: { value: 1 }, isSubject: { value: false },
+    const base = (flag) => ({ flag: { value: flag }, depthScale: { value: 1 }, isSubject: { value: false },
       shift: { value: Array.from({ length: MAX_LABELS }, () => new THREE.Vector3()) } });
-    const grid = this.grid(f.w, f.h);
-    const out = { static: this.mesh(grid, f.static, f.w, f.h, base(true)),
-      moving: this.mesh(grid, f.moving, f.w, f.h, base()), subject: null, colour, depth, aux,
-      textures: [colour, depth, aux] };
+    const points = lifted(f.depth, f.w, f.h, this.cams[j], f), labels = new Float32Array(f.w * f.h);
+    const out = { static: this.mesh(points, this.rgba[j], labels, f.static, f.w, f.h, base(1)),
+      moving: this.mesh(points, this.rgba[j], labels, f.moving, f.w, f.h, base(0.5)), subject: null, colour, depth,
+      aux, textures: [colour, depth, aux] };
     const s = f.subject;
-    if (s) {
-      const attrs = new Uint8Array(4 * s.w * s.h);
-      for (let k = 0; k < s.w * s.h; k++) { attrs[4 * k] = s.alpha[k]; attrs[4 * k + 1] = s.label[k]; }
-      const sd = dataTexture(s.depth, s.w, s.h, THREE.RedFormat, THREE.HalfFloatType);
-      const sa = dataTexture(attrs, s.w, s.h, THREE.RGBAFormat, THREE.UnsignedByteType);
-      const u = { ...base(), depthMap: { value: sd }, subjectMap: { value: sa }, isSubject: { value: true },
-        boxOrigin: { value: new THREE.Vector2(s.x0, s.y0) },
-        depthScale: { value: 1 / (1 + this.index.occlusion_tolerance) } };
-      out.subject = this.mesh(this.grid(s.w, s.h), s.kept, s.w, s.h, u);
-      out.textures.push(sd, sa);
+    if (s) { // the box's pixels: the frame's colours with the layer's alpha, its labels
+      const rgba = new Uint8Array(4 * s.w * s.h), label = new Float32Array(s.w * s.h);
+      for (let r = 0, k = 0; r < s.h; r++) {
+        for (let c = 0; c < s.w; c++, k++) {
+          const at = 4 * ((s.y0 + r) * f.w + s.x0 + c);
+          rgba.set(this.rgba[j].subarray(at, at + 3), 4 * k);
+          rgba[4 * k + 3] = s.alpha[k];
+          label[k] = s.label[k];
+        }
+      }
+      const u = { ...base(1), isSubject: { value: true }, depthScale: { value: 1 / (1 + this.index.occlusion_tolerance) } };
+      out.subject = this.mesh(lifted(s.depth, s.w, s.h, this.cams[j], f, s.x0, s.y0), rgba, label, s.kept, s.w, s.h, u);
     }
     this.gpu.set(j, out);
     return out;
@@ -381,7 +404,7 @@ export class LiveScene {
     }
     const type = this.type;
     this.targets = { w, h, surface: target(w, h, type, { depth: true }), subject: target(w, h, type, { depth: true }),
-      pull: levels.slice(1).map((l) => target(l.w, l.h, type)), push: levels.map((l) => target(l.w, l.h, type, { linear: true })),
+      recoloured: target(w, h, type), pull: levels.slice(1).map((l) => target(l.w, l.h, type)), push: levels.map((l) => target(l.w, l.h, type, { linear: true })),
       out: target(w, h, THREE.UnsignedByteType, { linear: true }), levels };
     return this.targets;
   }
@@ -440,9 +463,17 @@ export class LiveScene {
     r.setRenderTarget(T.surface);
     r.clear(true, true, true);
     r.render(this.meshScene, cam);
+    // the static pixels recoloured from the candidate frames
+    const rc = this.materials.recolour.uniforms;
+    rc.surface.value = T.surface.texture;
+    rc.surfaceDepth.value = T.surface.depthTexture;
+    rc.invProjection.value.copy(cam.projectionMatrixInverse);
+    rc.viewC2w.value.copy(c2w);
+    rc.outSize.value.set(w, h);
+    this.pass(this.materials.recolour, T.recoloured);
     // holes: pull (weighted means down the pyramid), then push (each level's holes from the coarser one)
     const pull = this.materials.pull.uniforms;
-    let src = T.surface;
+    let src = T.recoloured;
     T.pull.forEach((to, k) => {
       pull.src.value = src.texture;
       pull.srcSize.value.set(T.levels[k].w, T.levels[k].h);
@@ -451,7 +482,7 @@ export class LiveScene {
     });
     const push = this.materials.push.uniforms;
     for (let k = T.levels.length - 1; k >= 0; k--) {
-      push.level.value = k === 0 ? T.surface.texture : T.pull[k - 1].texture;
+      push.level.value = k === 0 ? T.recoloured.texture : T.pull[k - 1].texture;
       push.coarse.value = k === T.levels.length - 1 ? null : T.push[k + 1].texture;
       push.coarsest.value = k === T.levels.length - 1;
       push.size.value.set(T.levels[k].w, T.levels[k].h);
@@ -505,8 +536,8 @@ export class LiveScene {
 
   disposeTargets() {
     if (!this.targets) return;
-    const { surface, subject, pull, push, out } = this.targets;
-    for (const t of [surface, subject, ...pull, ...push, out]) { t.depthTexture?.dispose(); t.dispose(); }
+    const { surface, recoloured, subject, pull, push, out } = this.targets;
+    for (const t of [surface, recoloured, subject, ...pull, ...push, out]) { t.depthTexture?.dispose(); t.dispose(); }
     this.targets = null;
   }
 
