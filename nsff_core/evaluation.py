@@ -75,13 +75,14 @@ def evaluate(model: NSFFModel, transforms: str | Path, mode: str = "full", rende
 
 
 def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progress: Progress = silent,
-                   sources: SourceFrames | None = None) -> dict:
+                   sources: SourceFrames | None = None, renderer: str = RENDERERS[0]) -> dict:
     """A scene's quality on its own held-out frames (`SceneData.hold_out`): each rendered at its camera and time
     and scored against the frame. Returns the means of PSNR, SSIM, LPIPS ("unavailable" without local AlexNet
     weights) and of the PSNR inside the frames' motion masks (`psnr_moving`: the subject's pixels; None where
     no frame has moving pixels), with the frames' indices and names: of the textured render where `sources` are
-    given (they must leave `frames` out: a frame is never its own source), with the fields' own figures under
-    "field_only"; of the fields' render without."""
+    given (they must leave `frames` out: a frame is never its own source), drawn by `renderer` (the shots' own by
+    default) and named under "renderer", with the fields' own figures under "field_only"; of the fields' render
+    without."""
     lpips = load_lpips(model.c2w.device)
     if sources is not None and set(frames) & set(sources.usable):
         raise ValueError("the held-out frames must not be sources of their own score: load the sources with "
@@ -92,7 +93,8 @@ def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progres
         gt, mask = data.images[k].to(c2w.device), data.masks[k].to(c2w.device)
         renders = {"field": render_frame(model, c2w, intr, t)["rgb"]}
         if sources is not None:  # what a shot at that camera and time shows (`novel_views.render_at`)
-            renders["textured"] = render_at(model, c2w, intr, float(model.meta.times[k]), sources=sources)
+            renders["textured"] = render_at(model, c2w, intr, float(model.meta.times[k]), sources=sources,
+                                            renderer=renderer)
         for name, img in renders.items():
             img = img.clamp(0, 1)
             moving = float(-10 * torch.log10(((img - gt) ** 2)[mask].mean().clamp_min(1e-10))) if mask.any() else None
@@ -107,7 +109,8 @@ def score_held_out(model: NSFFModel, data: SceneData, frames: list[int], progres
     names = {"frames": list(frames), "names": [model.meta.names[k] for k in frames]}
     if sources is None:
         return {**summary(shown["field"]), **names}
-    return {**summary(shown["textured"]), "textured": True, "field_only": summary(shown["field"]), **names}
+    return {**summary(shown["textured"]), "textured": True, "renderer": renderer, "field_only": summary(shown["field"]),
+            **names}
 
 
 @torch.no_grad()

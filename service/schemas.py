@@ -89,6 +89,8 @@ class Quality(BaseModel):
     names: list[str]
     textured: bool = Field(False, description="the figures are the textured render's (colours drawn from the "
                            "clip's other frames), as every render is by default")
+    renderer: str | None = Field(None, description="what drew the textured render scored: the shots' own renderer "
+                                 "(rasterised, unless the scene was scored before it was the shots')")
     field_only: dict[str, Any] | None = Field(None, description="the same figures for the fields' own colours")
     subject_sweep: dict[str, Any] | None = Field(
         None, description="how solid the moving subject is along a frozen bullet sweep (the held-out frames score "

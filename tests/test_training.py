@@ -152,10 +152,11 @@ def test_held_out_frames_are_never_trained_on_and_are_scored(tiny, tmp_path):
     assert field["psnr"] == pytest.approx(psnr(img.clamp(0, 1), trainer.data.images[5]), abs=0.05)
     assert field["psnr_moving"] is not None and field["psnr_moving"] != pytest.approx(field["psnr"], abs=1e-3)
     sources = SourceFrames(tmp_path / "run", model, exclude=[5])
-    assert 5 not in sources.usable and q["textured"] is True
+    assert 5 not in sources.usable and q["textured"] is True and q["renderer"] == "rasterised"  # the shots'
     layer = sources.subject_layer  # the shot's own render: the subject drawn from frames 4 or 6, never 5
     assert layer is None or 5 not in layer.usable
-    textured = render_at(model, model.c2w[5], model.meta.intrinsics, float(model.meta.times[5]), sources=sources)
+    textured = render_at(model, model.c2w[5], model.meta.intrinsics, float(model.meta.times[5]), sources=sources,
+                         renderer="rasterised")
     assert q["psnr"] == pytest.approx(psnr(textured.clamp(0, 1), trainer.data.images[5]), abs=0.05)
     assert q["psnr"] != pytest.approx(field["psnr"], abs=1e-3)
     with pytest.raises(ValueError, match="must not be sources"):

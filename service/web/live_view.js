@@ -267,6 +267,10 @@ export class LiveScene {
     this.type = gl.getExtension('EXT_color_buffer_float') || gl.getExtension('EXT_color_buffer_half_float')
       ? THREE.HalfFloatType : THREE.UnsignedByteType;
     this.gpu = new Map(); // frame index -> its textures and meshes, made when first drawn
+    // "j>k" -> frame k's static mesh cut to what can fill frame j's holes (`holeFill`); sharing the frame's
+    // buffers, they go with the renderer
+    this.fills = new Map();
+    this.drawn = new Map(); // frame j -> the pixels its static mesh keeps a face at
     this.camera = new THREE.PerspectiveCamera();
     this.camera.matrixAutoUpdate = false;
     this.meshScene = new THREE.Scene();
@@ -362,6 +366,57 @@ export class LiveScene {
     return out;
   }
 
+  // Frame k's static mesh as far as it can fill frame j's holes: the triangles with a corner (or a pixel next to
+  // one) that frame j does not draw itself: behind j's camera or off its image, where j's static mesh keeps no
+  // face, or where j's depth there disagrees (the render's depth_agreement). The rest lies on j's own surface,
+  // which the stencil keeps it out of anyway; in software WebGL the three hole-filling meshes drawn whole took
+  // 60% of a view's time.
+  holeFill(j, k) {
+    const key = `${j}>${k}`;
+    if (this.fills.has(key)) return this.fills.get(key);
+    const fj = this.frames[j], fk = this.frames[k], W = fj.w, H = fj.h, gk = this.frame(k).static;
+    if (!this.drawn.has(j)) { // the pixels j's static mesh keeps a face at
+      const at = new Uint8Array(W * H), idx = gridIndex(fj.static, W, H);
+      for (let i = 0; i < idx.length; i++) at[idx[i]] = 1;
+      this.drawn.set(j, at);
+    }
+    const drawn = this.drawn.get(j), e = new THREE.Matrix4().copy(this.cams[j]).invert().elements;
+    const pts = gk.geometry.getAttribute('position').array, n = fk.w * fk.h, open = new Uint8Array(n);
+    const { near, depth_tolerance: tol } = this.index.texture;
+    for (let v = 0; v < n; v++) {
+      const x = pts[3 * v], y = pts[3 * v + 1], z = pts[3 * v + 2];
+      const cx = e[0] * x + e[4] * y + e[8] * z + e[12], cy = e[1] * x + e[5] * y + e[9] * z + e[13];
+      const d = -(e[2] * x + e[6] * y + e[10] * z + e[14]);
+      const u = Math.floor(fj.fx * cx / d + fj.cx), r = Math.floor(-fj.fy * cy / d + fj.cy);
+      if (!(d > 0) || u < 1 || r < 1 || u >= W - 1 || r >= H - 1) { open[v] = 1; continue; }
+      const p = r * W + u, seen = HALF[fj.depth[p]];
+      open[v] = !drawn[p] || !(seen > 0) || Math.abs(2 * near * (1 / d - 1 / seen)) >= tol ? 1 : 0;
+    }
+    const grown = new Uint8Array(n); // a pixel's neighbours too: j's mesh ends a pixel short of its last one
+    for (let r = 0; r < fk.h; r++) {
+      for (let c = 0; c < fk.w; c++) {
+        if (!open[r * fk.w + c]) continue;
+        for (let dr = -1; dr <= 1; dr++) {
+          for (let dc = -1; dc <= 1; dc++) {
+            const rr = r + dr, cc = c + dc;
+            if (rr >= 0 && cc >= 0 && rr < fk.h && cc < fk.w) grown[rr * fk.w + cc] = 1;
+          }
+        }
+      }
+    }
+    const all = gk.geometry.getIndex().array, keep = [];
+    for (let t = 0; t < all.length; t += 3) {
+      if (grown[all[t]] || grown[all[t + 1]] || grown[all[t + 2]]) keep.push(all[t], all[t + 1], all[t + 2]);
+    }
+    const g = new THREE.BufferGeometry();
+    for (const name of ['position', 'rgba', 'label']) g.setAttribute(name, gk.geometry.getAttribute(name));
+    g.setIndex(new THREE.BufferAttribute(Uint32Array.from(keep), 1));
+    const m = new THREE.Mesh(g, gk.material);
+    m.frustumCulled = false;
+    this.fills.set(key, m);
+    return m;
+  }
+
   // The MESHES frames whose cameras see the point c2w looks at (at the typical depth) from the directions
   // nearest its own (SourceFrames.nearest).
   nearest(c2w, k = this.index.meshes) {
@@ -450,7 +505,7 @@ export class LiveScene {
     });
     this.meshScene.clear();
     near.forEach((j, k) => {
-      const m = this.frame(j).static;
+      const m = k === 0 ? this.frame(j).static : this.holeFill(near[0], j);
       Object.assign(m.material, { stencilWrite: true, stencilRef: 1,
         stencilFunc: k === 0 ? THREE.AlwaysStencilFunc : THREE.NotEqualStencilFunc,
         stencilZPass: k === 0 ? THREE.ReplaceStencilOp : THREE.KeepStencilOp });
