@@ -126,7 +126,8 @@ class View3D {
 
   // The live picture's size: the shot's, fitted into the canvas's drawing buffer (never larger than the shot).
   liveSize(cp) {
-    const w = cp.render_width, ht = cp.render_height, b = this.renderer.getDrawingBufferSize(new THREE.Vector2());
+    const [w, ht] = cp.render_width && cp.render_height ? [cp.render_width, cp.render_height] : this.live.index.size;
+    const b = this.renderer.getDrawingBufferSize(new THREE.Vector2());
     const s = Math.min(1, b.x / w, b.y / ht);
     return [Math.max(2, Math.round(w * s)), Math.max(2, Math.round(ht * s))];
   }
@@ -591,7 +592,9 @@ export function shotDesigner(slot, scene, submit) {
   // The view through the slider's camera at the shot's own size, as a PNG: what the render will give for it.
   saveView.addEventListener('click', () => {
     if (!current || !view?.live) return;
-    const i = Number(scrub.value), c = current.camera_path[i], w = current.render_width, ht = current.render_height;
+    const i = Number(scrub.value), c = current.camera_path[i];
+    const [w, ht] = current.render_width && current.render_height ? [current.render_width, current.render_height]
+      : view.live.index.size;
     const out = view.live.render(matrix(c.camera_to_world), c.fov ?? view.home.fov, c.render_time ?? 0.5, w, ht);
     const rgba = view.live.pixels(out);
     view.draw(); // the canvas's own picture again

@@ -48,7 +48,7 @@ export function parseLive(index, buffer) {
 }
 
 // The triangles of a w x h pixel grid (raster.grid_faces: each 2x2 block a, b / c, d makes (a, b, c), then all
-// (b, d, c)) whose bits are set -> Uint32Array of vertex indices.
+// (b, d, c)) whose bits are set -> vertex indices (16-bit where they fit: less to fetch a vertex).
 export function gridIndex(bits, w, h) {
   const cells = (h - 1) * (w - 1), out = [];
   for (let byte = 0; byte < bits.length; byte++) {
@@ -62,7 +62,7 @@ export function gridIndex(bits, w, h) {
       if (k < cells) out.push(a, a + 1, a + w); else out.push(a + 1, a + w + 1, a + w);
     }
   }
-  return Uint32Array.from(out);
+  return w * h <= 65536 ? Uint16Array.from(out) : Uint32Array.from(out);
 }
 
 // A mesh's vertices, lifted and coloured once on the CPU (`lifted`): in software WebGL a texture read a vertex
@@ -410,7 +410,7 @@ export class LiveScene {
     }
     const g = new THREE.BufferGeometry();
     for (const name of ['position', 'rgba', 'label']) g.setAttribute(name, gk.geometry.getAttribute(name));
-    g.setIndex(new THREE.BufferAttribute(Uint32Array.from(keep), 1));
+    g.setIndex(new THREE.BufferAttribute(all.constructor.from(keep), 1));
     const m = new THREE.Mesh(g, gk.material);
     m.frustumCulled = false;
     this.fills.set(key, m);
