@@ -23,7 +23,8 @@ Written beside the sources (`write_live`), in the frame of the scene's transform
         with a subject: u32 x0, y0, w, h (the box of its pixels); over the box: f16 depth [h, w] (its placed
                         depth), u8 alpha [h, w] (0-255), u8 label [h, w] (its id), u8 kept [2 (h - 1) (w - 1) / 8]
                         (its mesh's faces, of the box's grid)
-        the frame's image: a JPEG of J bytes (sRGB, W x H)
+        the frame's image: a PNG of J bytes (sRGB, W x H; lossless: a JPEG at quality 92, 35 dB from it,
+                                        cost the live view 0.2 dB against the render)
 """
 from __future__ import annotations
 
@@ -50,7 +51,6 @@ MAGIC = b"BTL1"
 HAS_SUBJECT = 1
 _HEADER = struct.Struct("<4s4I")  # 20 bytes
 _BOX = struct.Struct("<4I")
-JPEG_QUALITY = 92  # the frames' images: 3-4x smaller than PNG, ~40 dB from it
 
 
 def _pad(b: bytes) -> bytes:
@@ -71,22 +71,22 @@ def encode_frame(depth: np.ndarray, static: torch.Tensor, moving: torch.Tensor, 
     static weight and sharpness [H, W] in [0, 1], image
     [H, W, 3] uint8 sRGB, subject {"depth" [H, W], "alpha" [H, W] in [0, 1], "label" [H, W], "kept" [T]} or None."""
     H, W = depth.shape
-    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
-        raise RuntimeError("OpenCV could not encode a frame as JPEG")
-    parts = [_HEADER.pack(MAGIC, W, H, HAS_SUBJECT if subject else 0, len(jpeg)),
+        raise RuntimeError("OpenCV could not encode a frame as PNG")
+    parts = [_HEADER.pack(MAGIC, W, H, HAS_SUBJECT if subject else 0, len(png)),
              _pad(depth.astype("<f2").tobytes()), _bits(static), _bits(moving), _u8(weight), _u8(sharp)]
     if subject:
         parts += [_BOX.pack(*subject["box"]), _pad(subject["depth"].astype("<f2").tobytes()),
                   _u8(subject["alpha"]),
                   _pad(subject["label"].astype(np.uint8).tobytes()), _bits(subject["kept"])]
-    return b"".join(parts) + _pad(jpeg.tobytes())
+    return b"".join(parts) + _pad(png.tobytes())
 
 
 def decode_frame(data: bytes) -> dict:
     """A block back: {"width", "height", "depth", "static", "moving" ([T] bool), "weight", "sharp" ([H, W] in
     [0, 1]), "image" [H, W, 3], "subject"}."""
-    magic, W, H, flags, jpeg_bytes = _HEADER.unpack_from(data)
+    magic, W, H, flags, image_bytes = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise ValueError(f"not a live frame: magic {magic!r}")
     at, T = _HEADER.size, 2 * (H - 1) * (W - 1)
@@ -111,8 +111,8 @@ def decode_frame(data: bytes) -> dict:
         out["subject"] = {"box": (x0, y0, w, h), "depth": take(2 * h * w, "<f2", h * w).reshape(h, w).astype(np.float32),
                           "alpha": take(h * w, np.uint8, h * w).reshape(h, w).astype(np.float32) / 255,
                           "label": take(h * w, np.uint8, h * w).reshape(h, w), "kept": bits()}
-    jpeg = np.frombuffer(data, np.uint8, jpeg_bytes, at)
-    out["image"] = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    out["image"] = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8, image_bytes, at), cv2.IMREAD_COLOR),
+                                cv2.COLOR_BGR2RGB)
     return out
 
 

@@ -12,6 +12,11 @@ import torch
 # a triangle spanning more pixels than this on a side is not drawn: at that magnification a depth map's 1-pixel
 # quad is a stretched sheet across a depth step the mesh split missed, not a surface seen closer
 MAX_TRIANGLE_PX = 8
+# a pixel centre this close outside a triangle (in barycentric weight) is on its edge, so covered: a centre on a
+# shared vertex or edge (every pixel of a view from a source frame's own camera) is otherwise in no triangle
+# wherever rounding puts it a hair outside each, a hole
+EDGE_EPS = 1e-5
+BOX_EPS = 1e-4  # likewise a centre this close (pixels) outside a triangle's box
 _CHUNK = 1 << 22  # candidate pixels `rasterize` tries at once (bounds its memory: ~40 bytes each)
 
 
@@ -51,8 +56,8 @@ def rasterize_reference(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.T
     image = torch.zeros(height * width, C, device=dev, dtype=attrs.dtype)
     tri = verts[faces]  # [T, 3, 3]
     in_front = (tri[..., 2] > 1e-9).all(1)
-    lo = torch.floor(tri[..., :2].min(1).values - 0.5).long() + 1  # the first pixel whose centre may be inside
-    hi = torch.floor(tri[..., :2].max(1).values - 0.5).long()  # the last
+    lo = torch.ceil(tri[..., :2].min(1).values - 0.5 - BOX_EPS).long()  # the first pixel whose centre may be inside
+    hi = torch.floor(tri[..., :2].max(1).values - 0.5 + BOX_EPS).long()  # the last
     span = hi - lo
     keep = in_front & (span.max(1).values < max_px) & (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & \
         (lo[:, 0] < width) & (lo[:, 1] < height)
@@ -75,7 +80,7 @@ def rasterize_reference(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.T
         w1 = ((x2 - cx) * (y0 - cy) - (x0 - cx) * (y2 - cy)) / area
         w2 = 1.0 - w0 - w1
         inside = ok_area & (px <= hi[:, 0]) & (py <= hi[:, 1]) & (px >= 0) & (py >= 0) & (px < width) & \
-            (py < height) & (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+            (py < height) & (w0 >= -EDGE_EPS) & (w1 >= -EDGE_EPS) & (w2 >= -EDGE_EPS)
         t = torch.nonzero(inside).squeeze(1)
         w = torch.stack([w0[t], w1[t], w2[t]], -1)
         z = 1.0 / (w * inv_z[t]).sum(-1)
@@ -104,8 +109,8 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
     image = torch.zeros(height * width, C, device=dev, dtype=attrs.dtype)
     tri = verts[faces]
     in_front = (tri[..., 2] > 1e-9).all(1)
-    lo = torch.floor(tri[..., :2].min(1).values - 0.5).long() + 1
-    hi = torch.floor(tri[..., :2].max(1).values - 0.5).long()
+    lo = torch.ceil(tri[..., :2].min(1).values - 0.5 - BOX_EPS).long()  # a centre on the box's edge is in it
+    hi = torch.floor(tri[..., :2].max(1).values - 0.5 + BOX_EPS).long()
     span = (hi - lo).max(1).values
     keep = in_front & (span < max_px) & (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < width) & (lo[:, 1] < height)
     # each box cut to the image (no pixel outside it is drawn): its pixels need no test of the image's bounds
@@ -143,7 +148,7 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
         cx, cy = px.to(tri.dtype) + 0.5, py.to(tri.dtype) + 0.5
         w0 = a0[t] + b0[t] * cx + c0[t] * cy
         w1 = a1[t] + b1[t] * cx + c1[t] * cy
-        inside = (w0 >= 0) & (w1 >= 0) & (1.0 - w0 - w1 >= 0)
+        inside = (w0 >= -EDGE_EPS) & (w1 >= -EDGE_EPS) & (1.0 - w0 - w1 >= -EDGE_EPS)
         t, px, py, w0, w1 = t[inside], px[inside], py[inside], w0[inside], w1[inside]
         z = 1.0 / (w0 * inv_z[t, 0] + w1 * inv_z[t, 1] + (1.0 - w0 - w1) * inv_z[t, 2])
         key = z.double() if rank is None else z.double() + rank[t]

@@ -88,3 +88,21 @@ def test_a_lower_priority_hides_a_higher_one_whatever_their_depths():
     assert z[1, 1] == 3 and img[1, 1, 0] == 3 and z[5, 1] == 1 and img[5, 1, 0] == 1
     img, z = rasterize(verts, faces, attrs, 8, 8)
     assert z[1, 1] == 1 and img[1, 1, 0] == 1
+
+
+def test_a_frames_mesh_seen_from_its_own_camera_covers_every_pixel_with_its_own_colour():
+    """Every pixel centre of a view from the frame's own camera lies on a vertex of its mesh, shared by up to six
+    triangles: each is covered (none lost to rounding a hair outside all of them, nor to a box that starts a pixel
+    late) and takes exactly its own pixel's colour, in both rasterisers."""
+    rng = np.random.default_rng(5)
+    depth = torch.from_numpy(2.0 + 0.2 * rng.random((32, 48)))
+    c2w = torch.from_numpy(look_at(np.array([0.3, -0.2, 0.5]), np.array([0.0, 0.0, -2.0])))
+    points = lift(depth, c2w, INTR)
+    faces = grid_triangles(torch.ones(32, 48, dtype=torch.bool), depth, 1.0)
+    uv, z = project_into(points[None], c2w[None], _row(INTR))
+    verts = torch.cat([uv[0], z[0, :, None]], 1)
+    colours = torch.from_numpy(rng.random((32 * 48, 3)))
+    for draw in (rasterize, rasterize_reference):
+        image, zbuf = draw(verts, faces, colours, 48, 32)
+        assert torch.isfinite(zbuf).all(), (draw.__name__, int((~torch.isfinite(zbuf)).sum()))
+        assert torch.allclose(image.reshape(-1, 3), colours, atol=1e-6), draw.__name__

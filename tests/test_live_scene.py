@@ -10,7 +10,7 @@ from nsff_core.raster import grid_faces
 
 def test_a_frame_block_reads_back_as_written():
     """A 5x4 frame with a 3x2 subject box: the depths to f16's precision, every kept-face bit, the weights to a
-    255th, the box and its alpha / labels, the image to JPEG's; every part starts 4-byte aligned (the page reads
+    255th, the box and its alpha / labels, the image exactly; every part starts 4-byte aligned (the page reads
     them in place)."""
     rng = np.random.default_rng(0)
     H, W = 4, 5
@@ -26,11 +26,11 @@ def test_a_frame_block_reads_back_as_written():
     weight, sharp = np.linspace(0, 1, H * W).reshape(H, W), np.full((H, W), 0.5)
     data = encode_frame(depth, static, moving, weight, sharp, image, subject)
     assert len(data) % 4 == 0
-    magic, w, h, flags, jpeg = _HEADER.unpack_from(data)
-    assert (magic, w, h, flags) == (b"BTL1", W, H, HAS_SUBJECT) and jpeg > 0
+    magic, w, h, flags, png = _HEADER.unpack_from(data)
+    assert (magic, w, h, flags) == (b"BTL1", W, H, HAS_SUBJECT) and png > 0
     # header 20 + depth 40 + two bit sets (24 bits: 3 bytes, padded to 4) + weight and sharpness 20 each + box 16
-    # + depth 12 + alpha 6 -> 8 + labels 6 -> 8 + 4 bits -> 4, then the JPEG padded
-    assert len(data) == 20 + 40 + 4 + 4 + 20 + 20 + 16 + 12 + 8 + 8 + 4 + jpeg + (-jpeg % 4)
+    # + depth 12 + alpha 6 -> 8 + labels 6 -> 8 + 4 bits -> 4, then the PNG padded
+    assert len(data) == 20 + 40 + 4 + 4 + 20 + 20 + 16 + 12 + 8 + 8 + 4 + png + (-png % 4)
     out = decode_frame(data)
     assert np.allclose(out["depth"], depth, rtol=1e-3) and out["depth"][0, 0] == 0
     assert np.array_equal(out["static"], static.numpy()) and np.array_equal(out["moving"], moving.numpy())
@@ -39,7 +39,7 @@ def test_a_frame_block_reads_back_as_written():
     assert s["box"] == (1, 2, 3, 2) and np.allclose(s["depth"], subject["depth"], rtol=1e-3)
     assert np.allclose(s["alpha"], [[0, 128 / 255, 1], [1, 1, 64 / 255]])
     assert np.array_equal(s["label"], subject["label"]) and s["kept"].tolist() == [True, False, False, True]
-    assert np.abs(out["image"].astype(int) - image).max() <= 3
+    assert np.array_equal(out["image"], image)
     without = decode_frame(encode_frame(depth, static, moving, weight, sharp, image))
     assert without["subject"] is None and np.array_equal(without["static"], static.numpy())
 

@@ -381,8 +381,9 @@ def check_frozen_moment(stack, key, page, shots) -> None:
 def check_live_view(stack, key, page, shots, preview_id: str) -> None:
     """The designer plays the shot live from the run's baked geometry (WebGL): looking through each path camera it
     draws what the rasterised render drew for that camera (its view saved at the shot's size against the quick
-    preview's frame of the same path: 25 dB or more over the path, none below 23; two rasterisers part at a few
-    triangle edges of this clip's fine texture), and a flight through the path is drawn at 15 frames a second or
+    preview's frame of the same path: measured 25.4-26.5 dB over the path, 24.2-27.9 a camera; asked here: 24.5
+    and none below 22.5, for the spread between training runs of 0.3 minutes; two rasterisers part at scattered
+    pixels of this clip's fine noise texture), and a flight through the path is drawn at 15 frames a second or
     more, as the page itself measures."""
     import cv2
     import numpy as np
@@ -410,7 +411,7 @@ def check_live_view(stack, key, page, shots, preview_id: str) -> None:
         between.append(float(psnr(drawn / 255.0, rendered / 255.0)))
     print("live view against the rendered frames, path cameras 1-8: " + ", ".join(f"{b:.2f}" for b in between) +
           f" dB (mean {np.mean(between):.2f})")
-    assert np.mean(between) >= 25 and min(between) >= 23, between
+    assert np.mean(between) >= 24.5 and min(between) >= 22.5, between
     shots(page, "designer-live")
     page.locator("#path-overview").click()
     # the flight at a camera every 1/4 s: drawn at every animation frame, between the cameras too

@@ -113,9 +113,9 @@ def get_moment(scene_id: SceneId, request: Request, ctx: CtxDep, caller: CallerD
 
 LIVE_TYPE = "application/vnd.bullettime.live"
 LIVE_RESPONSE = {200: {"description": "every source frame's block back to back, in live.json's order (each: b'BTL1', "
-                       "u32 width W, u32 height H, u32 flags (1: a subject), u32 JPEG bytes J; f16 view-axis depth "
+                       "u32 width W, u32 height H, u32 flags (1: a subject), u32 PNG bytes J; f16 view-axis depth "
                        "[H, W]; the static and moving meshes' kept grid triangles as bits; with a subject its box, "
-                       "placed depth, alpha, label and kept triangles; the frame's JPEG; each part zero-padded to 4 "
+                       "placed depth, alpha, label and kept triangles; the frame's PNG; each part zero-padded to 4 "
                        "bytes), in the cameras' frame", "content": {LIVE_TYPE: {"schema": {"type": "string",
                                                                                              "format": "binary"}}}}}
 

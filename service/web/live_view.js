@@ -22,14 +22,14 @@ const pad4 = (n) => n + ((4 - (n % 4)) % 4);
 
 // live.bin's blocks, in live.json's order -> [{...the index's frame, w, h, depth Uint16Array (f16 bits),
 // static, moving (Uint8Array bits), weight, sharp (Uint8Array), subject: {x0, y0, w, h, depth, alpha, label,
-// kept} | null, jpeg Uint8Array}]
+// kept} | null, png Uint8Array}]
 export function parseLive(index, buffer) {
   const dv = new DataView(buffer);
   let at = 0;
   return index.frames.map((f) => {
     if (dv.getUint32(at, false) !== MAGIC) throw new Error(`the live view's data is damaged (frame ${f.name})`);
     const w = dv.getUint32(at + 4, true), h = dv.getUint32(at + 8, true), flags = dv.getUint32(at + 12, true);
-    const jpegBytes = dv.getUint32(at + 16, true);
+    const imageBytes = dv.getUint32(at + 16, true);
     at += 20;
     const take = (bytes, Type) => { const a = new Type(buffer, at, bytes / Type.BYTES_PER_ELEMENT); at += pad4(bytes); return a; };
     const bits = (ww, hh) => take(Math.ceil((2 * (hh - 1) * (ww - 1)) / 8), Uint8Array);
@@ -41,8 +41,8 @@ export function parseLive(index, buffer) {
       out.subject = { x0, y0, w: sw, h: sh, depth: take(2 * sw * sh, Uint16Array), alpha: take(sw * sh, Uint8Array),
         label: take(sw * sh, Uint8Array), kept: bits(sw, sh) };
     }
-    out.jpeg = new Uint8Array(buffer, at, jpegBytes);
-    at += pad4(jpegBytes);
+    out.png = new Uint8Array(buffer, at, imageBytes);
+    at += pad4(imageBytes);
     return out;
   });
 }
@@ -305,9 +305,9 @@ export class LiveScene {
     };
   }
 
-  // Decodes every frame's image (JPEG) once, before the first view is drawn.
+  // Decodes every frame's image (PNG) once, before the first view is drawn.
   async ready() {
-    this.images = await Promise.all(this.frames.map((f) => createImageBitmap(new Blob([f.jpeg], { type: 'image/jpeg' }),
+    this.images = await Promise.all(this.frames.map((f) => createImageBitmap(new Blob([f.png], { type: 'image/png' }),
       { imageOrientation: 'none', premultiplyAlpha: 'none', colorSpaceConversion: 'none' })));
     const [w, h] = this.index.size, canvas = new OffscreenCanvas(w, h);
     const ctx = canvas.getContext('2d', { willReadFrequently: true });
