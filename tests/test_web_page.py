@@ -150,7 +150,7 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
     expect(page.locator("#preview")).to_be_visible(timeout=60_000)  # the latest preview of the training
     expect(title).to_have_text("ready", timeout=240_000)
     # the sampler's next tick after the page showed ready (it samples every 100 ms: the last one may predate it)
-    page.wait_for_function("window.seenProgress.length && window.seenProgress.at(-1)[1] === 100", timeout=5_000)
+    page.wait_for_function("() => window.seenProgress.length && window.seenProgress.at(-1)[1] === 100", timeout=5_000)
     seen = page.evaluate("window.seenProgress")
     # one bar from upload to ready that never goes backwards, each step named as it runs, in their order
     assert {label for label, _, _ in seen} == {"Scene progress"}, {label for label, _, _ in seen}

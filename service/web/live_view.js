@@ -31,7 +31,11 @@ export function parseLive(index, buffer) {
     const w = dv.getUint32(at + 4, true), h = dv.getUint32(at + 8, true), flags = dv.getUint32(at + 12, true);
     const imageBytes = dv.getUint32(at + 16, true);
     at += 20;
-    const take = (bytes, Type) => { const a = new Type(buffer, at, bytes / Type.BYTES_PER_ELEMENT); at += pad4(bytes); return a; };
+    const take = (bytes, Type) => {
+      const a = new Type(buffer, at, bytes / Type.BYTES_PER_ELEMENT);
+      at += pad4(bytes);
+      return a;
+    };
     const bits = (ww, hh) => take(Math.ceil((2 * (hh - 1) * (ww - 1)) / 8), Uint8Array);
     const out = { ...f, w, h, depth: take(2 * w * h, Uint16Array), static: bits(w, h), moving: bits(w, h),
       weight: take(w * h, Uint8Array), sharp: take(w * h, Uint8Array), subject: null };
@@ -89,7 +93,8 @@ const candidate = (k) => `
     float z = -pc.z;
     vec2 uv = vec2(candIntr[${k}].x * pc.x / z + candIntr[${k}].z, -candIntr[${k}].y * pc.y / z + candIntr[${k}].w);
     float seen = texelFetch(candDepth${k}, clamp(ivec2(floor(uv)), ivec2(0), ivec2(srcSize) - 1), 0).r;
-    float agree = z > 0.0 && seen > 0.0 ? clamp(1.0 - abs(2.0 * near * (1.0 / z - 1.0 / seen)) / tolerance, 0.0, 1.0) : 0.0;
+    float gap = 2.0 * near * (1.0 / z - 1.0 / seen);
+    float agree = z > 0.0 && seen > 0.0 ? clamp(1.0 - abs(gap) / tolerance, 0.0, 1.0) : 0.0;
     float inside = clamp(min(min(uv.x, srcSize.x - uv.x), min(uv.y, srcSize.y - uv.y)) / ramp, 0.0, 1.0);
     vec4 aux = texture(candAux${k}, uv / srcSize);
     sees[${k}] = agree * inside * aux.r;
@@ -116,7 +121,8 @@ uniform sampler2D surfaceDepth;
 uniform mat4 invProjection;
 uniform mat4 viewC2w;
 uniform vec2 outSize;
-${[0, 1, 2, 3].map((k) => `uniform sampler2D candImage${k};\nuniform sampler2D candDepth${k};\nuniform sampler2D candAux${k};`).join('\n')}
+${[0, 1, 2, 3].map((k) => ['candImage', 'candDepth', 'candAux'].map((n) => `uniform sampler2D ${n}${k};`).join('\n'))
+    .join('\n')}
 uniform mat4 candW2c[${CANDIDATES}];
 uniform vec4 candIntr[${CANDIDATES}];
 uniform vec3 candCentre[${CANDIDATES}];
@@ -233,7 +239,9 @@ const HALF = (() => {
   const t = new Float32Array(65536);
   for (let h = 0; h < 65536; h++) {
     const sign = h >> 15 ? -1 : 1, e = (h >> 10) & 31, m = h & 1023;
-    t[h] = e === 0 ? sign * m * 2 ** -24 : e === 31 ? (m ? NaN : sign * Infinity) : sign * (1 + m / 1024) * 2 ** (e - 15);
+    if (e === 0) t[h] = sign * m * 2 ** -24; // subnormal
+    else if (e === 31) t[h] = m ? NaN : sign * Infinity;
+    else t[h] = sign * (1 + m / 1024) * 2 ** (e - 15);
   }
   return t;
 })();
@@ -311,7 +319,10 @@ export class LiveScene {
       { imageOrientation: 'none', premultiplyAlpha: 'none', colorSpaceConversion: 'none' })));
     const [w, h] = this.index.size, canvas = new OffscreenCanvas(w, h);
     const ctx = canvas.getContext('2d', { willReadFrequently: true });
-    this.rgba = this.images.map((b) => { ctx.drawImage(b, 0, 0); return new Uint8Array(ctx.getImageData(0, 0, w, h).data.buffer); });
+    this.rgba = this.images.map((b) => {
+      ctx.drawImage(b, 0, 0);
+      return new Uint8Array(ctx.getImageData(0, 0, w, h).data.buffer);
+    });
     return this;
   }
 
@@ -359,7 +370,8 @@ export class LiveScene {
           label[k] = s.label[k];
         }
       }
-      const u = { ...base(1), isSubject: { value: true }, depthScale: { value: 1 / (1 + this.index.occlusion_tolerance) } };
+      const u = { ...base(1), isSubject: { value: true },
+        depthScale: { value: 1 / (1 + this.index.occlusion_tolerance) } };
       out.subject = this.mesh(lifted(s.depth, s.w, s.h, this.cams[j], f, s.x0, s.y0), rgba, label, s.kept, s.w, s.h, u);
     }
     this.gpu.set(j, out);
@@ -445,7 +457,8 @@ export class LiveScene {
     const shift = Array.from({ length: MAX_LABELS }, () => new THREE.Vector3());
     const here = this.frames[m].centroids, there = this.frames[other].centroids;
     for (const [id, c] of Object.entries(here)) {
-      if (there[id] && Number(id) < MAX_LABELS) shift[Number(id)].fromArray(there[id]).sub(new THREE.Vector3(...c)).multiplyScalar(share);
+      if (!there[id] || Number(id) >= MAX_LABELS) continue;
+      shift[Number(id)].fromArray(there[id]).sub(new THREE.Vector3(...c)).multiplyScalar(share);
     }
     return { m, shift };
   }
@@ -458,9 +471,11 @@ export class LiveScene {
       levels.push({ w: Math.ceil(levels.at(-1).w / 2), h: Math.ceil(levels.at(-1).h / 2) });
     }
     const type = this.type;
-    this.targets = { w, h, surface: target(w, h, type, { depth: true }), subject: target(w, h, type, { depth: true }),
-      recoloured: target(w, h, type), pull: levels.slice(1).map((l) => target(l.w, l.h, type)), push: levels.map((l) => target(l.w, l.h, type, { linear: true })),
-      out: target(w, h, THREE.UnsignedByteType, { linear: true }), levels };
+    this.targets = { w, h, levels, surface: target(w, h, type, { depth: true }),
+      subject: target(w, h, type, { depth: true }), recoloured: target(w, h, type),
+      pull: levels.slice(1).map((l) => target(l.w, l.h, type)),
+      push: levels.map((l) => target(l.w, l.h, type, { linear: true })),
+      out: target(w, h, THREE.UnsignedByteType, { linear: true }) };
     return this.targets;
   }
 
