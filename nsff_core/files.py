@@ -9,6 +9,15 @@ from pathlib import Path
 import numpy as np
 
 
+def partial_folder(parent: Path, name: str) -> Path:
+    """An empty folder in `parent` to write the folder `name` into before `replace_folder` puts it in place (this
+    process's own: one left by a crash of it is cleared)."""
+    tmp = parent / f".{name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
 def replace_folder(tmp: Path, final: Path) -> Path:
     """Put the finished folder `tmp` at `final`, replacing an older one whole (moved aside, then removed): a reader
     sees the old set or the new one, never half of each."""

@@ -19,7 +19,8 @@ Written beside the sources (`write_live`), in the frame of the scene's transform
         u8 static [T / 8], u8 moving [T / 8]   which of the T = 2 (H - 1) (W - 1) `raster.grid_faces` the
                                         static and moving meshes keep (bit k of byte k // 8, least significant first)
         u8 weight [H, W], u8 sharp [H, W]   the weight a static point may take its colour from each pixel
-                                        (`images.static_weight`) and the pixel's sharpness (`texturing.sharpness`), 0-255
+                                        (`images.static_weight`) and the pixel's sharpness (`texturing.sharpness`),
+                                        0-255
         with a subject: u32 x0, y0, w, h (the box of its pixels); over the box: f16 depth [h, w] (its placed
                         depth), u8 alpha [h, w] (0-255), u8 label [h, w] (its id), u8 kept [2 (h - 1) (w - 1) / 8]
                         (its mesh's faces, of the box's grid)
@@ -28,8 +29,6 @@ Written beside the sources (`write_live`), in the frame of the scene's transform
 """
 from __future__ import annotations
 
-import os
-import shutil
 import struct
 from pathlib import Path
 
@@ -40,7 +39,7 @@ import torch
 from nsff_core.cameras import Intrinsics
 from nsff_core import texturing as tx
 from nsff_core.config import SubjectConfig, TextureConfig
-from nsff_core.files import read_json, replace_folder, write_json
+from nsff_core.files import partial_folder, read_json, replace_folder, write_json
 from nsff_core.frame_meshes import CANDIDATES, EDGE_STEP, MESHES, moving_pixels, static_pixels
 from nsff_core.images import read_mask, read_rgb, static_weight
 from nsff_core.raster import grid_kept
@@ -68,8 +67,8 @@ def _u8(a: np.ndarray) -> bytes:
 def encode_frame(depth: np.ndarray, static: torch.Tensor, moving: torch.Tensor, weight: np.ndarray,
                  sharp: np.ndarray, image: np.ndarray, subject: dict | None = None) -> bytes:
     """One frame's block: depth [H, W] (world units, 0 unknown), the kept faces static / moving [T] (bool), the
-    static weight and sharpness [H, W] in [0, 1], image
-    [H, W, 3] uint8 sRGB, subject {"depth" [H, W], "alpha" [H, W] in [0, 1], "label" [H, W], "kept" [T]} or None."""
+    static weight and sharpness [H, W] in [0, 1], image [H, W, 3] uint8 sRGB, subject {"box" (x0, y0, w, h),
+    "depth" [h, w], "alpha" [h, w] in [0, 1], "label" [h, w], "kept" [2 (h - 1) (w - 1)]} (over its box) or None."""
     H, W = depth.shape
     ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if not ok:
@@ -108,7 +107,8 @@ def decode_frame(data: bytes) -> dict:
         x0, y0, w, h = _BOX.unpack_from(data, at)
         at += _BOX.size
         T = 2 * (h - 1) * (w - 1)
-        out["subject"] = {"box": (x0, y0, w, h), "depth": take(2 * h * w, "<f2", h * w).reshape(h, w).astype(np.float32),
+        out["subject"] = {"box": (x0, y0, w, h),
+                          "depth": take(2 * h * w, "<f2", h * w).reshape(h, w).astype(np.float32),
                           "alpha": take(h * w, np.uint8, h * w).reshape(h, w).astype(np.float32) / 255,
                           "label": take(h * w, np.uint8, h * w).reshape(h, w), "kept": bits()}
     out["image"] = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8, image_bytes, at), cv2.IMREAD_COLOR),
@@ -130,13 +130,12 @@ def write_live(sources: str | Path, world_c2w: np.ndarray, average_pose: np.ndar
     centroids = ({f["name"]: {s["id"]: s["centroid"] for s in f["subjects"]}
                   for f in read_json(sources / SUBJECT / "subject.json")["frames"]} if layer else {})
     pose = np.asarray(average_pose, dtype=np.float64)
-    tmp = sources / f".{LIVE}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp = partial_folder(sources, LIVE)
     frames = []
     for j, name in enumerate(names):
         intr = frame_intrinsics[j]
-        depth = torch.from_numpy(np.load(sources / "maps" / f"{name}.npz")["depth"].astype(np.float32))
+        maps = np.load(sources / "maps" / f"{name}.npz")
+        depth = torch.from_numpy(maps["depth"].astype(np.float32))
         moving = torch.from_numpy(read_mask(sources / "masks" / f"{name}.png"))
         baked = np.load(sources / SUBJECT / f"{name}.npz") if layer else None
         on_subject = (torch.from_numpy(baked["alpha"].astype(np.float32) > 0) if baked is not None
@@ -153,12 +152,12 @@ def write_live(sources: str | Path, world_c2w: np.ndarray, average_pose: np.ndar
                              "alpha": baked["alpha"].astype(np.float32)[box], "label": baked["label"][box],
                              "kept": grid_kept(on_subject[box], s_depth, subject.edge_step)}
         static = grid_kept(static_pixels(depth, moving, texture.mask_dilate_px), depth, EDGE_STEP)
-        maps = np.load(sources / "maps" / f"{name}.npz")
         sharp = (tx.sharpness(torch.from_numpy(maps["blur"].astype(np.float32)), texture.blur_px).numpy()
                  if "blur" in maps else np.ones(depth.shape, np.float32))
         weight = static_weight(moving.numpy(), texture.mask_dilate_px)
         mover = grid_kept(moving_pixels(depth, moving, on_subject), depth, EDGE_STEP)
-        world_depth = np.where(np.isfinite(depth.numpy()) & (depth.numpy() > 0), depth.numpy() / scale, 0.0)
+        d = depth.numpy()
+        world_depth = np.where(np.isfinite(d) & (d > 0), d / scale, 0.0)
         data = encode_frame(world_depth, static, mover, weight, sharp, read_rgb(sources / "images" / f"{name}.png"),
                             block_subject)
         (tmp / f"{name}.bin").write_bytes(data)
@@ -173,7 +172,7 @@ def write_live(sources: str | Path, world_c2w: np.ndarray, average_pose: np.ndar
         "typical_depth": float(info.get("typical_depth") or 1.0) / scale, "meshes": MESHES,
         "occlusion_tolerance": subject.occlusion_tolerance, "frames": frames,
         "texture": {"candidates": CANDIDATES, "blend": texture.blend, "depth_tolerance": texture.depth_tolerance,
-                    "near": near / scale, "resolution_weight": texture.resolution_weight, "hidden_penalty": tx.HIDDEN_PENALTY,
-                    "inside_ramp_px": tx.INSIDE_RAMP_PX},
+                    "near": near / scale, "resolution_weight": texture.resolution_weight,
+                    "hidden_penalty": tx.HIDDEN_PENALTY, "inside_ramp_px": tx.INSIDE_RAMP_PX},
         "bytes": sum(f["bytes"] for f in frames)})
     return replace_folder(tmp, sources / LIVE)

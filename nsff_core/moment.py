@@ -25,8 +25,6 @@ A block (little-endian, every part 4-byte aligned, so blocks can be sent back to
 """
 from __future__ import annotations
 
-import os
-import shutil
 import struct
 from collections.abc import Callable
 from pathlib import Path
@@ -35,7 +33,7 @@ import cv2
 import numpy as np
 
 from nsff_core.cameras import Intrinsics, pixel_grid, project
-from nsff_core.files import read_json, replace_folder, write_json
+from nsff_core.files import partial_folder, read_json, replace_folder, write_json
 from nsff_core.images import grow_mask, read_mask, read_rgb
 from nsff_core.subject.layer import SILHOUETTES, SUBJECT
 from nsff_core.subject.placement import lift_pixels
@@ -221,9 +219,8 @@ def write_moment(sources: str | Path, world_c2w: np.ndarray, scale: float, frame
     info = read_json(sources / "sources.json")
     names, times = info["names"], info["times"]
     typical = float(info.get("typical_depth") or 1.0)
-    tmp = sources / f".{MOMENT}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "dynamic").mkdir(parents=True)
+    tmp = partial_folder(sources, MOMENT)
+    (tmp / "dynamic").mkdir()
     # about 4x the static cap in candidates before thinning, spread evenly over the frames
     pixels = sum(i.width * i.height for i in frame_intrinsics)
     stride = max(1, int(np.ceil(np.sqrt(pixels / (4 * STATIC_POINTS)))))

@@ -39,7 +39,7 @@ from nsff_core import rendering as vr
 from nsff_core import texturing as tx
 from nsff_core.cache import LRUCache
 from nsff_core.config import Config, SubjectConfig, TextureConfig
-from nsff_core.files import read_json, replace_folder, write_json
+from nsff_core.files import partial_folder, read_json, replace_folder, write_json
 from nsff_core.images import read_mask, read_rgb, static_weight, write_mask
 from nsff_core.model import NSFFModel
 from nsff_core.live_scene import LIVE, write_live
@@ -115,9 +115,8 @@ def write_sources(model: NSFFModel, scene_dir: str | Path, run_dir: str | Path, 
     if [Path(f["file_path"]).stem for f in frames] != names:
         raise SourcesError(f"{scene_dir} does not hold the frames the run was trained on: render from the scene it "
                            "was trained on")
-    tmp = run_dir / f".{SOURCES}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "maps").mkdir(parents=True)
+    tmp = partial_folder(run_dir, SOURCES)
+    (tmp / "maps").mkdir()
     depth_medians, blur_medians = [], []
     for j, f in enumerate(frames):
         progress("sources", j / len(frames), f"depth of source frame {j + 1}/{len(frames)}, for the textured renders")

@@ -12,8 +12,6 @@ centroid's track, and rasterised into the view with their colours and soft alpha
 """
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import cv2
@@ -24,7 +22,7 @@ from nsff_core import texturing as tx
 from nsff_core.cache import LRUCache
 from nsff_core.cameras import Intrinsics, pixel_grid
 from nsff_core.config import SubjectConfig
-from nsff_core.files import read_json, replace_folder, write_json
+from nsff_core.files import partial_folder, read_json, replace_folder, write_json
 from nsff_core.images import read_mask, read_rgb
 from nsff_core.raster import grid_triangles, rasterize
 from nsff_core.subject import placement as pl
@@ -60,9 +58,7 @@ def bake_subject(sources: str | Path, c2w: np.ndarray, intrinsics: list[Intrinsi
     labels = np.stack([read_mask(sources / SILHOUETTES / f"{n}.png") if found else np.zeros(d.shape, bool)
                        for n, d in zip(names, depths)]).astype(np.int16)
     placed = pl.place_frames(labels, depths, c2w, intrinsics, times, cfg)
-    tmp = sources / f".{SUBJECT}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp = partial_folder(sources, SUBJECT)
     frames = []
     for n, name in enumerate(names):
         intr = intrinsics[n]
