@@ -183,6 +183,26 @@ def points_file(ctx: Context, caller: Caller, sid: str) -> Stored:
     return Stored(f"{prepared_key(sid)}/sparse/points3D.ply", missing)
 
 
+def _baked_index(ctx: Context, caller: Caller, sid: str, key: str, code: str, what: str, made: str, to: str
+                 ) -> tuple[dict, ApiError]:
+    """The index (the stored JSON at `key`) of what training bakes for a ready scene, with the 404 `code` to raise
+    should a file it lists be gone; a 404 `code` if the scene is not ready or was trained before it was baked.
+    `what`, `made`, `to`: how the messages name it and what uploading again gives ("its frozen moment";
+    "frozen moments were" made; "see it in 3D")."""
+    rec = get(ctx, caller, sid)
+
+    def missing(why: str) -> ApiError:
+        return ApiError(404, code, f"scene {sid} {why}")
+
+    if rec["state"] != "ready":
+        raise missing(f"is {rec['state']}: {what} is made when training ends; poll the scene")
+    try:
+        index = json.loads(ctx.storage.read_bytes(key))
+    except FileNotFoundError:
+        raise missing(f"was trained before {made} made: upload it again to {to}") from None
+    return index, missing(f"has lost part of {what}: upload it again to {to}")
+
+
 class Moment(NamedTuple):
     """A frozen moment to send: its stored blocks in order (static, then the dynamic layer at `time`)."""
 
@@ -195,23 +215,14 @@ class Moment(NamedTuple):
 def moment(ctx: Context, caller: Caller, sid: str, time: float) -> Moment:
     """The frozen moment nearest `time` (baked when training ends at the frames' times and between them): the
     static points and that moment's moving ones, as nsff_core.moment writes them."""
-    rec = get(ctx, caller, sid)
-
-    def missing(why: str) -> ApiError:
-        return ApiError(404, "no_moment", f"scene {sid} {why}")
-
-    if rec["state"] != "ready":
-        raise missing(f"is {rec['state']}: its frozen moment is made when training ends; poll the scene")
     folder = moment_key(sid)
-    try:
-        index = json.loads(ctx.storage.read_bytes(f"{folder}/moment.json"))
-    except FileNotFoundError:
-        raise missing("was trained before frozen moments were made: upload it again to see it in 3D") from None
+    index, lost = _baked_index(ctx, caller, sid, f"{folder}/moment.json", "no_moment", "its frozen moment",
+                               "frozen moments were", "see it in 3D")
     frame = min(index["frames"], key=lambda f: abs(f["time"] - time))
     keys = [f"{folder}/{index['static']['file']}", f"{folder}/{frame['file']}"]
     sizes = [ctx.storage.size(k) for k in keys]
     if None in sizes:
-        raise missing("has lost part of its frozen moment: upload it again to see it in 3D")
+        raise lost
     return Moment(keys, sizes, frame["time"], index["static"]["points"] + frame["points"])
 
 
@@ -226,22 +237,13 @@ class Live(NamedTuple):
 def live(ctx: Context, caller: Caller, sid: str) -> Live:
     """What the page's live player draws: the run's baked geometry, every source frame's block in the index's
     order, each checked against the size the index states."""
-    rec = get(ctx, caller, sid)
-
-    def missing(why: str) -> ApiError:
-        return ApiError(404, "no_live", f"scene {sid} {why}")
-
-    if rec["state"] != "ready":
-        raise missing(f"is {rec['state']}: its live view is made when training ends; poll the scene")
     folder = live_key(sid)
-    try:
-        index = json.loads(ctx.storage.read_bytes(f"{folder}/live.json"))
-    except FileNotFoundError:
-        raise missing("was trained before the live view was made: upload it again to play it live") from None
+    index, lost = _baked_index(ctx, caller, sid, f"{folder}/live.json", "no_live", "its live view",
+                               "the live view was", "play it live")
     keys = [f"{folder}/{f['file']}" for f in index["frames"]]
     sizes = [ctx.storage.size(k) for k in keys]
     if sizes != [f["bytes"] for f in index["frames"]]:
-        raise missing("has lost part of its live view: upload it again to play it live")
+        raise lost
     return Live(index, keys, sizes)
 
 
