@@ -326,12 +326,17 @@ export class LiveScene {
     return this;
   }
 
-  // A mesh of a w x h pixel block: positions [w h 3], colours rgba [w h 4] (u8), labels [w h], kept-face bits.
-  mesh(positions, rgba, labels, bits, w, h, uniforms) {
+  // A w x h pixel block's vertex attributes: positions [w h 3], colours rgba [w h 4] (u8), labels [w h]; the
+  // meshes of one block share them (one buffer each on the GPU).
+  static attributes(positions, rgba, labels) {
+    return { position: new THREE.BufferAttribute(positions, 3), rgba: new THREE.BufferAttribute(rgba, 4, true),
+      label: new THREE.BufferAttribute(labels, 1) };
+  }
+
+  // The mesh of a w x h pixel block's `attributes` whose kept-face bits are set.
+  mesh(attributes, bits, w, h, uniforms) {
     const g = new THREE.BufferGeometry();
-    g.setAttribute('position', new THREE.BufferAttribute(positions, 3));
-    g.setAttribute('rgba', new THREE.BufferAttribute(rgba, 4, true));
-    g.setAttribute('label', new THREE.BufferAttribute(labels, 1));
+    for (const [name, a] of Object.entries(attributes)) g.setAttribute(name, a);
     g.setIndex(new THREE.BufferAttribute(gridIndex(bits, w, h), 1));
     const m = new THREE.Mesh(g, new THREE.ShaderMaterial({ glslVersion: THREE.GLSL3, vertexShader: MESH_VS,
       fragmentShader: MESH_FS, uniforms, side: THREE.DoubleSide }));
@@ -355,10 +360,10 @@ export class LiveScene {
     aux.minFilter = aux.magFilter = THREE.LinearFilter;
     const base = (flag) => ({ flag: { value: flag }, depthScale: { value: 1 }, isSubject: { value: false },
       shift: { value: Array.from({ length: MAX_LABELS }, () => new THREE.Vector3()) } });
-    const points = lifted(f.depth, f.w, f.h, this.cams[j], f), labels = new Float32Array(f.w * f.h);
-    const out = { static: this.mesh(points, this.rgba[j], labels, f.static, f.w, f.h, base(1)),
-      moving: this.mesh(points, this.rgba[j], labels, f.moving, f.w, f.h, base(0.5)), subject: null, colour, depth,
-      aux, textures: [colour, depth, aux] };
+    const attrs = LiveScene.attributes(lifted(f.depth, f.w, f.h, this.cams[j], f), this.rgba[j],
+      new Float32Array(f.w * f.h));
+    const out = { static: this.mesh(attrs, f.static, f.w, f.h, base(1)), moving: this.mesh(attrs, f.moving, f.w, f.h,
+      base(0.5)), subject: null, colour, depth, aux, textures: [colour, depth, aux] };
     const s = f.subject;
     if (s) { // the box's pixels: the frame's colours with the layer's alpha, its labels
       const rgba = new Uint8Array(4 * s.w * s.h), label = new Float32Array(s.w * s.h);
@@ -372,7 +377,8 @@ export class LiveScene {
       }
       const u = { ...base(1), isSubject: { value: true },
         depthScale: { value: 1 / (1 + this.index.occlusion_tolerance) } };
-      out.subject = this.mesh(lifted(s.depth, s.w, s.h, this.cams[j], f, s.x0, s.y0), rgba, label, s.kept, s.w, s.h, u);
+      const box = LiveScene.attributes(lifted(s.depth, s.w, s.h, this.cams[j], f, s.x0, s.y0), rgba, label);
+      out.subject = this.mesh(box, s.kept, s.w, s.h, u);
     }
     this.gpu.set(j, out);
     return out;
@@ -388,7 +394,7 @@ export class LiveScene {
     if (this.fills.has(key)) return this.fills.get(key);
     const fj = this.frames[j], fk = this.frames[k], W = fj.w, H = fj.h, gk = this.frame(k).static;
     if (!this.drawn.has(j)) { // the pixels j's static mesh keeps a face at
-      const at = new Uint8Array(W * H), idx = gridIndex(fj.static, W, H);
+      const at = new Uint8Array(W * H), idx = this.frame(j).static.geometry.getIndex().array;
       for (let i = 0; i < idx.length; i++) at[idx[i]] = 1;
       this.drawn.set(j, at);
     }
@@ -421,7 +427,7 @@ export class LiveScene {
       if (grown[all[t]] || grown[all[t + 1]] || grown[all[t + 2]]) keep.push(all[t], all[t + 1], all[t + 2]);
     }
     const g = new THREE.BufferGeometry();
-    for (const name of ['position', 'rgba', 'label']) g.setAttribute(name, gk.geometry.getAttribute(name));
+    for (const [name, a] of Object.entries(gk.geometry.attributes)) g.setAttribute(name, a);
     g.setIndex(new THREE.BufferAttribute(all.constructor.from(keep), 1));
     const m = new THREE.Mesh(g, gk.material);
     m.frustumCulled = false;
@@ -429,9 +435,9 @@ export class LiveScene {
     return m;
   }
 
-  // The MESHES frames whose cameras see the point c2w looks at (at the typical depth) from the directions
-  // nearest its own (SourceFrames.nearest).
-  nearest(c2w, k = this.index.meshes) {
+  // The k frames whose cameras see the point c2w looks at (at the typical depth) from the directions nearest its
+  // own, nearest first (SourceFrames.nearest).
+  nearest(c2w, k) {
     const eye = new THREE.Vector3().setFromMatrixPosition(c2w);
     const forward = new THREE.Vector3().setFromMatrixColumn(c2w, 2).negate().normalize();
     const at = eye.clone().addScaledVector(forward, this.index.typical_depth);
@@ -503,9 +509,10 @@ export class LiveScene {
     r.autoClear = false;
     r.setClearColor(0x000000, 0);
     // the surface: the nearest frame's static mesh, the others' only where it left holes, the movers over both
-    const near = this.nearest(c2w);
+    const candidates = Math.min(CANDIDATES, this.index.texture.candidates);
+    const ranked = this.nearest(c2w, Math.max(this.index.meshes, candidates));
+    const near = ranked.slice(0, this.index.meshes), cands = ranked.slice(0, candidates);
     const n = this.nearestInTime(t);
-    const cands = this.nearest(c2w, Math.min(CANDIDATES, this.index.texture.candidates));
     const u = this.ulr;
     u.candCount.value = cands.length;
     u.eye.value.setFromMatrixPosition(c2w);
@@ -588,12 +595,14 @@ export class LiveScene {
     const w = out.width * s, h = out.height * s;
     this.materials.show.uniforms.image.value = out.texture;
     this.materials.show.uniforms.box.value.set((size.x - w) / 2, (size.y - h) / 2, w, h);
+    const keep = { colour: r.getClearColor(new THREE.Color()), alpha: r.getClearAlpha(), autoClear: r.autoClear };
     r.setRenderTarget(null);
-    const colour = r.getClearColor(new THREE.Color());
     r.setClearColor(0x000000, 1);
-    r.clear(true, true, true);
-    r.setClearColor(colour, 1);
+    r.clear(true, true, true); // the bars beside the picture, black; the pass below clears nothing again
+    r.autoClear = false;
     this.pass(this.materials.show, null);
+    r.setClearColor(keep.colour, keep.alpha);
+    r.autoClear = keep.autoClear;
   }
 
   // The picture `render` drew as RGBA bytes, top row first.
