@@ -5,11 +5,13 @@ fields' own render of the frame) and the subject layer (sources/subject). A view
 
     static    the depth maps of the `meshes` source frames nearest the view in viewing direction, each as a
               triangle mesh of its static pixels (outside its grown motion mask; split at depth steps over
-              `edge_step`), rasterised with one z-buffer; each pixel's surface point is coloured as the ray-marched
+              `edge_step`; each 2x2 block of whole cells as 2 triangles, `raster.merged_faces`), rasterised with one
+              z-buffer; each pixel's surface point is coloured as the ray-marched
               textured render colours its static layer (`sources.ViewTexture.colour_static`: unstructured-lumigraph
               weights over the nearest sources that see the point), the mesh's own frame's colour where none does
-    movers    the frame nearest t: its moving pixels (its motion mask) as a mesh at its depth, in its own colours,
-              in the same z-buffer
+    movers    the frame nearest t: its moving pixels (its motion mask) as a mesh at its depth, in its own colours
+              (each mesh is textured from its frame: at the clip's own size where the view is larger than the
+              working frames), in the same z-buffer
     subject   the subject layer at t over it, where the run has one, hidden where the drawn surface is nearer
     holes     pixels no mesh covers take the colour around them (`pull_push`)
 
@@ -27,7 +29,7 @@ import torch.nn.functional as F
 from nsff_core.cache import LRUCache
 from nsff_core.cameras import Intrinsics
 from nsff_core.frame_meshes import CANDIDATES, EDGE_STEP, MESHES, moving_pixels, static_pixels
-from nsff_core.raster import grid_triangles, rasterize
+from nsff_core.raster import gather_rows, grid_faces, grid_kept, merged_faces, rasterize
 from nsff_core.rays import camera_rays, pixel_centres
 from nsff_core.sources import SourceFrames, ViewTexture
 from nsff_core.subject.layer import SUBJECT, composite
@@ -64,10 +66,12 @@ def pull_push(rgb: torch.Tensor, weight: torch.Tensor, levels: int = 8) -> torch
 
 @dataclass
 class FrameMesh:
-    """One source frame's pixels as a mesh: points [P, 3] (world, normalised), colours [P, 3], faces [T, 3]."""
+    """One source frame's pixels as a mesh: points [P, 3] (world, normalised), uv [P, 2] (where each lies in the
+    frame, pixels of its working size: the mesh is textured from the frame), faces [T, 3]."""
 
+    frame: int
     points: torch.Tensor
-    colours: torch.Tensor
+    uv: torch.Tensor
     faces: torch.Tensor
 
 
@@ -99,11 +103,25 @@ class BakedRenderer:
         valid = (static_pixels(depth, moving, src.cfg.mask_dilate_px) if part == "static" else
                  moving_pixels(depth, moving, self._subject(j, depth)))
         intr = src.meta.frame_intrinsics[j]
-        colours = g.images[0]
-        if colours.shape[-2:] != (intr.height, intr.width):
-            colours = F.interpolate(g.images, size=(intr.height, intr.width), mode="area")[0]
-        return FrameMesh(lift(depth, src.model.c2w[j], intr), colours.permute(1, 2, 0).reshape(-1, 3),
-                         grid_triangles(valid, depth, self.edge_step))
+        kept = grid_kept(valid, depth, self.edge_step)
+        uv = pixel_centres(intr.width, intr.height, depth.device).to(depth.dtype)
+        uv = uv * uv.new_tensor([src.width / intr.width, src.height / intr.height])  # at the sources' size
+        faces = merged_faces(intr.height, intr.width, kept) if part == "static" else \
+            grid_faces(intr.height, intr.width, depth.device)[kept]
+        return FrameMesh(j, lift(depth, src.model.c2w[j], intr), uv, faces)
+
+    def _own_colours(self, drawn: torch.Tensor, meshes: list[FrameMesh], full: bool) -> torch.Tensor:
+        """Pixels `draw` drew, drawn [P, 3] (each one's place (u, v) in its mesh's frame and the mesh's index in
+        `meshes`), coloured from those frames (at the clip's own size with `full`) -> [P, 3]."""
+        out = torch.zeros_like(drawn)
+        which = drawn[:, 2].round().long()
+        for k, m in enumerate(meshes):
+            sel = torch.nonzero(which == k).squeeze(1)
+            if sel.numel():
+                image = self.src.gather([m.frame], full).images
+                uv = drawn.index_select(0, sel)[None, :, :2]
+                out[sel] = tx.sample_maps(image, uv, self.src.width, self.src.height)[0]
+        return out
 
     def _subject(self, j: int, like: torch.Tensor) -> torch.Tensor:
         """Frame j's subject as its layer draws it, a bool map shaped and placed as `like` [H, W] (none without a
@@ -126,55 +144,70 @@ class BakedRenderer:
         sources' subject layer where they have one."""
         src = self.src
         n = self.nearest_in_time(time)
+        full = src.has_full_for(intr.height)
         row = torch.tensor([[intr.fx, intr.fy, intr.cx, intr.cy]], device=c2w.device)
 
-        def draw(meshes: list[FrameMesh], holes: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        def draw(meshes: list[FrameMesh], first: int = 0, holes: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
             """The meshes rasterised, each hidden by those before it in the list; with `holes` [H, W] (bool) only
-            the triangles with a corner in them."""
-            verts, faces, colours, rank, offset = [], [], [], [], 0
+            the triangles with a corner in them -> (each pixel's place (u, v) in its mesh's frame and first + the
+            mesh's index in the list [H * W, 3], depth [H, W])."""
+            verts, faces, attrs, rank, offset = [], [], [], [], 0
             for k, m in enumerate(meshes):
                 uv, z = tx.project_into(m.points[None], c2w[None], row)
                 f = m.faces
                 if holes is not None:
-                    col = uv[0, :, 0].floor().long().clamp(0, intr.width - 1)
-                    line = uv[0, :, 1].floor().long().clamp(0, intr.height - 1)
-                    f = f[holes[line, col][f].any(1)]
+                    at = uv[0].floor().long()
+                    at = at[:, 1].clamp(0, intr.height - 1) * intr.width + at[:, 0].clamp(0, intr.width - 1)
+                    near_hole = holes.reshape(-1).index_select(0, at)
+                    f = f.index_select(0, torch.nonzero(gather_rows(near_hole[:, None], f).any(1)[..., 0]).squeeze(1))
                 verts.append(torch.cat([uv[0], z[0, :, None]], 1))
                 faces.append(f + offset)
-                colours.append(m.colours)
+                attrs.append(torch.cat([m.uv, torch.full_like(m.uv[:, :1], first + k)], 1))
                 rank.append(torch.full((len(f),), k, dtype=torch.long, device=c2w.device))
                 offset += len(m.points)
-            return rasterize(torch.cat(verts), torch.cat(faces), torch.cat(colours), intr.width, intr.height,
-                             priority=torch.cat(rank))
+            drawn, z = rasterize(torch.cat(verts), torch.cat(faces), torch.cat(attrs), intr.width, intr.height,
+                                 priority=torch.cat(rank))
+            return drawn.reshape(-1, 3), z
 
         # each pixel's static surface is the nearest frame's that has one there: a piece of another frame's depth
         # off the surface does not hide it (on the studio set's held-out views 0.1-0.3 dB nearer the truth than
         # the nearest depth of all, docs/baked.md); the others are drawn only into the nearest one's holes
-        nearest = [self._mesh(j, "static") for j in src.nearest(c2w, self.meshes)]
-        image, zbuf = draw(nearest[:1])
+        meshes = [self._mesh(j, "static") for j in src.nearest(c2w, self.meshes)]
+        drawn, zbuf = draw(meshes[:1])
         holes = ~torch.isfinite(zbuf)
-        if len(nearest) > 1 and holes.any():
+        if len(meshes) > 1 and holes.any():
             grown = F.max_pool2d(holes[None, None].float(), 3, 1, 1)[0, 0] > 0
-            more, more_z = draw(nearest[1:], grown)
-            image = torch.where(holes[..., None], more, image)
+            more, more_z = draw(meshes[1:], 1, grown)
+            drawn = torch.where(holes.reshape(-1, 1), more, drawn)
             zbuf = torch.where(holes, more_z, zbuf)
-        mover, mover_z = draw([self._mesh(n, "moving")])
+        meshes.append(self._mesh(n, "moving"))
+        mover, mover_z = draw(meshes[-1:], len(meshes) - 1)
         moving = mover_z < zbuf
         zbuf = torch.where(moving, mover_z, zbuf)
-        image = torch.where(moving[..., None], mover, image)
+        drawn = torch.where(moving.reshape(-1, 1), mover, drawn)
         covered = torch.isfinite(zbuf)
-        rgb = image.clone()
+        # each static pixel's colour from the sources that see its surface point, in the share of the weight that
+        # does; the rest (movers, what no source sees) the drawn mesh's own frame's colour there
+        rgb = torch.zeros(intr.height * intr.width, 3, device=c2w.device)
+        own = covered.reshape(-1).clone()
         static = torch.nonzero((covered & ~moving).reshape(-1)).squeeze(1)
         if static.numel():
-            X = lift(torch.where(covered, zbuf, 0.0), c2w, intr)[static]
+            X = lift(torch.where(covered, zbuf, 0.0), c2w, intr).index_select(0, static)
             texture = ViewTexture(src, c2w, intr.height, n, candidates=self.candidates)
             tex, conf = texture.colour_static(X)
-            flat = rgb.reshape(-1, 3)
-            flat[static] = conf[:, None] * tex + (1 - conf[:, None]) * flat[static]
-        rgb = pull_push(rgb, covered.to(rgb.dtype))
+            rgb[static] = conf[:, None] * tex
+            own[static[conf >= 1]] = False
+        mixed = torch.nonzero(own).squeeze(1)
+        if mixed.numel():
+            weight = torch.ones(intr.height * intr.width, device=c2w.device)
+            if static.numel():
+                weight[static] = 1 - conf
+            rgb[mixed] += weight[mixed, None] * self._own_colours(drawn.index_select(0, mixed), meshes, full)
+        rgb = pull_push(rgb.reshape(intr.height, intr.width, 3), covered.to(rgb.dtype))
         if src.subject_layer is not None:
             layer = src.subject_layer
-            s_rgb, alpha, s_depth = layer.draw(c2w, intr, time, full=src.has_full_for(intr.height))
+            s_rgb, alpha, s_depth = layer.draw(c2w, intr, time, full=full)
             rgb = composite(rgb, zbuf, s_rgb, alpha, s_depth, layer.cfg.occlusion_tolerance)
             zbuf = torch.where(alpha > 0.5, torch.minimum(zbuf, s_depth), zbuf)
         return {"rgb": rgb.clamp(0, 1), "depth": zbuf, "covered": covered}

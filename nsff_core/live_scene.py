@@ -17,7 +17,8 @@ Written beside the sources (`write_live`), in the frame of the scene's transform
         magic b"BTL1", u32 width W, u32 height H, u32 flags (1: a subject), u32 image bytes J
         f16 depth [H, W]                view-axis depth (world units; 0 where unknown)
         u8 static [T / 8], u8 moving [T / 8]   which of the T = 2 (H - 1) (W - 1) `raster.grid_faces` the
-                                        static and moving meshes keep (bit k of byte k // 8, least significant first)
+                                        static and moving meshes keep (bit k of byte k // 8, least significant first;
+                                        the static mesh draws them merged, `raster.merged_faces`)
         u8 weight [H, W], u8 sharp [H, W]   the weight a static point may take its colour from each pixel
                                         (`images.static_weight`) and the pixel's sharpness (`texturing.sharpness`),
                                         0-255

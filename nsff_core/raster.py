@@ -44,6 +44,26 @@ def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) ->
     return grid_faces(*valid.shape, device=valid.device)[grid_kept(valid, depth, max_step)]
 
 
+def merged_faces(height: int, width: int, kept: torch.Tensor, device=None) -> torch.Tensor:
+    """The faces of a grid mesh with `kept` [2 (H - 1) (W - 1)] (`grid_kept`) of its `grid_faces`, each 2x2 block of
+    cells whose 8 triangles are all kept drawn as 2 triangles over its corners instead (a smooth surface's quarter
+    of the triangles, the mesh's edges as fine as before) -> faces [T, 3] (long)."""
+    cells = (height - 1) * (width - 1)
+    first, second = kept[:cells].reshape(height - 1, width - 1), kept[cells:].reshape(height - 1, width - 1)
+    both = first & second
+    bh, bw = (height - 1) // 2, (width - 1) // 2
+    block = both[:2 * bh, :2 * bw].reshape(bh, 2, bw, 2).all(3).all(1)  # [bh, bw]
+    fine = torch.zeros_like(both)
+    fine[:2 * bh, :2 * bw] = block.repeat_interleave(2, 0).repeat_interleave(2, 1)
+    faces = grid_faces(height, width, device)
+    keep_fine = kept & ~torch.cat([fine.reshape(-1), fine.reshape(-1)])
+    idx = torch.arange(height * width, device=device).reshape(height, width)
+    a, b = idx[0:2 * bh:2, 0:2 * bw:2], idx[0:2 * bh:2, 2:2 * bw + 1:2]
+    c, d = idx[2:2 * bh + 1:2, 0:2 * bw:2], idx[2:2 * bh + 1:2, 2:2 * bw + 1:2]
+    coarse = torch.cat([torch.stack([a, b, c], -1)[block], torch.stack([b, d, c], -1)[block]])
+    return torch.cat([faces[keep_fine], coarse])
+
+
 def rasterize_reference(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, width: int, height: int,
                         max_px: int = MAX_TRIANGLE_PX) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw triangles with a z-buffer, the plain way: every triangle tried at every offset of the largest one's
@@ -98,6 +118,12 @@ def rasterize_reference(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.T
     return image.reshape(height, width, C), zbuf.reshape(height, width)
 
 
+def gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """table [N, C] at index [...] (long) -> [..., C]: `table[index]` by one `index_select` (advanced indexing of a
+    2-D table is ~5x slower on the CPU)."""
+    return table.index_select(0, index.reshape(-1)).reshape(*index.shape, table.shape[1])
+
+
 def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, width: int, height: int,
               max_px: int = MAX_TRIANGLE_PX, priority: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """`rasterize_reference`'s images (same arguments, same result), faster: every pixel of every triangle's box
@@ -107,7 +133,7 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
     priority were drawn in turn into the pixels the earlier left empty."""
     dev, C = verts.device, attrs.shape[1]
     image = torch.zeros(height * width, C, device=dev, dtype=attrs.dtype)
-    tri = verts[faces]
+    tri = gather_rows(verts, faces)
     in_front = (tri[..., 2] > 1e-9).all(1)
     lo = torch.ceil(tri[..., :2].min(1).values - 0.5 - BOX_EPS).long()  # a centre on the box's edge is in it
     hi = torch.floor(tri[..., :2].max(1).values - 0.5 + BOX_EPS).long()
@@ -117,12 +143,12 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
     lo = torch.maximum(lo, torch.zeros_like(lo))
     hi = torch.minimum(hi, torch.tensor([width - 1, height - 1], device=dev))
     order = torch.nonzero(keep).squeeze(1)
-    tri, lo, hi, faces = tri[order], lo[order], hi[order], faces[order]
+    tri, lo, hi, faces = (x.index_select(0, order) for x in (tri, lo, hi, faces))
     if not len(faces):
         return image.reshape(height, width, C), torch.full((height, width), float("inf"), device=dev,
                                                            dtype=verts.dtype)
     # the depth test's key: the depth, behind every depth of a lower priority (float64: exact for depths < 1e6)
-    rank = priority[order].double() * 1e6 if priority is not None else None
+    rank = priority.index_select(0, order).double() * 1e6 if priority is not None else None
     zbuf = torch.full((height * width,), float("inf"), device=dev, dtype=torch.float64)
     (x0, y0), (x1, y1), (x2, y2) = tri[:, 0, :2].T, tri[:, 1, :2].T, tri[:, 2, :2].T
     area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
@@ -132,10 +158,14 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
     a0, b0, c0 = (x1 * y2 - x2 * y1) / area, (y1 - y2) / area, (x2 - x1) / area
     a1, b1, c1 = (x2 * y0 - x0 * y2) / area, (y2 - y0) / area, (x0 - x2) / area
     inv_z = 1.0 / tri[..., 2]
+    # each triangle's constants as one row of one table: a candidate's are one row gather (7x faster on the CPU
+    # than gathering each column)
+    setup = torch.stack([a0, b0, c0, a1, b1, c1, inv_z[:, 0], inv_z[:, 1], inv_z[:, 2]], 1)
     # every pixel of every triangle's box at once (no loop over offsets), in chunks of at most CHUNK candidates
     size = (hi - lo + 1).clamp_min(0)
     counts = torch.where(ok_area, size[:, 0] * size[:, 1], torch.zeros_like(size[:, 0]))
     ends = torch.cumsum(counts, 0)
+    box_at = torch.stack([lo[:, 0], lo[:, 1], size[:, 0]], 1)
     found, first = [], 0
     while first < len(counts):
         before = int(ends[first] - counts[first])  # the candidates of the triangles before this chunk
@@ -143,30 +173,31 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
         n = counts[first:last]
         t = torch.repeat_interleave(torch.arange(first, last, device=dev), n)
         local = torch.arange(len(t), device=dev) - torch.repeat_interleave(ends[first:last] - n - before, n)
-        w_box = size[t, 0]
-        px, py = lo[t, 0] + local % w_box, lo[t, 1] + local // w_box
+        box = box_at.index_select(0, t)  # [n, 3]: first column, first row, width
+        px, py = box[:, 0] + local % box[:, 2], box[:, 1] + local // box[:, 2]
+        s = setup.index_select(0, t)
         cx, cy = px.to(tri.dtype) + 0.5, py.to(tri.dtype) + 0.5
-        w0 = a0[t] + b0[t] * cx + c0[t] * cy
-        w1 = a1[t] + b1[t] * cx + c1[t] * cy
-        inside = (w0 >= -EDGE_EPS) & (w1 >= -EDGE_EPS) & (1.0 - w0 - w1 >= -EDGE_EPS)
-        t, px, py, w0, w1 = t[inside], px[inside], py[inside], w0[inside], w1[inside]
-        z = 1.0 / (w0 * inv_z[t, 0] + w1 * inv_z[t, 1] + (1.0 - w0 - w1) * inv_z[t, 2])
-        key = z.double() if rank is None else z.double() + rank[t]
-        pix = py * width + px
+        w0 = s[:, 0] + s[:, 1] * cx + s[:, 2] * cy
+        w1 = s[:, 3] + s[:, 4] * cx + s[:, 5] * cy
+        inside = torch.nonzero((w0 >= -EDGE_EPS) & (w1 >= -EDGE_EPS) & (1.0 - w0 - w1 >= -EDGE_EPS)).squeeze(1)
+        t, pix, w0, w1, s = (x.index_select(0, inside) for x in (t, py * width + px, w0, w1, s))
+        z = 1.0 / (w0 * s[:, 6] + w1 * s[:, 7] + (1.0 - w0 - w1) * s[:, 8])
+        key = z.double() if rank is None else z.double() + rank.index_select(0, t)
         zbuf.scatter_reduce_(0, pix, key, "amin")
         found.append((t, pix, key))
         first = last
     t, pix, key = (torch.cat(x) for x in zip(*found))
-    win = key <= zbuf[pix]
-    t, pix = t[win], pix[win]
+    win = torch.nonzero(key <= zbuf.index_select(0, pix)).squeeze(1)
+    t, pix = t.index_select(0, win), pix.index_select(0, win)
     # the winners' barycentric weights and depths again: fewer than the candidates kept
+    s = setup.index_select(0, t)
     cx, cy = (pix % width).to(tri.dtype) + 0.5, (pix // width).to(tri.dtype) + 0.5
-    w0 = a0[t] + b0[t] * cx + c0[t] * cy
-    w1 = a1[t] + b1[t] * cx + c1[t] * cy
-    w = torch.stack([w0, w1, 1.0 - w0 - w1], -1)
-    z = 1.0 / (w * inv_z[t]).sum(-1)
-    attr_z = attrs[faces[t]] * inv_z[t][..., None]  # [n, 3, C]
-    image[pix] = z[:, None] * (w[..., None] * attr_z).sum(1)
+    w0 = s[:, 0] + s[:, 1] * cx + s[:, 2] * cy
+    w1 = s[:, 3] + s[:, 4] * cx + s[:, 5] * cy
+    w = torch.stack([w0, w1, 1.0 - w0 - w1], -1) * s[:, 6:9]  # [n, 3]: perspective-correct, before 1 / z
+    z = 1.0 / w.sum(-1)
+    corner = gather_rows(attrs, faces.index_select(0, t))  # [n, 3, C]
+    image.index_copy_(0, pix, z[:, None] * (w[..., None] * corner).sum(1))
     depth = torch.full((height * width,), float("inf"), device=dev, dtype=verts.dtype)
-    depth[pix] = z
+    depth.index_copy_(0, pix, z)
     return image.reshape(height, width, C), depth.reshape(height, width)

@@ -30,6 +30,7 @@ import os
 import shutil
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -353,15 +354,32 @@ class ViewTexture:
         full = sources.has_full_for(height)
         nearest = sources.nearest(c2w, candidates or self.cfg.candidates)
         self.static = sources.gather(nearest, full)
-        # the background behind a dynamic layer is looked for in the nearest few: each costs a lookup per depth
-        self.background = sources.gather(nearest[:self.cfg.blend + 1], full)
-        N, ok = len(sources.meta.names), set(sources.usable)
-        self.dynamic, self.gate = {}, {}
-        for f in (n, n + 1) if r > 0 else (n,):
+        self._nearest, self._full, self._r = nearest, full, r
+
+    # the rest is gathered when first read: the rasterised render colours only static points
+    @cached_property
+    def background(self) -> Gathered | None:
+        """The nearest few, where the background behind a dynamic layer is looked for (each costs a lookup a depth)."""
+        return self.src.gather(self._nearest[:self.cfg.blend + 1], self._full)
+
+    @cached_property
+    def dynamic(self) -> dict[int, Gathered | None]:
+        """Frame f's (and its neighbours', with `dynamic_neighbours`) for each frame f the view's time lies between."""
+        N, ok, out = len(self.src.meta.names), set(self.src.usable), {}
+        for f in self._frames():
             near = [f - 1, f + 1] if self.cfg.dynamic_neighbours else []
-            self.dynamic[f] = sources.gather([j for j in [f, *near] if 0 <= j < N and j in ok], full)
-            # whose motion mask says where frame f's time has movers: f's own, else its neighbours' (a held-out f)
-            self.gate[f] = sources.gather([f] if f in ok else [j for j in (f - 1, f + 1) if 0 <= j < N and j in ok])
+            out[f] = self.src.gather([j for j in [f, *near] if 0 <= j < N and j in ok], self._full)
+        return out
+
+    @cached_property
+    def gate(self) -> dict[int, Gathered | None]:
+        """Whose motion mask says where frame f's time has movers: f's own, else its neighbours' (a held-out f)."""
+        N, ok = len(self.src.meta.names), set(self.src.usable)
+        return {f: self.src.gather([f] if f in ok else [j for j in (f - 1, f + 1) if 0 <= j < N and j in ok])
+                for f in self._frames()}
+
+    def _frames(self) -> tuple[int, ...]:
+        return (self.n, self.n + 1) if self._r > 0 else (self.n,)
 
     def _lookup(self, g: Gathered, X: torch.Tensor, in_mask_ok: bool
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

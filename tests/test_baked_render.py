@@ -8,7 +8,7 @@ import torch
 
 from nsff_core.baked_render import lift, pull_push
 from nsff_core.cameras import Intrinsics, look_at
-from nsff_core.raster import grid_triangles, rasterize, rasterize_reference
+from nsff_core.raster import grid_faces, grid_kept, grid_triangles, merged_faces, rasterize, rasterize_reference
 from nsff_core.texturing import project_into
 
 INTR = Intrinsics(fx=40.0, fy=40.0, cx=24.0, cy=16.0, width=48, height=32)
@@ -44,6 +44,49 @@ def test_the_fast_rasteriser_draws_what_the_reference_does():
     assert torch.allclose(fast_z[drawn], ref_z[drawn], atol=1e-12)
     # where two triangles meet at a pixel at one depth either may give it: the same value along a shared edge
     assert torch.allclose(fast[drawn], ref[drawn], atol=1e-9)
+
+
+def test_a_merged_mesh_draws_each_whole_block_of_cells_as_two_triangles():
+    """On a 5x5 grid with every face kept, the 4 blocks of 2x2 cells are 2 triangles each over their corners
+    (worked by hand: block (0, 0) has corners 0, 2, 10, 12). With corner 24 unknown the last block keeps its 7
+    faces as they are, the other 3 blocks are merged: 7 + 6 faces."""
+    full = grid_kept(torch.ones(5, 5, dtype=torch.bool), torch.ones(5, 5), 0.1)
+    assert sorted(map(tuple, merged_faces(5, 5, full).tolist())) == sorted(
+        [(0, 2, 10), (2, 12, 10), (2, 4, 12), (4, 14, 12), (10, 12, 20), (12, 22, 20), (12, 14, 22), (14, 24, 22)])
+    valid = torch.ones(5, 5, dtype=torch.bool)
+    valid[4, 4] = False
+    kept = grid_kept(valid, torch.ones(5, 5), 0.1)
+    faces = merged_faces(5, 5, kept)
+    fine = grid_faces(5, 5)[kept]
+    last_block = [f for f in fine.tolist() if all(v // 5 >= 2 and v % 5 >= 2 for v in f)]
+    assert len(last_block) == 7 and len(faces) == 13
+    assert all(f in faces.tolist() for f in last_block)
+    # an odd grid's last row and column of cells, in no block, stay as they are: 4x4 -> 1 block + 10 faces
+    assert len(merged_faces(4, 4, grid_kept(torch.ones(4, 4, dtype=torch.bool), torch.ones(4, 4), 0.1))) == 12
+
+
+def test_a_merged_plane_draws_what_its_every_face_does():
+    """A tilted plane's depth map with a hole, seen from a camera beside it: its merged mesh covers the pixels and
+    gives the depths of its full mesh (a plane's pixel row lifts to a straight line, so a merged block's edge passes
+    through the vertices its finer neighbours keep: no crack), with about a quarter of the triangles."""
+    v, u = np.mgrid[0:32, 0:48]
+    depth = torch.from_numpy(1.0 / (0.5 + 0.004 * u + 0.002 * v))  # a plane: 1 / depth is affine in the pixel
+    valid = torch.ones(32, 48, dtype=torch.bool)
+    valid[12:17, 20:27] = False
+    kept = grid_kept(valid, depth, 0.1)
+    points = lift(depth, torch.from_numpy(np.eye(4)), INTR)
+    view = torch.from_numpy(look_at(np.array([0.3, -0.1, 0.2]), np.array([0.0, 0.0, -1.8])))
+    uv, z = project_into(points[None], view[None], _row(INTR))
+    verts = torch.cat([uv[0], z[0, :, None]], 1)
+    attrs = torch.zeros(len(verts), 1, dtype=torch.float64)
+    merged = merged_faces(32, 48, kept)
+    whole = grid_faces(32, 48)[kept]
+    assert len(merged) < 0.35 * len(whole)
+    _, z_merged = rasterize(verts, merged, attrs, 48, 32)
+    _, z_whole = rasterize(verts, whole, attrs, 48, 32)
+    drawn = torch.isfinite(z_whole)
+    assert drawn.sum() > 800 and torch.equal(torch.isfinite(z_merged), drawn)
+    assert torch.allclose(z_merged[drawn], z_whole[drawn], rtol=1e-9)
 
 
 def test_pull_push_fills_holes_from_around_them():

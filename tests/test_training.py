@@ -392,7 +392,7 @@ def test_the_live_views_data_holds_the_rasterised_renders_meshes(trained):
     from nsff_core.baked_render import BakedRenderer
     from nsff_core.files import read_json
     from nsff_core.live_scene import decode_frame
-    from nsff_core.raster import grid_faces
+    from nsff_core.raster import grid_faces, merged_faces
 
     model = load_trained_model(trained)
     src, meta = SourceFrames(trained, model), model.meta
@@ -405,9 +405,11 @@ def test_the_live_views_data_holds_the_rasterised_renders_meshes(trained):
         f = index["frames"][j]
         block = decode_frame((trained / "sources" / "live" / f["file"]).read_bytes())
         assert len((trained / "sources" / "live" / f["file"]).read_bytes()) == f["bytes"]
-        faces = grid_faces(block["height"], block["width"])
-        for part in ("static", "moving"):
-            assert torch.equal(faces[torch.from_numpy(block[part])], renderer._mesh(j, part).faces), (j, part)
+        kept = {part: torch.from_numpy(block[part]) for part in ("static", "moving")}
+        assert torch.equal(merged_faces(block["height"], block["width"], kept["static"]),
+                           renderer._mesh(j, "static").faces), j
+        assert torch.equal(grid_faces(block["height"], block["width"])[kept["moving"]],
+                           renderer._mesh(j, "moving").faces), j
         c2w = np.asarray(f["c2w"]).reshape(4, 4)
         assert np.allclose(c2w, meta.world_cameras()[j], atol=1e-9)
         v, u = np.divmod(np.arange(block["width"] * block["height"]), block["width"])

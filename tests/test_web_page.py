@@ -409,6 +409,7 @@ def check_live_view(stack, key, page, shots, preview_id: str) -> None:
         drawn = cv2.imread(dl.value.path(), cv2.IMREAD_COLOR)
         assert drawn.shape == rendered.shape == (54, 96, 3), (drawn.shape, rendered.shape)
         between.append(float(psnr(drawn / 255.0, rendered / 255.0)))
+    check_merged_index(page)
     print("live view against the rendered frames, path cameras 1-8: " + ", ".join(f"{b:.2f}" for b in between) +
           f" dB (mean {np.mean(between):.2f})")
     assert np.mean(between) >= 24.5 and min(between) >= 22.5, between
@@ -429,6 +430,27 @@ def check_live_view(stack, key, page, shots, preview_id: str) -> None:
     expect(status).to_contain_text("played live at")
     page.get_by_label("Frames per second").fill("30")  # the shot the test renders next
     expect(caption).to_have_attribute("data-path-fps", "30", timeout=10_000)
+
+
+def check_merged_index(page) -> None:
+    """The page's static mesh (live_view.js gridIndex, merged) has the very faces of the render's
+    (raster.merged_faces) for kept bits with whole blocks, broken ones and an odd grid's last row and column."""
+    import numpy as np
+    import torch
+
+    from nsff_core.raster import merged_faces
+
+    h, w = 9, 12
+    rng = np.random.default_rng(5)
+    kept = np.ones(2 * (h - 1) * (w - 1), dtype=bool)
+    kept[rng.choice(len(kept), 6, replace=False)] = False  # most blocks whole, some broken
+    bits = np.packbits(kept, bitorder="little")
+    js = page.evaluate("""async ([bits, w, h]) => {
+        const m = await import('/web/live_view.js');
+        return Array.from(m.gridIndex(Uint8Array.from(bits), w, h, true)); }""", [bits.tolist(), w, h])
+    expected = merged_faces(h, w, torch.from_numpy(kept))
+    assert len(js) == 3 * len(expected) and len(expected) < 0.8 * kept.sum(), (len(js), len(expected))
+    assert sorted(map(tuple, np.reshape(js, (-1, 3)).tolist())) == sorted(map(tuple, expected.tolist()))
 
 
 def check_players_fit(stack, key, page, shots) -> None:

@@ -2,8 +2,9 @@
 // rasterised render draws it (nsff_core/baked_render.py; the data: nsff_core/live_scene.py, GET
 // /v1/scenes/{id}/live.json and live.bin). A view at time t through camera c2w:
 //   static   the static meshes of the MESHES frames nearest the view in viewing direction, the nearest drawn first
-//            and the others only into its holes (the stencil); each a frame's pixel grid lifted by its depth in
-//            the vertex shader, coloured by the frame's own pixels; then each static pixel's surface point (from
+//            and the others only into its holes (the stencil); each a frame's pixel grid lifted by its depth
+//            (each 2x2 block of whole cells as 2 triangles, raster.merged_faces), textured from the frame; then
+//            each static pixel's surface point (from
 //            the depth buffer) recoloured from the nearest frames that see it with unstructured-lumigraph weights
 //            (ViewTexture.colour_static), its mesh's own colour where none does
 //   movers   the moving mesh of the frame nearest t, in the same depth buffer
@@ -52,9 +53,24 @@ export function parseLive(index, buffer) {
 }
 
 // The triangles of a w x h pixel grid (raster.grid_faces: each 2x2 block a, b / c, d makes (a, b, c), then all
-// (b, d, c)) whose bits are set -> vertex indices (16-bit where they fit: less to fetch a vertex).
-export function gridIndex(bits, w, h) {
-  const cells = (h - 1) * (w - 1), out = [];
+// (b, d, c)) whose bits are set -> vertex indices (16-bit where they fit: less to fetch a vertex). With `merge`
+// (a static mesh: raster.merged_faces) each 2x2 block of cells whose 8 triangles are all set is 2 triangles over
+// its corners instead.
+export function gridIndex(bits, w, h, merge = false) {
+  const cells = (h - 1) * (w - 1), bw = merge ? Math.floor((w - 1) / 2) : 0, bh = merge ? Math.floor((h - 1) / 2) : 0;
+  const set = (k) => (bits[k >> 3] >> (k & 7)) & 1;
+  const whole = new Uint8Array(bw * bh); // the blocks drawn as 2 triangles
+  for (let R = 0; R < bh; R++) {
+    for (let C = 0; C < bw; C++) {
+      let all = 1;
+      for (let k = 0; k < 4 && all; k++) {
+        const cell = (2 * R + (k >> 1)) * (w - 1) + 2 * C + (k & 1);
+        all = set(cell) & set(cells + cell);
+      }
+      whole[R * bw + C] = all;
+    }
+  }
+  const out = [];
   for (let byte = 0; byte < bits.length; byte++) {
     const v = bits[byte];
     if (!v) continue;
@@ -63,22 +79,47 @@ export function gridIndex(bits, w, h) {
       const k = 8 * byte + bit;
       if (k >= 2 * cells) break;
       const cell = k % cells, r = Math.floor(cell / (w - 1)), c = cell % (w - 1), a = r * w + c;
+      if ((r >> 1) < bh && (c >> 1) < bw && whole[(r >> 1) * bw + (c >> 1)]) continue;
       if (k < cells) out.push(a, a + 1, a + w); else out.push(a + 1, a + w + 1, a + w);
+    }
+  }
+  for (let R = 0; R < bh; R++) {
+    for (let C = 0; C < bw; C++) {
+      if (!whole[R * bw + C]) continue;
+      const a = 2 * R * w + 2 * C;
+      out.push(a, a + 2, a + 2 * w, a + 2, a + 2 * w + 2, a + 2 * w);
     }
   }
   return w * h <= 65536 ? Uint16Array.from(out) : Uint32Array.from(out);
 }
 
+// The pixels of a w x h grid that a kept face (bits as gridIndex's) has a corner at -> Uint8Array [w h].
+export function keptPixels(bits, w, h) {
+  const cells = (h - 1) * (w - 1), at = new Uint8Array(w * h);
+  for (let k = 0; k < 2 * cells; k++) {
+    if (!((bits[k >> 3] >> (k & 7)) & 1)) continue;
+    const cell = k % cells, a = Math.floor(cell / (w - 1)) * w + (cell % (w - 1));
+    if (k < cells) { at[a] = 1; at[a + 1] = 1; at[a + w] = 1; } else { at[a + 1] = 1; at[a + w + 1] = 1; at[a + w] = 1; }
+  }
+  return at;
+}
+
 // A mesh's vertices, lifted and coloured once on the CPU (`lifted`): in software WebGL a texture read a vertex
 // made the meshes 5x slower. The subject's carry their alpha and label: shifted toward the neighbouring frame.
+// A frame's static and moving meshes are textured from the frame (vUv: where the vertex's pixel lies in it), as
+// the render's are: a merged block's inside is the frame's own pixels, not its corners' colours blended.
 const MESH_VS = `
 in vec4 rgba;
 in float label;
 uniform float depthScale;
 uniform vec3 shift[${MAX_LABELS}];
+uniform vec2 gridSize;
 out vec4 vColour;
+out vec2 vUv;
 void main() {
   vColour = rgba;
+  int w = int(gridSize.x);
+  vUv = (vec2(gl_VertexID % w, gl_VertexID / w) + 0.5) / gridSize;
   vec4 view = viewMatrix * vec4(position + shift[int(label) % ${MAX_LABELS}], 1.0);
   // scaled toward the eye: the same pixel, a depth depthScale times its own (the subject's occlusion tolerance)
   gl_Position = projectionMatrix * vec4(view.xyz * depthScale, 1.0);
@@ -109,9 +150,11 @@ const candidate = (k) => `
 const MESH_FS = `
 uniform float flag;
 uniform bool isSubject;
+uniform sampler2D image;
 in vec4 vColour;
+in vec2 vUv;
 out vec4 colour;
-void main() { colour = isSubject ? vColour : vec4(vColour.rgb, flag); }`;
+void main() { colour = isSubject ? vColour : vec4(texture(image, vUv).rgb, flag); }`;
 // The static pixels recoloured, once each (as the render recolours its z-buffer's static pixels): each pixel's
 // surface point X from the depth buffer, looked up in the candidate frames; out: (colour, 1) where a mesh drew,
 // (0, 0, 0, 0) in the holes, for pull-push.
@@ -333,11 +376,11 @@ export class LiveScene {
       label: new THREE.BufferAttribute(labels, 1) };
   }
 
-  // The mesh of a w x h pixel block's `attributes` whose kept-face bits are set.
-  mesh(attributes, bits, w, h, uniforms) {
+  // The mesh of a w x h pixel block's `attributes` whose kept-face bits are set (merged: gridIndex).
+  mesh(attributes, bits, w, h, uniforms, merge = false) {
     const g = new THREE.BufferGeometry();
     for (const [name, a] of Object.entries(attributes)) g.setAttribute(name, a);
-    g.setIndex(new THREE.BufferAttribute(gridIndex(bits, w, h), 1));
+    g.setIndex(new THREE.BufferAttribute(gridIndex(bits, w, h, merge), 1));
     const m = new THREE.Mesh(g, new THREE.ShaderMaterial({ glslVersion: THREE.GLSL3, vertexShader: MESH_VS,
       fragmentShader: MESH_FS, uniforms, side: THREE.DoubleSide }));
     m.frustumCulled = false;
@@ -359,11 +402,13 @@ export class LiveScene {
     const aux = dataTexture(weights, f.w, f.h, THREE.RGBAFormat, THREE.UnsignedByteType);
     aux.minFilter = aux.magFilter = THREE.LinearFilter;
     const base = (flag) => ({ flag: { value: flag }, depthScale: { value: 1 }, isSubject: { value: false },
-      shift: { value: Array.from({ length: MAX_LABELS }, () => new THREE.Vector3()) } });
+      shift: { value: Array.from({ length: MAX_LABELS }, () => new THREE.Vector3()) }, image: { value: colour },
+      gridSize: { value: new THREE.Vector2(f.w, f.h) } });
     const attrs = LiveScene.attributes(lifted(f.depth, f.w, f.h, this.cams[j], f), this.rgba[j],
       new Float32Array(f.w * f.h));
-    const out = { static: this.mesh(attrs, f.static, f.w, f.h, base(1)), moving: this.mesh(attrs, f.moving, f.w, f.h,
-      base(0.5)), subject: null, colour, depth, aux, textures: [colour, depth, aux] };
+    const out = { static: this.mesh(attrs, f.static, f.w, f.h, base(1), true),
+      moving: this.mesh(attrs, f.moving, f.w, f.h, base(0.5)), subject: null, colour, depth, aux,
+      textures: [colour, depth, aux] };
     const s = f.subject;
     if (s) { // the box's pixels: the frame's colours with the layer's alpha, its labels
       const rgba = new Uint8Array(4 * s.w * s.h), label = new Float32Array(s.w * s.h);
@@ -393,11 +438,7 @@ export class LiveScene {
     const key = `${j}>${k}`;
     if (this.fills.has(key)) return this.fills.get(key);
     const fj = this.frames[j], fk = this.frames[k], W = fj.w, H = fj.h, gk = this.frame(k).static;
-    if (!this.drawn.has(j)) { // the pixels j's static mesh keeps a face at
-      const at = new Uint8Array(W * H), idx = this.frame(j).static.geometry.getIndex().array;
-      for (let i = 0; i < idx.length; i++) at[idx[i]] = 1;
-      this.drawn.set(j, at);
-    }
+    if (!this.drawn.has(j)) this.drawn.set(j, keptPixels(fj.static, W, H)); // where j's static mesh has a face
     const drawn = this.drawn.get(j), e = new THREE.Matrix4().copy(this.cams[j]).invert().elements;
     const pts = gk.geometry.getAttribute('position').array, n = fk.w * fk.h, open = new Uint8Array(n);
     const { near, depth_tolerance: tol } = this.index.texture;
