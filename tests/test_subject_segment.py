@@ -60,7 +60,7 @@ def test_apart_separates_another_surface_by_its_flow():
     np.testing.assert_array_equal(sg.apart(flow, core), ~subject)
 
 
-def _square_clip(n: int = 10, size: int = 20, step=(2, 1), seed: int = 0):
+def _square_clip(n: int = 10, size: int = 20, step=(2, 1), seed: int = 0, camouflaged: bool = False):
     """n frames [72, 96, 3] uint8 of a red textured square moving `step` px a frame over a blue-green textured
     background, with the true squares [n, 72, 96] and the exact flows to the previous and next frames."""
     rng = np.random.default_rng(seed)
@@ -68,6 +68,9 @@ def _square_clip(n: int = 10, size: int = 20, step=(2, 1), seed: int = 0):
     bg = np.stack([rng.integers(0, 60, (H, W)), rng.integers(80, 200, (H, W)), rng.integers(120, 255, (H, W))], -1)
     tex = np.stack([rng.integers(170, 255, (size, size)), rng.integers(20, 90, (size, size)),
                     rng.integers(0, 60, (size, size))], -1)
+    if camouflaged:  # the square's texture drawn as the background's: only its motion sets it apart
+        tex = np.stack([rng.integers(0, 60, (size, size)), rng.integers(80, 200, (size, size)),
+                        rng.integers(120, 255, (size, size))], -1)
     images, truth = [], np.zeros((n, H, W), bool)
     for k in range(n):
         x, y = 10 + step[0] * k, 12 + step[1] * k
@@ -93,6 +96,26 @@ def test_grabcut_seeded_by_a_box_follows_a_moving_square():
     masks = sg.propagate(images, {4: seed}, to_previous, to_next)
     ious = [iou(m, t) for m, t in zip(masks, truth)]
     assert min(ious) >= 0.9, ious
+
+
+def test_a_box_around_a_mover_camouflaged_by_its_backdrop_takes_what_moves_in_it():
+    """A square textured as its background: GrabCut in a box around it takes the whole box for background, so
+    the box's seed is the moving component inside it (the frame's motion mask), and the subject is followed
+    through the clip. A box around no mover on that backdrop gives no subject, and segment says why."""
+    images, truth, to_previous, to_next = _square_clip(n=9, camouflaged=True)
+    ys, xs = np.nonzero(truth[4])
+    box = (xs.min() - 6, ys.min() - 6, xs.max() + 7, ys.max() + 7)
+    assert sg.grabcut_box(images[4], box).sum() < sg.MIN_PX  # what the fallback is for
+    motion = [sg.cv2.dilate(t.astype(np.uint8), sg._disc(2)).astype(bool) for t in truth]
+    assert iou(sg.box_seed(images[4], box, motion[4], to_next[4]), truth[4]) >= 0.7
+    cams = _arc(np.array([0.0, 0.0, -5.0]), 40.0, n=9)
+    masks, found = sg.segment(images, cams, [INTR] * 9, motion, to_previous, to_next, (4, box), grown_px=2)
+    assert found["seed"] == "box" and found["subject_fraction"] > 0
+    assert min(iou(m, t) for m, t in zip(masks, truth)) >= 0.6, [iou(m, t) for m, t in zip(masks, truth)]
+    empty = (60, 40, 90, 68)  # right and below of where the square goes
+    assert not any(t[40:68, 60:90].any() for t in truth)
+    masks, found = sg.segment(images, cams, [INTR] * 9, motion, to_previous, to_next, (4, empty), grown_px=2)
+    assert masks is None and found["seed"] == "none" and "draw it closer" in found["why_none"], found
 
 
 def test_a_square_that_outruns_its_flow_is_found_by_its_motion_mask():

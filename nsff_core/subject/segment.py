@@ -87,6 +87,23 @@ def grabcut_box(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray
     return _largest((mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD))
 
 
+def box_seed(image: np.ndarray, box: tuple[int, int, int, int], motion: np.ndarray,
+             flow: np.ndarray | None) -> np.ndarray:
+    """The subject a studio boxed: image [H, W, 3], box (x0, y0, x1, y1) pixels, motion [H, W] bool (the frame's
+    motion mask), flow [H, W, 2] to a neighbour or None -> [H, W] bool. GrabCut's silhouette in the box; where
+    GrabCut takes all of the box for background (the same colours inside and out: a subject before a busy,
+    textured backdrop), the largest moving component inside the box, refined by GrabCut around it; empty where
+    the box holds neither."""
+    found = grabcut_box(image, box)
+    if found.sum() >= MIN_PX:
+        return found
+    x0, y0, x1, y1 = box
+    inside = np.zeros_like(motion)
+    inside[y0:y1, x0:x1] = True
+    parts = components(fill_holes(motion & inside), MIN_PX)
+    return refine(image, parts[0], flow=flow, guard=False) if parts else np.zeros_like(motion)
+
+
 def apart(flow: np.ndarray, core: np.ndarray) -> np.ndarray:
     """[H, W] bool: the pixels whose flow [H, W, 2] to a neighbour departs from the subject's by more than
     FLOW_APART_PX (or three of the core's own median deviations), the subject's flow an affine function of the
@@ -278,8 +295,14 @@ def segment(images: list[np.ndarray], c2w: np.ndarray, intrinsics: list[Intrinsi
         "point": [round(float(v), 4) for v in fix.point], "sweep_deg": round(fix.sweep_deg, 2),
         "rms": round(fix.rms, 4)}}
     if box is not None:
-        anchors = {box[0]: grabcut_box(images[box[0]], box[1])}
-        report.update(seed="box", seed_frame=box[0])
+        f = box[0]
+        anchors = {f: box_seed(images[f], box[1], motion[f], to_previous[f] if to_previous[f] is not None
+                               else to_next[f])}
+        report.update(seed="box", seed_frame=f)
+        if not anchors[f].any():
+            report.update(seed="none", why_none=f"the box on frame {f} holds nothing that stands apart from what is "
+                          "around it or moves: draw it closer around the subject")
+            return None, report
     elif fix is not None and fix.sweep_deg >= MIN_SWEEP_DEG and (anchors := _seed_at_fixation(
             images, motion, uv, [p if p is not None else n for p, n in zip(to_previous, to_next)])):
         report.update(seed="fixation", seed_frame=min(anchors))
