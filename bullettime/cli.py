@@ -55,7 +55,9 @@ def _print_prepare_summary(report: dict, out) -> None:
     subject = report.get("subject", {})
     if subject.get("seed") in ("box", "fixation"):
         how = "your box" if subject["seed"] == "box" else "where the cameras aim"
-        print(f"  the subject: found from {how} (frame {subject['seed_frame']}), "
+        by = " by what moves in it (GrabCut could not part it from the background)" \
+            if subject.get("box_by") == "motion" else ""
+        print(f"  the subject: found from {how} (frame {subject['seed_frame']}){by}, "
               f"{100 * subject['subject_fraction']:.1f}% of the pixels; silhouettes in {Path(out) / 'subject'}")
     elif subject:
         print(f"  the subject: not found ({subject['why_none']}); the moving pixels stand for it "

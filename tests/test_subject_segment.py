@@ -107,10 +107,11 @@ def test_a_box_around_a_mover_camouflaged_by_its_backdrop_takes_what_moves_in_it
     box = (xs.min() - 6, ys.min() - 6, xs.max() + 7, ys.max() + 7)
     assert sg.grabcut_box(images[4], box).sum() < sg.MIN_PX  # what the fallback is for
     motion = [sg.cv2.dilate(t.astype(np.uint8), sg._disc(2)).astype(bool) for t in truth]
-    assert iou(sg.box_seed(images[4], box, motion[4], to_next[4]), truth[4]) >= 0.7
+    seed, by = sg.box_seed(images[4], box, motion[4], to_next[4])
+    assert by == "motion" and iou(seed, truth[4]) >= 0.7
     cams = _arc(np.array([0.0, 0.0, -5.0]), 40.0, n=9)
     masks, found = sg.segment(images, cams, [INTR] * 9, motion, to_previous, to_next, (4, box), grown_px=2)
-    assert found["seed"] == "box" and found["subject_fraction"] > 0
+    assert found["seed"] == "box" and found["box_by"] == "motion" and found["subject_fraction"] > 0
     assert min(iou(m, t) for m, t in zip(masks, truth)) >= 0.6, [iou(m, t) for m, t in zip(masks, truth)]
     empty = (60, 40, 90, 68)  # right and below of where the square goes
     assert not any(t[40:68, 60:90].any() for t in truth)
@@ -153,7 +154,7 @@ def test_segment_says_why_it_found_no_subject():
     ys, xs = np.nonzero(truth[2])
     masks, found = sg.segment(images, narrow, [INTR] * 9, list(truth), to_previous, to_next,
                               (2, (xs.min() - 4, ys.min() - 4, xs.max() + 5, ys.max() + 5)))
-    assert found["seed"] == "box" and found["seed_frame"] == 2
+    assert found["seed"] == "box" and found["seed_frame"] == 2 and found["box_by"] == "grabcut"
     assert min(iou(m, t) for m, t in zip(masks, truth)) >= 0.9
 
 

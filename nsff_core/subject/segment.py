@@ -88,20 +88,20 @@ def grabcut_box(image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray
 
 
 def box_seed(image: np.ndarray, box: tuple[int, int, int, int], motion: np.ndarray,
-             flow: np.ndarray | None) -> np.ndarray:
+             flow: np.ndarray | None) -> tuple[np.ndarray, str]:
     """The subject a studio boxed: image [H, W, 3], box (x0, y0, x1, y1) pixels, motion [H, W] bool (the frame's
-    motion mask), flow [H, W, 2] to a neighbour or None -> [H, W] bool. GrabCut's silhouette in the box; where
-    GrabCut takes all of the box for background (the same colours inside and out: a subject before a busy,
-    textured backdrop), the largest moving component inside the box, refined by GrabCut around it; empty where
-    the box holds neither."""
+    motion mask), flow [H, W, 2] to a neighbour or None -> ([H, W] bool, what found it: "grabcut" or "motion").
+    GrabCut's silhouette in the box; where GrabCut takes all of the box for background (the same colours inside
+    and out: a subject before a busy, textured backdrop), the largest moving component inside the box, refined by
+    GrabCut around it; empty where the box holds neither."""
     found = grabcut_box(image, box)
     if found.sum() >= MIN_PX:
-        return found
+        return found, "grabcut"
     x0, y0, x1, y1 = box
     inside = np.zeros_like(motion)
     inside[y0:y1, x0:x1] = True
     parts = components(fill_holes(motion & inside), MIN_PX)
-    return refine(image, parts[0], flow=flow, guard=False) if parts else np.zeros_like(motion)
+    return (refine(image, parts[0], flow=flow, guard=False) if parts else np.zeros_like(motion)), "motion"
 
 
 def apart(flow: np.ndarray, core: np.ndarray) -> np.ndarray:
@@ -296,9 +296,10 @@ def segment(images: list[np.ndarray], c2w: np.ndarray, intrinsics: list[Intrinsi
         "rms": round(fix.rms, 4)}}
     if box is not None:
         f = box[0]
-        anchors = {f: box_seed(images[f], box[1], motion[f], to_previous[f] if to_previous[f] is not None
-                               else to_next[f])}
-        report.update(seed="box", seed_frame=f)
+        seed, by = box_seed(images[f], box[1], motion[f], to_previous[f] if to_previous[f] is not None
+                            else to_next[f])
+        anchors = {f: seed}
+        report.update(seed="box", seed_frame=f, box_by=by)
         if not anchors[f].any():
             report.update(seed="none", why_none=f"the box on frame {f} holds nothing that stands apart from what is "
                           "around it or moves: draw it closer around the subject")

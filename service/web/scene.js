@@ -22,7 +22,8 @@ function subjectFound(s) {
   if (s.seed === 'none') return `not found (${s.why_none}): the moving pixels stand for it; to mark it, upload ` +
     'the clip again with a subject box (subject_box=TIME,X0,Y0,X1,Y1)';
   const how = s.seed === 'box' ? 'from your box' : 'where the cameras aim';
-  return `found ${how} (frame ${s.seed_frame}), ${(100 * s.subject_fraction).toFixed(1)}% of the pixels: ` +
+  const by = s.box_by === 'motion' ? ' by what moves in it (GrabCut could not part it from the background)' : '';
+  return `found ${how} (frame ${s.seed_frame})${by}, ${(100 * s.subject_fraction).toFixed(1)}% of the pixels: ` +
     'check it in the frames below';
 }
 
