@@ -278,7 +278,8 @@ def test_sign_in_upload_design_render_and_play(stack, page, small_clip, shots):
 def test_the_render_estimate_is_within_30_percent_of_the_render(stack, page, small_clip):
     """The estimate the designer shows before a textured render starts (its megapixels at the rate measured when
     the scene was scored, plus the start-up and storing the scene's quick preview took) within 30% of the time from
-    the click to the render ready. Timed: the rate and the render must see the same idle machine."""
+    the click to the render ready; then the scene flown through live (`check_live_flight`). Timed: the rate and
+    the render must see the same idle machine, and so must the flight's frame rate."""
     key, _ = stack.create_key("web-estimate")
     sign_in(page, key)
     page.locator("input[name=clip]").set_input_files(str(small_clip))
@@ -300,6 +301,13 @@ def test_the_render_estimate_is_within_30_percent_of_the_render(stack, page, sma
     real = rec["updated_at"] - rec["created_at"]
     print(f"estimate {said:.2f} s, render {real:.2f} s from the click to ready, the job's own {rec['result']['seconds']}")
     assert rec["result"]["textured"] and abs(said - real) <= 0.3 * real, (said, real, rec["result"]["seconds"])
+    # the same idle machine plays the scene live: the bullet path of 8 cameras at 96x54, flown through
+    page.get_by_label("Preset", exact=True).select_option("bullet")
+    page.get_by_label("Frames", exact=True).fill("8")
+    page.get_by_label("Width (px)").fill("96")
+    page.get_by_label("Height (px)").fill("54")
+    expect(page.locator("#designer-caption")).to_have_attribute("data-path-cameras", "8", timeout=10_000)
+    check_live_flight(page)
 
 
 def drawn_share(page, selector: str) -> float:
@@ -383,8 +391,7 @@ def check_live_view(stack, key, page, shots, preview_id: str) -> None:
     draws what the rasterised render drew for that camera (its view saved at the shot's size against the quick
     preview's frame of the same path: measured 25.4-26.5 dB over the path, 24.2-27.9 a camera; asked here: 24.5
     and none below 22.5, for the spread between training runs of 0.3 minutes; two rasterisers part at scattered
-    pixels of this clip's fine noise texture), and a flight through the path is drawn at 15 frames a second or
-    more, as the page itself measures."""
+    pixels of this clip's fine noise texture); the flight's rate is `check_live_flight`'s, in the timed test."""
     import cv2
     import numpy as np
 
@@ -414,6 +421,17 @@ def check_live_view(stack, key, page, shots, preview_id: str) -> None:
           f" dB (mean {np.mean(between):.2f})")
     assert np.mean(between) >= 24.5 and min(between) >= 22.5, between
     shots(page, "designer-live")
+
+
+def check_live_flight(page) -> None:
+    """A flight through the designer's path is drawn live at every animation frame, at 15 frames a second or more
+    as the page itself measures (in headless Chromium's software WebGL; timed: a training run on the other core
+    took it from 28-31 to 14)."""
+    status = page.locator("#live-status")
+    expect(status).to_have_attribute("data-ready", "true", timeout=30_000)
+    scrub = page.locator("#path-scrub")
+    # looking through the last camera (the live view drawn once), then back to the overview
+    scrub.evaluate("el => { el.value = '7'; el.dispatchEvent(new Event('input', {bubbles: true})); }")
     page.locator("#path-overview").click()
     # the flight at a camera every 1/4 s: drawn at every animation frame, between the cameras too
     page.get_by_label("Frames per second").fill("4")
@@ -428,8 +446,6 @@ def check_live_view(stack, key, page, shots, preview_id: str) -> None:
     print(f"live flight at 96x54: {fps} frames a second")
     assert fps >= 15, fps
     expect(status).to_contain_text("played live at")
-    page.get_by_label("Frames per second").fill("30")  # the shot the test renders next
-    expect(caption).to_have_attribute("data-path-fps", "30", timeout=10_000)
 
 
 def check_merged_index(page) -> None:
