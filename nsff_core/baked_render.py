@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from nsff_core.cache import LRUCache
 from nsff_core.cameras import Intrinsics
 from nsff_core.frame_meshes import CANDIDATES, EDGE_STEP, MESHES, moving_pixels, static_pixels
-from nsff_core.raster import gather_rows, grid_faces, grid_kept, merged_faces, rasterize
+from nsff_core.raster import gather_rows, grid_kept, grid_triangles, merged_faces, rasterize
 from nsff_core.rays import camera_rays, pixel_centres
 from nsff_core.sources import SourceFrames, ViewTexture
 from nsff_core.subject.layer import SUBJECT, composite
@@ -103,11 +103,10 @@ class BakedRenderer:
         valid = (static_pixels(depth, moving, src.cfg.mask_dilate_px) if part == "static" else
                  moving_pixels(depth, moving, self._subject(j, depth)))
         intr = src.meta.frame_intrinsics[j]
-        kept = grid_kept(valid, depth, self.edge_step)
         uv = pixel_centres(intr.width, intr.height, depth.device).to(depth.dtype)
         uv = uv * uv.new_tensor([src.width / intr.width, src.height / intr.height])  # at the sources' size
-        faces = merged_faces(intr.height, intr.width, kept) if part == "static" else \
-            grid_faces(intr.height, intr.width, depth.device)[kept]
+        faces = (merged_faces(intr.height, intr.width, grid_kept(valid, depth, self.edge_step)) if part == "static"
+                 else grid_triangles(valid, depth, self.edge_step))
         return FrameMesh(j, lift(depth, src.model.c2w[j], intr), uv, faces)
 
     def _own_colours(self, drawn: torch.Tensor, meshes: list[FrameMesh], full: bool) -> torch.Tensor:

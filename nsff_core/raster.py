@@ -44,7 +44,7 @@ def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) ->
     return grid_faces(*valid.shape, device=valid.device)[grid_kept(valid, depth, max_step)]
 
 
-def merged_faces(height: int, width: int, kept: torch.Tensor, device=None) -> torch.Tensor:
+def merged_faces(height: int, width: int, kept: torch.Tensor) -> torch.Tensor:
     """The faces of a grid mesh with `kept` [2 (H - 1) (W - 1)] (`grid_kept`) of its `grid_faces`, each 2x2 block of
     cells whose 8 triangles are all kept drawn as 2 triangles over its corners instead (a smooth surface's quarter
     of the triangles, the mesh's edges as fine as before) -> faces [T, 3] (long)."""
@@ -53,11 +53,11 @@ def merged_faces(height: int, width: int, kept: torch.Tensor, device=None) -> to
     both = first & second
     bh, bw = (height - 1) // 2, (width - 1) // 2
     block = both[:2 * bh, :2 * bw].reshape(bh, 2, bw, 2).all(3).all(1)  # [bh, bw]
-    fine = torch.zeros_like(both)
-    fine[:2 * bh, :2 * bw] = block.repeat_interleave(2, 0).repeat_interleave(2, 1)
-    faces = grid_faces(height, width, device)
-    keep_fine = kept & ~torch.cat([fine.reshape(-1), fine.reshape(-1)])
-    idx = torch.arange(height * width, device=device).reshape(height, width)
+    merged = torch.zeros_like(both)  # the cells of the merged blocks
+    merged[:2 * bh, :2 * bw] = block.repeat_interleave(2, 0).repeat_interleave(2, 1)
+    faces = grid_faces(height, width, kept.device)
+    keep_fine = kept & ~torch.cat([merged.reshape(-1), merged.reshape(-1)])
+    idx = torch.arange(height * width, device=kept.device).reshape(height, width)
     a, b = idx[0:2 * bh:2, 0:2 * bw:2], idx[0:2 * bh:2, 2:2 * bw + 1:2]
     c, d = idx[2:2 * bh + 1:2, 0:2 * bw:2], idx[2:2 * bh + 1:2, 2:2 * bw + 1:2]
     coarse = torch.cat([torch.stack([a, b, c], -1)[block], torch.stack([b, d, c], -1)[block]])

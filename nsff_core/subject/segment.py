@@ -294,10 +294,10 @@ def segment(images: list[np.ndarray], c2w: np.ndarray, intrinsics: list[Intrinsi
     report = {"seed": "none", "fixation": None if fix is None else {
         "point": [round(float(v), 4) for v in fix.point], "sweep_deg": round(fix.sweep_deg, 2),
         "rms": round(fix.rms, 4)}}
+    flows = [p if p is not None else n for p, n in zip(to_previous, to_next)]  # each frame's to a neighbour
     if box is not None:
         f = box[0]
-        seed, by = box_seed(images[f], box[1], motion[f], to_previous[f] if to_previous[f] is not None
-                            else to_next[f])
+        seed, by = box_seed(images[f], box[1], motion[f], flows[f])
         anchors = {f: seed}
         report.update(seed="box", seed_frame=f, box_by=by)
         if not anchors[f].any():
@@ -305,7 +305,7 @@ def segment(images: list[np.ndarray], c2w: np.ndarray, intrinsics: list[Intrinsi
                           "around it or moves: draw it closer around the subject")
             return None, report
     elif fix is not None and fix.sweep_deg >= MIN_SWEEP_DEG and (anchors := _seed_at_fixation(
-            images, motion, uv, [p if p is not None else n for p, n in zip(to_previous, to_next)])):
+            images, motion, uv, flows)):
         report.update(seed="fixation", seed_frame=min(anchors))
     else:
         report["why_none"] = ("the cameras do not aim at one point" if fix is None or fix.sweep_deg < MIN_SWEEP_DEG
