@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 from nsff_core.prepare.pipeline import PrepareOptions, prepare
 from nsff_core.synthetic import SyntheticConfig, generate
@@ -39,11 +40,26 @@ def shared_data(rel: str) -> Path:
     return p
 
 
-@pytest.fixture(scope="session")
-def synthetic(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("synthetic") / "capture"
-    generate(out, SyntheticConfig())
+def shared_capture(tmp_path_factory, worker_id: str, name: str, cfg: SyntheticConfig) -> Path:
+    """A synthetic capture made once for the whole run: the test processes pytest-xdist starts share it (the
+    first to ask generates it under a file lock, the others wait and read it; pytest-xdist's recipe for
+    session fixtures), one process alone makes its own."""
+    if worker_id == "master":
+        out = tmp_path_factory.mktemp(name) / "capture"
+        generate(out, cfg)
+        return out
+    out = tmp_path_factory.getbasetemp().parent / name / "capture"  # the run's folder, above each process's
+    out.parent.mkdir(exist_ok=True)
+    with FileLock(str(out.parent / "lock")):
+        if not (out / "meta.json").exists():  # generate writes it last
+            shutil.rmtree(out, ignore_errors=True)  # what a process killed mid-way left
+            generate(out, cfg)
     return out
+
+
+@pytest.fixture(scope="session")
+def synthetic(tmp_path_factory, worker_id) -> Path:
+    return shared_capture(tmp_path_factory, worker_id, "synthetic", SyntheticConfig())
 
 
 @pytest.fixture(scope="session")
@@ -55,14 +71,13 @@ def synthetic_scene(synthetic, tmp_path_factory) -> tuple[Path, dict]:
 
 
 # a clip small enough for the service tests: prepares from the video alone in seconds
-SMALL_CLIP = SyntheticConfig(width=160, height=90, frames=16, held_out_every=4, orbit_frames=6, blur_subframes=3)
+# (its video and its frames' truth: none of them looks at held-out views or a blurred variant)
+SMALL_CLIP = SyntheticConfig(width=160, height=90, frames=16, held_out_every=0, orbit_frames=0, blur_subframes=0)
 
 
 @pytest.fixture(scope="session")
-def small_clip(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("small_clip") / "capture"
-    generate(out, SMALL_CLIP)
-    return out / "clip.mp4"
+def small_clip(tmp_path_factory, worker_id) -> Path:
+    return shared_capture(tmp_path_factory, worker_id, "small_clip", SMALL_CLIP) / "clip.mp4"
 
 
 @pytest.fixture

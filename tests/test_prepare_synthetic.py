@@ -34,7 +34,8 @@ def test_poses_within_a_tenth_of_a_degree_and_a_half(clip, tmp_path):
     """Two scenes and arcs at 512x288, 36 frames each (studio 0.038-0.055 deg, room 0.020-0.021 in three runs;
     with COLMAP's radial term left free on these distortion-free clips it traded against the focal length:
     0.19-0.25 deg on the studio at 384x216, 0.14-0.20 with it at 0)."""
-    generate(tmp_path / "capture", dataclasses.replace(clip, blur_subframes=0, orbit_frames=2))
+    # the clip and its frames' truth alone: no held-out or orbit views (what prepare is scored on is train/)
+    generate(tmp_path / "capture", dataclasses.replace(clip, blur_subframes=0, orbit_frames=0, held_out_every=0))
     prepare(tmp_path / "capture" / "clip.mp4", tmp_path / "scene", PrepareOptions())
     q = against_synthetic(tmp_path / "scene", tmp_path / "capture")
     print(f"{clip.set} 512x288, {clip.arc_degrees:g}-degree arc:",

@@ -1,10 +1,12 @@
 """The synthetic capture: files present, ground truth self-consistent, the clip a real H.264 video."""
 import cv2
 import numpy as np
+import pytest
 
 from nsff_core.files import read_json
 from nsff_core.images import read_rgb
 from nsff_core.prepare.flow import warp
+from nsff_core.synthetic import generate
 from nsff_core.synthetic.capture import SyntheticConfig
 
 
@@ -77,3 +79,13 @@ def test_blurred_variant_is_blurrier(synthetic):
     b = np.mean([sharpness(synthetic / "train_blur" / "images" / f"{i:05d}.png") for i in (5, 15, 25)])
     assert b < 0.7 * s
     assert (synthetic / "clip_blur.mp4").stat().st_size > 0
+
+
+def test_a_capture_without_views_has_its_frames_alone(tmp_path):
+    meta = generate(tmp_path / "c", SyntheticConfig(width=32, height=18, frames=3, held_out_every=0, orbit_frames=0,
+                                                    blur_subframes=0, clip=False), workers=1)
+    assert meta["held_out_views"] == 0 and meta["orbit_frames"] == 0
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["meta.json", "train"]
+    assert len(read_json(tmp_path / "c" / "train" / "transforms.json")["frames"]) == 3
+    with pytest.raises(ValueError, match="0 for none"):
+        SyntheticConfig(orbit_frames=-1)

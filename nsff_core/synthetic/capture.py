@@ -174,7 +174,7 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
     say("synthetic", 0.9, "held-out views, static set, frozen-time orbit")
     step = cfg.arc_degrees / (N - 1)
     held = []
-    for k in range(cfg.held_out_every // 2, N, cfg.held_out_every):
+    for k in range(cfg.held_out_every // 2, N, cfg.held_out_every) if cfg.held_out_every else ():
         for j, (dth, lift) in enumerate(((0.5 * step, 0.35), (-0.5 * step, -0.35))):
             held.append({"file_path": f"images/{k:05d}_{j}.png",
                          "transform_matrix": arc_pose(cfg, frame_theta(cfg, k) + dth, lift).tolist(),
@@ -185,7 +185,8 @@ def generate(out: str | Path, cfg: SyntheticConfig = SyntheticConfig(), progress
               "frame_index": mid} for j, th in enumerate(np.linspace(-half, half, cfg.orbit_frames))]
     # the held-out cameras again with the movers taken out: the reference for static-only renders (Fig. 6)
     empty = replace(scene, spheres=tuple(s for s in scene.spheres if not s.dynamic))
-    sets = [("held_out", scene, held, True), ("static", empty, held, False), ("orbit", scene, orbit, True)]
+    sets = [(name, sc, views, truth) for name, sc, views, truth in
+            (("held_out", scene, held, True), ("static", empty, held, False), ("orbit", scene, orbit, True)) if views]
     jobs = [(sc, intr, np.asarray(v["transform_matrix"]), v["time"], truth) for _, sc, views, truth in sets
             for v in views]
     views = iter(_map(_view, jobs, workers))
