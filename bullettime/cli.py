@@ -203,10 +203,6 @@ def _sources(a, model, bar):
 
 
 def cmd_render(a) -> int:
-    from nsff_core.camera_paths import CameraPathError, write_camera_path
-    from nsff_core.novel_views import load_trained_model, render_path, shot_renderer
-    from nsff_core.sources import SourcesError
-
     out = Path(a.out)
     if out.exists() and any(out.iterdir()) and not a.force:
         print(f"error: {out} is not empty; choose a new --out (or pass --force to replace it)", file=sys.stderr)
@@ -214,6 +210,10 @@ def cmd_render(a) -> int:
     if not a.path and not a.preset:
         print("error: give --path PATH.json (a nerfstudio camera path) or --preset NAME", file=sys.stderr)
         return 2
+    from nsff_core.camera_paths import CameraPathError, write_camera_path  # torch from here on: a mistyped
+    from nsff_core.novel_views import load_trained_model, render_path, shot_renderer  # command is told at once
+    from nsff_core.sources import SourcesError
+
     bar = Bar("render")
     try:
         model = load_trained_model(a.run, a.device, render_samples=a.samples)

@@ -98,8 +98,8 @@ class BakedRenderer:
 
     def _make_mesh(self, j: int, part: str) -> FrameMesh:
         src = self.src
-        g = src.gather([j])
-        depth, moving = g.depth[0, 0], g.aux[0, 2] > 0.5
+        depth, aux = src.maps(j)
+        depth, moving = depth[0], aux[2] > 0.5
         valid = (static_pixels(depth, moving, src.cfg.mask_dilate_px) if part == "static" else
                  moving_pixels(depth, moving, self._subject(j, depth)))
         intr = src.meta.frame_intrinsics[j]
@@ -117,7 +117,7 @@ class BakedRenderer:
         for k, m in enumerate(meshes):
             sel = torch.nonzero(which == k).squeeze(1)
             if sel.numel():
-                image = self.src.gather([m.frame], full).images
+                image = self.src.image(m.frame, full)[None]
                 uv = drawn.index_select(0, sel)[None, :, :2]
                 out[sel] = tx.sample_maps(image, uv, self.src.width, self.src.height)[0]
         return out

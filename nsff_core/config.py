@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
@@ -326,8 +327,14 @@ def _from_dict(cls, d: dict):
 
 
 def _field_type(cls, name: str):
+    return _type_hints(cls)[name]
+
+
+@functools.cache
+def _type_hints(cls) -> dict:
+    """A config class's fields' types (resolving the annotations' strings is slow: once a class)."""
     import typing
-    return typing.get_type_hints(cls)[name]
+    return typing.get_type_hints(cls)
 
 
 def resolve_schedule(cfg: Config, n_frames: int) -> Config:

@@ -88,6 +88,8 @@ def write_mp4(path: str | Path, frames: Iterable[np.ndarray], fps: float, crf: i
         writer.close()
         os.replace(tmp, path)
     finally:
+        if writer is not None:  # a frame that failed mid-way: stop ffmpeg too (a no-op after the close above)
+            writer.close()
         if tmp.exists():
             tmp.unlink()
     return path

@@ -19,7 +19,7 @@ from nsff_core.baked_render import BakedRenderer
 from nsff_core.cameras import Intrinsics
 from nsff_core.checkpoints import latest_checkpoint, load_checkpoint
 from nsff_core.config import RENDER_MODES, RENDERERS, Config
-from nsff_core.images import read_rgb, write_mp4, write_rgb
+from nsff_core.images import write_mp4, write_rgb
 from nsff_core.model import NSFFModel
 from nsff_core.precision import use_bf16
 from nsff_core.progress import Progress, silent
@@ -245,12 +245,16 @@ def render_path(model: NSFFModel, path, out_dir: str | Path, mode: str = "full",
     from `sources` when given, by `renderer` (`render_view`)."""
     out_dir = Path(out_dir)
     frames = []
-    for i in range(len(path)):
-        img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk, sources,
-                          renderer)
-        p = out_dir / "frames" / f"{i:05d}.png"
-        write_rgb(p, img)
-        frames.append(p)
-        progress("render", (i + 1) / len(path), f"frame {i + 1}/{len(path)}")
-    video = write_mp4(out_dir / "video.mp4", (read_rgb(p) for p in frames), path.fps)
+
+    def rendered():  # each frame goes to the encoder as it is made: ffmpeg encodes beside the renders
+        for i in range(len(path)):
+            img = render_view(model, path.c2w[i], path.intrinsics(i), float(path.times[i]), mode, chunk, sources,
+                              renderer)
+            p = out_dir / "frames" / f"{i:05d}.png"
+            write_rgb(p, img)
+            frames.append(p)
+            progress("render", (i + 1) / len(path), f"frame {i + 1}/{len(path)}")
+            yield img
+
+    video = write_mp4(out_dir / "video.mp4", rendered(), path.fps)
     return PathRender(frames, video)

@@ -7,6 +7,8 @@ Attributes are interpolated perspective-correctly (linear in screen space as a /
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 # a triangle spanning more pixels than this on a side is not drawn: at that magnification a depth map's 1-pixel
@@ -23,7 +25,13 @@ _CHUNK = 1 << 22  # candidate pixels `rasterize` tries at once (bounds its memor
 def grid_faces(height: int, width: int, device=None) -> torch.Tensor:
     """Every triangle of a height x width grid of pixel centres: each 2x2 block (top-left a, top-right b,
     bottom-left c, bottom-right d) makes (a, b, c) and (b, d, c); all the first kind row by row, then all the
-    second -> faces [2 (H - 1) (W - 1), 3] (long): indices into the flattened H * W pixels."""
+    second -> faces [2 (H - 1) (W - 1), 3] (long): indices into the flattened H * W pixels. Made once a size and
+    device (a shot's meshes share them): not to be written to."""
+    return _grid_faces(height, width, torch.device(device or "cpu"))
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_faces(height: int, width: int, device: torch.device) -> torch.Tensor:
     idx = torch.arange(height * width, device=device).reshape(height, width)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
     return torch.cat([torch.stack([a, b, c], -1).reshape(-1, 3), torch.stack([b, d, c], -1).reshape(-1, 3)])
@@ -33,10 +41,16 @@ def grid_kept(valid: torch.Tensor, depth: torch.Tensor, max_step: float) -> torc
     """Which of `grid_faces` a depth map's mesh keeps: those whose three corners are all `valid` [H, W] (bool) and
     whose depths [H, W] (> 0) differ by at most `max_step` of the smallest (a depth edge splits the mesh)
     -> [2 (H - 1) (W - 1)] bool."""
-    faces = grid_faces(*valid.shape, device=valid.device)
-    v, z = valid.reshape(-1), depth.reshape(-1)
-    zf = z[faces]
-    return v[faces].all(1) & (zf.min(1).values > 0) & (zf.max(1).values <= (1 + max_step) * zf.min(1).values)
+    def corners(x: torch.Tensor) -> tuple[torch.Tensor, ...]:  # each cell's a, b, c, d (`grid_faces`' names)
+        return x[:-1, :-1], x[:-1, 1:], x[1:, :-1], x[1:, 1:]
+
+    (va, vb, vc, vd), (za, zb, zc, zd) = corners(valid), corners(depth)
+
+    def kept(v0, v1, v2, z0, z1, z2) -> torch.Tensor:
+        lo, hi = torch.minimum(torch.minimum(z0, z1), z2), torch.maximum(torch.maximum(z0, z1), z2)
+        return (v0 & v1 & v2 & (lo > 0) & (hi <= (1 + max_step) * lo)).reshape(-1)
+
+    return torch.cat([kept(va, vb, vc, za, zb, zc), kept(vb, vd, vc, zb, zd, zc)])
 
 
 def grid_triangles(valid: torch.Tensor, depth: torch.Tensor, max_step: float) -> torch.Tensor:
@@ -147,9 +161,13 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
     if not len(faces):
         return image.reshape(height, width, C), torch.full((height, width), float("inf"), device=dev,
                                                            dtype=verts.dtype)
-    # the depth test's key: the depth, behind every depth of a lower priority (float64: exact for depths < 1e6)
-    rank = priority.index_select(0, order).double() * 1e6 if priority is not None else None
-    zbuf = torch.full((height * width,), float("inf"), device=dev, dtype=torch.float64)
+    # the depth test's key: the depth, behind every depth of a lower priority (float64: exact for depths < 1e6);
+    # without priorities (or with one for all) the depth itself, in the vertices' own precision
+    if priority is not None and bool((priority != priority[0]).any()):
+        rank, key_type = priority.index_select(0, order).double() * 1e6, torch.float64
+    else:
+        rank, key_type = None, verts.dtype
+    zbuf = torch.full((height * width,), float("inf"), device=dev, dtype=key_type)
     (x0, y0), (x1, y1), (x2, y2) = tri[:, 0, :2].T, tri[:, 1, :2].T, tri[:, 2, :2].T
     area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
     ok_area = area.abs() > 1e-12
@@ -182,7 +200,7 @@ def rasterize(verts: torch.Tensor, faces: torch.Tensor, attrs: torch.Tensor, wid
         inside = torch.nonzero((w0 >= -EDGE_EPS) & (w1 >= -EDGE_EPS) & (1.0 - w0 - w1 >= -EDGE_EPS)).squeeze(1)
         t, pix, w0, w1, s = (x.index_select(0, inside) for x in (t, py * width + px, w0, w1, s))
         z = 1.0 / (w0 * s[:, 6] + w1 * s[:, 7] + (1.0 - w0 - w1) * s[:, 8])
-        key = z.double() if rank is None else z.double() + rank.index_select(0, t)
+        key = z if rank is None else z.double() + rank.index_select(0, t)
         zbuf.scatter_reduce_(0, pix, key, "amin")
         found.append((t, pix, key))
         first = last

@@ -286,7 +286,7 @@ class SourceFrames:
         self.width, self.height = self.info["size"]
         self.full_size = self.info.get("full_size")
         self.usable = [j for j in range(len(self.meta.names)) if j not in set(exclude)]
-        self._maps, self._images = LRUCache(64), LRUCache(16)
+        self._maps, self._images, self._gathered = LRUCache(64), LRUCache(16), LRUCache(2)
         self.baked = None  # the renderer of their baked geometry, made when first asked for (`baked_render`)
         subject = subject or subject_config(run_dir)
         self.subject_layer = (SubjectLayer(self.folder, model.c2w, self.meta.frame_intrinsics, subject, exclude)
@@ -308,18 +308,30 @@ class SourceFrames:
         img = read_rgb(self.folder / folder / f"{self.meta.names[j]}.png")
         return torch.from_numpy(img).to(self.device).permute(2, 0, 1).float() / 255.0
 
+    def maps(self, j: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frame j's depth [1, H, W] and aux [3, H, W] (`Gathered`'s), without its image."""
+        return self._maps.get_or(j, lambda: self._frame_maps(j))
+
+    def image(self, j: int, full: bool = False) -> torch.Tensor:
+        """Frame j's image [3, H', W'] (at the clip's own size with `full`, where the sources have it)."""
+        full = full and self.full_size is not None
+        return self._images.get_or((j, full), lambda: self._frame_image(j, full))
+
     def gather(self, frames: list[int], full: bool = False) -> Gathered | None:
         """The tensors of `frames` (images at the clip's own size with `full`, where the sources have it); None for
-        no frames."""
+        no frames. A shot's neighbouring views share their frames: the last two gathers are kept (not to be
+        written to)."""
         if not frames:
             return None
-        full = full and self.full_size is not None
-        maps = [self._maps.get_or(j, lambda j=j: self._frame_maps(j)) for j in frames]
-        images = [self._images.get_or((j, full), lambda j=j: self._frame_image(j, full)) for j in frames]
+        return self._gathered.get_or((tuple(frames), full), lambda: self._gather(list(frames), full))
+
+    def _gather(self, frames: list[int], full: bool) -> Gathered:
+        maps = [self.maps(j) for j in frames]
         cams = [self.meta.frame_intrinsics[j] for j in frames]
-        return Gathered(list(frames), self.model.c2w[frames],
+        return Gathered(frames, self.model.c2w[frames],
                         torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in cams], device=self.device),
-                        torch.stack([m[0] for m in maps]), torch.stack([m[1] for m in maps]), torch.stack(images))
+                        torch.stack([m[0] for m in maps]), torch.stack([m[1] for m in maps]),
+                        torch.stack([self.image(j, full) for j in frames]))
 
     def nearest(self, c2w: torch.Tensor, k: int) -> list[int]:
         """The k usable frames whose cameras see the point the view c2w [4, 4] (normalised) looks at, at the scene's
@@ -397,7 +409,8 @@ class ViewTexture:
 
     def _blend(self, g: Gathered, X: torch.Tensor, colours, sees, sharp, k: int, extra: torch.Tensor | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """ULR blend of g's views colours [K, R, 3] of points X [K, R, 3]; `extra` [K, 1] adds to the penalties."""
+        """ULR blend of g's views colours [K, R, 3] of points X [K, R, 3] (or [1, R, 3]: the same point for every
+        view); `extra` [K, 1] adds to the penalties."""
         centres = g.c2w[:, :3, 3]
         penalty = tx.ray_angles(X, self.eye, centres) + \
             self.cfg.resolution_weight * tx.resolution_penalty(X, self.eye, centres)
@@ -410,9 +423,8 @@ class ViewTexture:
         g = self.static
         if g is None:
             return torch.zeros_like(X), X.new_zeros(X.shape[0])
-        Xk = X.expand(len(g.frames), *X.shape)
-        colours, sees, sharp = self._lookup(g, Xk, in_mask_ok=False)
-        return self._blend(g, Xk, colours, sees, sharp, self.cfg.blend)
+        colours, sees, sharp = self._lookup(g, X.expand(len(g.frames), *X.shape), in_mask_ok=False)
+        return self._blend(g, X[None], colours, sees, sharp, self.cfg.blend)  # one point for all: broadcast
 
     def colour_dynamic(self, f: int, x_ndc: torch.Tensor, viewdirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Points x_ndc [R, 3] (NDC) where the dynamic content of frame f's time lies along the rays -> (texture

@@ -98,7 +98,8 @@ def first_then(colour_a: torch.Tensor, conf_a: torch.Tensor, colour_b: torch.Ten
 
 def ray_angles(X: torch.Tensor, eye: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     """Angle (radians) at each point between the ray from the output camera eye [3] and the ray from each
-    source's centre centres [K, 3]: X [K, R, 3] (each source's own point, or one point repeated) -> [K, R]."""
+    source's centre centres [K, 3]: X [K, R, 3] (each source's own point) or [1, R, 3] (one point for all) -> [K,
+    R]."""
     a, b = X - eye, X - centres[:, None]
     # atan2(|a x b|, a . b): exact near 0, where arccos of a rounded dot product is off by 1e-4 rad and more
     return torch.atan2(torch.linalg.cross(a, b).norm(dim=-1), (a * b).sum(-1))
@@ -106,7 +107,7 @@ def ray_angles(X: torch.Tensor, eye: torch.Tensor, centres: torch.Tensor) -> tor
 
 def resolution_penalty(X: torch.Tensor, eye: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     """ULR's resolution term: max(0, |X - C_k| / |X - eye| - 1), how much farther (so coarser) each source sees
-    a point than the output camera. X [K, R, 3], eye [3], centres [K, 3] -> [K, R]."""
+    a point than the output camera. X [K, R, 3] or [1, R, 3] (as `ray_angles`), eye [3], centres [K, 3] -> [K, R]."""
     far = (X - centres[:, None]).norm(dim=-1)
     near = (X - eye).norm(dim=-1).clamp_min(1e-9)
     return (far / near - 1.0).clamp_min(0.0)

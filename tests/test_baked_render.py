@@ -46,6 +46,24 @@ def test_the_fast_rasteriser_draws_what_the_reference_does():
     assert torch.allclose(fast[drawn], ref[drawn], atol=1e-9)
 
 
+def test_the_kept_faces_are_those_whose_corners_are_valid_and_near_in_depth():
+    """`grid_kept` on a random grid (invalid pixels, a zero depth, steps across the bound) against its definition
+    face by face over `grid_faces`' corners; and by hand on a 2x2 grid: one cell, its faces (0, 1, 2) and
+    (1, 3, 2), the first split off by a depth step at pixel 0, the second kept."""
+    rng = np.random.default_rng(5)
+    valid = torch.from_numpy(rng.uniform(size=(7, 9)) > 0.15)
+    depth = torch.from_numpy(rng.choice([1.0, 1.05, 1.3, 2.0], size=(7, 9)))
+    depth[3, 4] = 0.0
+    kept = grid_kept(valid, depth, 0.1)
+    want = []
+    for f in grid_faces(7, 9).tolist():
+        z = [float(depth.reshape(-1)[i]) for i in f]
+        want.append(all(bool(valid.reshape(-1)[i]) for i in f) and min(z) > 0 and max(z) <= 1.1 * min(z))
+    assert kept.tolist() == want and 0 < sum(want) < len(want)
+    assert grid_kept(torch.ones(2, 2, dtype=torch.bool), torch.tensor([[1.5, 1.0], [1.0, 1.05]]), 0.1).tolist() == \
+        [False, True]
+
+
 def test_a_merged_mesh_draws_each_whole_block_of_cells_as_two_triangles():
     """On a 5x5 grid with every face kept, the 4 blocks of 2x2 cells are 2 triangles each over their corners
     (worked by hand: block (0, 0) has corners 0, 2, 10, 12). With corner 24 unknown the last block keeps its 7

@@ -105,6 +105,10 @@ def test_sample_maps_inside_weight_angles_and_resolution():
     eye, centres = torch.zeros(3), torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     assert torch.allclose(tx.ray_angles(X, eye, centres)[:, 0], torch.tensor([math.pi / 4, 0.0]), atol=1e-6)
     assert torch.allclose(tx.resolution_penalty(X, eye, centres)[:, 0], torch.tensor([math.sqrt(2) - 1, 1.0]))
+    # one point for all the sources, [1, R, 3], broadcast: the same figures
+    assert torch.allclose(tx.ray_angles(X[:1], eye, centres)[:, 0], torch.tensor([math.pi / 4, 0.0]), atol=1e-6)
+    assert tx.resolution_penalty(X[:1], eye, centres).shape == (2, 1)
+    assert torch.allclose(tx.resolution_penalty(X[:1], eye, centres)[:, 0], torch.tensor([math.sqrt(2) - 1, 1.0]))
     assert tx.sharpness(torch.tensor(1.0), 1.0).item() == pytest.approx(0.5)
 
 
