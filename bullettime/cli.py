@@ -210,8 +210,9 @@ def cmd_render(a) -> int:
     if not a.path and not a.preset:
         print("error: give --path PATH.json (a nerfstudio camera path) or --preset NAME", file=sys.stderr)
         return 2
-    from nsff_core.camera_paths import CameraPathError, write_camera_path  # torch from here on: a mistyped
-    from nsff_core.novel_views import load_trained_model, render_path, shot_renderer  # command is told at once
+    # torch from here on (seconds to import): a mistyped command is told before
+    from nsff_core.camera_paths import CameraPathError, write_camera_path
+    from nsff_core.novel_views import load_trained_model, render_path, shot_renderer
     from nsff_core.sources import SourcesError
 
     bar = Bar("render")

@@ -98,8 +98,8 @@ def first_then(colour_a: torch.Tensor, conf_a: torch.Tensor, colour_b: torch.Ten
 
 def ray_angles(X: torch.Tensor, eye: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     """Angle (radians) at each point between the ray from the output camera eye [3] and the ray from each
-    source's centre centres [K, 3]: X [K, R, 3] (each source's own point) or [1, R, 3] (one point for all) -> [K,
-    R]."""
+    source's centre centres [K, 3]: X [K, R, 3] (each source's own point) or [1, R, 3] (one for all)
+    -> [K, R]."""
     a, b = X - eye, X - centres[:, None]
     # atan2(|a x b|, a . b): exact near 0, where arccos of a rounded dot product is off by 1e-4 rad and more
     return torch.atan2(torch.linalg.cross(a, b).norm(dim=-1), (a * b).sum(-1))
